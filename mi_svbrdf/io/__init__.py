@@ -1,0 +1,1 @@
+"""File formats: EXR/PNG images, scan folders, videos, fit results."""

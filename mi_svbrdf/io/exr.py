@@ -1,0 +1,164 @@
+"""Image I/O: float32 EXR (via OpenEXR) and 8-bit PNG/JPG (via OpenCV), written atomically.
+
+All arrays are ``(H, W, C)`` numpy arrays; EXR maps are float32, 3 channels unless stated.
+Errors name the file.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+class ImageError(ValueError):
+    """A missing, unreadable or malformed image; the message names the file."""
+
+
+def _atomic_target(path: Path):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix="." + path.stem + ".", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    return Path(tmp)
+
+
+def read_exr(path, channels: int | None = 3) -> np.ndarray:
+    """Read an EXR as float32 ``(H, W, C)``. ``channels=3`` replicates a 1-channel image."""
+    import OpenEXR
+    path = Path(path)
+    if not path.is_file():
+        raise ImageError(f"{path}: file not found")
+    try:
+        with OpenEXR.File(str(path)) as f:
+            chans = f.channels()
+            if "RGB" in chans:
+                arr = np.asarray(chans["RGB"].pixels, dtype=np.float32)
+            elif "RGBA" in chans:
+                arr = np.asarray(chans["RGBA"].pixels, dtype=np.float32)[..., :3]
+            else:
+                names = sorted(chans.keys())
+                planes = [np.asarray(chans[n].pixels, dtype=np.float32) for n in names]
+                arr = np.stack([p if p.ndim == 2 else p[..., 0] for p in planes], axis=-1)
+    except ImageError:
+        raise
+    except Exception as e:  # OpenEXR raises generic errors for corrupt files
+        raise ImageError(f"{path}: not a readable EXR file ({e})") from None
+    if arr.ndim == 2:
+        arr = arr[..., None]
+    if channels is not None and arr.shape[-1] != channels:
+        if arr.shape[-1] == 1:
+            arr = np.repeat(arr, channels, axis=-1)
+        else:
+            raise ImageError(f"{path}: expected {channels} channels, found {arr.shape[-1]}")
+    return np.ascontiguousarray(arr)
+
+
+def write_exr(path, arr) -> Path:
+    """Write ``arr`` ((H, W), (H, W, 1) or (H, W, 3)) as a float32 RGB EXR, atomically."""
+    import OpenEXR
+    path = Path(path)
+    a = np.asarray(arr, dtype=np.float32)
+    if a.ndim == 2:
+        a = a[..., None]
+    if a.shape[-1] == 1:
+        a = np.repeat(a, 3, axis=-1)
+    if a.ndim != 3 or a.shape[-1] != 3:
+        raise ImageError(f"{path}: cannot write array of shape {a.shape} as RGB EXR")
+    tmp = _atomic_target(path)
+    try:
+        hdr = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+        with OpenEXR.File(hdr, {"RGB": np.ascontiguousarray(a)}) as f:
+            f.write(str(tmp))
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def srgb_to_linear(x: np.ndarray) -> np.ndarray:
+    """The sRGB transfer function's inverse, for values in [0, 1]."""
+    x = np.asarray(x, dtype=np.float32)
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+def linear_to_srgb(x: np.ndarray) -> np.ndarray:
+    """The sRGB transfer function, clipping to [0, 1] first."""
+    x = np.clip(np.asarray(x, dtype=np.float32), 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055).astype(np.float32)
+
+
+def read_ldr(path, linearize: bool = True) -> np.ndarray:
+    """Read an 8/16-bit PNG/JPG as float32 RGB in [0, 1] (linearised from sRGB by default)."""
+    import cv2
+    path = Path(path)
+    if not path.is_file():
+        raise ImageError(f"{path}: file not found")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ImageError(f"{path}: not a readable image")
+    scale = 65535.0 if img.dtype == np.uint16 else 255.0
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=-1)
+    img = img[..., :3][..., ::-1].astype(np.float32) / scale
+    return srgb_to_linear(img) if linearize else img
+
+
+def read_image(path, linearize_ldr: bool = True) -> np.ndarray:
+    """Read an EXR (linear) or an 8-bit image (sRGB, linearised) as float32 RGB."""
+    p = Path(path)
+    if p.suffix.lower() == ".exr":
+        return read_exr(p)
+    return read_ldr(p, linearize=linearize_ldr)
+
+
+def write_png(path, arr, srgb: bool = True) -> Path:
+    """Write a float image in [0, 1] as an 8-bit PNG (sRGB-encoded by default), atomically."""
+    import cv2
+    path = Path(path)
+    a = np.asarray(arr, dtype=np.float32)
+    if a.ndim == 2:
+        a = a[..., None]
+    if a.shape[-1] == 1:
+        a = np.repeat(a, 3, axis=-1)
+    a = linear_to_srgb(a) if srgb else np.clip(a, 0, 1)
+    u8 = np.round(a[..., :3] * 255.0).astype(np.uint8)[..., ::-1]
+    tmp = _atomic_target(path)
+    try:
+        if not cv2.imwrite(str(tmp), u8):
+            raise ImageError(f"{path}: could not write image")
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def read_mask(path) -> np.ndarray:
+    """Read an 8-bit mask; returns a bool ``(H, W)`` array, nonzero meaning object."""
+    import cv2
+    path = Path(path)
+    if not path.is_file():
+        raise ImageError(f"{path}: file not found")
+    m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if m is None:
+        raise ImageError(f"{path}: not a readable mask image")
+    if m.ndim == 3:
+        m = m[..., :3].max(axis=-1)
+    return m > 0
+
+
+def write_mask(path, mask) -> Path:
+    """Write a bool mask as an 8-bit PNG (255 = object), atomically."""
+    import cv2
+    path = Path(path)
+    tmp = _atomic_target(path)
+    try:
+        if not cv2.imwrite(str(tmp), (np.asarray(mask) > 0).astype(np.uint8) * 255):
+            raise ImageError(f"{path}: could not write mask")
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path

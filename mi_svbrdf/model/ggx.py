@@ -1,0 +1,83 @@
+"""Cook-Torrance GGX with Smith masking and Schlick Fresnel: the image-formation model.
+
+Every function here is a pure Dr.Jit expression over the active variant's types, so the same code
+runs inside the ``svbrdf`` BSDF plugin, inside the deferred multi-light renderer, under AD, and on
+any backend (``llvm_ad_rgb``, ``cuda_ad_rgb``).
+
+The model (``n`` unit normal, ``v`` towards the camera, ``w`` towards the light, ``h`` the half
+vector, ``α`` the GGX roughness clamped to ``[ALPHA_MIN, ALPHA_MAX]``)::
+
+    D  = α² / (π ((n·h)² (α² − 1) + 1)²)
+    G1(c) = 2c / (c + sqrt(α² + (1 − α²) c²)),   G = G1(n·w) G1(n·v)
+    F  = k_s + (1 − k_s)(1 − v·h)⁵
+    f  = k_d/π + D F G / (4 (n·w)(n·v))
+    pixel = I · f · max(n·w, 0) / d²,  and 0 where n·v ≤ 0.
+
+``G1(c)/c`` is evaluated directly (``smith_G1_over_cos``) so that the specular term never divides
+by a vanishing cosine.
+"""
+import drjit as dr
+import mitsuba as mi
+
+ALPHA_MIN = 0.02
+ALPHA_MAX = 1.0
+
+
+def clamp_alpha(alpha):
+    """Clamp GGX roughness α to the model's range [0.02, 1]."""
+    return dr.clip(alpha, ALPHA_MIN, ALPHA_MAX)
+
+
+def ggx_D(cos_h, alpha):
+    """GGX normal distribution D(h) for ``cos_h = n·h``."""
+    a2 = alpha * alpha
+    t = cos_h * cos_h * (a2 - 1.0) + 1.0
+    return a2 / (dr.pi * t * t)
+
+
+def smith_G1_over_cos(c, alpha):
+    """Smith-GGX masking G1(c) divided by c: 2 / (c + sqrt(α² + (1 − α²) c²)), for c ≥ 0."""
+    a2 = alpha * alpha
+    return 2.0 / (c + dr.sqrt(a2 + (1.0 - a2) * c * c))
+
+
+def fresnel_schlick(ks, cos_vh):
+    """Schlick's Fresnel F = k_s + (1 − k_s)(1 − v·h)⁵ (``ks`` may be a colour)."""
+    m = dr.clip(1.0 - cos_vh, 0.0, 1.0)
+    m2 = m * m
+    return ks + (1.0 - ks) * (m2 * m2 * m)
+
+
+def brdf_cos(n, v, w, kd, ks, alpha):
+    """``f(v, w) · max(n·w, 0)`` for unit vectors ``n``, ``v``, ``w``; 0 where ``n·v ≤ 0``.
+
+    ``kd`` and ``ks`` are colours, ``alpha`` the (unclamped) roughness. This is the quantity the
+    BSDF plugin's ``eval`` returns and the deferred renderer multiplies by ``I / d²``.
+    """
+    alpha = clamp_alpha(alpha)
+    nv = dr.dot(n, v)
+    nw = dr.dot(n, w)
+    nw_c = dr.maximum(nw, 0.0)
+    nv_c = dr.maximum(nv, 1e-7)
+    h = dr.normalize(v + w)
+    nh = dr.dot(n, h)
+    vh = dr.dot(v, h)
+    D = ggx_D(nh, alpha)
+    F = fresnel_schlick(ks, vh)
+    # D F G / (4 nw nv) * nw  ==  D F (G1(nw)/nw) (G1(nv)/nv) nw / 4
+    spec = D * smith_G1_over_cos(nw_c, alpha) * smith_G1_over_cos(nv_c, alpha) * (0.25 * nw_c)
+    value = kd * (nw_c * dr.inv_pi) + F * spec
+    return dr.select((nv > 0.0) & (nw > 0.0), value, 0.0)
+
+
+def shade_point_light(p, camera, light, n, kd, ks, alpha, intensity):
+    """Pixel value ``I · f · max(n·w, 0) / d²`` of a point light at ``light`` (no shadowing).
+
+    ``p`` surface points, ``camera`` the camera centre, ``light`` light positions (any of these may
+    broadcast), ``n`` the composed unit normal.
+    """
+    to_light = light - p
+    d2 = dr.squared_norm(to_light)
+    w = to_light * dr.rsqrt(d2)
+    v = dr.normalize(camera - p)
+    return brdf_cos(n, v, w, kd, ks, alpha) * (intensity / d2)

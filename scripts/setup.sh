@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# One idempotent setup step used by every entry point (README, Makefile, CI).
+#   1. Debian's libllvm19 (Dr.Jit's LLVM backend aborts on the LLVM 14/15 the machine ships);
+#   2. .venv with the CPU build of torch pinned first (a looser range pulls a multi-GB CUDA build);
+#   3. the package in editable mode, with its test extras.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+if ! ldconfig -p 2>/dev/null | grep -q 'libLLVM.so.19\|libLLVM-19'; then
+    if [ "$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo"; fi
+    echo "[setup] installing libllvm19"
+    $SUDO apt-get update -qq
+    $SUDO apt-get install -y -qq libllvm19 >/dev/null
+fi
+
+PY=${PYTHON:-python3.11}
+command -v "$PY" >/dev/null || PY=python3
+if [ ! -x .venv/bin/python ]; then
+    echo "[setup] creating .venv"
+    "$PY" -m venv .venv
+fi
+if ! .venv/bin/python -c "import torch, sys; sys.exit(0 if torch.__version__.startswith('2.13.0') else 1)" 2>/dev/null; then
+    echo "[setup] installing torch==2.13.0 (CPU)"
+    .venv/bin/pip install -q torch==2.13.0
+fi
+if ! .venv/bin/python -c "import mi_svbrdf, pytest, nbclient" 2>/dev/null || [ pyproject.toml -nt .venv/.mi_svbrdf_installed ]; then
+    echo "[setup] installing mi_svbrdf (editable)"
+    .venv/bin/pip install -q -e '.[test]'
+    touch .venv/.mi_svbrdf_installed
+fi
+echo "[setup] ok"
