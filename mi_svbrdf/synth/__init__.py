@@ -1,0 +1,6 @@
+"""Synthetic data: procedural SVBRDF materials (and, from other modules, shapes and scans)."""
+from mi_svbrdf.synth.materials import (FAMILIES, Material, generate_material, height_to_normal,
+                                        material_sheet, random_family, write_material_maps)
+
+__all__ = ["FAMILIES", "Material", "generate_material", "height_to_normal", "material_sheet",
+           "random_family", "write_material_maps"]
