@@ -60,12 +60,20 @@ def _open_capture(path):
     return cap
 
 
-def _decode(bgr: np.ndarray, linearize: bool) -> np.ndarray:
-    scale = 65535.0 if bgr.dtype == np.uint16 else 255.0
+def _decode(bgr: np.ndarray, linearize: bool, size=None) -> np.ndarray:
+    """BGR 8/16-bit → RGB float32 (linear via a lookup table), then the optional resize."""
+    import cv2
     if bgr.ndim == 2:
         bgr = np.repeat(bgr[..., None], 3, axis=-1)
-    rgb = bgr[..., 2::-1].astype(np.float32) / scale
-    return srgb_to_linear(rgb) if linearize else rgb
+    rgb = bgr[..., 2::-1]
+    levels = 65536 if rgb.dtype == np.uint16 else 256
+    lut = np.arange(levels, dtype=np.float32) / (levels - 1)
+    if linearize:
+        lut = srgb_to_linear(lut)
+    out = lut[rgb]
+    if size is not None:
+        out = cv2.resize(out, tuple(int(s) for s in size), interpolation=cv2.INTER_AREA)
+    return out
 
 
 def video_frame_count(path, exact: bool = False) -> int:
@@ -99,9 +107,8 @@ def iter_video_frames(path, step: int = 1, max_frames: int | None = None,
         indices: keep exactly these frame numbers instead (``step`` and ``max_frames`` then only
             apply on top of them); frames are still read in order, in one pass.
         linearize: convert 8-bit sRGB to linear (default) or keep the encoded values.
-        size: ``(width, height)`` to downsample each frame to (area filter) before conversion.
+        size: ``(width, height)`` to resize each frame to (area filter, after linearisation).
     """
-    import cv2
     if int(step) < 1:
         raise ValueError(f"step must be >= 1, got {step}")
     if max_frames is not None and int(max_frames) < 1:
@@ -128,9 +135,7 @@ def iter_video_frames(path, step: int = 1, max_frames: int | None = None,
             if not ok:
                 break
             n_selected += 1
-            if size is not None:
-                bgr = cv2.resize(bgr, tuple(int(s) for s in size), interpolation=cv2.INTER_AREA)
-            yield number, _decode(bgr, linearize)
+            yield number, _decode(bgr, linearize, size)
             n_kept += 1
             if max_frames is not None and n_kept >= int(max_frames):
                 break
