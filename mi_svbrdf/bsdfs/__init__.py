@@ -1,0 +1,4 @@
+"""Mitsuba BSDF plugins."""
+from .svbrdf import SVBRDFBSDF
+
+__all__ = ["SVBRDFBSDF"]

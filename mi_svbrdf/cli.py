@@ -1,0 +1,161 @@
+"""The ``mi-svbrdf`` command line.
+
+Each sub-command is declared by one ``_cmd_<name>(sub)`` function that adds its parser and sets
+``func``; the work itself lives in the library modules, which the notebooks call too. Imports are
+lazy so that ``mi-svbrdf --help`` is instant. The CLI, unlike the library, picks the Mitsuba
+variant (``--variant``, default ``llvm_ad_rgb``).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def set_variant(name: str = "llvm_ad_rgb"):
+    """Select the Mitsuba variant for a CLI run and register the plugins."""
+    import mitsuba as mi
+    if name not in mi.variants():
+        raise SystemExit(f"error: --variant {name!r} is not available (have: {', '.join(mi.variants())})")
+    mi.set_variant(name)
+    import mi_svbrdf
+    mi_svbrdf.register()
+    return mi
+
+
+def _variant_arg(p):
+    p.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant (default llvm_ad_rgb)")
+
+
+def _cmd_render_scene(sub):
+    p = sub.add_parser("render-scene", help="render a Mitsuba scene XML (with the svbrdf plugins registered)")
+    p.add_argument("scene", help="scene XML file")
+    p.add_argument("--out", required=True, help="output image (.exr or .png)")
+    p.add_argument("--spp", type=int, default=64)
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="override an XML <default> (repeatable)")
+    _variant_arg(p)
+
+    def run(a):
+        mi = set_variant(a.variant)
+        from pathlib import Path
+        from mi_svbrdf.io.exr import write_exr, write_png
+        kw = dict(kv.split("=", 1) for kv in a.param)
+        scene = mi.load_file(a.scene, **kw)
+        img = mi.render(scene, spp=a.spp).numpy()
+        out = Path(a.out)
+        (write_exr if out.suffix.lower() == ".exr" else write_png)(out, img)
+        print(f"wrote {out}")
+    p.set_defaults(func=run)
+
+
+def _cmd_materials(sub):
+    p = sub.add_parser("materials", help="draw procedural SVBRDF materials (contact sheet and/or map folders)")
+    p.add_argument("--count", type=int, default=16, help="number of materials (default 16)")
+    p.add_argument("--seed", type=int, default=0, help="material i uses seed SEED + i (default 0)")
+    p.add_argument("--res", type=int, default=256, help="side length in pixels (default 256)")
+    p.add_argument("--family", default=None, help="family (or two joined by '+'); default: random")
+    p.add_argument("--out", default=None, help="contact sheet PNG")
+    p.add_argument("--maps-out", default=None, help="folder for one sub-folder of EXR maps per material")
+
+    def run(a):
+        from pathlib import Path
+        from tqdm import tqdm
+        from mi_svbrdf.synth.materials import generate_material, material_sheet, write_material_maps
+        if a.count < 1:
+            raise ValueError(f"--count must be >= 1, got {a.count}")
+        if a.out is None and a.maps_out is None:
+            raise ValueError("give --out (contact sheet) and/or --maps-out (map folders)")
+        mats = []
+        for i in tqdm(range(a.count), desc="materials", disable=a.count < 32):
+            m = generate_material(a.seed + i, a.res, a.family)
+            if a.maps_out:
+                write_material_maps(m, Path(a.maps_out) / f"{i:04d}_{m.family.replace('+', '-')}")
+            if a.out:
+                mats.append(m)
+        if a.out:
+            material_sheet(mats, a.out, labels=[f"{a.seed + i} {m.family}" for i, m in enumerate(mats)])
+            print(f"wrote {a.out}")
+        if a.maps_out:
+            print(f"wrote {a.count} material folders under {a.maps_out}")
+    p.set_defaults(func=run)
+
+
+def _cmd_train_prior(sub):
+    p = sub.add_parser("train-prior", help="train the SVBRDF auto-encoder on procedural materials")
+    p.add_argument("--minutes", type=float, default=40.0, help="wall-clock budget (default 40)")
+    p.add_argument("--out", default="mi_svbrdf/prior/weights/prior.pt", help="checkpoint path")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--log-dir", default="logs/prior", help="loss curve, held-out sheet, history.json")
+    p.add_argument("--exclude-family", default=None, help="leave this family out of training")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--no-progress", action="store_true")
+
+    def run(a):
+        from mi_svbrdf.prior.train import TrainConfig, train_prior
+        from mi_svbrdf.synth.materials import FAMILIES
+        fams = ()
+        if a.exclude_family:
+            if a.exclude_family not in FAMILIES:
+                raise ValueError(f"--exclude-family {a.exclude_family!r} is not one of {', '.join(FAMILIES)}")
+            fams = tuple(f for f in FAMILIES if f != a.exclude_family)
+        cfg = TrainConfig(minutes=a.minutes, seed=a.seed, out=a.out, log_dir=a.log_dir, families=fams,
+                          threads=a.threads, progress=not a.no_progress)
+        s = train_prior(cfg)
+        v = s["final_val"]
+        print(f"trained {s['steps']} steps in {s['train_seconds'] / 60:.1f} min; wrote {s['out']}; "
+              f"val kd {v['diffuse_rmse']:.4f} ks {v['specular_rmse']:.4f} alpha {v['roughness_rmse']:.4f} "
+              f"n_d {v['normal_deg']:.2f} deg chroma {v['chroma_ratio']:.3f}")
+    p.set_defaults(func=run)
+
+
+def _cmd_prior_eval(sub):
+    p = sub.add_parser("prior-eval", help="encode->decode held-out material folders; compare with PCA")
+    p.add_argument("dir", help="folder with one sub-folder per material (materials --maps-out)")
+    p.add_argument("--weights", default=None, help="checkpoint (default: the shipped weights)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+    def run(a):
+        import json
+        from mi_svbrdf.prior.autoencoder import load_checkpoint, load_prior
+        from mi_svbrdf.prior.evaluate import METRIC_KEYS, PCABaseline, evaluate_folder
+        model = load_prior(a.weights)
+        ck = load_checkpoint(a.weights)
+        pca = PCABaseline.from_dict(ck["extra"]["pca"]) if "pca" in ck.get("extra", {}) else None
+        res = evaluate_folder(a.dir, model, pca)
+        if a.json:
+            print(json.dumps(res))
+            return
+        print(f"{res['count']} materials in {a.dir}")
+        print(f"{'':12s}" + "".join(f"{k:>16s}" for k in METRIC_KEYS))
+        rows = [("autoencoder", res)] + ([("pca", res["pca"])] if "pca" in res else [])
+        for name, r in rows:
+            print(f"{name:12s}" + "".join(f"{r[k]:16.4f}" for k in METRIC_KEYS))
+    p.set_defaults(func=run)
+
+
+COMMANDS = [_cmd_render_scene, _cmd_materials, _cmd_train_prior, _cmd_prior_eval]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mi-svbrdf", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    for add in COMMANDS:
+        add(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        rc = args.func(args)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, FileNotFoundError, FileExistsError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return int(rc or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

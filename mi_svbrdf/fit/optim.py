@@ -1,0 +1,106 @@
+"""A fused Adam over a dict of Dr.Jit arrays, for the fitting loops.
+
+It follows ``mi.ad.Adam``'s mapping interface (``opt[key]``) but updates every parameter in one
+scheduled kernel, with the step count and learning rate as opaque scalars so that the kernel is
+compiled once and replayed on every iteration. Its state round-trips through numpy for
+checkpoints.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+
+class Adam:
+    """Adam (Kingma & Ba) over named Dr.Jit arrays.
+
+    Args:
+        params: name → Dr.Jit array (any Dr.Jit type); copied, then grad-enabled.
+        lr: learning rate (the paper: 1e-3).
+        beta1: first-moment decay (the paper: 0.5).
+        beta2: second-moment decay.
+        eps: denominator guard.
+        lr_scale: optional name → factor on ``lr`` for that parameter.
+        project: optional name → function applied to the parameter after each step (constraints
+            such as clamping albedos or normalising normals).
+    """
+
+    def __init__(self, params: dict, *, lr: float = 1e-3, beta1: float = 0.5, beta2: float = 0.999,
+                 eps: float = 1e-8, lr_scale: dict | None = None,
+                 project: dict[str, Callable] | None = None):
+        import drjit as dr
+        self.lr, self.beta1, self.beta2, self.eps = float(lr), float(beta1), float(beta2), float(eps)
+        self.lr_scale = dict(lr_scale or {})
+        self.project = dict(project or {})
+        self.t = 0
+        self.params, self.m, self.v = {}, {}, {}
+        for k, x in params.items():
+            x = type(x)(dr.detach(x))
+            self.params[k] = x
+            self.m[k] = dr.zeros(type(x), dr.width(x))
+            self.v[k] = dr.zeros(type(x), dr.width(x))
+        dr.eval(self.params, self.m, self.v)
+        for x in self.params.values():
+            dr.enable_grad(x)
+
+    def keys(self):
+        return self.params.keys()
+
+    def __getitem__(self, key):
+        return self.params[key]
+
+    def __setitem__(self, key, value):
+        import drjit as dr
+        value = type(self.params[key])(dr.detach(value))
+        dr.enable_grad(value)
+        self.params[key] = value
+
+    def step(self, keys=None):
+        """One Adam step on ``keys`` (default: all) from the gradients accumulated by backward."""
+        import drjit as dr
+        import mitsuba as mi
+        self.t += 1
+        b1, b2 = self.beta1, self.beta2
+        # bias-corrected step size, opaque so the kernel does not change between iterations
+        scale = dr.opaque(mi.Float, self.lr * np.sqrt(1 - b2 ** self.t) / (1 - b1 ** self.t))
+        out = []
+        for k in (self.params.keys() if keys is None else keys):
+            x = self.params[k]
+            g = dr.grad(x)
+            m = b1 * self.m[k] + (1 - b1) * g
+            v = b2 * self.v[k] + (1 - b2) * dr.square(g)
+            new = dr.detach(x) - (scale * self.lr_scale.get(k, 1.0)) * m / (dr.sqrt(v) + self.eps)
+            if k in self.project:
+                new = self.project[k](new)
+            new = type(x)(new)
+            self.m[k], self.v[k], self.params[k] = m, v, new
+            out += [m, v, new]
+        dr.schedule(out)
+        dr.eval()
+        for k in (self.params.keys() if keys is None else keys):
+            dr.enable_grad(self.params[k])
+
+    def zero_grad(self):
+        import drjit as dr
+        for x in self.params.values():
+            dr.clear_grad(x)
+
+    def state_dict(self) -> dict:
+        """Parameters and moments as numpy arrays (for checkpoints)."""
+        return {"t": self.t,
+                "params": {k: np.asarray(v) for k, v in self.params.items()},
+                "m": {k: np.asarray(v) for k, v in self.m.items()},
+                "v": {k: np.asarray(v) for k, v in self.v.items()}}
+
+    def load_state_dict(self, state: dict):
+        import drjit as dr
+        self.t = int(state["t"])
+        for k in self.params:
+            T = type(self.params[k])
+            self.params[k] = T(state["params"][k])
+            self.m[k] = T(state["m"][k])
+            self.v[k] = T(state["v"][k])
+        dr.eval(self.params, self.m, self.v)
+        for x in self.params.values():
+            dr.enable_grad(x)
