@@ -133,7 +133,33 @@ def _cmd_prior_eval(sub):
     p.set_defaults(func=run)
 
 
-COMMANDS = [_cmd_render_scene, _cmd_materials, _cmd_train_prior, _cmd_prior_eval]
+def _cmd_generate(sub):
+    p = sub.add_parser("generate", help="write a named set of synthetic scans with ground truth")
+    p.add_argument("--set", default="benchmark", dest="set_name",
+                   help="object set: benchmark (15 composed + 6 meshes) or mini (default benchmark)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the set's shapes and materials (default 0)")
+    p.add_argument("--out", default="data/synth", help="output folder (default data/synth)")
+    p.add_argument("--res", type=int, default=256, help="image width and height (default 256)")
+    p.add_argument("--only", type=int, default=None, metavar="N", help="only the set's first N objects")
+    p.add_argument("--png", action="store_true", help="8-bit sRGB PNG frames instead of linear EXR")
+    p.add_argument("--video", action="store_true", help="also a video scan (mp4 of a flashlight sweep)")
+    p.add_argument("--family", default=None, help="material family for every object (default: random)")
+    _variant_arg(p)
+
+    def run(a):
+        set_variant(a.variant)
+        from mi_svbrdf.synth.generate import GenerateConfig, generate_set
+        from mi_svbrdf.synth.protocol import ProtocolConfig
+        if a.res < 16:
+            raise ValueError(f"--res must be >= 16, got {a.res}")
+        cfg = GenerateConfig(protocol=ProtocolConfig(res=a.res), material_family=a.family,
+                             frame_format="png" if a.png else "exr", video=a.video)
+        done = generate_set(a.set_name, a.seed, a.out, cfg, only=a.only)
+        print(f"{len(done)} objects in {a.out}")
+    p.set_defaults(func=run)
+
+
+COMMANDS = [_cmd_render_scene, _cmd_materials, _cmd_train_prior, _cmd_prior_eval, _cmd_generate]
 
 
 def build_parser() -> argparse.ArgumentParser:

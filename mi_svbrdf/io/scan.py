@@ -43,6 +43,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -439,7 +440,7 @@ def save_scan(scan: Scan, folder) -> Path:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     target = folder / "scan.json"
-    text = json.dumps(scan.to_dict(), indent=2) + "\n"
+    text = _dumps(scan.to_dict())
     fd, tmp = tempfile.mkstemp(prefix=".scan.", suffix=".json", dir=folder)
     try:
         with os.fdopen(fd, "w") as f:
@@ -450,6 +451,13 @@ def save_scan(scan: Scan, folder) -> Path:
             os.unlink(tmp)
     scan.root = folder
     return target
+
+
+def _dumps(d: dict) -> str:
+    """JSON with 2-space indent, lists of numbers kept on one line."""
+    text = json.dumps(d, indent=2)
+    flat = re.compile(r"\[\s*((?:-?[0-9.eE+]+,\s*)*-?[0-9.eE+]+)\s*\]")
+    return flat.sub(lambda m: "[" + ", ".join(x.strip() for x in m.group(1).split(",")) + "]", text) + "\n"
 
 
 # ---------------------------------------------------------------------- video
