@@ -46,11 +46,11 @@ class ShapeConfig:
     """Icosphere subdivision level of sphere-like primitives (4: 5120 faces each)."""
     torus_sections: tuple = (96, 48)
     """(major, minor) sections of a torus."""
-    displacement: float = 0.05
+    displacement: float = 0.06
     """Amplitude of the smooth displacement, relative to the primitive's size."""
     waves: int = 10
     """Number of random plane waves summed into the displacement field."""
-    frequency: tuple = (1.0, 3.5)
+    frequency: tuple = (0.5, 2.0)
     """Band of spatial frequencies of the displacement (cycles per primitive size)."""
     distortion: float = 0.25
     """Strength of the random taper and bend of each primitive."""
