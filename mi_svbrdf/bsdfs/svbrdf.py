@@ -31,7 +31,7 @@ Mitsuba texture. Without a ``base_normal`` map the shading normal of the shape i
 ``specular``       k_s, linear RGB in [0, 1] (default 0.04). Key ``specular`` (∂).
 ``roughness``      GGX α (default 0.3); first channel of a file. Key ``roughness`` (H×W×1, ∂).
 ``detail_normal``  n_d in C(p), unit xyz with z > 0 (default (0,0,1)). Key ``detail_normal`` (∂).
-``base_normal``    n_b, world-space unit xyz (default: the shading normal). Key ``base_normal`` (∂).
+``base_normal``    n_b, world-space unit xyz (default, or where zero: the shading normal). Key ``base_normal`` (∂).
 ``camera_to_world``  transform of the capture camera (``<lookat>``), enables projection lookup.
 ``camera_fov``     horizontal field of view of the capture camera in degrees (default 60).
 =================  ==========================================================================
@@ -101,7 +101,7 @@ def _load_file(name: str, filename: str) -> np.ndarray:
 def _map_from_props(props, name: str):
     """Read map ``name`` from the plugin properties as an (H, W, C) numpy array (or None)."""
     C = _CHANNELS[name]
-    if not props.has_property(name):
+    if not name in props:
         return None if name == "base_normal" else np.float32(_DEFAULTS[name]).reshape(1, 1, C)
     t = props.type(name)
     T = mi.Properties.Type
@@ -149,10 +149,10 @@ class SVBRDFBSDF(mi.BSDF):
         self.specular = _tensor(maps["specular"])
         self.roughness = _tensor(maps["roughness"])
         self.detail_normal = _tensor(maps["detail_normal"])
-        self.has_base_normal = maps["base_normal"] is not None
-        self.base_normal = _tensor(maps["base_normal"] if self.has_base_normal
-                                   else np.float32([0, 0, 1]).reshape(1, 1, 3))
-        self.has_camera = props.has_property("camera_to_world")
+        # a zero base normal means "use the shape's shading normal"
+        self.base_normal = _tensor(maps["base_normal"] if maps["base_normal"] is not None
+                                   else np.zeros((1, 1, 3), np.float32))
+        self.has_camera = "camera_to_world" in props
         if self.has_camera:
             m = np.asarray(props["camera_to_world"].matrix, dtype=np.float64).reshape(4, 4)
             self._cam_left = mi.ScalarVector3f(*m[:3, 0] / np.linalg.norm(m[:3, 0]))
@@ -163,25 +163,30 @@ class SVBRDFBSDF(mi.BSDF):
             if not 0 < fov < 180:
                 raise ValueError(f"svbrdf: parameter 'camera_fov' must be in (0, 180), got {fov}")
             self._tan = math.tan(math.radians(fov) / 2)
-            sizes = {n: tuple(maps[n].shape[:2]) for n in maps
-                     if maps[n] is not None and maps[n].shape[:2] != (1, 1)}
-            if len(set(sizes.values())) > 1:
-                raise ValueError(f"svbrdf: camera-space maps must share one size, got {sizes}")
-            h, w = next(iter(sizes.values()), (1, 1))
-            self._aspect = w / h
+            self._image_size()
         diff = mi.BSDFFlags.DiffuseReflection | mi.BSDFFlags.FrontSide | mi.BSDFFlags.SpatiallyVarying
         glossy = mi.BSDFFlags.GlossyReflection | mi.BSDFFlags.FrontSide | mi.BSDFFlags.SpatiallyVarying
         self.m_components = [diff, glossy]
         self.m_flags = diff | glossy
 
     # ------------------------------------------------------------------ lookup
+    def _image_size(self):
+        """(H, W) of the capture image the camera-space maps cover (1×1 maps are constants)."""
+        sizes = {n: tuple(getattr(self, n).shape[:2]) for n in _CHANNELS}
+        sizes = {n: s for n, s in sizes.items() if s != (1, 1)}
+        if len(set(sizes.values())) > 1:
+            raise ValueError(f"svbrdf: camera-space maps must share one size, got {sizes}")
+        return next(iter(sizes.values()), (1, 1))
+
     def _uv(self, si):
         if not self.has_camera:
             return si.uv
+        h, w = self._image_size()
+        aspect = w / h
         q = si.p - self._cam_origin
         s = 0.5 / (dr.dot(q, self._cam_fwd) * self._tan)
         return mi.Point2f(0.5 - dr.dot(q, self._cam_left) * s,
-                          0.5 - self._aspect * dr.dot(q, self._cam_up) * s)
+                          0.5 - aspect * dr.dot(q, self._cam_up) * s)
 
     @staticmethod
     def _lookup(tensor, uv, T):
@@ -190,17 +195,27 @@ class SVBRDFBSDF(mi.BSDF):
         row = dr.clip(mi.Int32(dr.floor(uv.y * h)), 0, h - 1)
         return dr.gather(T, tensor.array, mi.UInt32(row * w + col))
 
-    def _material(self, si):
+    @staticmethod
+    def _shading_frame(si):
+        """``si.sh_frame``, or the identity frame where it is uninitialised (all zeros, as in a
+        ``dr.zeros(mi.SurfaceInteraction3f)`` built by test adapters)."""
+        unset = dr.squared_norm(si.sh_frame.n) == 0
+        f = mi.Frame3f(si.sh_frame)
+        f.s = dr.select(unset, mi.Vector3f(1, 0, 0), f.s)
+        f.t = dr.select(unset, mi.Vector3f(0, 1, 0), f.t)
+        f.n = dr.select(unset, mi.Vector3f(0, 0, 1), f.n)
+        return f
+
+    def _material(self, si, sh):
         """(n, k_d, k_s, α) at ``si``: the composed world-space normal and the material."""
         uv = self._uv(si)
         kd = self._lookup(self.diffuse, uv, mi.Color3f)
         ks = self._lookup(self.specular, uv, mi.Color3f)
         alpha = clamp_alpha(self._lookup(self.roughness, uv, mi.Float))
         nd = dr.normalize(self._lookup(self.detail_normal, uv, mi.Vector3f))
-        if self.has_base_normal:
-            nb = dr.normalize(self._lookup(self.base_normal, uv, mi.Vector3f))
-        else:
-            nb = si.sh_frame.n
+        nb = self._lookup(self.base_normal, uv, mi.Vector3f)
+        nb_len2 = dr.squared_norm(nb)
+        nb = dr.select(nb_len2 > 0, nb * dr.rsqrt(dr.maximum(nb_len2, 1e-30)), sh.n)
         return compose_normal(nb, nd), kd, ks, alpha
 
     @staticmethod
@@ -210,9 +225,10 @@ class SVBRDFBSDF(mi.BSDF):
 
     # ------------------------------------------------------------------ BSDF interface
     def _eval_pdf(self, si, wo, active):
-        n, kd, ks, alpha = self._material(si)
-        wi_w = si.to_world(si.wi)
-        wo_w = si.to_world(wo)
+        sh = self._shading_frame(si)
+        n, kd, ks, alpha = self._material(si, sh)
+        wi_w = sh.to_world(si.wi)
+        wo_w = sh.to_world(wo)
         value = brdf_cos(n, wi_w, wo_w, kd, ks, alpha)
         frame = mi.Frame3f(n)
         wi_n, wo_n = frame.to_local(wi_w), frame.to_local(wo_w)
@@ -235,9 +251,10 @@ class SVBRDFBSDF(mi.BSDF):
         return self._eval_pdf(si, wo, active)
 
     def sample(self, ctx, si, sample1, sample2, active=True):
-        n, kd, ks, alpha = self._material(si)
+        sh = self._shading_frame(si)
+        n, kd, ks, alpha = self._material(si, sh)
         frame = mi.Frame3f(n)
-        wi_w = si.to_world(si.wi)
+        wi_w = sh.to_world(si.wi)
         wi_n = frame.to_local(wi_w)
         w = self._spec_weight(kd, ks)
         choose_spec = sample1 < w
@@ -246,7 +263,7 @@ class SVBRDFBSDF(mi.BSDF):
         wo_spec = 2.0 * dr.dot(wi_n, m) * m - wi_n
         wo_diff = mi.warp.square_to_cosine_hemisphere(sample2)
         wo_n = dr.select(choose_spec, wo_spec, wo_diff)
-        wo = si.to_local(frame.to_world(wo_n))
+        wo = sh.to_local(frame.to_world(wo_n))
         value, pdf = self._eval_pdf(si, wo, active)
         bs = dr.zeros(mi.BSDFSample3f)
         bs.wo = wo

@@ -95,15 +95,19 @@ class Camera:
         }
 
     # ------------------------------------------------------------------ numpy geometry
-    def pixel_directions(self) -> np.ndarray:
-        """Unit ray directions through every pixel centre, ``(H, W, 3)`` float64."""
+    def film_directions(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Unit ray directions through film coordinates ``u`` (columns) × ``v`` (rows) in
+        [0, 1]: an array ``(len(v), len(u), 3)`` float64."""
         left, up, fwd = self.axes()
-        i = (np.arange(self.width) + 0.5) / self.width
-        j = (np.arange(self.height) + 0.5) / self.height
-        x = (1.0 - 2.0 * i) * self.tan_half_fov                      # along +left
-        y = (1.0 - 2.0 * j) * self.tan_half_fov / self.aspect        # along +up
+        x = (1.0 - 2.0 * np.asarray(u, dtype=np.float64)) * self.tan_half_fov          # along +left
+        y = (1.0 - 2.0 * np.asarray(v, dtype=np.float64)) * self.tan_half_fov / self.aspect
         d = x[None, :, None] * left + y[:, None, None] * up + fwd
         return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+    def pixel_directions(self) -> np.ndarray:
+        """Unit ray directions through every pixel centre, ``(H, W, 3)`` float64."""
+        return self.film_directions((np.arange(self.width) + 0.5) / self.width,
+                                    (np.arange(self.height) + 0.5) / self.height)
 
     def project_np(self, points: np.ndarray) -> np.ndarray:
         """Film coordinates ``(u, v)`` in [0, 1]² of world points ``(..., 3)`` (numpy)."""

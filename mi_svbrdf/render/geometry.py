@@ -63,8 +63,11 @@ def mitsuba_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "object", 
 def depth_to_mesh_arrays(depth: np.ndarray, camera: Camera, mask: np.ndarray | None = None):
     """Triangulate a depth map (distance along the view axis) of the capture view.
 
-    Pixel centres are unprojected through the camera; two triangles join each 2×2 block of valid
-    pixels (``mask`` and depth > 0). Returns (vertices, faces) as numpy arrays.
+    Every valid pixel (``mask`` and depth > 0) becomes a quad of two triangles. Its corners sit
+    at the mean depth of the valid pixels sharing that corner, at film positions shifted by a
+    quarter pixel (−¼, −¼) from the pixel's corners: the pixel-centre ray then hits the interior
+    of one triangle, ¼ pixel from every edge (a ray through a shared vertex or edge can miss both
+    triangles in float32). Returns (vertices (V, 3) float32, faces (F, 3) uint32).
     """
     depth = np.asarray(depth, dtype=np.float64)
     if depth.ndim == 3:
@@ -77,21 +80,26 @@ def depth_to_mesh_arrays(depth: np.ndarray, camera: Camera, mask: np.ndarray | N
     valid = depth > 0
     if mask is not None:
         valid &= np.asarray(mask, dtype=bool)
-    if valid.sum() < 4:
-        raise GeometryError("depth: fewer than 4 valid pixels")
-    _, _, fwd = camera.axes()
-    dirs = camera.pixel_directions()
-    pos = np.asarray(camera.origin) + dirs * (depth / (dirs @ fwd))[..., None]
+    if not valid.any():
+        raise GeometryError("depth: no valid pixel (depth > 0 inside the mask)")
     H, W = depth.shape
-    vid = -np.ones((H, W), dtype=np.int64)
-    vid[valid] = np.arange(valid.sum())
-    a, b, c, d = vid[:-1, :-1], vid[:-1, 1:], vid[1:, :-1], vid[1:, 1:]
-    t1 = np.stack([a, c, b], -1).reshape(-1, 3)
-    t2 = np.stack([b, c, d], -1).reshape(-1, 3)
-    faces = np.concatenate([t1[(t1 >= 0).all(1)], t2[(t2 >= 0).all(1)]])
-    if len(faces) == 0:
-        raise GeometryError("depth: no 2x2 block of valid pixels to triangulate")
-    return pos[valid].astype(np.float32), faces.astype(np.uint32)
+    # corner depth = mean over the (up to 4) valid pixels sharing the corner
+    dpad = np.pad(np.where(valid, depth, 0.0), 1)
+    vpad = np.pad(valid.astype(np.float64), 1)
+    s = dpad[:-1, :-1] + dpad[:-1, 1:] + dpad[1:, :-1] + dpad[1:, 1:]
+    c = vpad[:-1, :-1] + vpad[:-1, 1:] + vpad[1:, :-1] + vpad[1:, 1:]
+    corner_depth = np.divide(s, c, out=np.zeros_like(s), where=c > 0)          # (H+1, W+1)
+    _, _, fwd = camera.axes()
+    dirs = camera.film_directions((np.arange(W + 1) - 0.25) / W, (np.arange(H + 1) - 0.25) / H)
+    corners = np.asarray(camera.origin) + dirs * (corner_depth / (dirs @ fwd))[..., None]
+    used = c > 0
+    vid = -np.ones((H + 1, W + 1), dtype=np.int64)
+    vid[used] = np.arange(used.sum())
+    r, q = np.nonzero(valid)
+    a, b = vid[r, q], vid[r, q + 1]
+    cc, d = vid[r + 1, q], vid[r + 1, q + 1]
+    faces = np.concatenate([np.stack([a, cc, b], 1), np.stack([b, cc, d], 1)])
+    return corners[used].astype(np.float32), faces.astype(np.uint32)
 
 
 def load_geometry(mesh=None, depth=None, camera: Camera | None = None, mask=None, bsdf=None):
