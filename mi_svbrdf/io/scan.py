@@ -461,49 +461,25 @@ def _dumps(d: dict) -> str:
 
 
 # ---------------------------------------------------------------------- video
-def _open_video(path):
-    import cv2
-    if not Path(path).is_file():
-        raise ScanError(f"{path}: video file not found")
-    cap = cv2.VideoCapture(str(path))
-    if not cap.isOpened():
-        raise ScanError(f"{path}: not a readable video")
-    return cap
-
-
 def _video_frame_count(path) -> int:
-    import cv2
-    cap = _open_video(path)
+    from mi_svbrdf.io.video import VideoError, video_frame_count
     try:
-        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
-        if n <= 0:  # some containers do not store it: count by decoding
-            n = 0
-            while cap.grab():
-                n += 1
-        return n
-    finally:
-        cap.release()
+        return video_frame_count(path)
+    except VideoError as e:
+        raise ScanError(f"video: {e}") from None
 
 
 def _read_video_frames(path, indices, what) -> list:
-    """Decode frames (all, or ``indices``) of an sRGB video as linear float32 RGB."""
-    from mi_svbrdf.io.exr import srgb_to_linear
-    cap = _open_video(path)
+    """Decode frames (all, or ``indices`` in that order) of an sRGB video as linear float32."""
+    from mi_svbrdf.io.video import VideoError, iter_video_frames
     want = None if indices is None else [int(i) for i in indices]
-    frames, i = {}, 0
     try:
-        last = None if want is None else max(want, default=-1)
-        while last is None or i <= last:
-            ok, img = cap.read()
-            if not ok:
-                break
-            if want is None or i in want:
-                frames[i] = srgb_to_linear(img[..., ::-1].astype(np.float32) / 255.0)
-            i += 1
-    finally:
-        cap.release()
-    order = list(frames) if want is None else want
+        frames = dict(iter_video_frames(path, indices=want))
+    except VideoError as e:
+        raise ScanError(f"{what}: {e}") from None
+    order = sorted(frames) if want is None else want
     missing = [j for j in order if j not in frames]
     if missing:
-        raise ScanError(f"{what}: {path} has {i} frames, asked for frame {missing[0]}")
+        raise ScanError(f"{what}: {path} has {len(frames) if want is None else 'fewer'} frames, "
+                        f"asked for frame {missing[0]}")
     return [frames[j] for j in order]

@@ -258,24 +258,17 @@ def write_video_scan(obj: SynthObject, folder, gt_files: dict, config: GenerateC
     """Write a video scan: an mp4 of a raster flashlight sweep (8-bit sRGB), its test frames and
     collocated image; the sweep's light positions are kept in ``scan.json`` under
     ``"video_lights"``."""
-    import cv2
-    from mi_svbrdf.io.exr import linear_to_srgb
+    from mi_svbrdf.io.video import write_video
     config = config or GenerateConfig()
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     camera = obj.gb.camera
     lights = P.sweep_lights(camera, config.video_frames, config.protocol)
-    path = folder / "capture.mp4"
-    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), config.video_fps,
-                         (camera.width, camera.height))
-    if not vw.isOpened():
-        raise RuntimeError(f"{path}: OpenCV cannot write mp4 video here")
-    try:
+
+    def frames():  # rendered chunk by chunk, streamed into the encoder
         for i in range(0, len(lights), config.chunk):
-            for img in ldr(render(obj, lights[i:i + config.chunk], config=config)):
-                vw.write(np.round(linear_to_srgb(img) * 255).astype(np.uint8)[..., ::-1])
-    finally:
-        vw.release()
+            yield from ldr(render(obj, lights[i:i + config.chunk], config=config))
+    write_video(frames(), folder / "capture.mp4", fps=config.video_fps)
     tl = P.lights_test(camera, config.protocol)
     files = _write_images(folder, "test", ldr(render(obj, tl, config=config)), "png")
     col = P.collocated_light(camera)
