@@ -167,7 +167,7 @@ def frame_features(source, config: KeyframeConfig | None = None, mask=None, step
     image files, or a video file. ``step``/``max_frames`` thin a video or a folder out.
     """
     from .io.exr import read_image
-    from .io.video import iter_photo_folder, iter_video_frames, is_video_path
+    from .io.video import VIDEO_EXTENSIONS, iter_photo_folder, iter_video_frames, is_video_path
     cfg = config or KeyframeConfig()
     s = int(cfg.size)
     m = None if mask is None else _downsampled_mask(mask, s)
@@ -176,10 +176,13 @@ def frame_features(source, config: KeyframeConfig | None = None, mask=None, step
         p = Path(source)
         if p.is_dir():
             it = ((f.name, img) for f, img in iter_photo_folder(p, size=(s, s)))
-        elif p.is_file() and is_video_path(p):
+        elif is_video_path(p):      # a missing or unreadable video raises VideoError (named)
             # the video reader applies step and max_frames itself, and downsamples while decoding
             it = iter_video_frames(p, step=step, max_frames=max_frames, size=(s, s))
             step, max_frames = 1, None
+        elif p.exists():
+            raise ValueError(f"{p}: neither a folder of photos nor a video "
+                             f"({', '.join(VIDEO_EXTENSIONS)})")
         else:
             raise FileNotFoundError(f"{p}: no such frame folder or video")
     elif isinstance(source, np.ndarray):
@@ -268,6 +271,10 @@ def select_keyframes(frames, k: int = 25, config: KeyframeConfig | None = None, 
     """
     cfg = config or KeyframeConfig()
     feats, names = frame_features(frames, cfg, mask=mask, step=step, max_frames=max_frames)
+    if len(feats) < int(k):
+        what = f"{frames}: " if isinstance(frames, (str, os.PathLike)) else ""
+        raise ValueError(f"{what}cannot select k={int(k)} key frames from only {len(feats)} "
+                         f"frames (give at least {int(k)} frames or a smaller k)")
     return cluster_features(feats, k, cfg, names)
 
 
@@ -280,8 +287,7 @@ def plot_keyframes(result: KeyframeResult, lights, path, title: str | None = Non
     the mean light position of its members.
     """
     import matplotlib
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure      # no pyplot: no global backend or figure state
     path = Path(path)
     L = np.asarray(lights, dtype=np.float64)
     n = len(result.labels)
@@ -289,11 +295,12 @@ def plot_keyframes(result: KeyframeResult, lights, path, title: str | None = Non
         raise ValueError(f"lights must be ({n}, 3) (one per analysed frame), got shape {L.shape}")
     k = result.k
     if k <= 20:
-        colors = [plt.get_cmap("tab20")(j) for j in range(k)]
+        colors = [matplotlib.colormaps["tab20"](j) for j in range(k)]
     else:   # hues spread by the golden ratio, so that neighbouring cluster ids differ in colour
-        hsv = plt.get_cmap("hsv")
+        hsv = matplotlib.colormaps["hsv"]
         colors = [hsv((j * 0.618034) % 1.0) for j in range(k)]
-    fig, ax = plt.subplots(figsize=(6, 6), dpi=110)
+    fig = Figure(figsize=(6, 6), dpi=110)
+    ax = fig.subplots()
     ax.scatter(L[:, 0], L[:, 1], c=[colors[j] for j in result.labels], s=18, linewidths=0)
     key = L[result.indices]
     ax.scatter(key[:, 0], key[:, 1], facecolors="none", edgecolors="black", s=70, linewidths=1.2,
@@ -316,7 +323,6 @@ def plot_keyframes(result: KeyframeResult, lights, path, title: str | None = Non
         fig.savefig(tmp, format="png")
         os.replace(tmp, path)
     finally:
-        plt.close(fig)
         if os.path.exists(tmp):
             os.unlink(tmp)
     return path

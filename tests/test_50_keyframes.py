@@ -115,8 +115,14 @@ def test04_folder_and_video_sources(frames, tmp_path):
     assert min_pair > 1.5 * SPACING and max_radius < 0.5 and cover < 0.5
     half = select_keyframes(video, k=25, step=2)
     assert len(half.labels) == 200 and all(int(n) % 2 == 0 for n in half.names)
-    with pytest.raises(ValueError, match="only 20 frames"):
+    with pytest.raises(ValueError, match=r"sweep.mp4: cannot select k=25 key frames from only 20"):
         select_keyframes(video, k=25, max_frames=20)
+    from mi_svbrdf.io.video import VideoError
+    with pytest.raises(VideoError, match="gone.mp4"):
+        select_keyframes(tmp_path / "gone.mp4", k=2)
+    (tmp_path / "notes.txt").write_text("x")
+    with pytest.raises(ValueError, match="notes.txt: neither a folder of photos nor a video"):
+        select_keyframes(tmp_path / "notes.txt", k=2)
 
 
 def test05_mask_restricts_the_features(frames):
