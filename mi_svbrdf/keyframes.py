@@ -113,7 +113,8 @@ class KeyframeResult:
 
     def to_dict(self) -> dict:
         """A JSON-ready summary (indices, names, labels, cluster sizes, compactness)."""
-        return {"indices": [int(i) for i in self.indices], "names": [str(n) for n in self.key_names],
+        return {"indices": [int(i) for i in self.indices],
+                "names": [str(n) for n in self.key_names],
                 "labels": [int(x) for x in self.labels],
                 "cluster_sizes": [int(x) for x in self.cluster_sizes()],
                 "compactness": float(self.compactness)}
@@ -308,7 +309,8 @@ def plot_keyframes(result: KeyframeResult, lights, path, title: str | None = Non
     for j in range(k):
         c = L[result.labels == j, :2].mean(axis=0)
         ax.annotate(str(j), c, ha="center", va="center", fontsize=8, weight="bold",
-                    bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": colors[j], "alpha": 0.7},
+                    bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": colors[j],
+                          "alpha": 0.7},
                     zorder=3)
     ax.set_xlabel("light x")
     ax.set_ylabel("light y")

@@ -37,7 +37,8 @@ def _render(lights, res=48, radius=0.6, ks=0.6, gain=2.0):
         h = w - d
         h /= np.linalg.norm(h, axis=-1, keepdims=True)
         fall = 4.0 * cos / dist ** 2
-        img = alb / np.pi * fall[..., None] + (ks * np.maximum((n * h).sum(-1), 0) ** 50 * fall)[..., None]
+        spec = ks * np.maximum((n * h).sum(-1), 0) ** 50 * fall
+        img = alb / np.pi * fall[..., None] + spec[..., None]
         out.append(np.where(hit[..., None], img, 0.0))
     f = np.clip(np.asarray(out) * gain, 0.0, 1.0).astype(np.float32)
     return srgb_to_linear(np.round(linear_to_srgb(f) * 255) / 255)     # 8-bit quantised

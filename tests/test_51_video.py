@@ -1,5 +1,5 @@
-"""Video and photo-folder input (io/video.py): decoding to linear, streaming, errors, saturation, the
-auto-exposure / auto-white-balance check on synthetic sweeps, and the mp4 writer."""
+"""Video and photo-folder input (io/video.py): decoding to linear, streaming, errors, saturation,
+the auto-exposure / auto-white-balance check on synthetic sweeps, and the mp4 writer."""
 import cv2
 import numpy as np
 import pytest
@@ -18,10 +18,11 @@ def _q8(x):
 
 
 def _sweep(n=60, res=64, textured=False, ks=0.0, gain=2.0):
-    """A flashlight sweeping a Lisajous path through the 2×2 square of the camera plane over a
+    """A flashlight sweeping a Lissajous path through the 2×2 square of the camera plane over a
     sphere (fov 60°, distance 2), linear, clipped, before any camera processing."""
     s = np.linspace(0.0, 1.0, n)
-    lights = np.stack([0.9 * np.cos(2 * np.pi * s), 0.8 * np.sin(4 * np.pi * s), np.full(n, 2.0)], -1)
+    lights = np.stack([0.9 * np.cos(2 * np.pi * s), 0.8 * np.sin(4 * np.pi * s),
+                       np.full(n, 2.0)], -1)
     t = np.tan(np.radians(30.0))
     u = (np.arange(res) + 0.5) / res
     d = np.stack(np.broadcast_arrays((2 * u - 1)[None, :] * t, (1 - 2 * u)[:, None] * t,
@@ -47,7 +48,8 @@ def _sweep(n=60, res=64, textured=False, ks=0.0, gain=2.0):
         h = w - d
         h /= np.linalg.norm(h, axis=-1, keepdims=True)
         fall = 4.0 * cos / dist ** 2
-        img = alb / np.pi * fall[..., None] + (ks * np.maximum((nrm * h).sum(-1), 0) ** 50 * fall)[..., None]
+        spec = ks * np.maximum((nrm * h).sum(-1), 0) ** 50 * fall
+        img = alb / np.pi * fall[..., None] + spec[..., None]
         out.append(np.where(hit[..., None], img, 0.0))
     return np.asarray(out) * gain, hit, s
 
@@ -153,7 +155,8 @@ def test05_saturation_mask():
     assert saturation_mask(u8).tolist() == [[True, False, False]]
     lin = srgb_to_linear(u8.astype(np.float32) / 255)
     assert saturation_mask(lin).tolist() == [[True, False, False]]
-    assert saturation_mask(u8.astype(np.float32) / 255, linear=False).tolist() == [[True, False, False]]
+    enc = u8.astype(np.float32) / 255
+    assert saturation_mask(enc, linear=False).tolist() == [[True, False, False]]
     u16 = (u8.astype(np.uint16) * 257)
     assert saturation_mask(u16).tolist() == [[True, False, False]]
     with pytest.raises(ValueError, match="H, W, 3"):

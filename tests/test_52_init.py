@@ -71,7 +71,8 @@ def test02_image_init_mask_and_normals_on_a_sphere():
     assert iou > 0.95, f"mask IoU {iou:.4f}"
     m = res.mask & hit
     err = _angle(res.base_normal, n_true)[m].mean()
-    flat = _angle(-np.asarray(cam.axes()[2]) + 0 * n_true, n_true)[m].mean()
+    facing = np.broadcast_to(-cam.axes()[2], n_true.shape)          # a flat map facing the camera
+    flat = _angle(facing, n_true)[m].mean()
     # measured: 1.2 deg against 34.4 deg for a flat map facing the camera
     assert err < 4.0 and err < 0.2 * flat, f"normal error {err:.2f} deg, flat {flat:.2f} deg"
     nrm = np.linalg.norm(res.base_normal, axis=-1)
@@ -197,7 +198,8 @@ def test07_bad_input_is_named():
 
 def test08_registry_and_depth_anchor():
     assert {"geometry", "image"} <= set(fi.INITIALIZERS)
-    assert fi.INITIALIZERS["geometry"].needs_geometry and not fi.INITIALIZERS["image"].needs_geometry
+    assert fi.INITIALIZERS["geometry"].needs_geometry
+    assert not fi.INITIALIZERS["image"].needs_geometry
 
     def const(inputs, config):
         return fi.init_image(inputs, fi.ImageInitConfig(roughness=config.roughness))

@@ -1,4 +1,4 @@
-"""Stage 1 of the fit: initial geometry and SVBRDF from the collocated image I_col (paper Sect. 3.3).
+"""Stage 1 of the fit: initial geometry and SVBRDF from the collocated image I_col (Sect. 3.3).
 
 Initializers are pluggable and registered by name in :data:`INITIALIZERS`:
 
@@ -190,7 +190,7 @@ class InitResult:
         return self.base_normal
 
     def maps(self) -> dict:
-        """The six maps under the scan format's ``gt`` names (roughness replicated to 3 channels)."""
+        """The six maps under the scan format's ``gt`` names (roughness as 3 channels)."""
         return {"diffuse": self.diffuse, "specular": self.specular,
                 "roughness": np.repeat(self.roughness[..., None], 3, axis=-1),
                 "normal": self.normal, "base_normal": self.base_normal,
@@ -575,7 +575,7 @@ def _finish(name, inputs: InitInputs, cfg: MaterialInitConfig, mask, depth, posi
         intensity=intensity, intensity_estimated=est, initializer=name, info=info)
 
 
-# ======================================================================================= initializers
+# ================================================================================== initializers
 def init_image(inputs: InitInputs, config: ImageInitConfig | None = None) -> InitResult:
     """The ``image`` initializer: mask, inflated depth, normals and k_d from I_col alone."""
     cfg = config or ImageInitConfig()

@@ -202,7 +202,7 @@ def read_photo_folder(folder, linearize: bool = True) -> np.ndarray:
     return np.stack([img for _, img in iter_photo_folder(folder, linearize=linearize)])
 
 
-# ---------------------------------------------------------------------------------------- saturation
+# ------------------------------------------------------------------------------------ saturation
 def saturation_mask(frames, level: float = 0.99, linear: bool = True) -> np.ndarray:
     """Pixels where any channel reached ``level`` of the 8-bit scale, bool ``(..., H, W)``.
 
@@ -292,8 +292,8 @@ def exposure_statistics(frames, config: ExposureCheckConfig | None = None) -> di
 
     ``gain``: median log-luminance change relative to the temporal median frame; ``pattern``:
     median absolute deviation of that change from ``gain`` (how much the light moved);
-    ``brightness``: log of the mean luminance of the whole frame (what an AE meters); ``chroma``: ``(N, 2)`` median
-    change of ``log(R/G), log(B/G)``; ``step_gain`` / ``step_pattern``: the same between
+    ``brightness``: log of the mean luminance of the whole frame (what an AE meters);
+    ``chroma``: ``(N, 2)`` median change of ``log(R/G), log(B/G)``; ``step_gain`` / ``step_pattern``: the same between
     consecutive frames (length N−1); ``valid``: frames with enough usable pixels.
     """
     cfg = config or ExposureCheckConfig()
