@@ -1,0 +1,243 @@
+"""The SVBRDF auto-encoder: a fully convolutional E(maps) -> z (1/8 resolution), D(z) -> maps.
+
+Maps travel as one tensor ``(B, 10, H, W)`` with the channel order
+
+    ``[n_d x, n_d y, n_d z, k_d r, k_d g, k_d b, alpha, k_s r, k_s g, k_s b]``
+
+(:data:`MAP_CHANNELS`), in the local frame C(p) of :mod:`mi_svbrdf.synth.materials` (x along
++column, y along -row, z out of the surface). ``H`` and ``W`` are any multiples of 8. The
+decoder's output is valid by construction:
+
+* ``n_d = normalize(p, q, 1)`` from two raw channels (a unit vector with z > 0);
+* ``k_d = sigmoid(a)`` and ``k_s = (1 - k_d) * sigmoid(b)`` (both in [0, 1], k_d + k_s <= 1);
+* ``alpha = 0.02 + 0.98 * sigmoid(c)``.
+
+The networks run in ``torch.channels_last`` memory format (faster convolutions on CPU); inputs
+in either format are accepted and outputs come back channels_last (use ``.contiguous()`` for a
+channel-major copy).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+import torch.nn.functional as F
+
+#: Channel layout of a maps tensor: name -> slice.
+MAP_CHANNELS = {"detail_normal": slice(0, 3), "diffuse": slice(3, 6), "roughness": slice(6, 7),
+                "specular": slice(7, 10)}
+N_MAP_CHANNELS = 10
+ALPHA_MIN, ALPHA_MAX = 0.02, 1.0
+#: The shipped weights, loaded by :func:`load_prior` by default.
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "prior.pt"
+
+
+@dataclass
+class AEConfig:
+    """Architecture of :class:`SVBRDFAutoencoder`."""
+
+    latent_channels: int = 32
+    """Channels of the latent z (at 1/8 of the map resolution)."""
+    widths: tuple[int, int, int] = (32, 64, 128)
+    """Feature channels at 1/2, 1/4 and 1/8 resolution. No convolution runs at full resolution:
+    the encoder starts with a 4x4 space-to-depth and the decoder ends with a 2x2 depth-to-space."""
+    blocks: int = 1
+    """Residual blocks per resolution level (1/4 and 1/8 in the encoder; 1/8, 1/4, 1/2 in the
+    decoder)."""
+
+    def __post_init__(self):
+        self.widths = tuple(int(w) for w in self.widths)
+        if len(self.widths) != 3 or min(self.widths) < 1:
+            raise ValueError(f"AEConfig.widths must be 3 positive ints, got {self.widths}")
+        if self.latent_channels < 1 or self.blocks < 0:
+            raise ValueError(f"AEConfig: latent_channels >= 1 and blocks >= 0 needed, got "
+                             f"{self.latent_channels}, {self.blocks}")
+
+
+class _ResBlock(nn.Module):
+    """x + conv(act(conv(act(x)))), the second conv initialised small."""
+
+    def __init__(self, c: int):
+        super().__init__()
+        self.c1 = nn.Conv2d(c, c, 3, padding=1)
+        self.c2 = nn.Conv2d(c, c, 3, padding=1)
+        with torch.no_grad():
+            self.c2.weight.mul_(0.2)
+
+    def forward(self, x):
+        return x + self.c2(F.silu(self.c1(F.silu(x))))
+
+
+def _level(c: int, blocks: int):
+    return nn.Sequential(*[_ResBlock(c) for _ in range(blocks)])
+
+
+def normalize_input(maps: torch.Tensor) -> torch.Tensor:
+    """Map a valid maps tensor to roughly zero-mean, unit-scale encoder features (10 channels):
+    normal slopes (x/z, y/z), n_d z, albedos, log-alpha."""
+    n = maps[:, 0:3]
+    nz = n[:, 2:3].clamp_min(0.05)
+    slopes = (n[:, 0:2] / nz).clamp(-4, 4)
+    kd = maps[:, 3:6] * 2 - 1
+    la = (torch.log(maps[:, 6:7].clamp(ALPHA_MIN, ALPHA_MAX)) + 2.0) / 1.2
+    ks = maps[:, 7:10] * 4 - 1
+    return torch.cat([slopes * 2, (nz - 0.9) * 5, kd, la, ks], 1)
+
+
+def activate(raw: torch.Tensor) -> torch.Tensor:
+    """The decoder's last step: 10 raw channels to valid maps (see the module docstring)."""
+    pq = raw[:, 0:2]
+    n = torch.cat([pq, torch.ones_like(raw[:, 0:1])], 1)
+    n = n / torch.linalg.vector_norm(n, dim=1, keepdim=True)
+    kd = torch.sigmoid(raw[:, 3:6])
+    alpha = ALPHA_MIN + (ALPHA_MAX - ALPHA_MIN) * torch.sigmoid(raw[:, 6:7])
+    ks = (1 - kd) * torch.sigmoid(raw[:, 7:10])
+    return torch.cat([n, kd, alpha, ks], 1)
+
+
+class SVBRDFAutoencoder(nn.Module):
+    """Fully convolutional SVBRDF auto-encoder with a spatial latent at 1/8 resolution.
+
+    ``encode(maps (B, 10, H, W)) -> z (B, C, H/8, W/8)``, ``decode(z) -> maps (B, 10, H, W)``
+    (channel order :data:`MAP_CHANNELS`); ``H``, ``W`` multiples of 8.
+
+    Encoder: 4x4 space-to-depth (160 channels at 1/4) -> 1x1 conv -> residual blocks ->
+    strided conv to 1/8 -> residual blocks -> 1x1 conv to z. Decoder: 3x3 conv -> residual
+    blocks at 1/8 -> (1x1 conv + 2x depth-to-space + residual blocks) to 1/4 and to 1/2 ->
+    3x3 conv to 40 channels -> 2x depth-to-space -> :func:`activate`.
+    """
+
+    def __init__(self, config: AEConfig | None = None):
+        super().__init__()
+        self.config = config = config or AEConfig()
+        (w2, w4, w8), b, c = config.widths, config.blocks, config.latent_channels
+        n = N_MAP_CHANNELS
+        self.enc = nn.Sequential(
+            nn.PixelUnshuffle(4), nn.Conv2d(16 * n, w4, 1), _level(w4, b),
+            nn.SiLU(), nn.Conv2d(w4, w8, 4, stride=2, padding=1), _level(w8, b),
+            nn.SiLU(), nn.Conv2d(w8, c, 1))
+        self.dec = nn.Sequential(
+            nn.Conv2d(c, w8, 3, padding=1), _level(w8, b),
+            nn.SiLU(), nn.Conv2d(w8, 4 * w4, 1), nn.PixelShuffle(2), _level(w4, b),
+            nn.SiLU(), nn.Conv2d(w4, 4 * w2, 1), nn.PixelShuffle(2), _level(w2, b),
+            nn.SiLU(), nn.Conv2d(w2, 4 * n, 3, padding=1), nn.PixelShuffle(2))
+        self.to(memory_format=torch.channels_last)
+
+    @staticmethod
+    def _check(t: torch.Tensor, channels: int, what: str, mult: int):
+        if t.ndim != 4 or t.shape[1] != channels:
+            raise ValueError(f"{what}: expected a (B, {channels}, H, W) tensor, got {tuple(t.shape)}")
+        if t.shape[2] % mult or t.shape[3] % mult:
+            raise ValueError(f"{what}: H and W must be multiples of {mult}, got {tuple(t.shape[2:])}")
+
+    def encode(self, maps: torch.Tensor) -> torch.Tensor:
+        """maps (B, 10, H, W) -> z (B, C, H/8, W/8)."""
+        self._check(maps, N_MAP_CHANNELS, "encode", 8)
+        x = normalize_input(maps).contiguous(memory_format=torch.channels_last)
+        return self.enc(x)
+
+    def decode_raw(self, z: torch.Tensor) -> torch.Tensor:
+        """z (B, C, h, w) -> the 10 raw (pre-activation) channels at (8h, 8w)."""
+        self._check(z, self.config.latent_channels, "decode", 1)
+        return self.dec(z.contiguous(memory_format=torch.channels_last))
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        """z (B, C, h, w) -> valid maps (B, 10, 8h, 8w)."""
+        return activate(self.decode_raw(z))
+
+    def forward(self, maps: torch.Tensor) -> torch.Tensor:
+        return self.decode(self.encode(maps))
+
+
+# --------------------------------------------------------------------------------------------
+# numpy <-> tensor helpers
+# --------------------------------------------------------------------------------------------
+
+def maps_to_tensor(diffuse, specular, roughness, detail_normal) -> torch.Tensor:
+    """Stack numpy maps into a float32 ``(1, 10, H, W)`` tensor (channel order MAP_CHANNELS).
+
+    ``diffuse``, ``specular``, ``detail_normal``: (H, W, 3); ``roughness``: (H, W), (H, W, 1)
+    or (H, W, 3) (replicated channels; the first is used).
+    """
+    r = np.asarray(roughness, np.float32)
+    if r.ndim == 3:
+        r = r[..., 0]
+    parts = {"detail_normal": np.asarray(detail_normal, np.float32),
+             "diffuse": np.asarray(diffuse, np.float32), "specular": np.asarray(specular, np.float32)}
+    for k, a in parts.items():
+        if a.ndim != 3 or a.shape[2] != 3 or a.shape[:2] != r.shape:
+            raise ValueError(f"maps_to_tensor: {k} must be (H, W, 3) matching roughness {r.shape}, "
+                             f"got {a.shape}")
+    x = np.concatenate([parts["detail_normal"], parts["diffuse"], r[..., None], parts["specular"]], -1)
+    return torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))[None]
+
+
+def tensor_to_maps(t: torch.Tensor) -> dict[str, np.ndarray]:
+    """The inverse of :func:`maps_to_tensor` for one item: ``(1, 10, H, W)`` or ``(10, H, W)`` ->
+    dict with ``diffuse``, ``specular``, ``detail_normal`` (H, W, 3) and ``roughness`` (H, W)."""
+    if t.ndim == 4:
+        if t.shape[0] != 1:
+            raise ValueError(f"tensor_to_maps: batch of {t.shape[0]}, expected 1")
+        t = t[0]
+    if t.ndim != 3 or t.shape[0] != N_MAP_CHANNELS:
+        raise ValueError(f"tensor_to_maps: expected (10, H, W), got {tuple(t.shape)}")
+    a = t.detach().to("cpu", torch.float32).numpy().transpose(1, 2, 0)
+    return {"detail_normal": np.ascontiguousarray(a[..., 0:3]), "diffuse": np.ascontiguousarray(a[..., 3:6]),
+            "roughness": np.ascontiguousarray(a[..., 6]), "specular": np.ascontiguousarray(a[..., 7:10])}
+
+
+def material_to_tensor(m) -> torch.Tensor:
+    """A :class:`mi_svbrdf.synth.materials.Material` as a ``(1, 10, H, W)`` tensor."""
+    return maps_to_tensor(m.diffuse, m.specular, m.roughness, m.detail_normal)
+
+
+# --------------------------------------------------------------------------------------------
+# Checkpoints
+# --------------------------------------------------------------------------------------------
+
+def save_prior(model: SVBRDFAutoencoder, path, extra: dict | None = None) -> Path:
+    """Save ``model`` (config + float32 weights + ``extra`` metadata) atomically to ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cfg = asdict(model.config)
+    cfg["widths"] = list(cfg["widths"])
+    state = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in model.state_dict().items()}
+    payload = {"format": "mi_svbrdf.prior/1", "config": cfg, "state_dict": state, "extra": extra or {}}
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    tmp.replace(path)
+    return path
+
+
+def load_checkpoint(path=None) -> dict:
+    """Read a prior checkpoint (no code is unpickled: ``weights_only=True``)."""
+    path = Path(path) if path is not None else DEFAULT_WEIGHTS
+    if not path.is_file():
+        raise FileNotFoundError(f"prior weights not found: {path}")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - report any unpickling failure with the file name
+        raise ValueError(f"{path}: not a readable prior checkpoint ({e})") from e
+    for key in ("config", "state_dict"):
+        if not isinstance(ck, dict) or key not in ck:
+            raise ValueError(f"{path}: not a prior checkpoint (missing key {key!r})")
+    return ck
+
+
+def load_prior(path=None) -> SVBRDFAutoencoder:
+    """Load an auto-encoder (the shipped ``weights/prior.pt`` by default) on the CPU, in eval
+    mode, with gradients of its parameters switched off. Needs no network."""
+    ck = load_checkpoint(path)
+    model = SVBRDFAutoencoder(AEConfig(**ck["config"]))
+    try:
+        model.load_state_dict(ck["state_dict"])
+    except RuntimeError as e:
+        raise ValueError(f"{path or DEFAULT_WEIGHTS}: weights do not match the config ({e})") from e
+    model.eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    model.extra = ck.get("extra", {})
+    return model
