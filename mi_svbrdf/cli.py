@@ -91,6 +91,10 @@ def _cmd_train_prior(sub):
     p.add_argument("--no-progress", action="store_true")
 
     def run(a):
+        import os
+        # Idle OpenMP threads sleep instead of spinning: on a shared, oversubscribed machine
+        # spinning made 2-thread training ~4x slower than 1 thread (measured).
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
         from mi_svbrdf.prior.train import TrainConfig, train_prior
         from mi_svbrdf.synth.materials import FAMILIES
         fams = ()
