@@ -2,12 +2,10 @@
 the renderer reproduces from gt/, atomic and resumable writing, and the CLI."""
 import json
 import os
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-import drjit as dr
 import mitsuba as mi
 
 from mi_svbrdf.io.scan import load_scan
