@@ -43,6 +43,8 @@ class Target:
 
     images: object
     """``mi.Color3f`` of width N·P: observed linear values."""
+    log_images: object
+    """``mi.Color3f`` of width N·P: log(images + 0.01), precomputed for the loss."""
     weight: object
     """``mi.Float`` of width N·P: 1 for unsaturated object pixels, 0 otherwise."""
     norm: object
@@ -160,14 +162,16 @@ class DeferredRenderer:
         if count == 0:
             raise ValueError("images: every object pixel is saturated (>= %.2f)" % saturation)
         norm = dr.opaque(mi.Float, 1.0 / (3.0 * count))
-        return Target(images=mi.Color3f(np.ascontiguousarray(flat.T)), weight=mi.Float(w),
-                      norm=norm, count=n)
+        images = mi.Color3f(np.ascontiguousarray(flat.T))
+        log_images = dr.log(images + LOG_EPS)
+        dr.eval(log_images)
+        return Target(images=images, log_images=log_images, weight=mi.Float(w), norm=norm, count=n)
 
     def loss(self, value, target: Target):
         """Masked log-L1: mean |log(x + 0.01) − log(y + 0.01)| over unsaturated lanes (a width-1
         ``mi.Float``)."""
         import drjit as dr
-        diff = dr.abs(dr.log(value + LOG_EPS) - dr.log(target.images + LOG_EPS))
+        diff = dr.abs(dr.log(value + LOG_EPS) - target.log_images)
         per_lane = (diff[0] + diff[1] + diff[2]) * target.weight
         return dr.sum(per_lane) * target.norm
 

@@ -1,0 +1,93 @@
+"""Pieces the optimisation stages share: parameter constraints, shadow refresh, progress bars,
+checkpoints and the per-stage record."""
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass
+class StageRecord:
+    """What a stage leaves behind for ``summary.json`` and the plots."""
+
+    name: str
+    """Stage name (``latent``, ``refine``, ``classic``)."""
+    losses: list = field(default_factory=list)
+    """Loss per iteration."""
+    lights: list = field(default_factory=list)
+    """Light positions ``(N, 3)`` sampled during the stage (first and last at least)."""
+    seconds: float = 0.0
+    """Wall time of the stage."""
+    iterations: int = 0
+    """Iterations run."""
+
+
+def unit(v):
+    """Normalise a Dr.Jit vector array."""
+    import drjit as dr
+    return dr.normalize(v)
+
+
+def unit_up(v, min_z: float = 0.05):
+    """Normalise a detail normal and keep it in the upper hemisphere (z ≥ ``min_z``)."""
+    import drjit as dr
+    import mitsuba as mi
+    v = mi.Vector3f(v)
+    v.z = dr.maximum(v.z, min_z)
+    return dr.normalize(v)
+
+
+def clamp01(x):
+    import drjit as dr
+    return dr.clip(x, 0.0, 1.0)
+
+
+def clamp_alpha(x):
+    from ..model import ALPHA_MAX, ALPHA_MIN
+    import drjit as dr
+    return dr.clip(x, ALPHA_MIN, ALPHA_MAX)
+
+
+def clamp_positive(x):
+    import drjit as dr
+    return dr.maximum(x, 1e-4)
+
+
+def progress_bar(total: int, desc: str, enabled: bool = True, initial: int = 0):
+    """A tqdm bar (disabled cleanly when ``enabled`` is False)."""
+    from tqdm.auto import tqdm
+    return tqdm(total=total, desc=desc, disable=not enabled, initial=initial, dynamic_ncols=True,
+                leave=True, mininterval=0.5)
+
+
+class Checkpoint:
+    """Atomic ``.npz`` checkpoints of a stage: arrays plus the iteration reached."""
+
+    def __init__(self, path: Path | None):
+        self.path = Path(path) if path is not None else None
+
+    def save(self, iteration: int, arrays: dict, losses: list):
+        if self.path is None:
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".ckpt.", suffix=".npz", dir=self.path.parent)
+        os.close(fd)
+        try:
+            np.savez(tmp, __iteration__=np.int64(iteration), __losses__=np.asarray(losses, np.float64),
+                     **{k: np.asarray(v) for k, v in arrays.items()})
+            os.replace(tmp, self.path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+
+    def load(self):
+        """(iteration, arrays, losses) or None when there is no checkpoint."""
+        if self.path is None or not self.path.is_file():
+            return None
+        with np.load(self.path) as f:
+            arrays = {k: f[k] for k in f.files if not k.startswith("__")}
+            return int(f["__iteration__"]), arrays, list(f["__losses__"])

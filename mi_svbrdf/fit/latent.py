@@ -1,0 +1,157 @@
+"""Latent-space inverse rendering (paper eq. 3): optimise the latent code z of the SVBRDF
+auto-encoder, the per-pixel base normal n_b and the light positions jointly.
+
+The decoder runs in torch; the decoded maps of the object pixels cross into the Dr.Jit deferred
+renderer through :func:`mi_svbrdf.prior.bridge.make_render_loss`, which returns the masked log-L1
+loss. torch's Adam (lr 1e-3, β1 0.5, as in the paper) updates every parameter.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..render import SVBRDFMaps
+from .common import Checkpoint, StageRecord, progress_bar
+from .problem import FitProblem
+
+
+@dataclass
+class LatentConfig:
+    """Settings of the latent stage."""
+
+    iterations: int = 6000
+    """Adam iterations (the paper: 6000)."""
+    lr: float = 1e-3
+    """Learning rate of z and n_b (the paper: 1e-3)."""
+    beta1: float = 0.5
+    """Adam β1 (the paper: 0.5)."""
+    light_lr_scale: float = 1.0
+    """Factor on ``lr`` for the light positions."""
+    optimize_lights: bool = True
+    """Optimise light positions (False: known lights, Opt_1)."""
+    optimize_intensity: bool = False
+    """Optimise the flash intensity (only sensible when it is unknown)."""
+    shadow_every: int = 100
+    """Recompute shadow visibility every this many iterations while the lights move."""
+    checkpoint_every: int = 200
+    """Write a checkpoint every this many iterations (when a checkpoint path is given)."""
+    light_samples: int = 20
+    """Light positions are recorded this many times over the stage (for Fig. 6)."""
+    threads: int = 0
+    """torch intra-op threads (0: leave torch's setting)."""
+
+
+def _pad8(x):
+    return (-x) % 8
+
+
+def encode_maps(model, maps_img: dict, mask: np.ndarray):
+    """z of the image-space SVBRDF (background filled with the object's mean material), and the
+    padding applied to reach multiples of 8."""
+    import torch
+    from ..prior.autoencoder import maps_to_tensor
+    H, W = mask.shape
+    ph, pw = _pad8(H), _pad8(W)
+    filled = {}
+    for k in ("diffuse", "specular", "roughness", "detail_normal"):
+        a = np.asarray(maps_img[k], np.float32)
+        a = a[..., :1] if k == "roughness" and a.ndim == 3 else (a[..., None] if a.ndim == 2 else a)
+        mean = a[mask].mean(0)
+        a = np.where(mask[..., None], a, mean)
+        filled[k] = np.pad(a, ((0, ph), (0, pw), (0, 0)), mode="edge")
+    x = maps_to_tensor(filled["diffuse"], filled["specular"], filled["roughness"], filled["detail_normal"])
+    with torch.no_grad():
+        return model.encode(x), (ph, pw)
+
+
+def latent_stage(problem: FitProblem, model, maps_img: dict, lights: np.ndarray,
+                 config: LatentConfig | None = None, progress: bool = True,
+                 checkpoint: Checkpoint | None = None):
+    """Run the latent stage from image-space initial maps.
+
+    Returns (SVBRDFMaps of the object pixels, lights (N, 3), intensity, StageRecord, z).
+    """
+    import torch
+    import torch.nn.functional as F
+    from ..prior.bridge import VisibilityHolder, make_render_loss
+    cfg = config or LatentConfig()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    gb = problem.gbuffer
+    H, W = gb.mask.shape
+    z0, (ph, pw) = encode_maps(model, maps_img, gb.mask)
+    # object-pixel indices into the padded (H + ph) x (W + pw) decoder output
+    rows, cols = np.divmod(gb.index, W)
+    idx = torch.from_numpy((rows * (W + pw) + cols).astype(np.int64))
+    z = z0.clone().requires_grad_(True)
+    nb0 = np.asarray(maps_img["base_normal"], np.float32).reshape(-1, 3)[gb.index]
+    nb = torch.tensor(np.ascontiguousarray(nb0.T), requires_grad=True)
+    L = torch.tensor(np.asarray(lights, np.float32), requires_grad=cfg.optimize_lights)
+    I = torch.tensor([problem.intensity], dtype=torch.float32, requires_grad=cfg.optimize_intensity)
+    groups = [{"params": [z, nb], "lr": cfg.lr}]
+    if cfg.optimize_lights:
+        groups.append({"params": [L], "lr": cfg.lr * cfg.light_lr_scale})
+    if cfg.optimize_intensity:
+        groups.append({"params": [I], "lr": cfg.lr})
+    opt = torch.optim.Adam(groups, betas=(cfg.beta1, 0.999))
+    rec = StageRecord("latent")
+    start = 0
+    if checkpoint is not None and (ck := checkpoint.load()) is not None:
+        start, arrays, rec.losses = ck
+        with torch.no_grad():
+            z.copy_(torch.from_numpy(arrays["z"]))
+            nb.copy_(torch.from_numpy(arrays["nb"]))
+            L.copy_(torch.from_numpy(arrays["lights"]))
+            I.copy_(torch.from_numpy(arrays["intensity"]))
+        import io
+        opt.load_state_dict(torch.load(io.BytesIO(arrays["opt"].tobytes()), weights_only=True))
+    vis = VisibilityHolder(problem.visibility(L.detach().numpy()))
+    render_loss = make_render_loss(problem.renderer, problem.target, vis)
+
+    def decode():
+        m = model.decode(z)[0].reshape(10, -1).index_select(1, idx).contiguous()
+        return m, F.normalize(nb, dim=0).contiguous()
+
+    t0 = time.time()
+    sample_every = max(1, cfg.iterations // max(cfg.light_samples, 1))
+    rec.lights.append(L.detach().numpy().copy())
+    bar = progress_bar(cfg.iterations, "latent", progress, initial=start)
+    try:
+        for it in range(start, cfg.iterations):
+            if cfg.optimize_lights and it % cfg.shadow_every == 0 and it > start:
+                vis.vis = problem.visibility(L.detach().numpy())
+            opt.zero_grad(set_to_none=True)
+            m, n = decode()
+            loss = render_loss(m, n, L, I)
+            loss.backward()
+            opt.step()
+            lv = float(loss.detach()[0])
+            if not np.isfinite(lv):
+                raise FloatingPointError(f"latent: the loss became {lv} at iteration {it}")
+            rec.losses.append(lv)
+            if (it + 1) % sample_every == 0:
+                rec.lights.append(L.detach().numpy().copy())
+            bar.update(1)
+            if it % 10 == 0:
+                bar.set_postfix(loss=f"{lv:.4f}")
+            if checkpoint is not None and (it + 1) % cfg.checkpoint_every == 0:
+                import io
+                buf = io.BytesIO()
+                torch.save(opt.state_dict(), buf)
+                checkpoint.save(it + 1, {"z": z.detach().numpy(), "nb": nb.detach().numpy(),
+                                         "lights": L.detach().numpy(), "intensity": I.detach().numpy(),
+                                         "opt": np.frombuffer(buf.getvalue(), np.uint8)}, rec.losses)
+    finally:
+        bar.close()
+    rec.iterations = len(rec.losses)
+    rec.seconds = time.time() - t0
+    rec.lights.append(L.detach().numpy().copy())
+    import mitsuba as mi
+    with torch.no_grad():
+        m, n = decode()
+    m, n = m.numpy(), n.numpy()
+    maps = SVBRDFMaps(diffuse=mi.Color3f(m[3:6]), specular=mi.Color3f(m[7:10]), roughness=mi.Float(m[6]),
+                      detail_normal=mi.Vector3f(m[0:3]), base_normal=mi.Vector3f(n))
+    return maps, L.detach().numpy().astype(np.float64), float(I.detach()[0]), rec, z.detach()

@@ -1,0 +1,369 @@
+"""The appearance scan end to end (paper Sect. 3): key frames → initialisation → light search →
+latent stage → per-pixel refinement, and the classic baseline on the same inputs.
+
+:func:`fit_scan` is what ``mi-svbrdf fit`` and the notebooks call. Every stage takes its inputs
+explicitly; with a ``state_dir`` each finished stage is saved and the running one checkpointed,
+so an interrupted fit resumes where it stopped.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..io.scan import Scan, ScanError
+from ..keyframes import KeyframeConfig
+from ..render import Camera, SVBRDFMaps, load_geometry, trace_gbuffer
+from .common import Checkpoint, StageRecord
+from .latent import LatentConfig
+from .lights import LightSearchConfig, area_downsample
+from .refine import ClassicConfig, RefineConfig
+
+
+@dataclass
+class FitConfig:
+    """Settings of a whole fit (written into ``summary.json``)."""
+
+    init: str = "auto"
+    """Initializer: ``geometry`` (the scan's mesh/depth), ``image`` (from I_col alone), or
+    ``auto`` (geometry when the scan has any, else image)."""
+    frames: int | None = None
+    """Number of key frames k picked by k-means; None uses every frame."""
+    known_lights: bool = False
+    """Use the scan's light positions and keep them fixed (Opt_1)."""
+    resolution: int | None = None
+    """Fit at this width (frames area-downsampled by an integer factor); None: native."""
+    distance: float | None = None
+    """Camera-to-object distance for the ``image`` initializer (default: the camera's)."""
+    prior: str | None = None
+    """Auto-encoder weights (default: the shipped ones)."""
+    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    """Key-frame selection settings."""
+    lights: LightSearchConfig = field(default_factory=LightSearchConfig)
+    """Light search settings."""
+    latent: LatentConfig = field(default_factory=LatentConfig)
+    """Latent stage settings (``iterations=0`` skips it)."""
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    """Refinement settings (``iterations=0`` skips it)."""
+    classic: ClassicConfig = field(default_factory=ClassicConfig)
+    """Classic baseline settings (used by :func:`fit_classic`)."""
+    saturation: float = 0.99
+    """A frame pixel with any channel at or above this is saturated (excluded from the loss)."""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class FitInputs:
+    """A scan prepared for fitting: the chosen frames at the fitting resolution."""
+
+    scan: Scan
+    """The scan."""
+    camera: Camera
+    """Capture camera at the fitting resolution."""
+    frames: np.ndarray
+    """``(N, H, W, 3)`` linear frames."""
+    frame_indices: list
+    """Indices of the chosen frames in the scan."""
+    frame_files: list
+    """Their file names (or ``video#i``)."""
+    lights_gt: np.ndarray | None
+    """Their light positions when the scan knows them."""
+    collocated: np.ndarray
+    """``(H, W, 3)`` linear I_col."""
+    mask: np.ndarray | None
+    """Object mask from the scan, if any."""
+    factor: int
+    """Downsampling factor from the scan's resolution."""
+    keyframe_labels: np.ndarray | None = None
+    """k-means labels of every scan frame (when key frames were picked)."""
+
+
+@dataclass
+class FitResult:
+    """The outcome of a fit, in the capture camera's image space at the fitting resolution."""
+
+    camera: Camera
+    """Capture camera at the fitting resolution."""
+    mask: np.ndarray
+    """``(H, W)`` bool object pixels."""
+    maps: dict
+    """``diffuse``, ``specular``, ``roughness`` (H, W, 3, replicated), ``normal``,
+    ``base_normal``, ``detail_normal``."""
+    init_maps: dict
+    """The initial maps (same keys), for the Init row."""
+    lights: np.ndarray
+    """``(N, 3)`` fitted light positions, in frame order."""
+    lights_init: np.ndarray
+    """``(N, 3)`` light positions after the search (or the known ones)."""
+    intensity: float
+    """Flash intensity."""
+    frame_files: list
+    """Files of the fitted frames."""
+    frame_indices: list
+    """Indices of the fitted frames in the scan."""
+    records: list
+    """:class:`StageRecord` per optimisation stage."""
+    seconds: dict
+    """Wall time per stage."""
+    geometry: tuple
+    """(vertices, faces) of the geometry the renderer traced."""
+    frames: np.ndarray
+    """``(N, H, W, 3)`` the fitted frames."""
+    config: dict
+    """The :class:`FitConfig` used."""
+
+
+# ------------------------------------------------------------------------------ inputs
+def _check_frames(frames: np.ndarray, files: list, saturation: float):
+    for i, f in enumerate(frames):
+        if not np.isfinite(f).all():
+            raise ScanError(f"frame {files[i]}: contains NaN or inf")
+        if f.max() <= 1e-6:
+            raise ScanError(f"frame {files[i]}: is all black")
+        if (f.max(-1) >= saturation).mean() > 0.98:
+            raise ScanError(f"frame {files[i]}: is saturated everywhere")
+
+
+def prepare_inputs(scan: Scan, config: FitConfig) -> FitInputs:
+    """Pick the frames (key frames when ``config.frames`` is set), load and downsample them.
+
+    Raises :class:`ScanError` before any long work for: fewer frames than k, a missing
+    collocated image, unreadable frames, all-black or all-saturated frames, known lights asked
+    for but absent.
+    """
+    from ..keyframes import select_keyframes
+    if scan.collocated is None:
+        raise ScanError(f"{scan._json()}: the scan has no 'collocated' image (needed to initialise)")
+    n = scan.num_frames
+    if n == 0:
+        raise ScanError(f"{scan._json()}: the scan has no frames")
+    labels = None
+    if config.frames is not None and config.frames != n:
+        k = int(config.frames)
+        if n < k:
+            raise ScanError(f"{scan._json()}: {n} frames, fewer than the k = {k} key frames asked for")
+        all_frames = scan.load_frames()
+        sel = select_keyframes(all_frames, k=k, config=config.keyframes, mask=scan.load_mask())
+        idx = [int(i) for i in sel.indices]
+        labels = sel.labels
+        frames = all_frames[idx]
+        del all_frames
+    else:
+        idx = list(range(n))
+        frames = scan.load_frames()
+    files = [scan.frames[i].file if scan.frames else f"{scan.video}#{i}" for i in idx]
+    _check_frames(frames, files, config.saturation)
+    lights = scan.lights()
+    lights = lights[idx] if lights is not None else None
+    if config.known_lights and lights is None:
+        raise ScanError(f"{scan._json()}: --known-lights needs a 'light' for every frame")
+    col = scan.load_collocated()
+    mask = scan.load_mask()
+    factor = 1
+    cam = scan.camera
+    if config.resolution is not None and config.resolution < cam.width:
+        factor = cam.width // int(config.resolution)
+        if cam.width % factor or cam.height % factor:
+            raise ValueError(f"--res {config.resolution}: the scan's {cam.width}x{cam.height} is not "
+                             "an integer multiple")
+        frames = area_downsample(frames, factor)
+        col = area_downsample(col[None], factor)[0]
+        if mask is not None:
+            mask = area_downsample(mask[None, ..., None].astype(np.float32), factor)[0, ..., 0] > 0.5
+        cam = cam.scaled(cam.width // factor, cam.height // factor)
+    return FitInputs(scan=scan, camera=cam, frames=frames.astype(np.float32), frame_indices=idx,
+                     frame_files=files, lights_gt=lights, collocated=col, mask=mask, factor=factor,
+                     keyframe_labels=labels)
+
+
+def initialise(inputs: FitInputs, config: FitConfig):
+    """(scene, InitResult, geometry arrays) for the chosen initializer."""
+    from ..render.geometry import depth_to_mesh_arrays, mesh_arrays
+    from .init import INITIALIZERS, InitInputs
+    scan, cam = inputs.scan, inputs.camera
+    name = config.init
+    has_geo = scan.mesh is not None or scan.depth is not None
+    if name == "auto":
+        name = "geometry" if has_geo else "image"
+    if name not in INITIALIZERS:
+        raise ValueError(f"--init {name!r}: unknown initializer; known: {sorted(INITIALIZERS)}")
+    ii = InitInputs(collocated=inputs.collocated, camera=cam, mask=inputs.mask,
+                    intensity=scan.intensity, distance=config.distance)
+    if name == "geometry":
+        if scan.mesh is not None:
+            v, f = mesh_arrays(scan.load_mesh())
+        elif scan.depth is not None:
+            depth = scan.load_depth()
+            if inputs.factor > 1:
+                depth = area_downsample(depth[None, ..., None], inputs.factor)[0, ..., 0]
+            v, f = depth_to_mesh_arrays(depth, cam, inputs.mask)
+        else:
+            raise ScanError(f"{scan._json()}: --init geometry needs a 'mesh' or 'depth' in the scan")
+        scene = load_geometry(mesh=_Arrays(v, f))
+        gb = trace_gbuffer(scene, cam)
+        ii.positions = gb.scatter(gb.positions_np())
+        ii.normals = gb.scatter(gb.normals_np())
+        ii.mask = gb.mask if inputs.mask is None else (gb.mask & inputs.mask)
+        res = INITIALIZERS[name](ii)
+    else:
+        res = INITIALIZERS[name](ii)
+        v, f = depth_to_mesh_arrays(res.depth, cam, res.mask)
+        scene = load_geometry(mesh=_Arrays(v, f))
+    return scene, res, (v, f)
+
+
+class _Arrays:
+    """Minimal mesh-like holder of numpy vertices/faces for :func:`load_geometry`."""
+
+    def __init__(self, v, f):
+        self.vertices, self.faces = v, f
+
+
+def _maps_dict(gb, m: SVBRDFMaps) -> dict:
+    from ..model import compose_normal
+    import mitsuba as mi
+    out = m.to_images(gb)
+    n = np.asarray(compose_normal(mi.Vector3f(m.base_normal), mi.Vector3f(m.detail_normal)), np.float32).T
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    out["normal"] = gb.scatter(n)
+    return out
+
+
+def _init_maps(gb, init) -> dict:
+    m = SVBRDFMaps.from_images(gb, init.diffuse, init.specular, init.roughness, init.detail_normal,
+                               np.where(gb.mask[..., None], init.base_normal, [0, 0, 1.0]))
+    return _maps_dict(gb, m)
+
+
+# ------------------------------------------------------------------------------ stages
+def _save_stage(state_dir, name, gb, maps: SVBRDFMaps, lights, intensity, rec: StageRecord | None):
+    if state_dir is None:
+        return
+    arrays = {f"map_{k}": np.asarray(v) for k, v in maps.items()}
+    arrays.update(lights=np.asarray(lights), intensity=np.float64(intensity))
+    if rec is not None:
+        arrays.update(losses=np.asarray(rec.losses), rec_lights=np.asarray(rec.lights),
+                      seconds=np.float64(rec.seconds))
+    Checkpoint(Path(state_dir) / f"stage_{name}.npz").save(0, arrays, [])
+
+
+def _load_stage(state_dir, name):
+    if state_dir is None:
+        return None
+    ck = Checkpoint(Path(state_dir) / f"stage_{name}.npz").load()
+    if ck is None:
+        return None
+    import mitsuba as mi
+    _, a, _ = ck
+    T = {"diffuse": mi.Color3f, "specular": mi.Color3f, "roughness": mi.Float,
+         "detail_normal": mi.Vector3f, "base_normal": mi.Vector3f}
+    maps = SVBRDFMaps(**{k: T[k](a[f"map_{k}"]) for k in T})
+    rec = None
+    if "losses" in a:
+        rec = StageRecord(name, list(a["losses"]), list(a["rec_lights"]), float(a["seconds"]),
+                          len(a["losses"]))
+    return maps, a["lights"], float(a["intensity"]), rec
+
+
+def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
+             state_dir=None, method: str = "latent") -> FitResult:
+    """Fit a scan. ``method`` is ``latent`` (the paper's pipeline) or ``classic`` (eq. 6).
+
+    With ``state_dir``, finished stages and checkpoints are kept there and reused on a rerun.
+    """
+    from .problem import build_problem
+    from .lights import search_lights
+    from .refine import classic, refine
+    cfg = config or FitConfig()
+    if method not in ("latent", "classic"):
+        raise ValueError(f"method must be 'latent' or 'classic', got {method!r}")
+    seconds = {}
+    t = time.time()
+    inputs = prepare_inputs(scan, cfg)
+    seconds["load"] = time.time() - t
+    t = time.time()
+    scene, init, geometry = initialise(inputs, cfg)
+    seconds["init"] = time.time() - t
+    problem = build_problem(scene, inputs.camera, inputs.frames, init.intensity,
+                            intensity_known=scan.intensity is not None)
+    gb = problem.gbuffer
+    init_maps = _init_maps(gb, init)
+    maps0 = problem.maps_from_images(init_maps)
+    # ---- lights
+    t = time.time()
+    if cfg.known_lights:
+        lights0 = np.asarray(inputs.lights_gt, np.float64)
+    else:
+        st = _load_stage(state_dir, "lights")
+        if st is not None:
+            lights0 = st[1]
+        else:
+            lights0 = search_lights(scene, inputs.camera, inputs.frames, init_maps, init.intensity,
+                                    cfg.lights).lights
+            _save_stage(state_dir, "lights", gb, maps0, lights0, init.intensity, None)
+    seconds["light_search"] = time.time() - t
+    records = []
+    maps, lights, intensity = maps0, lights0, init.intensity
+    opt_lights = not cfg.known_lights
+    opt_I = scan.intensity is None
+    ck = lambda name: Checkpoint(Path(state_dir) / f"ckpt_{name}.npz") if state_dir is not None else None
+    if method == "latent":
+        # ---- latent stage
+        if cfg.latent.iterations > 0:
+            t = time.time()
+            st = _load_stage(state_dir, "latent")
+            if st is None:
+                from ..prior.autoencoder import load_prior
+                model = load_prior(cfg.prior)
+                lc = LatentConfig(**{**asdict(cfg.latent), "optimize_lights": opt_lights,
+                                     "optimize_intensity": opt_I})
+                maps, lights, intensity, rec, _ = _latent(problem, model, init_maps, lights, lc,
+                                                          progress, ck("latent"))
+                _save_stage(state_dir, "latent", gb, maps, lights, intensity, rec)
+            else:
+                maps, lights, intensity, rec = st
+            records.append(rec)
+            seconds["latent"] = time.time() - t
+        # ---- refinement
+        if cfg.refine.iterations > 0:
+            t = time.time()
+            st = _load_stage(state_dir, "refine")
+            if st is None:
+                rc = RefineConfig(**{**asdict(cfg.refine), "optimize_lights": opt_lights,
+                                     "optimize_intensity": opt_I})
+                maps, lights, intensity, rec = refine(problem, maps, lights, rc, progress,
+                                                      ck("refine"), intensity=intensity)
+                _save_stage(state_dir, "refine", gb, maps, lights, intensity, rec)
+            else:
+                maps, lights, intensity, rec = st
+            records.append(rec)
+            seconds["refine"] = time.time() - t
+    else:
+        t = time.time()
+        st = _load_stage(state_dir, "classic")
+        if st is None:
+            cc = ClassicConfig(**{**asdict(cfg.classic), "optimize_lights": opt_lights,
+                                  "optimize_intensity": opt_I})
+            maps, lights, intensity, rec = classic(problem, maps, lights, cc, progress, ck("classic"))
+            _save_stage(state_dir, "classic", gb, maps, lights, intensity, rec)
+        else:
+            maps, lights, intensity, rec = st
+        records.append(rec)
+        seconds["classic"] = time.time() - t
+    return FitResult(camera=inputs.camera, mask=gb.mask.copy(), maps=_maps_dict(gb, maps),
+                     init_maps=init_maps, lights=np.asarray(lights, np.float64),
+                     lights_init=np.asarray(lights0, np.float64), intensity=float(intensity),
+                     frame_files=inputs.frame_files, frame_indices=inputs.frame_indices,
+                     records=records, seconds=seconds, geometry=geometry, frames=inputs.frames,
+                     config=cfg.to_dict())
+
+
+def _latent(problem, model, init_maps, lights, lc, progress, checkpoint):
+    from .latent import latent_stage
+    maps, lights, intensity, rec, _ = latent_stage(problem, model, init_maps, lights, lc, progress,
+                                                   checkpoint)
+    return maps, lights, intensity, rec, None

@@ -1,0 +1,55 @@
+"""The fitting problem: geometry traced once, the frames compacted to object pixels, and the
+renderer every stage shares. Built once per fit; every stage takes it explicitly."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..render import Camera, DeferredRenderer, GBuffer, SVBRDFMaps, as_points, trace_gbuffer
+
+
+@dataclass
+class FitProblem:
+    """Inputs of the optimisation stages, at the fitting resolution."""
+
+    camera: Camera
+    """The capture camera at the fitting resolution."""
+    scene: object
+    """``mi.Scene`` with the object geometry (mesh, or the triangulated initial depth)."""
+    gbuffer: GBuffer
+    """Object pixels of the capture view."""
+    renderer: DeferredRenderer
+    """The deferred multi-light renderer over :attr:`gbuffer`."""
+    images: np.ndarray
+    """``(N, H, W, 3)`` linear input frames."""
+    target: object
+    """The frames compacted to lanes (:class:`mi_svbrdf.render.Target`)."""
+    intensity: float
+    """Flash intensity (known from the scan, or estimated by the initialiser)."""
+    intensity_known: bool
+    """Whether :attr:`intensity` came from the scan (then it is not optimised)."""
+
+    @property
+    def count(self) -> int:
+        return int(self.images.shape[0])
+
+    def visibility(self, lights):
+        """Detached shadow visibility of every lane under ``lights`` (N, 3)."""
+        return self.renderer.visibility(as_points(lights))
+
+    def maps_from_images(self, maps: dict) -> SVBRDFMaps:
+        return SVBRDFMaps.from_images(self.gbuffer, maps["diffuse"], maps["specular"],
+                                      np.asarray(maps["roughness"])[..., 0] if np.ndim(maps["roughness"]) == 3
+                                      else maps["roughness"], maps.get("detail_normal"),
+                                      maps.get("base_normal"))
+
+
+def build_problem(scene, camera: Camera, images: np.ndarray, intensity: float,
+                  intensity_known: bool) -> FitProblem:
+    """Trace the G-buffer of ``scene`` and compact ``images`` ((N, H, W, 3) linear)."""
+    gb = trace_gbuffer(scene, camera)
+    r = DeferredRenderer(scene, gb)
+    return FitProblem(camera=camera, scene=scene, gbuffer=gb, renderer=r,
+                      images=np.asarray(images, np.float32), target=r.make_target(images),
+                      intensity=float(intensity), intensity_known=bool(intensity_known))

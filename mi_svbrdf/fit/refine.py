@@ -1,0 +1,173 @@
+"""Image-space refinement (paper eq. 5) and the classic inverse-rendering baseline (eq. 6).
+
+Both optimise per-pixel parameters directly in Dr.Jit with the fused Adam of :mod:`.optim`:
+
+* **refine**: k_d, α, k_s, the detail normal n_d, the base normal n_b and the lights;
+* **classic**: k_d, α, k_s and one normal n per pixel (n_d fixed flat, so n = n_b) and the
+  lights, run until the loss stops improving.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..render import SVBRDFMaps, as_points
+from .common import (Checkpoint, StageRecord, clamp01, clamp_alpha, clamp_positive, progress_bar,
+                     unit, unit_up)
+from .optim import Adam
+from .problem import FitProblem
+
+
+@dataclass
+class RefineConfig:
+    """Settings of the per-pixel refinement (eq. 5)."""
+
+    iterations: int = 1000
+    """Adam iterations (the paper: 1000)."""
+    lr: float = 1e-3
+    """Learning rate (the paper: 1e-3)."""
+    beta1: float = 0.5
+    """Adam β1 (the paper: 0.5)."""
+    light_lr_scale: float = 1.0
+    """Factor on ``lr`` for the light positions."""
+    optimize_lights: bool = True
+    """Optimise the light positions (False: known lights, Opt_1)."""
+    optimize_intensity: bool = False
+    """Optimise the flash intensity (only sensible when it is unknown)."""
+    shadow_every: int = 100
+    """Recompute shadow visibility every this many iterations while the lights move."""
+    checkpoint_every: int = 200
+    """Write a checkpoint every this many iterations (when a checkpoint path is given)."""
+    light_samples: int = 20
+    """Light positions are recorded this many times over the stage (for Fig. 6)."""
+
+
+@dataclass
+class ClassicConfig(RefineConfig):
+    """Settings of the classic baseline (eq. 6): per-pixel k_d, α, k_s, a global normal n."""
+
+    iterations: int = 4000
+    """Upper bound on Adam iterations."""
+    lr: float = 1e-3
+    """Learning rate."""
+    patience: int = 200
+    """Stop when the mean loss of the last ``patience`` iterations improved by less than
+    ``min_improvement`` (relative) over the window before."""
+    min_improvement: float = 1e-3
+    """Relative improvement below which the loss counts as stalled."""
+
+
+def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_maps, cfg,
+         name: str, lights_key_known, progress: bool, checkpoint: Checkpoint | None,
+         stop=None) -> tuple:
+    import drjit as dr
+    import mitsuba as mi
+    r, target = problem.renderer, problem.target
+    opt = Adam(params, lr=cfg.lr, beta1=cfg.beta1, lr_scale=lr_scale, project=project)
+    rec = StageRecord(name)
+    start = 0
+    if checkpoint is not None and (ck := checkpoint.load()) is not None:
+        start, arrays, rec.losses = ck
+        opt.load_state_dict({"t": int(arrays["t"]),
+                             "params": {k[2:]: v for k, v in arrays.items() if k.startswith("p_")},
+                             "m": {k[2:]: v for k, v in arrays.items() if k.startswith("m_")},
+                             "v": {k[2:]: v for k, v in arrays.items() if k.startswith("v_")}})
+    lights_of = lambda: opt["lights"] if "lights" in opt.params else lights_key_known
+    intensity_of = lambda: opt["intensity"] if "intensity" in opt.params else dr.opaque(mi.Float, problem.intensity)
+    vis = problem.visibility(np.asarray(lights_of()).T)
+    t0 = time.time()
+    sample_every = max(1, cfg.iterations // max(cfg.light_samples, 1))
+    rec.lights.append(np.asarray(lights_of()).T.copy())
+    bar = progress_bar(cfg.iterations, name, progress, initial=start)
+    it = start
+    try:
+        for it in range(start, cfg.iterations):
+            if "lights" in opt.params and it % cfg.shadow_every == 0 and it > start:
+                vis = problem.visibility(np.asarray(opt["lights"]).T)
+            loss = r.loss(r.shade(make_maps(opt), lights_of(), intensity_of(), vis), target)
+            dr.backward(loss)
+            opt.step()
+            lv = float(loss[0])
+            if not np.isfinite(lv):
+                raise FloatingPointError(f"{name}: the loss became {lv} at iteration {it}")
+            rec.losses.append(lv)
+            if (it + 1) % sample_every == 0:
+                rec.lights.append(np.asarray(lights_of()).T.copy())
+            bar.update(1)
+            if it % 10 == 0:
+                bar.set_postfix(loss=f"{lv:.4f}")
+            if checkpoint is not None and (it + 1) % cfg.checkpoint_every == 0:
+                st = opt.state_dict()
+                arrays = {"t": np.int64(st["t"])}
+                for kind in ("params", "m", "v"):
+                    arrays.update({f"{kind[0]}_{k}": v for k, v in st[kind].items()})
+                checkpoint.save(it + 1, arrays, rec.losses)
+            if stop is not None and stop(rec.losses):
+                break
+    finally:
+        bar.close()
+    rec.iterations = len(rec.losses)
+    rec.seconds = time.time() - t0
+    rec.lights.append(np.asarray(lights_of()).T.copy())
+    return opt, rec
+
+
+def refine(problem: FitProblem, maps: SVBRDFMaps, lights: np.ndarray, config: RefineConfig | None = None,
+           progress: bool = True, checkpoint: Checkpoint | None = None, intensity: float | None = None):
+    """Per-pixel refinement. Returns (maps, lights (N, 3), intensity, StageRecord)."""
+    cfg = config or RefineConfig()
+    if intensity is not None:
+        problem.intensity = float(intensity)
+    params = dict(maps.items())
+    L = as_points(lights)
+    if cfg.optimize_lights:
+        params["lights"] = L
+    if cfg.optimize_intensity:
+        import mitsuba as mi
+        params["intensity"] = mi.Float(problem.intensity)
+    project = {"diffuse": clamp01, "specular": clamp01, "roughness": clamp_alpha,
+               "detail_normal": unit_up, "base_normal": unit, "intensity": clamp_positive}
+    lr_scale = {"lights": cfg.light_lr_scale}
+    make = lambda o: SVBRDFMaps(o["diffuse"], o["specular"], o["roughness"], o["detail_normal"], o["base_normal"])
+    opt, rec = _run(problem, params, project, lr_scale, make, cfg, "refine", L, progress, checkpoint)
+    out_lights = np.asarray(opt["lights"]).T.copy() if cfg.optimize_lights else np.asarray(lights)
+    I = float(opt["intensity"][0]) if cfg.optimize_intensity else problem.intensity
+    return make(opt), out_lights, I, rec
+
+
+def classic(problem: FitProblem, maps: SVBRDFMaps, lights: np.ndarray, config: ClassicConfig | None = None,
+            progress: bool = True, checkpoint: Checkpoint | None = None):
+    """The classic baseline (eq. 6). Returns (maps, lights, intensity, StageRecord); the maps'
+    base normal holds the fitted normal n and the detail normal is flat."""
+    import drjit as dr
+    import mitsuba as mi
+    from ..model import compose_normal
+    cfg = config or ClassicConfig()
+    n0 = compose_normal(maps.base_normal, maps.detail_normal)
+    flat = dr.zeros(mi.Vector3f, dr.width(n0))
+    flat.z = 1.0
+    params = {"diffuse": maps.diffuse, "specular": maps.specular, "roughness": maps.roughness,
+              "normal": dr.normalize(n0)}
+    L = as_points(lights)
+    if cfg.optimize_lights:
+        params["lights"] = L
+    if cfg.optimize_intensity:
+        params["intensity"] = mi.Float(problem.intensity)
+    project = {"diffuse": clamp01, "specular": clamp01, "roughness": clamp_alpha, "normal": unit,
+               "intensity": clamp_positive}
+    make = lambda o: SVBRDFMaps(o["diffuse"], o["specular"], o["roughness"], flat, o["normal"])
+
+    def stalled(losses):
+        w = cfg.patience
+        if len(losses) < 2 * w:
+            return False
+        a, b = np.mean(losses[-2 * w:-w]), np.mean(losses[-w:])
+        return (a - b) < cfg.min_improvement * a
+
+    opt, rec = _run(problem, params, project, {"lights": cfg.light_lr_scale}, make, cfg, "classic",
+                    L, progress, checkpoint, stop=stalled)
+    out_lights = np.asarray(opt["lights"]).T.copy() if cfg.optimize_lights else np.asarray(lights)
+    I = float(opt["intensity"][0]) if cfg.optimize_intensity else problem.intensity
+    return make(opt), out_lights, I, rec

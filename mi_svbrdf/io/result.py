@@ -1,0 +1,228 @@
+"""The result folder of a fit, written atomically.
+
+Layout (maps in the scan format's ``gt/`` conventions, image space, float32 RGB EXR)::
+
+    diffuse.exr specular.exr roughness.exr normal.exr base_normal.exr detail_normal.exr
+    mask.png            object pixels
+    object.ply          the geometry the renderer traced (world space)
+    lights.json         {"positions": [[x,y,z], ...], "intensity": I, "frames": [...]}
+    renders/NNN.png     the fit rendered under the input lights (sRGB)
+    relit/NNN.png       the fit under novel lights (listed in summary.json)
+    previews/*.png      8-bit previews of the maps
+    sheet.png           one-page contact sheet: inputs, maps, renders, relit
+    loss.png            loss per stage
+    scene.xml           a Mitsuba scene of the result (svbrdf BSDF + a point emitter)
+    summary.json        seconds per stage, final losses, the full config
+
+The folder is assembled next to its destination and renamed into place; an existing result is
+replaced only with ``overwrite=True``.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .exr import linear_to_srgb, write_exr, write_mask, write_png
+
+MAP_FILES = ("diffuse", "specular", "roughness", "normal", "base_normal", "detail_normal")
+
+
+def novel_lights(camera, count: int = 4, radius: float = 0.75) -> np.ndarray:
+    """Novel light positions on a circle in the camera plane (for relit renders)."""
+    left, up, fwd = camera.axes()
+    a = np.linspace(0, 2 * np.pi, count, endpoint=False) + np.pi / 4
+    return np.asarray(camera.origin) + radius * (np.cos(a)[:, None] * left + np.sin(a)[:, None] * up)
+
+
+def _normal_preview(n):
+    return np.clip(n * 0.5 + 0.5, 0, 1)
+
+
+def scene_xml(camera, intensity: float, light, maps_dir: str = ".", mesh: str = "object.ply") -> str:
+    """A Mitsuba 3 scene XML of a result: its mesh with the ``svbrdf`` BSDF, the capture camera,
+    and one ``point`` emitter (position and intensity are ``<default>`` parameters)."""
+    o, t, u = camera.origin, camera.target, camera.up
+    f = lambda v: ",".join(f"{x:.6g}" for x in v)
+    m = lambda name: f"{maps_dir}/{name}.exr" if maps_dir != "." else f"{name}.exr"
+    return f"""<scene version="3.0.0">
+    <!-- mi_svbrdf fit result. Load with mi_svbrdf.register(); mi.load_file("scene.xml", lx=..., ...) -->
+    <default name="res" value="{camera.width}"/>
+    <default name="spp" value="64"/>
+    <default name="lx" value="{light[0]:.6g}"/>
+    <default name="ly" value="{light[1]:.6g}"/>
+    <default name="lz" value="{light[2]:.6g}"/>
+    <default name="intensity" value="{intensity:.6g}"/>
+    <integrator type="direct"/>
+    <sensor type="perspective">
+        <float name="fov" value="{camera.fov_deg:.6g}"/>
+        <string name="fov_axis" value="x"/>
+        <transform name="to_world"><lookat origin="{f(o)}" target="{f(t)}" up="{f(u)}"/></transform>
+        <film type="hdrfilm">
+            <integer name="width" value="$res"/>
+            <integer name="height" value="{camera.height}"/>
+            <rfilter type="box"/>
+        </film>
+        <sampler type="independent"><integer name="sample_count" value="$spp"/></sampler>
+    </sensor>
+    <shape type="ply">
+        <string name="filename" value="{mesh}"/>
+        <boolean name="face_normals" value="true"/>
+        <bsdf type="svbrdf">
+            <string name="diffuse" value="{m('diffuse')}"/>
+            <string name="specular" value="{m('specular')}"/>
+            <string name="roughness" value="{m('roughness')}"/>
+            <string name="detail_normal" value="{m('detail_normal')}"/>
+            <string name="base_normal" value="{m('base_normal')}"/>
+            <transform name="camera_to_world"><lookat origin="{f(o)}" target="{f(t)}" up="{f(u)}"/></transform>
+            <float name="camera_fov" value="{camera.fov_deg:.6g}"/>
+        </bsdf>
+    </shape>
+    <emitter type="point">
+        <point name="position" x="$lx" y="$ly" z="$lz"/>
+        <rgb name="intensity" value="$intensity"/>
+    </emitter>
+</scene>
+"""
+
+
+def _loss_plot(records, path):
+    from matplotlib.figure import Figure
+    fig = Figure(figsize=(7, 3.2), dpi=100)
+    ax = fig.add_subplot(1, 1, 1)
+    off = 0
+    for rec in records:
+        if not rec.losses:
+            continue
+        x = np.arange(off, off + len(rec.losses))
+        ax.plot(x, rec.losses, lw=0.8, label=f"{rec.name} ({len(rec.losses)} it, {rec.seconds:.0f} s)")
+        off += len(rec.losses)
+    ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("log-L1 loss")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+
+
+def contact_sheet(path, inputs, maps: dict, renders, relit, mask=None, max_cols: int = 6):
+    """One-page PNG: a row of inputs, a row of maps, a row of renders, a row of relit images."""
+    from matplotlib.figure import Figure
+    rows = [("input", [linear_to_srgb(x) for x in inputs[:max_cols]])]
+    prev = []
+    for k in ("diffuse", "specular", "roughness", "normal", "detail_normal"):
+        if k in maps:
+            v = maps[k]
+            prev.append((k, _normal_preview(v) if "normal" in k else (np.clip(v, 0, 1) if k == "roughness"
+                                                                      else linear_to_srgb(v))))
+    rows.append(("maps", [p for _, p in prev]))
+    rows.append(("render", [linear_to_srgb(x) for x in renders[:max_cols]]))
+    rows.append(("relit", [linear_to_srgb(x) for x in relit[:max_cols]]))
+    ncol = max(len(r[1]) for r in rows)
+    fig = Figure(figsize=(2 * ncol, 2.1 * len(rows)), dpi=90)
+    for i, (label, imgs) in enumerate(rows):
+        for j in range(ncol):
+            ax = fig.add_subplot(len(rows), ncol, i * ncol + j + 1)
+            ax.axis("off")
+            if j < len(imgs):
+                ax.imshow(np.clip(imgs[j], 0, 1))
+                title = prev[j][0] if label == "maps" else f"{label} {j}"
+                ax.set_title(title, fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+
+
+def write_result(result, out, overwrite: bool = False, renders=None, relit=None,
+                 relit_lights=None, extra_summary: dict | None = None) -> Path:
+    """Write a :class:`mi_svbrdf.fit.pipeline.FitResult` to the folder ``out`` atomically.
+
+    ``renders``/``relit``: precomputed ``(N, H, W, 3)`` images under the input / novel lights
+    (computed here when None; needs an active Mitsuba variant).
+    """
+    import trimesh
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out}: exists; pass overwrite=True (--overwrite) to replace it")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if renders is None or relit is None:
+        renders, relit, relit_lights = render_result(result, relit_lights)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        for k in MAP_FILES:
+            write_exr(tmp / f"{k}.exr", result.maps[k])
+        write_mask(tmp / "mask.png", result.mask)
+        v, f = result.geometry
+        trimesh.Trimesh(np.asarray(v), np.asarray(f), process=False).export(tmp / "object.ply")
+        lights = {"positions": np.asarray(result.lights).tolist(), "intensity": result.intensity,
+                  "frames": list(result.frame_files), "frame_indices": list(map(int, result.frame_indices)),
+                  "initial_positions": np.asarray(result.lights_init).tolist()}
+        (tmp / "lights.json").write_text(json.dumps(lights, indent=1))
+        for i, img in enumerate(renders):
+            write_png(tmp / "renders" / f"{i:03d}.png", img)
+        for i, img in enumerate(relit):
+            write_png(tmp / "relit" / f"{i:03d}.png", img)
+        for k in MAP_FILES:
+            m = result.maps[k]
+            write_png(tmp / "previews" / f"{k}.png", _normal_preview(m) if "normal" in k else m,
+                      srgb=k in ("diffuse", "specular"))
+        _loss_plot(result.records, tmp / "loss.png")
+        contact_sheet(tmp / "sheet.png", result.frames, result.maps, renders, relit)
+        light0 = np.asarray(result.lights)[0] if len(result.lights) else np.asarray(result.camera.origin)
+        (tmp / "scene.xml").write_text(scene_xml(result.camera, result.intensity, light0))
+        summary = {
+            "seconds": {k: round(float(s), 3) for k, s in result.seconds.items()},
+            "seconds_total": round(float(sum(result.seconds.values())), 3),
+            "stages": [{"name": r.name, "iterations": r.iterations, "seconds": round(r.seconds, 3),
+                        "final_loss": (float(r.losses[-1]) if r.losses else None)} for r in result.records],
+            "final_loss": (float(result.records[-1].losses[-1]) if result.records and result.records[-1].losses else None),
+            "camera": result.camera.to_dict(),
+            "relit_lights": np.asarray(relit_lights).tolist(),
+            "config": result.config,
+        }
+        summary.update(extra_summary or {})
+        (tmp / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+        if out.exists():
+            trash = out.with_name(f".{out.name}.old-{os.getpid()}")
+            os.replace(out, trash)
+            os.replace(tmp, out)
+            shutil.rmtree(trash, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
+def render_result(result, relit_lights=None, shadows: bool = True):
+    """(renders under the fitted lights, relit under novel lights, the novel lights)."""
+    from ..render import SVBRDFMaps, load_geometry, render_images, trace_gbuffer
+    from ..fit.pipeline import _Arrays
+    scene = load_geometry(mesh=_Arrays(*result.geometry))
+    gb = trace_gbuffer(scene, result.camera)
+    m = result.maps
+    maps = SVBRDFMaps.from_images(gb, m["diffuse"], m["specular"], m["roughness"][..., 0],
+                                  m["detail_normal"], m["base_normal"])
+    if relit_lights is None:
+        relit_lights = novel_lights(result.camera)
+    renders = render_images(scene, gb, maps, result.lights, result.intensity, shadows)
+    relit = render_images(scene, gb, maps, relit_lights, result.intensity, shadows)
+    return np.clip(renders, 0, 1), np.clip(relit, 0, 1), np.asarray(relit_lights)
+
+
+def load_result(folder) -> dict:
+    """Read a result folder: maps, mask, lights.json and summary.json (no variant needed)."""
+    from .exr import read_exr, read_mask
+    folder = Path(folder)
+    if not (folder / "lights.json").is_file():
+        raise FileNotFoundError(f"{folder}: not a mi_svbrdf result (no lights.json)")
+    out = {k: read_exr(folder / f"{k}.exr") for k in MAP_FILES}
+    out["mask"] = read_mask(folder / "mask.png")
+    out["lights"] = json.loads((folder / "lights.json").read_text())
+    out["summary"] = json.loads((folder / "summary.json").read_text()) if (folder / "summary.json").is_file() else {}
+    return out
