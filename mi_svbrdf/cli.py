@@ -163,7 +163,13 @@ def _cmd_generate(sub):
     p.set_defaults(func=run)
 
 
-COMMANDS = [_cmd_render_scene, _cmd_materials, _cmd_train_prior, _cmd_prior_eval, _cmd_generate]
+def _pipeline_commands():
+    from .cli_fit import COMMANDS as fit_commands
+    return fit_commands
+
+
+COMMANDS = [_cmd_render_scene, _cmd_materials, _cmd_train_prior, _cmd_prior_eval, _cmd_generate,
+            *_pipeline_commands()]
 
 
 def build_parser() -> argparse.ArgumentParser:
