@@ -98,16 +98,39 @@ def activate(raw: torch.Tensor) -> torch.Tensor:
     return torch.cat([n, kd, alpha, ks], 1)
 
 
+def inverse_activate(maps: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
+    """Raw channels that :func:`activate` maps (approximately, within clamps) back to ``maps``:
+    normal slopes (x/z, y/z), logits of k_d, of (alpha - 0.02)/0.98 and of k_s / (1 - k_d).
+    Raw channel 2 is unused by :func:`activate` and set to 0."""
+    n = maps[:, 0:3]
+    nz = n[:, 2:3].clamp_min(0.05)
+    pq = n[:, 0:2] / nz
+    kd = maps[:, 3:6].clamp(eps, 1 - eps)
+    a = (maps[:, 6:7] - ALPHA_MIN) / (ALPHA_MAX - ALPHA_MIN)
+    ks = maps[:, 7:10] / (1 - maps[:, 3:6]).clamp_min(eps)
+    return torch.cat([pq, torch.zeros_like(nz), torch.logit(kd), torch.logit(a.clamp(eps, 1 - eps)),
+                      torch.logit(ks.clamp(eps, 1 - eps))], 1)
+
+
 class SVBRDFAutoencoder(nn.Module):
     """Fully convolutional SVBRDF auto-encoder with a spatial latent at 1/8 resolution.
 
     ``encode(maps (B, 10, H, W)) -> z (B, C, H/8, W/8)``, ``decode(z) -> maps (B, 10, H, W)``
     (channel order :data:`MAP_CHANNELS`); ``H``, ``W`` multiples of 8.
 
-    Encoder: 4x4 space-to-depth (160 channels at 1/4) -> 1x1 conv -> residual blocks ->
-    strided conv to 1/8 -> residual blocks -> 1x1 conv to z. Decoder: 3x3 conv -> residual
-    blocks at 1/8 -> (1x1 conv + 2x depth-to-space + residual blocks) to 1/4 and to 1/2 ->
-    3x3 conv to 40 channels -> 2x depth-to-space -> :func:`activate`.
+    Each side is a linear per-8x8-patch code plus a convolutional residual:
+
+    * encoder ``z = L_E(unshuffle8(inverse_activate(maps))) + N_E(normalize_input(maps))``:
+      ``L_E`` a 1x1 conv over the 640 values of each patch; ``N_E`` a 4x4 space-to-depth
+      (160 channels at 1/4) -> 1x1 conv -> residual blocks -> strided conv to 1/8 -> residual
+      blocks -> 1x1 conv;
+    * decoder ``maps = activate(shuffle8(L_D(z)) + N_D(z))``: ``L_D`` a 1x1 conv to 640 values
+      per patch; ``N_D`` 3x3 conv -> residual blocks at 1/8 -> (1x1 conv + 2x depth-to-space +
+      residual blocks) to 1/4 and 1/2 -> 3x3 conv to 40 channels -> 2x depth-to-space.
+
+    Training initialises ``L_E``/``L_D`` with a PCA of raw-space patches and the last layers of
+    ``N_E``/``N_D`` with zeros (:meth:`init_linear_from_pca`), so it starts as that PCA code and
+    the convolutional parts learn what a linear patch code cannot.
     """
 
     def __init__(self, config: AEConfig | None = None):
@@ -124,7 +147,27 @@ class SVBRDFAutoencoder(nn.Module):
             nn.SiLU(), nn.Conv2d(w8, 4 * w4, 1), nn.PixelShuffle(2), _level(w4, b),
             nn.SiLU(), nn.Conv2d(w4, 4 * w2, 1), nn.PixelShuffle(2), _level(w2, b),
             nn.SiLU(), nn.Conv2d(w2, 4 * n, 3, padding=1), nn.PixelShuffle(2))
+        self.enc_lin = nn.Sequential(nn.PixelUnshuffle(8), nn.Conv2d(64 * n, c, 1))
+        self.dec_lin = nn.Sequential(nn.Conv2d(c, 64 * n, 1), nn.PixelShuffle(8))
         self.to(memory_format=torch.channels_last)
+
+    @torch.no_grad()
+    def init_linear_from_pca(self, mean: torch.Tensor, basis: torch.Tensor):
+        """Set the linear patch code to a PCA (``mean`` (640,), ``basis`` (C, 640) orthonormal
+        rows, over :func:`inverse_activate` patches flattened channel-major) and zero the last
+        layers of the convolutional residuals."""
+        c = self.config.latent_channels
+        if basis.shape != (c, 64 * N_MAP_CHANNELS) or mean.shape != (64 * N_MAP_CHANNELS,):
+            raise ValueError(f"init_linear_from_pca: need mean (640,), basis ({c}, 640), got "
+                             f"{tuple(mean.shape)}, {tuple(basis.shape)}")
+        enc, dec = self.enc_lin[1], self.dec_lin[0]
+        enc.weight.copy_(basis[:, :, None, None])
+        enc.bias.copy_(-(basis @ mean))
+        dec.weight.copy_(basis.T[:, :, None, None])
+        dec.bias.copy_(mean)
+        for last in (self.enc[-1], self.dec[-2]):
+            last.weight.zero_()
+            last.bias.zero_()
 
     @staticmethod
     def _check(t: torch.Tensor, channels: int, what: str, mult: int):
@@ -137,12 +180,14 @@ class SVBRDFAutoencoder(nn.Module):
         """maps (B, 10, H, W) -> z (B, C, H/8, W/8)."""
         self._check(maps, N_MAP_CHANNELS, "encode", 8)
         x = normalize_input(maps).contiguous(memory_format=torch.channels_last)
-        return self.enc(x)
+        u = inverse_activate(maps).contiguous(memory_format=torch.channels_last)
+        return self.enc(x) + self.enc_lin(u)
 
     def decode_raw(self, z: torch.Tensor) -> torch.Tensor:
         """z (B, C, h, w) -> the 10 raw (pre-activation) channels at (8h, 8w)."""
         self._check(z, self.config.latent_channels, "decode", 1)
-        return self.dec(z.contiguous(memory_format=torch.channels_last))
+        z = z.contiguous(memory_format=torch.channels_last)
+        return self.dec(z) + self.dec_lin(z)
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         """z (B, C, h, w) -> valid maps (B, 10, 8h, 8w)."""

@@ -22,8 +22,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from mi_svbrdf.prior.autoencoder import (AEConfig, SVBRDFAutoencoder, material_to_tensor,
-                                         save_prior, tensor_to_maps)
+from mi_svbrdf.prior.autoencoder import (AEConfig, SVBRDFAutoencoder, inverse_activate,
+                                         material_to_tensor, save_prior, tensor_to_maps)
 from mi_svbrdf.prior.evaluate import PCABaseline, aggregate, reconstruction_metrics
 
 TRAIN_SEED_BASE = 1_000_000_000
@@ -277,11 +277,15 @@ def train_prior(cfg: TrainConfig) -> dict:
     pca_maps = torch.cat([material_to_tensor(generate_material(
         TRAIN_SEED_BASE + 10_000_000 * cfg.seed + i, 128, families=families)) for i in range(cfg.pca_materials)])
     pca = PCABaseline.fit(pca_maps, cfg.ae.latent_channels, seed=cfg.seed)
-    del pca_maps
     pool = MaterialPool(cfg)
     setup_s = time.time() - t_setup
 
     model = SVBRDFAutoencoder(cfg.ae)
+    # Start from the PCA code of raw-space patches (see SVBRDFAutoencoder); the baseline above
+    # is the PCA of the maps themselves.
+    raw_pca = PCABaseline.fit(inverse_activate(pca_maps), cfg.ae.latent_channels, seed=cfg.seed)
+    del pca_maps
+    model.init_linear_from_pca(raw_pca.mean, raw_pca.basis)
     model.train()
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     budget = cfg.minutes * 60.0
