@@ -245,4 +245,9 @@ def cmd_demo(sub):
     p.set_defaults(func=run)
 
 
-COMMANDS = [cmd_fit, cmd_render, cmd_demo]
+def cmd_evaluate(sub):
+    from .evaluate import cmd_evaluate as add
+    add(sub)
+
+
+COMMANDS = [cmd_fit, cmd_render, cmd_demo, cmd_evaluate]

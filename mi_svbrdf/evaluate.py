@@ -1,0 +1,323 @@
+"""The synthetic benchmark: the paper's Table 1, Fig. 6 and Fig. 8 on the ``benchmark`` set.
+
+For every benchmark object (generated first when missing) :func:`run_evaluation` runs
+
+* **Init**: the initializer alone;
+* **Opt_1**: the latent pipeline with the known uniform-25 lights;
+* **Opt_2**: the latent pipeline with unknown lights on the uniform 25 frames;
+* **Opt_3**: the latent pipeline with unknown lights on 25 frames picked by k-means from the
+  dense 400;
+* **Classic**: the classic inverse rendering baseline (eq. 6) on the uniform 25 frames, unknown
+  lights;
+
+and averages diff / rou / spe (RMSE), nrm (degrees), Render (RMSE under the 16 test lights) and
+Light (mean distance) over the objects. Fig. 8 repeats the latent pipeline and the baseline with
+k ∈ {1, 2, 5, 10, 15, 25, 50} key frames. Every fit is cached as JSON under ``out/runs`` with
+its settings, so an interrupted evaluation resumes and a changed setting recomputes.
+
+``quick`` is the documented 2-core protocol: 6 objects (4 composed, 2 meshes), 128², 1500 + 300
+iterations, the baseline capped at 1500, and Fig. 8 on 2 objects at 750 + 150 iterations.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+#: The paper's Table 1 (25 images).
+PAPER_TABLE1 = {
+    "Init": {"diff": 0.0811, "rou": 0.1652, "spe": 0.1096, "nrm": 19.47, "render": 0.0976, "light": None},
+    "Opt_1": {"diff": 0.0189, "rou": 0.0729, "spe": 0.0706, "nrm": 1.2235, "render": 0.0548, "light": None},
+    "Opt_2": {"diff": 0.0200, "rou": 0.0716, "spe": 0.0706, "nrm": 1.3001, "render": 0.0549, "light": 0.0398},
+    "Opt_3": {"diff": 0.0267, "rou": 0.1048, "spe": 0.0732, "nrm": 2.1573, "render": 0.0545, "light": 0.0448},
+}
+ROWS = ("Init", "Opt_1", "Opt_2", "Opt_3", "Classic")
+COLUMNS = ("diff", "rou", "spe", "nrm", "render", "light")
+FIG8_K = (1, 2, 5, 10, 15, 25, 50)
+
+
+@dataclass
+class EvalConfig:
+    """Settings of :func:`run_evaluation`."""
+
+    set: str = "benchmark"
+    """Named object set of :mod:`mi_svbrdf.synth.generate`."""
+    data: str = "data/synth"
+    """Folder of the generated scans (missing ones are generated)."""
+    out: str = "eval"
+    """Output folder: table1.md/json, fig6.png, fig8.png, runs/ cache."""
+    seed: int = 0
+    """Seed of the set."""
+    objects: tuple | None = None
+    """Indices of the objects to evaluate (None: all of the set)."""
+    res: int | None = None
+    """Fit resolution (None: the scans' 256²)."""
+    iters: tuple = (6000, 1000)
+    """Latent and refinement iterations."""
+    classic_iters: int = 4000
+    """Upper bound of the baseline's iterations (it stops earlier when the loss stalls)."""
+    k: int = 25
+    """Key frames of Opt_3."""
+    init: str = "image"
+    """Initializer (the paper initialises from I_col alone: ``image``; ``geometry`` uses the
+    scan's mesh)."""
+    fig8: bool = True
+    """Also run the Fig. 8 sweep over k."""
+    fig8_k: tuple = FIG8_K
+    """The k values of Fig. 8."""
+    fig8_objects: tuple | None = None
+    """Objects of the Fig. 8 sweep (None: the same as ``objects``)."""
+    fig8_iters: tuple | None = None
+    """Latent and refinement iterations of the Fig. 8 fits (None: ``iters``)."""
+    progress: bool = True
+    """Show progress bars."""
+
+    @classmethod
+    def quick(cls, **kw) -> "EvalConfig":
+        """The 2-core protocol (≈30 minutes): see the module docstring."""
+        base = dict(objects=(0, 3, 7, 11, 15, 17), res=128, iters=(1500, 300), classic_iters=1500,
+                    fig8_objects=(0, 15), fig8_iters=(750, 150))
+        base.update(kw)
+        return cls(**base)
+
+
+def _key(d: dict) -> str:
+    return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def ensure_objects(cfg: EvalConfig) -> list:
+    """Folders of the chosen objects, generating the missing ones (resumable, atomic)."""
+    from .synth.generate import GenerateConfig, generate_object, make_object, set_objects
+    items = set_objects(cfg.set)
+    chosen = items if cfg.objects is None else [items[i] for i in cfg.objects]
+    out = Path(cfg.data)
+    out.mkdir(parents=True, exist_ok=True)
+    folders = []
+    for index, kind in chosen:
+        folder = out / f"{index:02d}_{kind}"
+        if not folder.exists():
+            print(f"generating {folder}")
+            obj = make_object(cfg.seed, kind, GenerateConfig(), name=folder.name, index=index)
+            generate_object(obj, folder, GenerateConfig())
+        folders.append(folder)
+    return folders
+
+
+def _fit_config(cfg: EvalConfig, known: bool, frames, iters):
+    from .fit.latent import LatentConfig
+    from .fit.pipeline import FitConfig
+    from .fit.refine import ClassicConfig, RefineConfig
+    return FitConfig(init=cfg.init, frames=frames, known_lights=known, resolution=cfg.res,
+                     latent=LatentConfig(iterations=iters[0]), refine=RefineConfig(iterations=iters[1]),
+                     classic=ClassicConfig(iterations=cfg.classic_iters))
+
+
+def _light_curve(res, gt_lights):
+    """Mean light error at the start and end of each stage (Fig. 6)."""
+    if gt_lights is None:
+        return None
+    gl = gt_lights[res.frame_indices]
+    curve = [("search", float(np.linalg.norm(res.lights_init - gl, axis=1).mean()))]
+    for r in res.records:
+        if r.lights:
+            curve.append((r.name, float(np.linalg.norm(np.asarray(r.lights[-1]) - gl, axis=1).mean())))
+    return curve
+
+
+def run_one(scan_dir, cfg: EvalConfig, mode: str, k: int | None = None, method: str = "latent",
+            iters=None) -> dict:
+    """One cached fit; returns its metric row (plus the Init row and the light curve)."""
+    from .cli_fit import result_errors, test_render_error
+    from .fit.pipeline import fit_scan
+    from .io.scan import load_scan
+    iters = tuple(iters or cfg.iters)
+    known = mode == "Opt_1"
+    fc = _fit_config(cfg, known, k, iters)
+    spec = {"scan": str(scan_dir), "mode": mode, "method": method, "k": k, "fit": fc.to_dict()}
+    cache = Path(cfg.out) / "runs" / Path(scan_dir).parent.name / f"{mode}_{method}_k{k}_{_key(spec)}.json"
+    if cache.is_file():
+        return json.loads(cache.read_text())
+    scan = load_scan(scan_dir)
+    t = time.time()
+    res = fit_scan(scan, fc, progress=cfg.progress, method=method)
+    row = result_errors(res, scan)
+    if known:
+        row["light"] = None
+    init_row = None
+    if mode in ("Opt_1", "Opt_2"):
+        from .cli_fit import result_errors as _re
+        saved = res.maps
+        res.maps = res.init_maps
+        init_row = _re(res, scan)
+        init_row["light"] = None
+        res.maps = saved
+    out = {"row": row, "init": init_row, "seconds": time.time() - t, "fit_seconds": res.seconds,
+           "lights_curve": _light_curve(res, scan.lights()), "spec": spec,
+           "frame_indices": list(map(int, res.frame_indices))}
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    tmp = cache.with_suffix(".tmp")
+    tmp.write_text(json.dumps(out, indent=1, default=float))
+    os.replace(tmp, cache)
+    return out
+
+
+def _mean_rows(rows: list) -> dict:
+    out = {}
+    for c in COLUMNS:
+        vals = [r[c] for r in rows if r is not None and r.get(c) is not None]
+        out[c] = float(np.mean(vals)) if vals else None
+    return out
+
+
+def run_evaluation(cfg: EvalConfig) -> dict:
+    """Run the benchmark; writes table1.md/json, fig6.png, fig8.png into ``cfg.out``."""
+    t0 = time.time()
+    folders = ensure_objects(cfg)
+    per = {r: [] for r in ROWS}
+    curves = []
+    for f in folders:
+        uni, dense = f / "uniform25", f / "dense400"
+        print(f"== {f.name}")
+        o1 = run_one(uni, cfg, "Opt_1")
+        o2 = run_one(uni, cfg, "Opt_2")
+        o3 = run_one(dense, cfg, "Opt_3", k=cfg.k)
+        oc = run_one(uni, cfg, "Classic", method="classic")
+        per["Init"].append(o2["init"])
+        per["Opt_1"].append(o1["row"])
+        per["Opt_2"].append(o2["row"])
+        per["Opt_3"].append(o3["row"])
+        per["Classic"].append(oc["row"])
+        if o2["lights_curve"]:
+            curves.append(o2["lights_curve"])
+    rows = {r: _mean_rows(per[r]) for r in ROWS}
+    fig8 = None
+    if cfg.fig8:
+        fig8 = run_fig8(cfg, folders)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    result = {"rows": rows, "paper": PAPER_TABLE1, "objects": [f.name for f in folders],
+              "per_object": {r: per[r] for r in ROWS}, "fig8": fig8, "config": asdict(cfg),
+              "seconds": time.time() - t0}
+    _write_atomic(out / "table1.json", json.dumps(result, indent=1, default=float))
+    _write_atomic(out / "table1.md", table_markdown(rows))
+    if curves:
+        plot_fig6(curves, out / "fig6.png")
+    if fig8:
+        plot_fig8(fig8, out / "fig8.png")
+    return result
+
+
+def run_fig8(cfg: EvalConfig, folders) -> dict:
+    """Errors against the number of key frames k, latent pipeline vs classic (Fig. 8)."""
+    names = [f.name for f in folders]
+    chosen = folders if cfg.fig8_objects is None else \
+        [f for f in folders if int(f.name.split("_")[0]) in set(cfg.fig8_objects)]
+    if not chosen:
+        chosen = folders[:1]
+    iters = cfg.fig8_iters or cfg.iters
+    out = {"k": list(cfg.fig8_k), "objects": [f.name for f in chosen], "latent": {}, "classic": {}}
+    for method in ("latent", "classic"):
+        for k in cfg.fig8_k:
+            rows = [run_one(f / "dense400", cfg, "Fig8", k=k, method=method, iters=iters)["row"]
+                    for f in chosen]
+            out[method][str(k)] = _mean_rows(rows)
+    del names
+    return out
+
+
+def _write_atomic(path: Path, text: str):
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _fmt(v, nd=4):
+    return "-" if v is None else (f"{v:.2f}" if nd == 2 else f"{v:.4f}")
+
+
+def table_markdown(rows: dict) -> str:
+    """Table 1 as markdown, ours beside the paper's."""
+    lines = ["| Error | diff | rou | spe | nrm [deg] | Render | Light |", "|---|---|---|---|---|---|---|"]
+    for r in ROWS:
+        if r not in rows:
+            continue
+        v = rows[r]
+        lines.append(f"| {r} (ours) | " + " | ".join(_fmt(v[c], 2 if c == "nrm" else 4) for c in COLUMNS) + " |")
+        if r in PAPER_TABLE1:
+            p = PAPER_TABLE1[r]
+            lines.append(f"| {r} (paper) | " + " | ".join(_fmt(p[c], 2 if c == "nrm" else 4) for c in COLUMNS) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_fig6(curves: list, path):
+    """Light error per stage (Fig. 6): one line per object and the mean."""
+    from matplotlib.figure import Figure
+    fig = Figure(figsize=(5, 3.2), dpi=100)
+    ax = fig.add_subplot(1, 1, 1)
+    labels = [s for s, _ in curves[0]]
+    arr = np.array([[v for _, v in c] for c in curves if len(c) == len(labels)])
+    for row in arr:
+        ax.plot(range(len(labels)), row, color="0.7", lw=0.8)
+    ax.plot(range(len(labels)), arr.mean(0), color="C0", lw=2, marker="o", label="mean")
+    ax.set_xticks(range(len(labels)), labels)
+    ax.set_ylabel("light position error")
+    ax.set_title("Fig. 6: light error per stage (Opt_2)")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+
+
+def plot_fig8(fig8: dict, path):
+    """Errors against k (Fig. 8), latent pipeline against the classic baseline."""
+    from matplotlib.figure import Figure
+    ks = fig8["k"]
+    fig = Figure(figsize=(12, 2.8), dpi=100)
+    for i, c in enumerate(("diff", "rou", "spe", "nrm", "render")):
+        ax = fig.add_subplot(1, 5, i + 1)
+        for method, style in (("latent", "-o"), ("classic", "--s")):
+            ys = [fig8[method][str(k)][c] for k in ks]
+            ax.plot(ks, [np.nan if y is None else y for y in ys], style, label=method, ms=3)
+        ax.set_xscale("log")
+        ax.set_xticks(ks, [str(k) for k in ks], fontsize=7)
+        ax.set_title(c + (" [deg]" if c == "nrm" else ""))
+        ax.grid(alpha=0.3)
+        if i == 0:
+            ax.legend(fontsize=7)
+    fig.suptitle("Fig. 8: errors against the number of key frames k")
+    fig.tight_layout()
+    fig.savefig(path)
+
+
+def cmd_evaluate(sub):
+    p = sub.add_parser("evaluate", help="run the synthetic benchmark: Table 1, Fig. 6 and Fig. 8")
+    p.add_argument("--set", default="benchmark")
+    p.add_argument("--quick", action="store_true", help="the 2-core protocol (about 30 minutes)")
+    p.add_argument("--data", default="data/synth", help="scan folder (missing scans are generated)")
+    p.add_argument("--out", default="eval", help="output folder")
+    p.add_argument("--init", default="image", help="initializer: image | geometry | learned")
+    p.add_argument("--no-fig8", action="store_true", help="skip the Fig. 8 sweep over k")
+    p.add_argument("--objects", default=None, help="comma-separated object indices")
+    p.add_argument("--json", action="store_true", help="print the table as JSON on the last line")
+    p.add_argument("--variant", default="llvm_ad_rgb")
+    p.add_argument("--threads", type=int, default=0)
+
+    def run(a):
+        from .cli_fit import _setup
+        kw = dict(set=a.set, data=a.data, out=a.out, init=a.init, fig8=not a.no_fig8,
+                  progress=not a.json)
+        if a.objects:
+            kw["objects"] = tuple(int(x) for x in a.objects.split(","))
+        cfg = EvalConfig.quick(**kw) if a.quick else EvalConfig(**kw)
+        _setup(a)
+        res = run_evaluation(cfg)
+        print(table_markdown(res["rows"]))
+        print(f"wrote {cfg.out}/table1.md, table1.json, fig6.png" + (", fig8.png" if res["fig8"] else ""))
+        if a.json:
+            print(json.dumps({"rows": res["rows"]}))
+    p.set_defaults(func=run)
