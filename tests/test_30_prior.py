@@ -168,3 +168,22 @@ def test10_train_smoke(tmp_path):
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="bad.pt"):
         load_prior(tmp_path / "bad.pt")
+
+
+def test11_pca_initialisation_is_the_linear_code():
+    """After init_linear_from_pca the model is exactly the raw-space PCA code."""
+    from mi_svbrdf.prior.autoencoder import inverse_activate
+    torch.manual_seed(3)
+    maps = torch.cat([material_to_tensor(generate_material(s, 32)) for s in range(3)])
+    raw = inverse_activate(maps)
+    pca = PCABaseline.fit(raw, 8)
+    model = SVBRDFAutoencoder(AEConfig(latent_channels=8, widths=(8, 8, 8)))
+    model.init_linear_from_pca(pca.mean, pca.basis)
+    with torch.no_grad():
+        got = model(maps)
+        x = raw.reshape(3, 10, 4, 8, 4, 8).permute(0, 2, 4, 1, 3, 5).reshape(-1, 640) - pca.mean
+        rec = ((x @ pca.basis.T) @ pca.basis + pca.mean).reshape(3, 4, 4, 10, 8, 8)
+        ref = activate(rec.permute(0, 3, 1, 4, 2, 5).reshape(3, 10, 32, 32))
+    assert (got - ref).abs().max() < 1e-4
+    with pytest.raises(ValueError, match="basis"):
+        model.init_linear_from_pca(pca.mean, pca.basis[:4])
