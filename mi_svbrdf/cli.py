@@ -163,12 +163,48 @@ def _cmd_generate(sub):
     p.set_defaults(func=run)
 
 
+def _cmd_scan_from_video(sub):
+    p = sub.add_parser("scan-from-video", help="a video (or photo folder) + collocated shot -> a scan folder")
+    p.add_argument("video", help="video file (.mp4, .mov, ...) or a folder of photos, 8-bit sRGB")
+    p.add_argument("--collocated", required=True, metavar="IMG", help="photo lit by a flash at the camera")
+    p.add_argument("--fov", type=float, default=None, metavar="F",
+                   help="horizontal field of view of the camera in degrees (required)")
+    p.add_argument("--out", required=True, metavar="SCAN", help="scan folder to write")
+    p.add_argument("--distance", type=float, default=2.0, metavar="D",
+                   help="camera-to-object distance in scene units (default 2)")
+    p.add_argument("--mask", default=None, metavar="M", help="object mask image (default: from the collocated shot)")
+    p.add_argument("--k", type=int, default=None, metavar="K",
+                   help="key frames the fit will pick: fail if the capture has fewer frames")
+    p.add_argument("--width", type=int, default=None, help="resize everything to this width")
+    p.add_argument("--step", type=int, default=1, help="keep every STEP-th frame (default 1)")
+    p.add_argument("--max-frames", type=int, default=None, help="keep at most this many frames")
+    p.add_argument("--store", default="frames", choices=("frames", "video"),
+                   help="frames: PNG frames, saturated pixels white (default); video: copy the video")
+    p.add_argument("--no-exposure-check", action="store_true", help="skip the AE/AWB checks")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing scan folder")
+
+    def run(a):
+        from mi_svbrdf.io.capture import CaptureConfig, scan_from_capture
+        cfg = CaptureConfig(fov_deg=a.fov, distance=a.distance, k=a.k, width=a.width, step=a.step,
+                            max_frames=a.max_frames, store=a.store,
+                            check_exposure=not a.no_exposure_check)
+        rep = scan_from_capture(a.video, a.collocated, a.out, cfg, mask=a.mask,
+                                overwrite=a.overwrite, progress=True)
+        for w in rep.warnings:
+            print(f"warning: {w}", file=sys.stderr)
+        print(f"wrote {rep.scan_dir}: {rep.frames} frames {rep.width}x{rep.height}, "
+              f"{100 * rep.saturated_fraction:.2f}% pixels saturated (excluded), mask "
+              f"{rep.mask_pixels} px ({rep.mask_source}); next: mi-svbrdf fit {rep.scan_dir} --out RESULT")
+    p.set_defaults(func=run)
+
+
 def _pipeline_commands():
     from .cli_fit import COMMANDS as fit_commands
     return fit_commands
 
 
 COMMANDS = [_cmd_render_scene, _cmd_materials, _cmd_train_prior, _cmd_prior_eval, _cmd_generate,
+            _cmd_scan_from_video,
             *_pipeline_commands()]
 
 
