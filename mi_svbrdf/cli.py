@@ -8,7 +8,14 @@ variant (``--variant``, default ``llvm_ad_rgb``).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+
+# torch's OpenMP threads busy-wait after each parallel region by default; in a fit they then
+# steal the cores from the Dr.Jit kernels that run right after every decoder call (measured: the
+# decoder's forward+backward at 128² went from 62 ms to 1.25 s with a second process running).
+# Must be set before torch is first imported.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 def set_variant(name: str = "llvm_ad_rgb"):

@@ -86,7 +86,7 @@ def _load_file(name: str, filename: str) -> np.ndarray:
     from ..io.exr import ImageError, read_image
     path = Path(filename)
     if not path.is_absolute():
-        resolved = mi.Thread.thread().file_resolver().resolve(str(path))
+        resolved = mi.file_resolver().resolve(str(path))
         path = Path(str(resolved))
     if not path.is_file():
         raise ValueError(f"svbrdf: parameter '{name}': file not found: {filename}")

@@ -1,0 +1,174 @@
+"""The scan pipeline (issue 5): light search, stages, result folder, resume, bad input."""
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mi_svbrdf.cli_fit import run_fit
+from mi_svbrdf.fit.latent import LatentConfig
+from mi_svbrdf.fit.lights import LightSearchConfig, search_lights
+from mi_svbrdf.fit.pipeline import FitConfig, fit_scan
+from mi_svbrdf.fit.refine import ClassicConfig, RefineConfig
+from mi_svbrdf.io.result import MAP_FILES, load_result
+from mi_svbrdf.io.scan import ScanError, load_scan, save_scan
+from mi_svbrdf.render import load_geometry
+from mi_svbrdf.synth.generate import generate_scan
+
+#: light search with ground-truth maps at native resolution: mean position error bound
+SEARCH_GT_MAX_ERR = 0.05
+#: refinement with known lights from the geometry init must improve k_d RMSE by this factor
+REFINE_IMPROVEMENT = 0.8
+
+
+@pytest.fixture(scope="module")
+def scan48(tmp_path_factory):
+    d = tmp_path_factory.mktemp("scan") / "s48"
+    generate_scan(3, d, res=48)
+    return d
+
+
+@pytest.fixture(scope="module")
+def dense48(tmp_path_factory):
+    d = tmp_path_factory.mktemp("scan") / "d48"
+    generate_scan(3, d, res=48, dense=True)
+    return d
+
+
+def no_latent(**kw):
+    base = dict(latent=LatentConfig(iterations=0), refine=RefineConfig(iterations=60, checkpoint_every=20))
+    base.update(kw)
+    return FitConfig(**base)
+
+
+def test01_light_search_with_true_maps_finds_the_lights(scan48):
+    scan = load_scan(scan48)
+    gt = scan.load_gt()
+    scene = load_geometry(mesh=scan.path(scan.mesh))
+    res = search_lights(scene, scan.camera, scan.load_frames(), gt, scan.intensity,
+                        LightSearchConfig(resolution=48))
+    err = np.linalg.norm(res.lights - scan.lights(), axis=1)
+    assert res.rounds >= 2
+    assert err.mean() <= SEARCH_GT_MAX_ERR, f"mean light error {err.mean():.3f}"
+    # rounds refine: the first round's best is no better than the last
+    first = np.linalg.norm(res.history[0] - scan.lights(), axis=1).mean()
+    assert err.mean() <= first + 1e-9
+
+
+def test02_refine_with_known_lights_improves_on_init(scan48):
+    scan = load_scan(scan48)
+    cfg = no_latent(init="geometry", known_lights=True, refine=RefineConfig(iterations=150))
+    res = fit_scan(scan, cfg, progress=False)
+    gt = scan.load_gt()
+    m = res.mask
+    e0 = np.sqrt(np.mean((res.init_maps["diffuse"][m] - gt["diffuse"][m]) ** 2))
+    e1 = np.sqrt(np.mean((res.maps["diffuse"][m] - gt["diffuse"][m]) ** 2))
+    assert e1 < REFINE_IMPROVEMENT * e0, f"k_d RMSE {e0:.4f} -> {e1:.4f}"
+    assert np.allclose(res.lights, scan.lights())          # known lights stay fixed
+    assert [r.name for r in res.records] == ["refine"] and res.records[0].iterations == 150
+
+
+def test03_fit_writes_a_complete_result_atomically(scan48, tmp_path):
+    out = tmp_path / "result"
+    res, _ = run_fit(scan48, out, no_latent(), progress=False, quiet=True)
+    for k in MAP_FILES:
+        assert (out / f"{k}.exr").is_file()
+    for f in ("lights.json", "loss.png", "scene.xml", "summary.json", "sheet.png", "mask.png", "object.ply"):
+        assert (out / f).is_file(), f
+    assert len(list((out / "renders").glob("*.png"))) == 25 and list((out / "relit").glob("*.png"))
+    lj = json.loads((out / "lights.json").read_text())
+    assert len(lj["positions"]) == 25 and lj["frames"][0] == "frames/000.exr"
+    summary = json.loads((out / "summary.json").read_text())
+    assert {"init", "light_search", "refine"} <= set(summary["seconds"]) and summary["final_loss"] > 0
+    assert "errors" in summary and summary["errors"]["light"] is not None
+    r = load_result(out)
+    assert r["diffuse"].shape == (48, 48, 3)
+    # never overwritten without overwrite=True; nothing half-written beside it
+    with pytest.raises(FileExistsError):
+        run_fit(scan48, out, no_latent(), progress=False, quiet=True)
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+def test04_scene_xml_of_a_result_renders(scan48, tmp_path):
+    import mitsuba as mi
+    out = tmp_path / "r"
+    run_fit(scan48, out, no_latent(refine=RefineConfig(iterations=5)), progress=False, quiet=True)
+    scene = mi.load_file(str(out / "scene.xml"), spp=4)
+    img = mi.render(scene).numpy()
+    assert np.isfinite(img).all() and img.max() > 0.01
+
+
+def test05_interrupted_fit_resumes_from_its_checkpoint(scan48, tmp_path, monkeypatch):
+    from mi_svbrdf.fit import optim
+    out = tmp_path / "res"
+    real_step = optim.Adam.step
+    calls = {"n": 0}
+
+    def flaky(self, keys=None):
+        calls["n"] += 1
+        if calls["n"] == 45:
+            raise KeyboardInterrupt
+        return real_step(self, keys)
+    monkeypatch.setattr(optim.Adam, "step", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        run_fit(scan48, out, no_latent(), progress=False, quiet=True)
+    state = tmp_path / ".res.partial"
+    assert not out.exists() and (state / "ckpt_refine.npz").is_file()
+    with np.load(state / "ckpt_refine.npz") as f:
+        assert int(f["__iteration__"]) == 40
+    monkeypatch.setattr(optim.Adam, "step", real_step)
+    calls["n"] = 0
+    monkeypatch.setattr(optim.Adam, "step", lambda self, keys=None: (calls.__setitem__("n", calls["n"] + 1), real_step(self, keys))[1])
+    res, _ = run_fit(scan48, out, no_latent(), resume=True, progress=False, quiet=True)
+    assert calls["n"] == 20, "resume must run only the remaining 20 iterations"
+    assert res.records[0].iterations == 60 and out.is_dir() and not state.exists()
+
+
+def test06_classic_baseline_stops_when_the_loss_stalls(scan48):
+    scan = load_scan(scan48)
+    cfg = no_latent(classic=ClassicConfig(iterations=3000, patience=50, min_improvement=0.05))
+    res = fit_scan(scan, cfg, progress=False, method="classic")
+    rec = res.records[0]
+    assert rec.name == "classic" and 100 <= rec.iterations < 3000
+    np.testing.assert_allclose(res.maps["detail_normal"][res.mask], np.tile([0, 0, 1.0], (res.mask.sum(), 1)), atol=1e-6)
+
+
+def test07_key_frames_pick_k_of_the_dense_frames(dense48):
+    scan = load_scan(dense48)
+    res = fit_scan(scan, no_latent(frames=5, refine=RefineConfig(iterations=5)), progress=False)
+    assert len(res.frame_indices) == 5 and len(set(res.frame_indices)) == 5
+    assert res.lights.shape == (5, 3)
+
+
+def test08_bad_input_fails_before_long_work(scan48, tmp_path):
+    scan = load_scan(scan48)
+    with pytest.raises(ScanError, match="fewer than the k = 30"):
+        fit_scan(scan, no_latent(frames=30), progress=False)
+    # all-black frame
+    bad = tmp_path / "black"
+    shutil.copytree(scan48, bad)
+    from mi_svbrdf.io.exr import write_exr
+    write_exr(bad / "frames" / "003.exr", np.zeros((48, 48, 3)))
+    with pytest.raises(ScanError, match="003.exr.*black"):
+        fit_scan(load_scan(bad), no_latent(), progress=False)
+    # frames of different sizes
+    write_exr(bad / "frames" / "003.exr", np.full((24, 48, 3), 0.2))
+    with pytest.raises(ScanError, match="003.exr"):
+        fit_scan(load_scan(bad), no_latent(), progress=False)
+    # missing collocated image
+    s = load_scan(scan48)
+    s.collocated = None
+    with pytest.raises(ScanError, match="collocated"):
+        fit_scan(s, no_latent(), progress=False)
+    # unknown colour space
+    d = json.loads((scan48 / "scan.json").read_text())
+    d["colorspace"] = "acescg"
+    (tmp_path / "cs").mkdir()
+    (tmp_path / "cs" / "scan.json").write_text(json.dumps(d))
+    with pytest.raises(ScanError, match="colorspace"):
+        load_scan(tmp_path / "cs", check_files=False)
+    # bad --iters
+    from mi_svbrdf.cli_fit import parse_iters
+    with pytest.raises(ValueError, match="iters"):
+        parse_iters("100")
