@@ -1,0 +1,105 @@
+"""Latent-stage benchmark (issue 4): ms per iteration at 256² with 25 lights on 2 cores —
+decode z (torch) → bridge → deferred render + loss (Dr.Jit) → backward → Adam over z, n_b and the
+lights. Also reports the decoder's share. ``--json`` prints one object (key ``latent_iter_ms``);
+``--write`` updates BENCHMARKS.md.
+
+    .venv/bin/python benchmarks/bench_latent.py [--json] [--write] [--prior FILE]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+sys.path.insert(0, os.path.dirname(__file__))
+
+import numpy as np
+
+import common  # noqa: E402
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--write", action="store_true")
+    ap.add_argument("--iters", type=int, default=20)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--prior", default=None)
+    a = ap.parse_args(argv)
+    import drjit as dr
+    import mitsuba as mi
+    import torch
+    mi.set_variant("llvm_ad_rgb")
+    dr.set_thread_count(a.threads)
+    torch.set_num_threads(a.threads)
+    import mi_svbrdf
+    mi_svbrdf.register()
+    from bench_render import scene_setup
+    from mi_svbrdf.fit.latent import encode_maps
+    from mi_svbrdf.prior.autoencoder import load_prior
+    from mi_svbrdf.prior.bridge import VisibilityHolder, make_render_loss
+    from mi_svbrdf.render import DeferredRenderer
+    cam, mesh, scene, gb, maps, lights, (kd, ks, al) = scene_setup()
+    model = load_prior(a.prior)
+    r = DeferredRenderer(scene, gb)
+    target = r.make_target(np.clip(r.render_images(maps, lights, 8.0), 0, 1))
+    vis = VisibilityHolder(r.visibility(lights))
+    f = make_render_loss(r, target, vis)
+    img = {"diffuse": kd, "specular": ks, "roughness": al, "detail_normal": np.broadcast_to([0, 0, 1.0], kd.shape)}
+    z0, _ = encode_maps(model, img, gb.mask)
+    z = z0.clone().requires_grad_()
+    nb = torch.tensor(gb.normals_np().T.copy(), requires_grad=True)
+    L = torch.tensor(lights + 0.05, dtype=torch.float32, requires_grad=True)
+    I = torch.tensor([8.0])
+    idx = torch.from_numpy(gb.index)
+    opt = torch.optim.Adam([z, nb, L], lr=1e-3, betas=(0.5, 0.999))
+    total, dec = [], []
+    for _ in range(a.iters):
+        t0 = time.perf_counter()
+        opt.zero_grad(set_to_none=True)
+        m = model.decode(z)[0].reshape(10, -1).index_select(1, idx).contiguous()
+        t1 = time.perf_counter()
+        loss = f(m, torch.nn.functional.normalize(nb, dim=0).contiguous(), L, I)
+        loss.backward()
+        opt.step()
+        dr.sync_thread()
+        total.append(time.perf_counter() - t0)
+        dec.append(t1 - t0)
+    # decoder forward + backward alone
+    db = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        out = model.decode(z)
+        out.sum().backward()
+        db.append(time.perf_counter() - t0)
+    res = {"latent_iter_ms": float(np.median(total[3:])) * 1000,
+           "decoder_fwd_bwd_ms": float(np.median(db[1:])) * 1000,
+           "first_iter_s": total[0], "peak_rss_mb": common.peak_rss_mb(),
+           "machine": common.machine(), "load_average": common.load_average(), "date": common.today(),
+           "threads": a.threads, "pixels": gb.count}
+    if a.json:
+        print(json.dumps(res))
+    else:
+        for k, v in res.items():
+            print(f"{k:20s} {v:.3f}" if isinstance(v, float) else f"{k:20s} {v}")
+    if a.write:
+        body = f"""Command: `.venv/bin/python benchmarks/bench_latent.py --write` — {res['date']}, {res['machine']},
+`llvm_ad_rgb`, {a.threads} threads, load average at the end {res['load_average']}.
+256², 25 lights, {res['pixels']} object pixels; decode → bridge → render + loss → backward → Adam (z, n_b, lights).
+
+| measure | value | target |
+|---|---|---|
+| latent iteration | {res['latent_iter_ms']:.1f} ms | ≤ 80 ms |
+| of which decoder forward + backward | {res['decoder_fwd_bwd_ms']:.1f} ms | |
+| first iteration | {res['first_iter_s']:.2f} s | |
+| peak RSS | {res['peak_rss_mb']:.0f} MB | |
+"""
+        common.update_benchmarks_md("Latent stage (`benchmarks/bench_latent.py`)", body)
+    return res
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,115 @@
+"""The torch ↔ Dr.Jit bridge and the latent stage (issue 4, items 6-7)."""
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+import drjit as dr
+import mitsuba as mi
+
+from mi_svbrdf.fit.latent import LatentConfig, latent_stage
+from mi_svbrdf.fit.problem import build_problem
+from mi_svbrdf.prior.autoencoder import SVBRDFAutoencoder, load_prior, maps_to_tensor
+from mi_svbrdf.prior.bridge import VisibilityHolder, make_render_loss
+from mi_svbrdf.render import Camera, DeferredRenderer, SVBRDFMaps, load_geometry, trace_gbuffer
+from mi_svbrdf.synth.materials import generate_material
+
+#: relative agreement of the bridged gradient with central differences (float32 renderer)
+FD_RTOL = 5e-2
+#: a seed the prior never trained on
+HELD_OUT_SEED = 987_654_321
+
+
+def grid_lights(n=5):
+    g = np.linspace(-1, 1, n)
+    return np.array([[x, y, 2.0] for y in g for x in g])
+
+
+def sphere_setup(res):
+    cam = Camera(width=res, height=res)
+    scene = load_geometry(mesh=trimesh.creation.icosphere(subdivisions=4, radius=0.8))
+    return cam, scene, trace_gbuffer(scene, cam)
+
+
+def render_material(scene, gb, mat, lights, intensity=5.0):
+    maps = SVBRDFMaps.from_images(gb, mat.diffuse, mat.specular, mat.roughness, mat.detail_normal)
+    return np.clip(DeferredRenderer(scene, gb).render_images(maps, lights, intensity), 0, 1)
+
+
+def test01_gradient_of_rendered_loss_wrt_a_latent_entry_matches_fd():
+    torch.manual_seed(0)
+    model = SVBRDFAutoencoder().eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    cam, scene, gb = sphere_setup(32)
+    mat = generate_material(HELD_OUT_SEED, res=32)
+    lights = grid_lights(3)
+    imgs = render_material(scene, gb, mat, lights)
+    r = DeferredRenderer(scene, gb)
+    f = make_render_loss(r, r.make_target(imgs), VisibilityHolder(r.visibility(lights)))
+    x = maps_to_tensor(mat.diffuse, mat.specular, mat.roughness, mat.detail_normal)
+    z = (model.encode(x) + 0.3 * torch.randn(1, model.config.latent_channels, 4, 4)).detach().requires_grad_()
+    idx = torch.from_numpy(gb.index)
+    nb = torch.tensor(gb.normals_np().T.copy(), requires_grad=True)
+    L = torch.tensor(lights, dtype=torch.float32, requires_grad=True)
+    I = torch.tensor([5.0], requires_grad=True)
+
+    def loss():
+        m = model.decode(z)[0].reshape(10, -1).index_select(1, idx).contiguous()
+        return f(m, torch.nn.functional.normalize(nb, dim=0).contiguous(), L, I)
+    loss().backward()
+    # gradients reach every input
+    for t in (z, nb, L, I):
+        assert t.grad is not None and torch.isfinite(t.grad).all() and t.grad.abs().sum() > 0
+    g = z.grad.abs()[0]
+    c, i, j = np.unravel_index(int(torch.argmax(g)), g.shape)
+    ad = float(z.grad[0, c, i, j])
+    h = 2e-2
+    with torch.no_grad():
+        z[0, c, i, j] += h
+        lp = float(loss()[0])
+        z[0, c, i, j] -= 2 * h
+        lm = float(loss()[0])
+        z[0, c, i, j] += h
+    fd = (lp - lm) / (2 * h)
+    assert abs(fd) > 1e-4
+    assert abs(ad - fd) <= FD_RTOL * abs(fd), f"AD {ad:.5g} vs FD {fd:.5g}"
+
+
+def test02_latent_only_fit_beats_the_best_constant_material():
+    model = load_prior()
+    cam, scene, gb = sphere_setup(64)
+    mat = generate_material(HELD_OUT_SEED + 1, res=64)
+    lights = grid_lights()
+    imgs = render_material(scene, gb, mat, lights)
+    problem = build_problem(scene, cam, imgs, 5.0, intensity_known=True)
+    m = gb.mask
+    const = {"diffuse": np.broadcast_to(np.float32([0.5, 0.5, 0.5]), (64, 64, 3)),
+             "specular": np.broadcast_to(np.float32([0.1, 0.1, 0.1]), (64, 64, 3)),
+             "roughness": np.full((64, 64), 0.4, np.float32),
+             "detail_normal": np.broadcast_to(np.float32([0, 0, 1]), (64, 64, 3)),
+             "base_normal": gb.scatter(gb.normals_np())}
+    maps, _, _, rec, _ = latent_stage(problem, model, const, lights,
+                                      LatentConfig(iterations=300, lr=2e-2, optimize_lights=False),
+                                      progress=False)
+    est = maps.to_images(gb)
+    gt = {"diffuse": mat.diffuse, "specular": mat.specular, "roughness": np.repeat(mat.roughness[..., None], 3, -1)}
+
+    def err(e):
+        return np.mean([np.sqrt(np.mean((e[k][m] - gt[k][m]) ** 2)) for k in gt])
+    best_const = {k: np.broadcast_to(gt[k][m].mean(0), gt[k].shape) for k in gt}
+    assert rec.losses[-1] < rec.losses[0]
+    assert err(est) < err(best_const), f"latent fit {err(est):.4f} vs best constant {err(best_const):.4f}"
+
+
+def test03_shipped_weights_load_without_network(monkeypatch):
+    import socket
+
+    def no_net(*a, **k):
+        raise OSError("network disabled in this test")
+    monkeypatch.setattr(socket, "create_connection", no_net)
+    monkeypatch.setattr(socket.socket, "connect", no_net)
+    model = load_prior()
+    z = torch.zeros(1, model.config.latent_channels, 2, 2)
+    out = model.decode(z)
+    assert out.shape == (1, 10, 16, 16) and torch.isfinite(out).all()
