@@ -13,7 +13,7 @@ SCENES = ROOT / "scenes"
 #: Smallest fraction of pixels with some light for a render to count as "not black".
 MIN_LIT = 0.05
 #: Largest mean |difference| (linear, object pixels) between the relight XML and the fit's render.
-RELIGHT_TOL = 0.02
+RELIGHT_TOL = 0.005
 
 
 @pytest.fixture(scope="module")
