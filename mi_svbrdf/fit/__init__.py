@@ -12,3 +12,11 @@ __all__ = ["INITIALIZERS", "InitInputs", "InitResult", "initialize", "register_i
            "LatentConfig", "latent_stage", "LightSearchConfig", "LightSearchResult",
            "search_lights", "Adam", "FitConfig", "FitResult", "fit_scan", "prepare_inputs",
            "ClassicConfig", "RefineConfig", "classic", "refine"]
+
+
+def _register_learned() -> None:
+    """Register the ``learned`` initializer (mi_svbrdf.init; torch is imported only when it runs)."""
+    from ..init import initializer  # noqa: F401  (registers itself)
+
+
+_register_learned()

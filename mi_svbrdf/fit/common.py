@@ -11,6 +11,31 @@ import numpy as np
 
 
 @dataclass
+class StageConfig:
+    """Settings every optimisation stage shares (Adam as in the paper, lights, shadows,
+    checkpoints). The stage configs derive from it."""
+
+    iterations: int = 1000
+    """Adam iterations."""
+    lr: float = 1e-3
+    """Learning rate (the paper: 1e-3)."""
+    beta1: float = 0.5
+    """Adam β1 (the paper: 0.5)."""
+    light_lr_scale: float = 1.0
+    """Factor on ``lr`` for the light positions."""
+    optimize_lights: bool = True
+    """Optimise the light positions (False: known lights, Opt_1)."""
+    optimize_intensity: bool = False
+    """Optimise the flash intensity (only sensible when it is unknown)."""
+    shadow_every: int = 100
+    """Recompute shadow visibility every this many iterations while the lights move."""
+    checkpoint_every: int = 200
+    """Write a checkpoint every this many iterations (when a checkpoint path is given)."""
+    light_samples: int = 20
+    """Light positions are recorded this many times over the stage (for Fig. 6)."""
+
+
+@dataclass
 class StageRecord:
     """What a stage leaves behind for ``summary.json`` and the plots."""
 

@@ -13,32 +13,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..render import SVBRDFMaps
-from .common import Checkpoint, StageRecord, progress_bar
+from .common import Checkpoint, StageConfig, StageRecord, progress_bar
 from .problem import FitProblem
 
 
 @dataclass
-class LatentConfig:
-    """Settings of the latent stage."""
+class LatentConfig(StageConfig):
+    """Settings of the latent stage (see :class:`StageConfig` for the shared fields)."""
 
     iterations: int = 6000
     """Adam iterations (the paper: 6000)."""
-    lr: float = 1e-3
-    """Learning rate of z and n_b (the paper: 1e-3)."""
-    beta1: float = 0.5
-    """Adam β1 (the paper: 0.5)."""
-    light_lr_scale: float = 1.0
-    """Factor on ``lr`` for the light positions."""
-    optimize_lights: bool = True
-    """Optimise light positions (False: known lights, Opt_1)."""
-    optimize_intensity: bool = False
-    """Optimise the flash intensity (only sensible when it is unknown)."""
-    shadow_every: int = 100
-    """Recompute shadow visibility every this many iterations while the lights move."""
-    checkpoint_every: int = 200
-    """Write a checkpoint every this many iterations (when a checkpoint path is given)."""
-    light_samples: int = 20
-    """Light positions are recorded this many times over the stage (for Fig. 6)."""
     threads: int = 0
     """torch intra-op threads (0: leave torch's setting)."""
 

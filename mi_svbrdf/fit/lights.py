@@ -23,8 +23,10 @@ class LightSearchConfig:
     """Cuboid height (along the camera's up axis) in units of the mean depth d̄."""
     w_l: float = 2.5
     """Cuboid length (along the camera's left axis) in units of d̄."""
-    w_d: float = 0.6
-    """Cuboid depth (along the viewing axis) in units of d̄."""
+    w_d: float = 0.25
+    """Cuboid depth (along the viewing axis) in units of d̄. A hand-held flashlight stays near
+    the camera plane, and depth trades off against brightness in the metric, so the cuboid is
+    thin along the view axis."""
     steps: tuple = (9, 9, 5)
     """Grid vertices along (length, height, depth) in each round (odd, so the centre is one)."""
     shrink: float = 0.35
@@ -35,11 +37,16 @@ class LightSearchConfig:
     """Upper bound on the number of rounds."""
     resolution: int = 64
     """Width in pixels at which candidates are scored (the frames are area-downsampled)."""
+    metric: str = "rmse"
+    """Score of a candidate: ``rmse`` (the paper: RMSE of the linear images) or ``log`` (mean
+    |log(x + 0.01) − log(y + 0.01)|, the fit's loss, less dominated by highlights)."""
     shadows: bool = False
     """Trace shadow rays for the candidates (slower; self-shadowing matters little at this
     stage)."""
 
     def __post_init__(self):
+        if self.metric not in ("rmse", "log"):
+            raise ValueError(f"LightSearchConfig.metric must be 'rmse' or 'log', got {self.metric!r}")
         self.steps = tuple(int(s) for s in self.steps)
         if len(self.steps) != 3 or any(s < 1 or s % 2 == 0 for s in self.steps):
             raise ValueError(f"LightSearchConfig.steps must be 3 odd positive ints, got {self.steps}")
@@ -157,10 +164,14 @@ def search_lights(scene, camera: Camera, images: np.ndarray, maps_img: dict, int
             if cfg.shadows:
                 vis = r.visibility(cand.reshape(-1, 3))
                 val = val * dr.gather(mi.Float, vis, lane)
-            e = val - o_l
-            sq = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]) * w_l
+            if cfg.metric == "log":
+                e = dr.abs(dr.log(val + 0.01) - dr.log(o_l + 0.01))
+                sq = (e[0] + e[1] + e[2]) * w_l
+            else:
+                e = val - o_l
+                sq = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]) * w_l
             sse = np.asarray(dr.block_sum(sq, P)).reshape(N, C)
-        rmse = np.sqrt(sse / counts[:, None])
+        rmse = sse / counts[:, None] if cfg.metric == "log" else np.sqrt(sse / counts[:, None])
         best = rmse.argmin(1)
         moved = ~np.all(np.isclose(offsets[best], 0.0), axis=1)
         centres = cand[np.arange(N), best]

@@ -14,34 +14,18 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..render import SVBRDFMaps, as_points
-from .common import (Checkpoint, StageRecord, clamp01, clamp_alpha, clamp_positive, progress_bar,
+from .common import (Checkpoint, StageConfig, StageRecord, clamp01, clamp_alpha, clamp_positive, progress_bar,
                      unit, unit_up)
 from .optim import Adam
 from .problem import FitProblem
 
 
 @dataclass
-class RefineConfig:
-    """Settings of the per-pixel refinement (eq. 5)."""
+class RefineConfig(StageConfig):
+    """Settings of the per-pixel refinement, eq. 5 (see :class:`StageConfig`)."""
 
     iterations: int = 1000
     """Adam iterations (the paper: 1000)."""
-    lr: float = 1e-3
-    """Learning rate (the paper: 1e-3)."""
-    beta1: float = 0.5
-    """Adam β1 (the paper: 0.5)."""
-    light_lr_scale: float = 1.0
-    """Factor on ``lr`` for the light positions."""
-    optimize_lights: bool = True
-    """Optimise the light positions (False: known lights, Opt_1)."""
-    optimize_intensity: bool = False
-    """Optimise the flash intensity (only sensible when it is unknown)."""
-    shadow_every: int = 100
-    """Recompute shadow visibility every this many iterations while the lights move."""
-    checkpoint_every: int = 200
-    """Write a checkpoint every this many iterations (when a checkpoint path is given)."""
-    light_samples: int = 20
-    """Light positions are recorded this many times over the stage (for Fig. 6)."""
 
 
 @dataclass

@@ -16,11 +16,21 @@ class ImageError(ValueError):
     """A missing, unreadable or malformed image; the message names the file."""
 
 
-def _atomic_target(path: Path):
+def atomic_write(path, write) -> Path:
+    """Call ``write(tmp_path)`` on a temporary file beside ``path``, then rename it into place:
+    the file appears complete or not at all."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix="." + path.stem + ".", suffix=path.suffix, dir=path.parent)
     os.close(fd)
-    return Path(tmp)
+    tmp = Path(tmp)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
 
 
 def read_exr(path, channels: int | None = 3) -> np.ndarray:
@@ -65,16 +75,11 @@ def write_exr(path, arr) -> Path:
         a = np.repeat(a, 3, axis=-1)
     if a.ndim != 3 or a.shape[-1] != 3:
         raise ImageError(f"{path}: cannot write array of shape {a.shape} as RGB EXR")
-    tmp = _atomic_target(path)
-    try:
+    def write(tmp):
         hdr = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
         with OpenEXR.File(hdr, {"RGB": np.ascontiguousarray(a)}) as f:
             f.write(str(tmp))
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+    return atomic_write(path, write)
 
 
 def srgb_to_linear(x: np.ndarray) -> np.ndarray:
@@ -124,15 +129,7 @@ def write_png(path, arr, srgb: bool = True) -> Path:
         a = np.repeat(a, 3, axis=-1)
     a = linear_to_srgb(a) if srgb else np.clip(a, 0, 1)
     u8 = np.round(a[..., :3] * 255.0).astype(np.uint8)[..., ::-1]
-    tmp = _atomic_target(path)
-    try:
-        if not cv2.imwrite(str(tmp), u8):
-            raise ImageError(f"{path}: could not write image")
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+    return atomic_write(path, lambda tmp: _imwrite(tmp, u8, path))
 
 
 def read_mask(path) -> np.ndarray:
@@ -151,14 +148,11 @@ def read_mask(path) -> np.ndarray:
 
 def write_mask(path, mask) -> Path:
     """Write a bool mask as an 8-bit PNG (255 = object), atomically."""
-    import cv2
     path = Path(path)
-    tmp = _atomic_target(path)
-    try:
-        if not cv2.imwrite(str(tmp), (np.asarray(mask) > 0).astype(np.uint8) * 255):
-            raise ImageError(f"{path}: could not write mask")
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+    return atomic_write(path, lambda tmp: _imwrite(tmp, (np.asarray(mask) > 0).astype(np.uint8) * 255, path))
+
+
+def _imwrite(tmp, img, path):
+    import cv2
+    if not cv2.imwrite(str(tmp), img):
+        raise ImageError(f"{path}: could not write image")

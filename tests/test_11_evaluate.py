@@ -1,0 +1,48 @@
+"""The benchmark driver (issue 5): Table 1 rows, cache, figures, JSON (tiny settings)."""
+import json
+
+import numpy as np
+import pytest
+
+from mi_svbrdf.evaluate import COLUMNS, PAPER_TABLE1, ROWS, EvalConfig, run_evaluation, table_markdown
+
+
+@pytest.fixture(scope="module")
+def tiny_eval(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval")
+    cfg = EvalConfig(objects=(15,), data=str(root / "data"), out=str(root / "out"), res=32,
+                     iters=(15, 10), classic_iters=20, k=5, init="geometry", fig8_k=(1, 5),
+                     fig8_iters=(5, 5), progress=False)
+    return cfg, run_evaluation(cfg)
+
+
+def test01_rows_and_columns(tiny_eval):
+    cfg, res = tiny_eval
+    assert set(res["rows"]) == set(ROWS)
+    for r in ROWS:
+        assert set(res["rows"][r]) == set(COLUMNS)
+        for c in ("diff", "rou", "spe", "nrm"):
+            v = res["rows"][r][c]
+            assert v is not None and np.isfinite(v) and v >= 0
+    assert res["rows"]["Opt_1"]["light"] is None and res["rows"]["Init"]["light"] is None
+    assert res["rows"]["Opt_2"]["light"] is not None and res["rows"]["Opt_3"]["render"] is not None
+    # the optimisation helps with known lights even at these tiny settings
+    assert res["rows"]["Opt_1"]["render"] < res["rows"]["Init"]["render"]
+
+
+def test02_outputs_and_cache(tiny_eval, capsys):
+    from pathlib import Path
+    cfg, res = tiny_eval
+    out = Path(cfg.out)
+    for f in ("table1.md", "table1.json", "fig6.png", "fig8.png"):
+        assert (out / f).is_file(), f
+    runs = list((out / "runs").rglob("*.json"))
+    assert len(runs) == 4 + 2 * 2           # 4 table fits + Fig. 8 (2 k x 2 methods)
+    saved = json.loads((out / "table1.json").read_text())
+    assert saved["rows"]["Opt_2"]["diff"] == pytest.approx(res["rows"]["Opt_2"]["diff"])
+    # a rerun reuses every cached fit
+    mtimes = {p: p.stat().st_mtime for p in runs}
+    run_evaluation(cfg)
+    assert all(p.stat().st_mtime == t for p, t in mtimes.items())
+    md = table_markdown(res["rows"])
+    assert "Opt_3 (paper)" in md and f"{PAPER_TABLE1['Opt_1']['diff']:.4f}" in md
