@@ -205,12 +205,18 @@ def _cmd_scan_from_video(sub):
     p.set_defaults(func=run)
 
 
+def _cmd_train_init(sub):
+    from .init.cli import add_train_init
+    add_train_init(sub)
+
+
 def _pipeline_commands():
     from .cli_fit import COMMANDS as fit_commands
     return fit_commands
 
 
 COMMANDS = [_cmd_render_scene, _cmd_materials, _cmd_train_prior, _cmd_prior_eval, _cmd_generate,
+            _cmd_train_init,
             _cmd_scan_from_video,
             *_pipeline_commands()]
 

@@ -1,0 +1,42 @@
+"""``mi-svbrdf train-init``: render the sample cache (if needed) and train the learned initializer.
+
+Imports are lazy (no torch until the command runs), so ``mi-svbrdf --help`` stays instant.
+"""
+from __future__ import annotations
+
+
+def add_train_init(sub):
+    """Add the ``train-init`` sub-command to an argparse sub-parsers object."""
+    p = sub.add_parser("train-init", help="train the learned single-image initializer on synthetic "
+                                          "collocated scans")
+    p.add_argument("--minutes", type=float, default=55.0, help="training budget (default 55)")
+    p.add_argument("--seed", type=int, default=0, help="torch / batch seed (default 0)")
+    p.add_argument("--samples", type=int, default=2000, help="training samples (default 2000)")
+    p.add_argument("--cache", default="logs/init_cache", help="sample cache folder")
+    p.add_argument("--out", default=None, help="checkpoint (default: the shipped weights' path)")
+    p.add_argument("--log-dir", default="logs/train_init", help="loss curve, sheet, history.json")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--no-generate", action="store_true",
+                   help="train on the cached samples only (error if there are none)")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant for the cache")
+
+    def run(a):
+        import os
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+        from mi_svbrdf.init.model import DEFAULT_WEIGHTS
+        from mi_svbrdf.init.train import InitTrainConfig, ensure_cache, train_init
+        cfg = InitTrainConfig(minutes=a.minutes, seed=a.seed, samples=a.samples, cache=a.cache,
+                              out=a.out or str(DEFAULT_WEIGHTS), log_dir=a.log_dir,
+                              threads=a.threads, progress=not a.no_progress)
+        if not a.no_generate:
+            from mi_svbrdf.cli import set_variant
+            set_variant(a.variant)
+            ensure_cache(cfg, progress=not a.no_progress)
+        s = train_init(cfg)
+        v = s["final_val"]
+        print(f"trained {s['steps']} steps in {s['train_seconds'] / 60:.1f} min on {s['samples']} "
+              f"samples; wrote {s['out']}; held-out normal {v['normal_deg']:.2f} deg (flat "
+              f"{v['flat_normal_deg']:.2f}), raw kd {v['diffuse_rmse']:.4f} "
+              f"ks {v['specular_rmse']:.4f} alpha {v['roughness_rmse']:.4f}")
+    p.set_defaults(func=run)

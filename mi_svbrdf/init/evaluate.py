@@ -1,0 +1,182 @@
+"""Init-row figures (Table 1's columns diff, rou, spe, nrm) of initializers on benchmark objects.
+
+``python -m mi_svbrdf.init.evaluate [--res 128] [--objects 0-20] [--init learned,image]``
+renders each benchmark object's collocated image exactly as ``generate_set("benchmark", seed=0)``
+does (same seeds, same exposure, LDR clip), runs each initializer with the object's mask and
+flash intensity (what a benchmark scan gives), and prints per-object rows and the means as JSON
+on the last line. Library code apart from ``main`` (which sets the variant).
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def benchmark_case(index: int, res: int = 128):
+    """``(InitInputs, gt maps, name)`` of benchmark object ``index`` at ``res`` (needs a variant)."""
+    from dataclasses import replace
+    from mi_svbrdf.fit.init import InitInputs
+    from mi_svbrdf.synth import protocol as P
+    from mi_svbrdf.synth.generate import GenerateConfig, ldr, make_object, render, set_objects
+    items = dict(set_objects("benchmark"))
+    if index not in items:
+        raise ValueError(f"benchmark object index must be in 0..{len(items) - 1}, got {index}")
+    cfg = GenerateConfig()
+    cfg = replace(cfg, protocol=replace(cfg.protocol, res=int(res)))
+    obj = make_object(0, items[index], cfg, index=index)
+    cam = obj.gb.camera
+    col = ldr(render(obj, P.collocated_light(cam)[None], config=cfg))[0]
+    ii = InitInputs(collocated=col, camera=cam, mask=obj.gb.mask, intensity=obj.intensity)
+    return ii, obj.gt, obj.name
+
+
+def init_metrics(result, gt: dict, mask) -> dict:
+    """diff / rou / spe RMSE and the normal error (deg) of an InitResult against ground truth."""
+    from mi_svbrdf.metrics import svbrdf_metrics
+    m = svbrdf_metrics(result.maps(), gt, mask)
+    return {"diff": m["diffuse_rmse"], "rou": m["roughness_rmse"], "spe": m["specular_rmse"],
+            "nrm": m["normal_deg"]}
+
+
+def evaluate(indices, res: int = 128, inits=("learned", "image"), configs: dict | None = None,
+             progress: bool = True) -> dict:
+    """Per-object and mean Init rows ``{"objects": [...], "mean": {init: row}}``."""
+    from mi_svbrdf.fit.init import initialize
+    configs = configs or {}
+    rows = []
+    for i in indices:
+        ii, gt, name = benchmark_case(i, res)
+        row = {"index": int(i), "name": name}
+        for init in inits:
+            t = time.time()
+            r = initialize(init, ii, configs.get(init))
+            row[init] = init_metrics(r, gt, ii.mask)
+            row[init]["seconds"] = time.time() - t
+        rows.append(row)
+        if progress:
+            print(name, "  ".join(f"{k}: " + " ".join(f"{c} {row[k][c]:.4f}" for c in
+                                                      ("diff", "rou", "spe", "nrm"))
+                                  for k in inits), flush=True)
+    mean = {k: {c: float(np.mean([r[k][c] for r in rows])) for c in
+                ("diff", "rou", "spe", "nrm", "seconds")} for k in inits}
+    return {"res": res, "objects": rows, "mean": mean}
+
+
+# ----------------------------------------------------------------------------------- real photos
+#: The shipped real collocated photos (``Ninput.png`` + ``Nmask.png``, see their SOURCES.md).
+REAL_DIR = Path(__file__).resolve().parents[2] / "data" / "real_flash"
+
+
+def real_photos(folder=None) -> list:
+    """``[(name, linear image (H, W, 3), bool mask (H, W))]`` of the real photos, in number order."""
+    from mi_svbrdf.io.exr import read_ldr, read_mask
+    folder = Path(folder or REAL_DIR)
+    files = sorted(folder.glob("*input.png"), key=lambda f: int(f.name[:-len("input.png")]))
+    if not files:
+        raise FileNotFoundError(f"{folder}: no *input.png photos")
+    return [(f.name[:-len("input.png")], read_ldr(f), read_mask(folder / f.name.replace("input", "mask")))
+            for f in files]
+
+
+def run_real(fov_deg: float = 60.0, config=None, folder=None) -> list:
+    """``[(name, image, InitResult, camera)]``: the ``learned`` initializer on every real photo
+    (mask given, intensity unknown, an assumed horizontal fov)."""
+    from mi_svbrdf.fit.init import InitInputs
+    from mi_svbrdf.init.initializer import init_learned
+    from mi_svbrdf.render.camera import Camera
+    out = []
+    for name, img, mask in real_photos(folder):
+        h, w = mask.shape
+        cam = Camera(fov_deg, w, h, (0.0, 0.0, 2.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0))
+        out.append((name, img, init_learned(InitInputs(img, cam, mask=mask), config), cam))
+    return out
+
+
+def real_sheet(path, results=None, config=None) -> Path:
+    """Contact sheet PNG: per real photo, photo | base normal | depth | k_d | α | k_s."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from mi_svbrdf.init.data import camera_frame
+    from mi_svbrdf.io.exr import linear_to_srgb
+    results = results or run_real(config=config)
+    cols = ["photo", "normal (camera)", "depth", "k_d", "α", "k_s"]
+    fig, axes = plt.subplots(len(results), len(cols), figsize=(1.5 * len(cols), 1.5 * len(results)))
+    srgb = lambda a: np.clip(linear_to_srgb(np.clip(a, 0, 1).astype(np.float32)), 0, 1)
+    for j, (name, img, r, cam) in enumerate(results):
+        m = r.mask
+        ncam = r.base_normal @ camera_frame(cam).T
+        d = r.depth
+        lo, hi = np.percentile(d[m], 1), np.percentile(d[m], 99) + 1e-6
+        ims = [srgb(img), np.where(m[..., None], 0.5 + 0.5 * ncam, 0),
+               np.where(m, np.clip((hi - d) / (hi - lo), 0, 1), 0),
+               srgb(np.where(m[..., None], r.diffuse, 0)), np.where(m, r.roughness, 0),
+               srgb(np.where(m[..., None], r.specular, 0))]
+        for c, im in enumerate(ims):
+            ax = axes[j, c]
+            ax.imshow(im, cmap="gray" if im.ndim == 2 else None, vmin=0, vmax=1)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if j == 0:
+                ax.set_title(cols[c], fontsize=8)
+        axes[j, 0].set_ylabel(name, fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
+
+
+def _parse_indices(s: str) -> list:
+    out = []
+    for part in s.split(","):
+        if "-" in part:
+            a, b = part.split("-")
+            out += list(range(int(a), int(b) + 1))
+        else:
+            out.append(int(part))
+    return out
+
+
+def main(argv=None) -> int:
+    import argparse
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--res", type=int, default=128)
+    p.add_argument("--objects", default="0-20", help="benchmark indices, e.g. 0-20 or 0,3,15-20")
+    p.add_argument("--init", default="learned,image", help="comma-separated initializers")
+    p.add_argument("--weights", default=None, help="learned-initializer checkpoint")
+    p.add_argument("--work-res", type=int, default=None, help="learned: working resolution")
+    p.add_argument("--out", default=None, help="also write the JSON here")
+    p.add_argument("--real-sheet", default=None, help="write the real-photo contact sheet here "
+                                                      "and skip the benchmark")
+    p.add_argument("--variant", default="llvm_ad_rgb")
+    a = p.parse_args(argv)
+    import mitsuba as mi
+    mi.set_variant(a.variant)
+    import mi_svbrdf
+    mi_svbrdf.register()
+    import mi_svbrdf.fit  # noqa: F401  (registers "learned")
+    from mi_svbrdf.init.initializer import LearnedInitConfig
+    lc = LearnedInitConfig(weights=a.weights)
+    if a.work_res is not None:
+        lc.work_res = a.work_res
+    if a.real_sheet:
+        print(f"wrote {real_sheet(a.real_sheet, config=lc)}")
+        return 0
+    res = evaluate(_parse_indices(a.objects), a.res, tuple(a.init.split(",")), {"learned": lc})
+    for k, m in res["mean"].items():
+        print(f"mean {k:8s} diff {m['diff']:.4f} rou {m['rou']:.4f} spe {m['spe']:.4f} "
+              f"nrm {m['nrm']:.2f}  ({m['seconds']:.2f} s/object)")
+    if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(json.dumps(res, indent=1) + "\n")
+    print(json.dumps(res["mean"]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,252 @@
+"""The ``learned`` initializer: the trained :class:`~mi_svbrdf.init.model.InitNet` on I_col.
+
+Steps (all in the capture camera's image space):
+
+1. The mask is the given one, or derived from I_col like the ``image`` initializer does.
+2. The network runs at a working resolution (:attr:`LearnedInitConfig.work_res`, the training
+   resolution by default; the image is area-resized and zero-padded to a multiple of the
+   network's stride) and its outputs are resized back bilinearly.
+3. Base normals go from the camera frame to world space (unit, facing the camera by
+   construction); depth is the relative depth times the camera distance (or
+   :attr:`~mi_svbrdf.fit.init.InitInputs.distance`); positions follow through the camera.
+4. k_d gets the image's own high frequencies back (:attr:`LearnedInitConfig.detail_transfer`:
+   ``k_d · I_col / blur(I_col)``, clamped) when the working resolution is below the image's.
+5. Scale calibration. The network sees an exposure-normalised image, so k_d and k_s are right up
+   to one factor. The collocated render of the predicted maps at unit intensity,
+   ``R₁ = (k_d/π (n·v) + D F G/(4 n·v)) / d²`` (``F = k_s`` at ``h = v``), is compared with
+   I_col over unsaturated, well-lit mask pixels: with the flash intensity ``I`` known, k_d and
+   k_s are multiplied by ``s = median(lum I_col / (I · lum R₁))`` (then clipped to [0, 1]);
+   unknown, ``I = median(lum I_col / lum R₁)`` is estimated with the network's k_d level.
+
+Registered as ``learned`` in :data:`mi_svbrdf.fit.init.INITIALIZERS` when :mod:`mi_svbrdf.fit`
+is imported (no torch import until it runs). The weights load from the package with no network.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mi_svbrdf.fit.init import (InitInputs, InitResult, _check_image, _check_mask, luminance,
+                                mask_from_collocated, register_initializer, depth_to_positions)
+
+
+@dataclass
+class LearnedInitConfig:
+    """Settings of the ``learned`` initializer."""
+
+    weights: str | None = None
+    """Checkpoint path; None loads the shipped ``mi_svbrdf/init/weights/init_net.pt``."""
+    work_res: int | None = 128
+    """Longest image side the network runs at (rounded to its stride); None: the image's own
+    size (padded to the stride)."""
+    detail_transfer: bool = True
+    """Restore the image's high frequencies in k_d when ``work_res`` is below the image size."""
+    detail_clamp: tuple = (0.5, 2.0)
+    """Range of the detail ratio ``I_col / blur(I_col)``."""
+    calibrate: bool = True
+    """Calibrate the k_d / k_s scale (known intensity) or estimate the intensity (unknown) from
+    the collocated render of the predicted maps; False keeps the network's k_d and estimates
+    nothing (intensity 1 when unknown)."""
+    calib_min_cos: float = 0.4
+    """Only mask pixels with ``n·v`` at least this take part in the calibration."""
+    saturation_level: float = 0.977
+    """A linear I_col value at or above this in any channel counts as saturated."""
+    mask_threshold: float | None = None
+    """Mask from I_col (no mask given): linear luminance threshold, None for Otsu."""
+    mask_method: str = "otsu_log"
+    """Mask from I_col: ``otsu_log`` or ``otsu_srgb`` (see ``mask_from_collocated``)."""
+    fill_holes: bool = True
+    """Mask from I_col: fill its holes."""
+
+    def __post_init__(self):
+        if self.work_res is not None and int(self.work_res) < 16:
+            raise ValueError(f"LearnedInitConfig.work_res must be >= 16 or None, got {self.work_res}")
+        lo, hi = self.detail_clamp
+        if not 0 < lo <= 1 <= hi:
+            raise ValueError(f"LearnedInitConfig.detail_clamp must satisfy 0 < lo <= 1 <= hi, "
+                             f"got {self.detail_clamp}")
+
+
+_MODELS: dict = {}
+
+
+def get_model(weights=None):
+    """The network of ``weights`` (default: shipped), loaded once per path."""
+    from mi_svbrdf.init.model import DEFAULT_WEIGHTS, load_model
+    key = str(weights or DEFAULT_WEIGHTS)
+    if key not in _MODELS:
+        _MODELS[key] = load_model(key)
+    return _MODELS[key]
+
+
+def collocated_shading(normals, positions, origin, diffuse, specular, roughness) -> np.ndarray:
+    """Collocated render ``(H, W, 3)`` at unit intensity of maps under the flash at ``origin``."""
+    to_cam = np.asarray(origin, np.float64) - positions
+    d2 = np.maximum((to_cam * to_cam).sum(-1), 1e-12)
+    v = to_cam / np.sqrt(d2)[..., None]
+    c = np.clip((normals * v).sum(-1), 0.0, 1.0)
+    a2 = np.clip(roughness, 0.02, 1.0) ** 2
+    t = c * c * (a2 - 1.0) + 1.0
+    D = a2 / (np.pi * t * t)
+    g1c = 2.0 / (c + np.sqrt(a2 + (1.0 - a2) * c * c))
+    spec = D * g1c * g1c * 0.25 * c
+    val = diffuse * (c / np.pi)[..., None] + specular * spec[..., None]
+    return np.where((c > 0)[..., None], val / d2[..., None], 0.0)
+
+
+def _resize(a: np.ndarray, w: int, h: int, area: bool) -> np.ndarray:
+    import cv2
+    interp = cv2.INTER_AREA if area else cv2.INTER_LINEAR
+    out = cv2.resize(np.ascontiguousarray(a, dtype=np.float32), (w, h), interpolation=interp)
+    return out.reshape((h, w) + a.shape[2:])
+
+
+def run_network(model, image: np.ndarray, mask: np.ndarray, fov_deg: float,
+                work_res: int | None) -> dict:
+    """Network outputs resized to the image, ``(H, W, C)`` numpy float64 (normal: camera frame).
+
+    The image is area-resized so that its longest side is ``work_res`` (a multiple of the stride)
+    and zero-padded right/bottom to the stride; the pad is cropped away again.
+    """
+    import torch
+    from mi_svbrdf.init.model import prepare_input
+    H, W = mask.shape
+    s = model.stride
+    if work_res is None:
+        w, h = W, H
+    else:
+        k = int(work_res) / max(H, W)
+        w, h = max(s, round(W * k)), max(s, round(H * k))
+    img = image if (w, h) == (W, H) else _resize(image, w, h, True)
+    m = mask if (w, h) == (W, H) else _resize(mask.astype(np.float32), w, h, True) > 0.5
+    if not m.any():
+        m = _resize(mask.astype(np.float32), w, h, True) > 0
+    x = prepare_input(img, m, fov_deg)
+    # The fov is horizontal over the (unpadded) width: rays keep their slopes when padding.
+    pw, ph = -(-w // s) * s, -(-h // s) * s
+    if (pw, ph) != (w, h):
+        xp = np.zeros((6, ph, pw), np.float32)
+        xp[:3] = np.log(0.02)                      # the network's "background" value
+        xp[:, :h, :w] = x
+        # slopes of the padded grid, continued beyond the image with the same pixel pitch
+        t = np.tan(np.radians(fov_deg) / 2)
+        col = (2 * (np.arange(pw) + 0.5) / w - 1) * t
+        row = (1 - 2 * (np.arange(ph) + 0.5) / h) * t * h / w
+        xp[4] = np.broadcast_to(col[None, :], (ph, pw))
+        xp[5] = np.broadcast_to(row[:, None], (ph, pw))
+        x = xp
+    with torch.no_grad():
+        out = model(torch.from_numpy(x[None]).contiguous(memory_format=torch.channels_last))
+    res = {}
+    for k, v in out.items():
+        a = v[0].permute(1, 2, 0).numpy()[:h, :w].astype(np.float32)
+        if (w, h) != (W, H):
+            a = _resize(a, W, H, False)
+            if a.ndim == 2:
+                a = a[..., None]
+        res[k] = a.astype(np.float64)
+    n = res["normal"]
+    res["normal"] = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    res["work_size"] = (w, h)
+    return res
+
+
+def init_learned(inputs: InitInputs, config: LearnedInitConfig | None = None) -> InitResult:
+    """The ``learned`` initializer (see the module docstring)."""
+    import cv2
+    from mi_svbrdf.init.data import camera_frame
+    cfg = config or LearnedInitConfig()
+    cam = inputs.camera
+    c = _check_image(inputs.collocated, cam)
+    info = {}
+    if inputs.mask is None:
+        mask = mask_from_collocated(c, cfg.mask_threshold, cfg.fill_holes, cfg.mask_method)
+        info["mask_source"] = "collocated"
+    else:
+        mask = _check_mask(inputs.mask, c.shape[:2])
+        info["mask_source"] = "given"
+    model = get_model(cfg.weights)
+    out = run_network(model, c, mask, cam.fov_deg, cfg.work_res)
+    info["work_size"] = out.pop("work_size")
+    H, W = mask.shape
+    dist = float(cam.distance if inputs.distance is None else inputs.distance)
+    if not dist > 0:
+        raise ValueError(f"distance must be positive, got {inputs.distance}")
+    # ---- geometry: camera frame -> world; the view-frame construction keeps n·v > 0, and the
+    # bilinear resize of unit vectors towards the camera stays towards the camera.
+    R = camera_frame(cam)
+    nb = out["normal"] @ R
+    _, _, fwd = cam.axes()
+    depth = np.where(mask, out["depth"][..., 0] * dist, 0.0)
+    positions = depth_to_positions(depth, cam)
+    v = np.asarray(cam.origin) - positions
+    v /= np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+    back = (nb * v).sum(-1) < 1e-3          # can only come from resizing across a fold
+    if (back & mask).any():
+        nb = np.where(back[..., None], nb + (1e-3 - (nb * v).sum(-1, keepdims=True)) * v, nb)
+        nb /= np.linalg.norm(nb, axis=-1, keepdims=True)
+    info["refaced_normals"] = int((back & mask).sum())
+    # ---- materials
+    kd = np.clip(out["diffuse"], 0.0, 1.0)
+    ks = np.clip(out["specular"], 0.0, 1.0)
+    alpha = np.clip(out["roughness"][..., 0], 0.02, 1.0)
+    if cfg.detail_transfer and max(info["work_size"]) < max(H, W):
+        k = max(H, W) / max(info["work_size"])
+        sigma = 0.5 * k
+        lum = luminance(c)
+        wgt = mask.astype(np.float64)
+        blur = cv2.GaussianBlur(lum * wgt, (0, 0), sigma) / np.maximum(
+            cv2.GaussianBlur(wgt, (0, 0), sigma), 1e-6)
+        ratio = np.clip(lum / np.maximum(blur, 1e-6), *cfg.detail_clamp)
+        kd = np.clip(kd * np.where(mask, ratio, 1.0)[..., None], 0.0, 1.0)
+    sat = (c >= cfg.saturation_level).any(-1) if inputs.saturated is None else \
+        np.asarray(inputs.saturated, dtype=bool)
+    r1 = collocated_shading(nb, positions, cam.origin, kd, ks, alpha)
+    cos = (nb * v).sum(-1)
+    good = mask & ~sat & (cos >= cfg.calib_min_cos) & (luminance(r1) > 0) & (luminance(c) > 0)
+    if good.sum() < 10:
+        good = mask & ~sat & (luminance(r1) > 0) & (luminance(c) > 0)
+    ratio = luminance(c)[good] / luminance(r1)[good] if good.any() else np.array([1.0])
+    est = inputs.intensity is None
+    if not cfg.calibrate:
+        intensity = 1.0 if est else float(inputs.intensity)
+        scale = 1.0
+    elif est:
+        intensity = float(np.median(ratio))
+        scale = 1.0
+    else:
+        intensity = float(inputs.intensity)
+        scale = float(np.median(ratio)) / intensity
+    if not (np.isfinite(intensity) and intensity > 0):
+        raise ValueError(f"learned initializer: flash intensity must be positive and finite, "
+                         f"got {intensity}")
+    if not (np.isfinite(scale) and scale > 0):
+        scale = 1.0
+    kd = np.clip(kd * scale, 0.0, 1.0)
+    ks = np.clip(ks * scale, 0.0, 1.0)
+    info.update({"albedo_scale": scale, "calibration_pixels": int(good.sum()), "distance": dist})
+    # ---- outside the mask: what InitResult promises
+    m3 = mask[..., None]
+    ks_fill = np.median(ks[mask], axis=0)
+    a_fill = float(np.median(alpha[mask]))
+    nd = np.zeros((H, W, 3), np.float32)
+    nd[..., 2] = 1.0
+    return InitResult(
+        mask=mask, depth=depth.astype(np.float32),
+        positions=np.where(m3, positions, 0.0).astype(np.float32),
+        base_normal=np.where(m3, nb, -fwd).astype(np.float32),
+        diffuse=np.where(m3, kd, 0.0).astype(np.float32),
+        specular=np.where(m3, ks, ks_fill).astype(np.float32),
+        roughness=np.where(mask, alpha, a_fill).astype(np.float32), detail_normal=nd,
+        intensity=intensity, intensity_estimated=est, initializer="learned", info=info)
+
+
+def register() -> None:
+    """Register ``learned`` in :data:`mi_svbrdf.fit.init.INITIALIZERS` (idempotent)."""
+    register_initializer("learned", init_learned, LearnedInitConfig, False,
+                         "U-Net trained on synthetic collocated scans: depth, base normal, "
+                         "k_d, alpha, k_s from the collocated image")
+
+
+register()
