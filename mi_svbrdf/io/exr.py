@@ -120,7 +120,6 @@ def read_image(path, linearize_ldr: bool = True) -> np.ndarray:
 
 def write_png(path, arr, srgb: bool = True) -> Path:
     """Write a float image in [0, 1] as an 8-bit PNG (sRGB-encoded by default), atomically."""
-    import cv2
     path = Path(path)
     a = np.asarray(arr, dtype=np.float32)
     if a.ndim == 2:
