@@ -3,7 +3,6 @@ overrides, and renders at small resolution to a finite image that is not black; 
 template reproduces a fit result's own renders."""
 from pathlib import Path
 
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest

@@ -3,7 +3,6 @@ the kernel), are stored without outputs, and stop with a clear message where mi_
 
 Each notebook's run time is printed and kept in pytest's cache under ``mi_svbrdf/notebook_seconds``
 (``pytest --cache-show 'mi_svbrdf/*'``)."""
-import os
 import subprocess
 import sys
 import time
