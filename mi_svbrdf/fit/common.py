@@ -21,8 +21,9 @@ class StageConfig:
     """Learning rate (the paper: 1e-3)."""
     beta1: float = 0.5
     """Adam β1 (the paper: 0.5)."""
-    light_lr_scale: float = 1.0
-    """Factor on ``lr`` for the light positions."""
+    light_lr_scale: float = 10.0
+    """Factor on ``lr`` for the light positions (measured on the bunny at 128², 1000 refinement
+    iterations from the grid search: light error 0.144 with 1, 0.115 with 10)."""
     optimize_lights: bool = True
     """Optimise the light positions (False: known lights, Opt_1)."""
     optimize_intensity: bool = False

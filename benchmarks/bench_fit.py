@@ -1,0 +1,85 @@
+"""Full-fit timing (issue 5): wall time per stage of ``fit`` on a benchmark scan (25 frames,
+256² by default) and the per-iteration cost of each stage. ``--json`` prints one object;
+``--write`` updates BENCHMARKS.md.
+
+    .venv/bin/python benchmarks/bench_fit.py [--scan data/synth/00_composed/uniform25]
+        [--iters 6000,1000] [--res 256] [--json] [--write]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+sys.path.insert(0, os.path.dirname(__file__))
+
+import common  # noqa: E402
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scan", default="data/synth/00_composed/uniform25")
+    ap.add_argument("--iters", default="6000,1000")
+    ap.add_argument("--res", type=int, default=None)
+    ap.add_argument("--init", default="geometry")
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--write", action="store_true")
+    a = ap.parse_args(argv)
+    import drjit as dr
+    import mitsuba as mi
+    import torch
+    mi.set_variant("llvm_ad_rgb")
+    dr.set_thread_count(2)
+    torch.set_num_threads(2)
+    import mi_svbrdf
+    mi_svbrdf.register()
+    from mi_svbrdf.cli_fit import parse_iters
+    from mi_svbrdf.fit.latent import LatentConfig
+    from mi_svbrdf.fit.pipeline import FitConfig, fit_scan
+    from mi_svbrdf.fit.refine import RefineConfig
+    from mi_svbrdf.io.scan import load_scan
+    li, ri = parse_iters(a.iters)
+    scan = load_scan(a.scan)
+    cfg = FitConfig(init=a.init, resolution=a.res, latent=LatentConfig(iterations=li),
+                    refine=RefineConfig(iterations=ri))
+    t = time.perf_counter()
+    res = fit_scan(scan, cfg, progress=not a.json)
+    total = time.perf_counter() - t
+    stages = {r.name: {"iterations": r.iterations, "seconds": r.seconds,
+                       "ms_per_iter": 1000 * r.seconds / max(r.iterations, 1)} for r in res.records}
+    out = {"total_s": total, "seconds": res.seconds, "stages": stages, "frames": len(res.frame_indices),
+           "res": res.camera.width, "iters": [li, ri], "machine": common.machine(),
+           "load_average": common.load_average(), "date": common.today(), "peak_rss_mb": common.peak_rss_mb()}
+    lat, ref = stages.get("latent"), stages.get("refine")
+    if lat and ref:
+        # what a 6000 + 1000 fit costs at the measured per-iteration rates (labelled as such)
+        out["projected_full_protocol_s"] = (6000 * lat["ms_per_iter"] + 1000 * ref["ms_per_iter"]) / 1000 + \
+            sum(v for k, v in res.seconds.items() if k not in ("latent", "refine"))
+    if a.json:
+        print(json.dumps(out, default=float))
+    else:
+        print(json.dumps(out, indent=1, default=float))
+    if a.write:
+        rows = "\n".join(f"| {k} | {v['iterations']} | {v['seconds']:.1f} s | {v['ms_per_iter']:.1f} ms |"
+                         for k, v in stages.items())
+        other = ", ".join(f"{k} {v:.1f} s" for k, v in res.seconds.items() if k not in stages)
+        proj = out.get("projected_full_protocol_s")
+        body = f"""Command: `.venv/bin/python benchmarks/bench_fit.py --iters {a.iters}{' --res ' + str(a.res) if a.res else ''} --write`
+— {out['date']}, {out['machine']}, load average at the end {out['load_average']}.
+Scan `{a.scan}` ({out['frames']} frames, fitted at {out['res']}²), init `{a.init}`. Total {total:.1f} s ({other}).
+
+| stage | iterations | seconds | per iteration |
+|---|---|---|---|
+{rows}
+""" + (f"\nAt these per-iteration rates a full-protocol fit (6000 + 1000 iterations) would take "
+       f"{proj / 60:.1f} minutes (projected from the measured rates, not run); target ≤ 8 minutes.\n" if proj else "")
+        common.update_benchmarks_md(f"Full fit (`benchmarks/bench_fit.py`, {out['res']}²)", body)
+    return out
+
+
+if __name__ == "__main__":
+    main()
