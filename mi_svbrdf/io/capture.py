@@ -141,7 +141,7 @@ class CaptureReport:
 
 # ------------------------------------------------------------------------------ 8-bit images
 def read_ldr8(path, what: str = "image") -> np.ndarray:
-    """An 8-bit image as ``(H, W, 3)`` uint8 RGB; 16-bit images are reduced to 8 bits.
+    """An 8-bit image as ``(H, W, 3)`` uint8 RGB, EXIF-rotated; 16-bit images are reduced to 8 bits.
 
     Raises :class:`CaptureError` naming ``what`` and the file when it is missing or unreadable.
     """
@@ -152,7 +152,9 @@ def read_ldr8(path, what: str = "image") -> np.ndarray:
     if p.suffix.lower() == ".exr":
         raise CaptureError(f"{what} {p}: an EXR is not a camera capture; give the 8-bit "
                            "JPEG/PNG photos (or build the scan.json by hand for linear data)")
-    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    # IMREAD_COLOR applies the EXIF orientation of phone photos (IMREAD_UNCHANGED would not),
+    # the way OpenCV's video reader applies a video's rotation, so photos and videos agree.
+    img = cv2.imread(str(p), cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)
     if img is None:
         raise CaptureError(f"{what} {p}: not a readable image")
     if img.dtype == np.uint16:
