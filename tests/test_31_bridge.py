@@ -90,7 +90,7 @@ def test02_latent_only_fit_beats_the_best_constant_material():
              "detail_normal": np.broadcast_to(np.float32([0, 0, 1]), (64, 64, 3)),
              "base_normal": gb.scatter(gb.normals_np())}
     maps, _, _, rec, _ = latent_stage(problem, model, const, lights,
-                                      LatentConfig(iterations=300, lr=2e-2, optimize_lights=False),
+                                      LatentConfig(iterations=500, lr=1e-2, optimize_lights=False),
                                       progress=False)
     est = maps.to_images(gb)
     gt = {"diffuse": mat.diffuse, "specular": mat.specular, "roughness": np.repeat(mat.roughness[..., None], 3, -1)}
