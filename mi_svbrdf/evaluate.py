@@ -15,8 +15,9 @@ Light (mean distance) over the objects. Fig. 8 repeats the latent pipeline and t
 k ∈ {1, 2, 5, 10, 15, 25, 50} key frames. Every fit is cached as JSON under ``out/runs`` with
 its settings, so an interrupted evaluation resumes and a changed setting recomputes.
 
-``quick`` is the documented 2-core protocol: 6 objects (4 composed, 2 meshes), 128², 1500 + 300
-iterations, the baseline capped at 1500, and Fig. 8 on 2 objects at 750 + 150 iterations.
+``quick`` is the documented 2-core protocol: 6 objects (4 composed, 2 meshes: indices 0, 3, 7,
+11, 15, 17), fitted at 128² (the 256² scans area-downsampled), 1000 + 400 iterations, the baseline
+capped at 1500, and Fig. 8 on one object (15, the bunny) at 500 + 200 iterations.
 """
 from __future__ import annotations
 
@@ -80,8 +81,8 @@ class EvalConfig:
     @classmethod
     def quick(cls, **kw) -> "EvalConfig":
         """The 2-core protocol (≈30 minutes): see the module docstring."""
-        base = dict(objects=(0, 3, 7, 11, 15, 17), res=128, iters=(1500, 300), classic_iters=1500,
-                    fig8_objects=(0, 15), fig8_iters=(750, 150))
+        base = dict(objects=(0, 3, 7, 11, 15, 17), res=128, iters=(1000, 400), classic_iters=1500,
+                    fig8_objects=(15,), fig8_iters=(500, 200))
         base.update(kw)
         return cls(**base)
 

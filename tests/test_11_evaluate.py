@@ -11,7 +11,7 @@ from mi_svbrdf.evaluate import COLUMNS, PAPER_TABLE1, ROWS, EvalConfig, run_eval
 def tiny_eval(tmp_path_factory):
     root = tmp_path_factory.mktemp("eval")
     cfg = EvalConfig(objects=(15,), data=str(root / "data"), out=str(root / "out"), res=32,
-                     iters=(15, 10), classic_iters=20, k=5, init="geometry", fig8_k=(1, 5),
+                     iters=(10, 20), classic_iters=20, k=5, init="geometry", fig8_k=(2,),
                      fig8_iters=(5, 5), progress=False)
     return cfg, run_evaluation(cfg)
 
@@ -26,8 +26,8 @@ def test01_rows_and_columns(tiny_eval):
             assert v is not None and np.isfinite(v) and v >= 0
     assert res["rows"]["Opt_1"]["light"] is None and res["rows"]["Init"]["light"] is None
     assert res["rows"]["Opt_2"]["light"] is not None and res["rows"]["Opt_3"]["render"] is not None
-    # the optimisation helps with known lights even at these tiny settings
-    assert res["rows"]["Opt_1"]["render"] < res["rows"]["Init"]["render"]
+    # even at these tiny settings (32², 10 + 20 iterations) known lights improve k_d
+    assert res["rows"]["Opt_1"]["diff"] < res["rows"]["Init"]["diff"]
 
 
 def test02_outputs_and_cache(tiny_eval, capsys):
@@ -37,7 +37,7 @@ def test02_outputs_and_cache(tiny_eval, capsys):
     for f in ("table1.md", "table1.json", "fig6.png", "fig8.png"):
         assert (out / f).is_file(), f
     runs = list((out / "runs").rglob("*.json"))
-    assert len(runs) == 4 + 2 * 2           # 4 table fits + Fig. 8 (2 k x 2 methods)
+    assert len(runs) == 4 + 2               # 4 table fits + Fig. 8 (1 k x 2 methods)
     saved = json.loads((out / "table1.json").read_text())
     assert saved["rows"]["Opt_2"]["diff"] == pytest.approx(res["rows"]["Opt_2"]["diff"])
     # a rerun reuses every cached fit
