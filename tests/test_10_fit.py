@@ -74,7 +74,7 @@ def test03_fit_writes_a_complete_result_atomically(scan48, tmp_path):
     res, _ = run_fit(scan48, out, no_latent(), progress=False, quiet=True)
     for k in MAP_FILES:
         assert (out / f"{k}.exr").is_file()
-    for f in ("lights.json", "loss.png", "scene.xml", "summary.json", "sheet.png", "mask.png", "object.ply"):
+    for f in ("lights.json", "lights.xml", "loss.png", "scene.xml", "summary.json", "sheet.png", "mask.png", "object.ply"):
         assert (out / f).is_file(), f
     assert len(list((out / "renders").glob("*.png"))) == 25 and list((out / "relit").glob("*.png"))
     lj = json.loads((out / "lights.json").read_text())

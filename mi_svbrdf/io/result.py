@@ -6,6 +6,7 @@ Layout (maps in the scan format's ``gt/`` conventions, image space, float32 RGB 
     mask.png            object pixels
     object.ply          the geometry the renderer traced (world space)
     lights.json         {"positions": [[x,y,z], ...], "intensity": I, "frames": [...]}
+    lights.xml          the fitted lights as standard Mitsuba ``point`` emitters
     renders/NNN.png     the fit rendered under the input lights (sRGB)
     relit/NNN.png       the fit under novel lights (listed in summary.json)
     previews/*.png      8-bit previews of the maps
@@ -162,6 +163,9 @@ def write_result(result, out, overwrite: bool = False, renders=None, relit=None,
                   "frames": list(result.frame_files), "frame_indices": list(map(int, result.frame_indices)),
                   "initial_positions": np.asarray(result.lights_init).tolist()}
         (tmp / "lights.json").write_text(json.dumps(lights, indent=1))
+        from ..emitters import FlashlightRig
+        rig = FlashlightRig(np.asarray(result.lights), result.intensity)
+        (tmp / "lights.xml").write_text('<scene version="3.0.0">\n' + rig.to_xml() + "\n</scene>\n")
         for i, img in enumerate(renders):
             write_png(tmp / "renders" / f"{i:03d}.png", img)
         for i, img in enumerate(relit):
