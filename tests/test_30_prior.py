@@ -57,11 +57,16 @@ def test03_shipped_weights_load_without_network(monkeypatch):
     model = load_prior()
     assert not model.training
     assert all(not p.requires_grad for p in model.parameters())
-    # trained, not random: a held-out material comes back close
-    t = material_to_tensor(generate_material(123_456, 64))
+    # trained, not random: held-out materials (seeds unused in training) come back close, far
+    # closer than with an untrained network of the same architecture
+    t = torch.cat([material_to_tensor(generate_material(123_456 + i, 128)) for i in range(4)])
+    torch.manual_seed(0)
+    untrained = SVBRDFAutoencoder(model.config).eval()
     with torch.no_grad():
         m = aggregate([reconstruction_metrics(model.decode(model.encode(t)), t)])
-    assert m["diffuse_rmse"] < 0.1 and m["normal_deg"] < 10.0, m
+        u = aggregate([reconstruction_metrics(untrained.decode(untrained.encode(t)), t)])
+    assert m["diffuse_rmse"] < 0.08 and m["normal_deg"] < 8.0 and 0.8 < m["chroma_ratio"] < 1.2, m
+    assert m["diffuse_rmse"] < 0.5 * u["diffuse_rmse"], (m, u)
 
 
 def test04_encode_decode_shapes_non_square():

@@ -141,11 +141,6 @@ def _layer(kd, ks, alpha, height, slope):
     return dict(kd=kd, ks=ks, alpha=alpha, height=height.astype(np.float32), slope=float(slope))
 
 
-def _dielectric_ks(rng, res=None):
-    """Grey-ish dielectric specular level (scalar colour (3,))."""
-    return np.full(3, rng.uniform(0.02, 0.25), np.float32)
-
-
 def _metal_ks(rng) -> np.ndarray:
     """A coloured metal specular albedo: gold, copper, brass, steel, anodised tints."""
     kind = rng.integers(0, 5)
