@@ -193,11 +193,12 @@ def main(argv=None):
     t_maps = bench_ours(scene, gb, maps, lights, a.iters, False)
     t_ml = bench_ours(scene, gb, maps, lights, a.iters, True)
     first = t_ml[0]
+    rss_ours = common.peak_rss_mb()          # before the torch and mi.render comparisons run
     t_torch = bench_torch(gb, maps, lights, max(8, a.iters // 3), a.threads)
     t_mi = bench_mi_render(cam, mesh, gb, maps, lights, 4)
     res = {"maps_ms": med(t_maps), "maps_lights_ms": med(t_ml), "torch_ms": med(t_torch),
            "mi_render_ms": float(np.median(t_mi[1:])) * 1000, "first_iter_s": first,
-           "peak_rss_mb": common.peak_rss_mb(), "object_fraction": gb.count / (256 * 256),
+           "peak_rss_mb": rss_ours, "peak_rss_all_mb": common.peak_rss_mb(), "object_fraction": gb.count / (256 * 256),
            "lights": len(lights), "pixels": gb.count, "machine": common.machine(),
            "load_average": common.load_average(), "date": common.today(), "threads": a.threads}
     res["torch_over_ours"] = res["torch_ms"] / res["maps_lights_ms"]
@@ -220,7 +221,8 @@ Median ms per iteration (forward + backward + Adam step).
 | (iii) plain PyTorch, same model and loss | {res['torch_ms']:.1f} ms | (iii)/(ii) ≥ 4: {res['torch_over_ours']:.1f} |
 | (iv) mi.render per light (prb, 1 spp) | {res['mi_render_ms']:.0f} ms | (iv)/(ii) ≥ 15: {res['mi_render_over_ours']:.1f} |
 | first iteration of (ii) (JIT) | {res['first_iter_s']:.2f} s | ≤ 2 s |
-| peak RSS | {res['peak_rss_mb']:.0f} MB | ≤ 400 MB |
+| peak RSS after (i) + (ii) | {res['peak_rss_mb']:.0f} MB | ≤ 400 MB |
+| peak RSS of the whole script (with torch and mi.render) | {res['peak_rss_all_mb']:.0f} MB | |
 """
         common.update_benchmarks_md("Deferred renderer (`benchmarks/bench_render.py`)", body)
     return res
