@@ -127,8 +127,9 @@ def test04_heldout_normals_beat_flat():
 def test05_training_seeds_disjoint_from_benchmark():
     """Training, validation and test pools never use a benchmark object's shape or material seed."""
     ck = M.load_checkpoint()
-    n = int(ck["extra"]["samples"])
-    assert n >= 1000
+    assert int(ck["extra"]["samples"]) >= 1000           # samples actually trained on
+    n = int(ck["extra"]["config"]["samples"])            # their indices are all below this
+    assert n >= int(ck["extra"]["samples"])
     bench = D.benchmark_seed_pairs(21, 0)
     assert len(bench) == 21
     bench_seeds = {s for pair in bench for s in pair}

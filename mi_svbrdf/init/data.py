@@ -204,18 +204,21 @@ class AugmentConfig:
 
 
 def expose(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator,
-           config: AugmentConfig) -> np.ndarray:
-    """One exposed LDR capture ``(H, W, 3)`` of a linear render at intensity 1."""
+           config: AugmentConfig, return_intensity: bool = False):
+    """One exposed LDR capture ``(H, W, 3)`` of a linear render at intensity 1 (and, with
+    ``return_intensity``, the flash intensity it corresponds to)."""
     vals = image[mask > 0.5]
     q = float(np.percentile(vals, 99)) if vals.size else 1.0
     lo, hi = np.log(config.exposure_range[0]), np.log(config.exposure_range[1])
-    x = image * (math.exp(rng.uniform(lo, hi)) / max(q, 1e-12))
+    gain = math.exp(rng.uniform(lo, hi)) / max(q, 1e-12)
+    x = image * gain
     if config.noise > 0:
         x = x + rng.normal(0, config.noise * rng.uniform(0, 1), x.shape).astype(np.float32)
     x = np.clip(x, 0, 1)
     if rng.random() < config.quantise_prob:
         x = srgb_quantise(x)
-    return x.astype(np.float32)
+    x = x.astype(np.float32)
+    return (x, float(gain)) if return_intensity else x
 
 
 def main(argv=None):

@@ -11,12 +11,13 @@ Steps (all in the capture camera's image space):
    :attr:`~mi_svbrdf.fit.init.InitInputs.distance`); positions follow through the camera.
 4. k_d gets the image's own high frequencies back (:attr:`LearnedInitConfig.detail_transfer`:
    ``k_d · I_col / blur(I_col)``, clamped) when the working resolution is below the image's.
-5. Scale calibration. The network sees an exposure-normalised image, so k_d and k_s are right up
-   to one factor. The collocated render of the predicted maps at unit intensity,
+5. Intensity / scale. The network sees an exposure-normalised image, so k_d and k_s are right
+   up to one factor (it predicts the training materials' typical level). The collocated render of the predicted maps at unit intensity,
    ``R₁ = (k_d/π (n·v) + D F G/(4 n·v)) / d²`` (``F = k_s`` at ``h = v``), is compared with
-   I_col over unsaturated, well-lit mask pixels: with the flash intensity ``I`` known, k_d and
-   k_s are multiplied by ``s = median(lum I_col / (I · lum R₁))`` (then clipped to [0, 1]);
-   unknown, ``I = median(lum I_col / lum R₁)`` is estimated with the network's k_d level.
+   I_col over unsaturated, well-lit mask pixels: with the flash intensity ``I`` unknown,
+   ``I = median(lum I_col / lum R₁)`` is estimated with the network's k_d level. With ``I``
+   known, :attr:`LearnedInitConfig.calibrate` may multiply k_d and k_s by
+   ``s = median(lum I_col / (I · lum R₁))``; by default the maps are kept as predicted.
 
 Registered as ``learned`` in :data:`mi_svbrdf.fit.init.INITIALIZERS` when :mod:`mi_svbrdf.fit`
 is imported (no torch import until it runs). The weights load from the package with no network.
@@ -40,14 +41,18 @@ class LearnedInitConfig:
     work_res: int | None = 128
     """Longest image side the network runs at (rounded to its stride); None: the image's own
     size (padded to the stride)."""
+    tta: bool = True
+    """Average the outputs over the four mirror flips of the input (4x the network time)."""
     detail_transfer: bool = True
     """Restore the image's high frequencies in k_d when ``work_res`` is below the image size."""
     detail_clamp: tuple = (0.5, 2.0)
     """Range of the detail ratio ``I_col / blur(I_col)``."""
-    calibrate: bool = True
-    """Calibrate the k_d / k_s scale (known intensity) or estimate the intensity (unknown) from
-    the collocated render of the predicted maps; False keeps the network's k_d and estimates
-    nothing (intensity 1 when unknown)."""
+    calibrate: str = "none"
+    """With the flash intensity known: ``both`` scales k_d and k_s by one factor so that the
+    collocated render of the predicted maps matches I_col; ``diffuse`` fits the factor to k_d
+    alone (k_s kept); ``none`` keeps the network's maps (the default: best on the held-out
+    validation pool, see MODEL_CARD.md). With the intensity unknown it is always estimated from
+    that render."""
     calib_min_cos: float = 0.4
     """Only mask pixels with ``n·v`` at least this take part in the calibration."""
     saturation_level: float = 0.977
@@ -60,6 +65,9 @@ class LearnedInitConfig:
     """Mask from I_col: fill its holes."""
 
     def __post_init__(self):
+        if self.calibrate not in ("both", "diffuse", "none"):
+            raise ValueError(f"LearnedInitConfig.calibrate must be 'both', 'diffuse' or 'none', "
+                             f"got {self.calibrate!r}")
         if self.work_res is not None and int(self.work_res) < 16:
             raise ValueError(f"LearnedInitConfig.work_res must be >= 16 or None, got {self.work_res}")
         lo, hi = self.detail_clamp
@@ -103,11 +111,13 @@ def _resize(a: np.ndarray, w: int, h: int, area: bool) -> np.ndarray:
 
 
 def run_network(model, image: np.ndarray, mask: np.ndarray, fov_deg: float,
-                work_res: int | None) -> dict:
+                work_res: int | None, tta: bool = False) -> dict:
     """Network outputs resized to the image, ``(H, W, C)`` numpy float64 (normal: camera frame).
 
     The image is area-resized so that its longest side is ``work_res`` (a multiple of the stride)
-    and zero-padded right/bottom to the stride; the pad is cropped away again.
+    and zero-padded right/bottom to the stride; the pad is cropped away again. With ``tta`` the
+    outputs are the mean over the four left-right / up-down flips of the input (the flipped
+    input's ray slopes are the mirrored grid's, and normals are flipped back).
     """
     import torch
     from mi_svbrdf.init.model import prepare_input
@@ -136,8 +146,27 @@ def run_network(model, image: np.ndarray, mask: np.ndarray, fov_deg: float,
         xp[4] = np.broadcast_to(col[None, :], (ph, pw))
         xp[5] = np.broadcast_to(row[:, None], (ph, pw))
         x = xp
+    xt = torch.from_numpy(x[None])
+    flips = [(False, False), (True, False), (False, True), (True, True)] if tta else [(False, False)]
+    acc = {}
     with torch.no_grad():
-        out = model(torch.from_numpy(x[None]).contiguous(memory_format=torch.channels_last))
+        for fx, fy in flips:      # test-time flips: the collocated image is mirror-symmetric
+            dims = [d for d, f in ((3, fx), (2, fy)) if f]
+            xi = xt.flip(dims) if dims else xt
+            if fx:
+                xi = xi.clone()
+                xi[:, 4] = -xi[:, 4]
+            if fy:
+                xi = xi.clone() if not fx else xi
+                xi[:, 5] = -xi[:, 5]
+            o = model(xi.contiguous(memory_format=torch.channels_last))
+            for k, v in o.items():
+                v = v.flip(dims) if dims else v
+                if k == "normal":
+                    v = v * torch.tensor([-1.0 if fx else 1.0, -1.0 if fy else 1.0, 1.0]
+                                         ).view(1, 3, 1, 1)
+                acc[k] = acc.get(k, 0) + v / len(flips)
+    out = acc
     res = {}
     for k, v in out.items():
         a = v[0].permute(1, 2, 0).numpy()[:h, :w].astype(np.float32)
@@ -167,7 +196,7 @@ def init_learned(inputs: InitInputs, config: LearnedInitConfig | None = None) ->
         mask = _check_mask(inputs.mask, c.shape[:2])
         info["mask_source"] = "given"
     model = get_model(cfg.weights)
-    out = run_network(model, c, mask, cam.fov_deg, cfg.work_res)
+    out = run_network(model, c, mask, cam.fov_deg, cfg.work_res, cfg.tta)
     info["work_size"] = out.pop("work_size")
     H, W = mask.shape
     dist = float(cam.distance if inputs.distance is None else inputs.distance)
@@ -207,24 +236,33 @@ def init_learned(inputs: InitInputs, config: LearnedInitConfig | None = None) ->
     good = mask & ~sat & (cos >= cfg.calib_min_cos) & (luminance(r1) > 0) & (luminance(c) > 0)
     if good.sum() < 10:
         good = mask & ~sat & (luminance(r1) > 0) & (luminance(c) > 0)
-    ratio = luminance(c)[good] / luminance(r1)[good] if good.any() else np.array([1.0])
+    lc, l1 = luminance(c), luminance(r1)
+    ratio = lc[good] / l1[good] if good.any() else np.array([1.0])
     est = inputs.intensity is None
-    if not cfg.calibrate:
-        intensity = 1.0 if est else float(inputs.intensity)
-        scale = 1.0
-    elif est:
+    if est:
         intensity = float(np.median(ratio))
+        scale = 1.0
+    elif cfg.calibrate == "none":
+        intensity = float(inputs.intensity)
         scale = 1.0
     else:
         intensity = float(inputs.intensity)
-        scale = float(np.median(ratio)) / intensity
+        if cfg.calibrate == "both":
+            scale = float(np.median(ratio)) / intensity
+        else:   # I_col / I = s · diffuse part + specular part, solved for s per pixel
+            rd = luminance(collocated_shading(nb, positions, cam.origin, kd, 0 * ks, alpha))
+            spec = l1 - rd
+            okd = good & (rd > 1e-12)
+            scale = float(np.median((lc[okd] / intensity - spec[okd]) / rd[okd])) \
+                if okd.any() else 1.0
     if not (np.isfinite(intensity) and intensity > 0):
         raise ValueError(f"learned initializer: flash intensity must be positive and finite, "
                          f"got {intensity}")
     if not (np.isfinite(scale) and scale > 0):
         scale = 1.0
     kd = np.clip(kd * scale, 0.0, 1.0)
-    ks = np.clip(ks * scale, 0.0, 1.0)
+    if cfg.calibrate == "both":
+        ks = np.clip(ks * scale, 0.0, 1.0)
     info.update({"albedo_scale": scale, "calibration_pixels": int(good.sum()), "distance": dist})
     # ---- outside the mask: what InitResult promises
     m3 = mask[..., None]
