@@ -15,12 +15,16 @@ from mi_svbrdf.render.camera import Camera
 
 #: Held-out pool for test 04 (neither the training pool nor the validation pool of the sheets).
 TEST_POOL_SEED = 3000
-#: Test 04: the learned normals must beat the flat map's error by at least this fraction.
+#: Test 04: the learned normals must beat the flat map's error by at least this fraction
+#: (measured: 17.1 deg against 38.3 deg, a 55% gain).
 MIN_GAIN_OVER_FLAT = 0.30
-#: Test 06: fraction of mask pixels whose normals must face the camera.
+#: Test 07: fraction of mask pixels whose normals must face the camera.
 MIN_FACING = 0.95
-#: Test 06: 95th percentile of |discrete Laplacian of depth| / distance, interior of the mask.
+#: Test 07: 95th percentile of |discrete Laplacian of depth| / distance, interior of the mask
+#: (measured at most 0.0057 on the 12 photos; per-pixel noise of 1% of the distance gives 0.088).
 MAX_DEPTH_ROUGHNESS = 0.01
+#: Test 07: depth range inside the mask over the distance (measured at least 0.28).
+MIN_DEPTH_RELIEF = 0.05
 
 
 def _model():
@@ -198,4 +202,5 @@ def test07_real_photos():
         lap = np.abs(d[:-2, 1:-1] + d[2:, 1:-1] + d[1:-1, :-2] + d[1:-1, 2:] - 4 * d[1:-1, 1:-1])
         rough = np.percentile(lap[inner[1:-1, 1:-1]], 95)
         assert rough <= MAX_DEPTH_ROUGHNESS, (name, rough)
+        assert d[m].max() - d[m].min() >= MIN_DEPTH_RELIEF, name      # smooth, but not flat
         assert 0.0 <= r.diffuse.min() and r.diffuse.max() <= 1.0

@@ -9,15 +9,20 @@ Steps (all in the capture camera's image space):
 3. Base normals go from the camera frame to world space (unit, facing the camera by
    construction); depth is the relative depth times the camera distance (or
    :attr:`~mi_svbrdf.fit.init.InitInputs.distance`); positions follow through the camera.
-4. k_d gets the image's own high frequencies back (:attr:`LearnedInitConfig.detail_transfer`:
-   ``k_d · I_col / blur(I_col)``, clamped) when the working resolution is below the image's.
+4. k_d takes its colour from I_col (:attr:`LearnedInitConfig.diffuse_source`): the network's
+   k_d luminance times the image's smoothed chromaticity. Optionally
+   (:attr:`LearnedInitConfig.detail_transfer`, off by default) k_d gets the image's
+   own high frequencies back, ``k_d · I_col / blur(I_col)`` clamped, when the working resolution
+   is below the image's.
 5. Intensity / scale. The network sees an exposure-normalised image, so k_d and k_s are right
-   up to one factor (it predicts the training materials' typical level). The collocated render of the predicted maps at unit intensity,
+   up to one factor (it predicts the training materials' typical level). The collocated render
+   of the predicted maps at unit intensity,
    ``R₁ = (k_d/π (n·v) + D F G/(4 n·v)) / d²`` (``F = k_s`` at ``h = v``), is compared with
    I_col over unsaturated, well-lit mask pixels: with the flash intensity ``I`` unknown,
    ``I = median(lum I_col / lum R₁)`` is estimated with the network's k_d level. With ``I``
-   known, :attr:`LearnedInitConfig.calibrate` may multiply k_d and k_s by
-   ``s = median(lum I_col / (I · lum R₁))``; by default the maps are kept as predicted.
+   known, :attr:`LearnedInitConfig.calibrate` multiplies k_d by the factor that makes the
+   collocated render match I_col (median over those pixels, k_s kept; by default), or k_d and
+   k_s by ``s = median(lum I_col / (I · lum R₁))``, or keeps the maps as predicted.
 
 Registered as ``learned`` in :data:`mi_svbrdf.fit.init.INITIALIZERS` when :mod:`mi_svbrdf.fit`
 is imported (no torch import until it runs). The weights load from the package with no network.
@@ -43,16 +48,27 @@ class LearnedInitConfig:
     size (padded to the stride)."""
     tta: bool = True
     """Average the outputs over the four mirror flips of the input (4x the network time)."""
-    detail_transfer: bool = True
-    """Restore the image's high frequencies in k_d when ``work_res`` is below the image size."""
+    detail_transfer: bool = False
+    """Restore the image's high frequencies in k_d when ``work_res`` is below the image size
+    (measured on the 256² benchmark: no gain, k_d RMSE 0.1752 with it, 0.1730 without)."""
     detail_clamp: tuple = (0.5, 2.0)
     """Range of the detail ratio ``I_col / blur(I_col)``."""
-    calibrate: str = "none"
+    calibrate: str = "diffuse"
     """With the flash intensity known: ``both`` scales k_d and k_s by one factor so that the
     collocated render of the predicted maps matches I_col; ``diffuse`` fits the factor to k_d
-    alone (k_s kept); ``none`` keeps the network's maps (the default: best on the held-out
-    validation pool, see MODEL_CARD.md). With the intensity unknown it is always estimated from
+    alone (k_s kept; the default, best on the held-out validation pool, see MODEL_CARD.md);
+    ``none`` keeps the network's maps. With the intensity unknown it is always estimated from
     that render."""
+    diffuse_source: str = "chroma"
+    """Where k_d comes from: ``network`` (its output as is), ``chroma`` (the network's k_d
+    luminance times I_col's per-pixel chromaticity, smoothed; the network's own colours are
+    weak after a short training), or ``shading`` (I_col minus the predicted specular, divided by
+    the predicted diffuse shading, like the ``image`` initializer but with the learned geometry;
+    the network's k_d at saturated or grazing pixels)."""
+    chroma_sigma: float = 1.0
+    """Gaussian blur (pixels) of the chromaticity used by ``diffuse_source="chroma"``."""
+    min_cos: float = 0.2
+    """Floor of ``n·v`` in the ``shading`` division; below it the network's k_d is kept."""
     calib_min_cos: float = 0.4
     """Only mask pixels with ``n·v`` at least this take part in the calibration."""
     saturation_level: float = 0.977
@@ -68,6 +84,9 @@ class LearnedInitConfig:
         if self.calibrate not in ("both", "diffuse", "none"):
             raise ValueError(f"LearnedInitConfig.calibrate must be 'both', 'diffuse' or 'none', "
                              f"got {self.calibrate!r}")
+        if self.diffuse_source not in ("network", "chroma", "shading"):
+            raise ValueError(f"LearnedInitConfig.diffuse_source must be 'network', 'chroma' or "
+                             f"'shading', got {self.diffuse_source!r}")
         if self.work_res is not None and int(self.work_res) < 16:
             raise ValueError(f"LearnedInitConfig.work_res must be >= 16 or None, got {self.work_res}")
         lo, hi = self.detail_clamp
@@ -181,6 +200,27 @@ def run_network(model, image: np.ndarray, mask: np.ndarray, fov_deg: float,
     return res
 
 
+def _chroma_diffuse(c, kd, mask, sat, sigma) -> np.ndarray:
+    """The network's k_d luminance times I_col's chromaticity (``rgb / lum``, blurred over the
+    unsaturated mask pixels; the network's own chromaticity where there are none)."""
+    import cv2
+    lum = luminance(c)
+    ok = mask & ~sat & (lum > 1e-4)
+    w = ok.astype(np.float64)
+    chroma = np.where(ok[..., None], c / np.maximum(lum, 1e-12)[..., None], 0.0)
+    if sigma > 0:
+        num = np.stack([cv2.GaussianBlur(chroma[..., i], (0, 0), sigma) for i in range(3)], -1)
+        den = cv2.GaussianBlur(w, (0, 0), sigma)
+    else:
+        num, den = chroma, w
+    have = den > 1e-3
+    chroma = num / np.maximum(den, 1e-12)[..., None]
+    lk = luminance(kd)
+    own = kd / np.maximum(lk, 1e-6)[..., None]
+    chroma = np.where(have[..., None], chroma, own)
+    return np.clip(lk[..., None] * chroma, 0.0, 1.0)
+
+
 def init_learned(inputs: InitInputs, config: LearnedInitConfig | None = None) -> InitResult:
     """The ``learned`` initializer (see the module docstring)."""
     import cv2
@@ -231,6 +271,8 @@ def init_learned(inputs: InitInputs, config: LearnedInitConfig | None = None) ->
         kd = np.clip(kd * np.where(mask, ratio, 1.0)[..., None], 0.0, 1.0)
     sat = (c >= cfg.saturation_level).any(-1) if inputs.saturated is None else \
         np.asarray(inputs.saturated, dtype=bool)
+    if cfg.diffuse_source in ("chroma", "shading"):
+        kd = _chroma_diffuse(c, kd, mask, sat, cfg.chroma_sigma)
     r1 = collocated_shading(nb, positions, cam.origin, kd, ks, alpha)
     cos = (nb * v).sum(-1)
     good = mask & ~sat & (cos >= cfg.calib_min_cos) & (luminance(r1) > 0) & (luminance(c) > 0)
@@ -261,6 +303,12 @@ def init_learned(inputs: InitInputs, config: LearnedInitConfig | None = None) ->
     if not (np.isfinite(scale) and scale > 0):
         scale = 1.0
     kd = np.clip(kd * scale, 0.0, 1.0)
+    if cfg.diffuse_source == "shading":
+        spec = collocated_shading(nb, positions, cam.origin, 0 * kd, ks, alpha)
+        d2 = np.maximum(((np.asarray(cam.origin) - positions) ** 2).sum(-1), 1e-12)
+        kd_s = (c / intensity - spec) * (np.pi * d2 / np.maximum(cos, cfg.min_cos))[..., None]
+        use = mask & ~sat & (cos >= cfg.min_cos)
+        kd = np.where(use[..., None], np.clip(kd_s, 0.0, 1.0), kd)
     if cfg.calibrate == "both":
         ks = np.clip(ks * scale, 0.0, 1.0)
     info.update({"albedo_scale": scale, "calibration_pixels": int(good.sum()), "distance": dist})
