@@ -1,7 +1,6 @@
 """The learned single-image initializer (mi_svbrdf/init): network outputs, shipped weights,
 gradients, held-out accuracy, seed disjointness, registration and the 12 real photos."""
 import socket
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -224,7 +224,6 @@ def expose(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator,
 def main(argv=None):
     """Fill the cache: ``python -m mi_svbrdf.init.data CACHE POOL_SEED FIRST_SHARD LAST_SHARD``."""
     import argparse
-    import sys
     p = argparse.ArgumentParser(description=main.__doc__)
     p.add_argument("cache")
     p.add_argument("pool_seed", type=int)

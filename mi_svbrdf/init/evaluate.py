@@ -16,7 +16,10 @@ import numpy as np
 
 
 def benchmark_case(index: int, res: int = 128):
-    """``(InitInputs, gt maps, name)`` of benchmark object ``index`` at ``res`` (needs a variant)."""
+    """``(InitInputs, gt maps, name)`` of benchmark object ``index`` at ``res``.
+
+    Needs an active Mitsuba variant.
+    """
     from dataclasses import replace
     from mi_svbrdf.fit.init import InitInputs
     from mi_svbrdf.synth import protocol as P
@@ -97,7 +100,8 @@ def heldout_rows(cache, configs: dict, count: int = 20, seed: int = 0) -> dict:
     out = {}
     for label, cfg in configs.items():
         rows = [init_metrics(init_learned(ii, cfg), gt, m) for ii, gt, m in cases]
-        out[label] = {c: float(np.mean([r[c] for r in rows])) for c in ("diff", "rou", "spe", "nrm")}
+        out[label] = {c: float(np.mean([r[c] for r in rows]))
+                      for c in ("diff", "rou", "spe", "nrm")}
     return out
 
 
@@ -107,14 +111,14 @@ REAL_DIR = Path(__file__).resolve().parents[2] / "data" / "real_flash"
 
 
 def real_photos(folder=None) -> list:
-    """``[(name, linear image (H, W, 3), bool mask (H, W))]`` of the real photos, in number order."""
+    """``[(name, linear image (H, W, 3), bool mask (H, W))]`` of the real photos, by number."""
     from mi_svbrdf.io.exr import read_ldr, read_mask
     folder = Path(folder or REAL_DIR)
     files = sorted(folder.glob("*input.png"), key=lambda f: int(f.name[:-len("input.png")]))
     if not files:
         raise FileNotFoundError(f"{folder}: no *input.png photos")
-    return [(f.name[:-len("input.png")], read_ldr(f), read_mask(folder / f.name.replace("input", "mask")))
-            for f in files]
+    return [(f.name[:-len("input.png")], read_ldr(f),
+             read_mask(folder / f.name.replace("input", "mask"))) for f in files]
 
 
 def run_real(fov_deg: float = 60.0, config=None, folder=None) -> list:

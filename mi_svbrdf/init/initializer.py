@@ -88,7 +88,8 @@ class LearnedInitConfig:
             raise ValueError(f"LearnedInitConfig.diffuse_source must be 'network', 'chroma' or "
                              f"'shading', got {self.diffuse_source!r}")
         if self.work_res is not None and int(self.work_res) < 16:
-            raise ValueError(f"LearnedInitConfig.work_res must be >= 16 or None, got {self.work_res}")
+            raise ValueError(f"LearnedInitConfig.work_res must be >= 16 or None, "
+                             f"got {self.work_res}")
         lo, hi = self.detail_clamp
         if not 0 < lo <= 1 <= hi:
             raise ValueError(f"LearnedInitConfig.detail_clamp must satisfy 0 < lo <= 1 <= hi, "
@@ -166,7 +167,8 @@ def run_network(model, image: np.ndarray, mask: np.ndarray, fov_deg: float,
         xp[5] = np.broadcast_to(row[:, None], (ph, pw))
         x = xp
     xt = torch.from_numpy(x[None])
-    flips = [(False, False), (True, False), (False, True), (True, True)] if tta else [(False, False)]
+    flips = [(False, False), (True, False), (False, True), (True, True)]
+    flips = flips if tta else flips[:1]
     acc = {}
     with torch.no_grad():
         for fx, fy in flips:      # test-time flips: the collocated image is mirror-symmetric

@@ -117,7 +117,8 @@ class InitNet(nn.Module):
     def forward(self, x: torch.Tensor) -> dict:
         """``x`` (N, 6, H, W) → dict of outputs (N, C, H, W); H and W multiples of the stride."""
         if x.ndim != 4 or x.shape[1] != IN_CHANNELS:
-            raise ValueError(f"InitNet input must be (N, {IN_CHANNELS}, H, W), got {tuple(x.shape)}")
+            raise ValueError(f"InitNet input must be (N, {IN_CHANNELS}, H, W), "
+                             f"got {tuple(x.shape)}")
         s = self.stride
         if x.shape[2] % s or x.shape[3] % s:
             raise ValueError(f"InitNet input size {x.shape[3]}x{x.shape[2]} is not a multiple of "

@@ -318,6 +318,7 @@ def train_init(cfg: InitTrainConfig) -> dict:
         v["step"], v["time"] = step, time.time() - t0
         hist["val"].append(v)
         extra = {"train_seconds": time.time() - t0, "steps": step, "samples": n,
+                 "max_index": int(pool["index"].max()),
                  "pool_seed": TRAIN_POOL_SEED, "val": v, "config": _jsonable(asdict(cfg)),
                  "final": final}
         save_weights(model, cfg.out, extra)
@@ -332,7 +333,8 @@ def train_init(cfg: InitTrainConfig) -> dict:
         if el >= budget:
             break
         frac = el / budget
-        lr = cfg.lr * (cfg.lr_min_frac + (1 - cfg.lr_min_frac) * 0.5 * (1 + math.cos(math.pi * frac)))
+        cosine = 0.5 * (1 + math.cos(math.pi * frac))
+        lr = cfg.lr * (cfg.lr_min_frac + (1 - cfg.lr_min_frac) * cosine)
         lr *= min(1.0, (step + 1) / cfg.warmup_steps)
         for g in opt.param_groups:
             g["lr"] = lr
