@@ -51,7 +51,9 @@ def add_fit_args(p):
     p.add_argument("--iters", default="6000,1000", metavar="LATENT,REFINE",
                    help="iterations of the latent and refinement stages (default 6000,1000)")
     p.add_argument("--res", type=int, default=None, metavar="R", help="fit at width R (integer downscale)")
-    p.add_argument("--init", default="auto", help="initializer: auto | geometry | image")
+    p.add_argument("--init", default="auto",
+                   help="initializer: auto (geometry if the scan has a mesh/depth, else learned) | "
+                        "geometry | learned | image")
     p.add_argument("--distance", type=float, default=None,
                    help="camera-to-object distance for --init image (default: the camera's)")
     p.add_argument("--prior", default=None, help="auto-encoder weights (default: shipped)")

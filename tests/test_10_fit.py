@@ -172,3 +172,24 @@ def test08_bad_input_fails_before_long_work(scan48, tmp_path):
     from mi_svbrdf.cli_fit import parse_iters
     with pytest.raises(ValueError, match="iters"):
         parse_iters("100")
+
+
+def test09_initializer_choice_and_the_scans_geometry(scan48):
+    from mi_svbrdf.fit.pipeline import initialise, prepare_inputs
+    from mi_svbrdf.render.geometry import mesh_arrays
+    scan = load_scan(scan48)
+    nv = len(mesh_arrays(scan.load_mesh())[0])
+    for name in ("learned", "image"):
+        cfg = no_latent(init=name)
+        _, res, (v, f) = initialise(prepare_inputs(scan, cfg), cfg)
+        assert res.initializer == name
+        assert len(v) == nv, f"{name}: the scan's mesh must be traced, not the estimated depth"
+        cfg = no_latent(init=name, geometry_from_scan=False)
+        _, _, (v2, _) = initialise(prepare_inputs(scan, cfg), cfg)
+        assert len(v2) != nv
+    # auto: geometry when the scan has a mesh, the learned network when it has none
+    cfg = no_latent()
+    assert initialise(prepare_inputs(scan, cfg), cfg)[1].initializer == "geometry"
+    bare = load_scan(scan48)
+    bare.mesh = bare.depth = None
+    assert initialise(prepare_inputs(bare, cfg), cfg)[1].initializer == "learned"

@@ -27,8 +27,12 @@ class FitConfig:
     """Settings of a whole fit (written into ``summary.json``)."""
 
     init: str = "auto"
-    """Initializer: ``geometry`` (the scan's mesh/depth), ``image`` (from I_col alone), or
-    ``auto`` (geometry when the scan has any, else image)."""
+    """Initializer: ``geometry`` (the scan's mesh/depth), ``learned`` (the single-image network
+    of :mod:`mi_svbrdf.init`), ``image`` (the silhouette heuristic), or ``auto`` (geometry when
+    the scan has any, else learned)."""
+    geometry_from_scan: bool = True
+    """When the scan gives a mesh or depth, the renderer traces it even with an initializer that
+    estimates its own depth (``learned``, ``image``); False traces the initializer's depth."""
     frames: int | None = None
     """Number of key frames k picked by k-means; None uses every frame."""
     known_lights: bool = False
@@ -188,21 +192,15 @@ def initialise(inputs: FitInputs, config: FitConfig):
     name = config.init
     has_geo = scan.mesh is not None or scan.depth is not None
     if name == "auto":
-        name = "geometry" if has_geo else "image"
+        name = "geometry" if has_geo else ("learned" if "learned" in INITIALIZERS else "image")
     if name not in INITIALIZERS:
         raise ValueError(f"--init {name!r}: unknown initializer; known: {sorted(INITIALIZERS)}")
     ii = InitInputs(collocated=inputs.collocated, camera=cam, mask=inputs.mask,
                     intensity=scan.intensity, distance=config.distance)
     if name == "geometry":
-        if scan.mesh is not None:
-            v, f = mesh_arrays(scan.load_mesh())
-        elif scan.depth is not None:
-            depth = scan.load_depth()
-            if inputs.factor > 1:
-                depth = area_downsample(depth[None, ..., None], inputs.factor)[0, ..., 0]
-            v, f = depth_to_mesh_arrays(depth, cam, inputs.mask)
-        else:
+        if not has_geo:
             raise ScanError(f"{scan._json()}: --init geometry needs a 'mesh' or 'depth' in the scan")
+        v, f = _scan_geometry(inputs)
         scene = load_geometry(mesh=_Arrays(v, f))
         gb = trace_gbuffer(scene, cam)
         ii.positions = gb.scatter(gb.positions_np())
@@ -211,9 +209,24 @@ def initialise(inputs: FitInputs, config: FitConfig):
         res = INITIALIZERS[name](ii)
     else:
         res = INITIALIZERS[name](ii)
-        v, f = depth_to_mesh_arrays(res.depth, cam, res.mask)
+        if has_geo and config.geometry_from_scan:
+            v, f = _scan_geometry(inputs)
+        else:
+            v, f = depth_to_mesh_arrays(res.depth, cam, res.mask)
         scene = load_geometry(mesh=_Arrays(v, f))
     return scene, res, (v, f)
+
+
+def _scan_geometry(inputs: FitInputs):
+    """(vertices, faces) of the scan's mesh, or of its depth map triangulated."""
+    from ..render.geometry import depth_to_mesh_arrays, mesh_arrays
+    scan = inputs.scan
+    if scan.mesh is not None:
+        return mesh_arrays(scan.load_mesh())
+    depth = scan.load_depth()
+    if inputs.factor > 1:
+        depth = area_downsample(depth[None, ..., None], inputs.factor)[0, ..., 0]
+    return depth_to_mesh_arrays(depth, inputs.camera, inputs.mask)
 
 
 class _Arrays:
