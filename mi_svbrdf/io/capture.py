@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .exr import ImageError, linear_to_srgb, srgb_to_linear
+from .exr import ImageError, linear_to_srgb, srgb_to_linear, swap_in_dir
 from .video import (VIDEO_EXTENSIONS, ExposureCheckConfig, VideoError, check_exposure_locked,
                     is_video_path, iter_video_frames, list_photo_folder)
 
@@ -383,13 +383,7 @@ def scan_from_capture(source, collocated, out, config: CaptureConfig | None = No
                     collocated=Frame("collocated.png", None), mask="mask.png",
                     extra={"capture": info})
         save_scan(scan, tmp)
-        if out.exists():
-            trash = out.with_name(f".{out.name}.old-{os.getpid()}")
-            os.replace(out, trash)
-            os.replace(tmp, out)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
+        swap_in_dir(tmp, out)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

@@ -33,6 +33,21 @@ def atomic_write(path, write) -> Path:
     return path
 
 
+def swap_in_dir(tmp, out) -> Path:
+    """Move the finished folder ``tmp`` to ``out`` (same parent), replacing an existing ``out``
+    only after the new one is complete: readers see the old folder or the new one, never a mix."""
+    import shutil
+    tmp, out = Path(tmp), Path(out)
+    if out.exists():
+        trash = out.with_name(f".{out.name}.old-{os.getpid()}")
+        os.replace(out, trash)
+        os.replace(tmp, out)
+        shutil.rmtree(trash, ignore_errors=True)
+    else:
+        os.replace(tmp, out)
+    return out
+
+
 def read_exr(path, channels: int | None = 3) -> np.ndarray:
     """Read an EXR as float32 ``(H, W, C)``. ``channels=3`` replicates a 1-channel image."""
     import OpenEXR

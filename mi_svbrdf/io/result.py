@@ -21,14 +21,13 @@ replaced only with ``overwrite=True``.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from .exr import linear_to_srgb, write_exr, write_mask, write_png
+from .exr import linear_to_srgb, swap_in_dir, write_exr, write_mask, write_png
 
 MAP_FILES = ("diffuse", "specular", "roughness", "normal", "base_normal", "detail_normal")
 
@@ -190,13 +189,7 @@ def write_result(result, out, overwrite: bool = False, renders=None, relit=None,
         }
         summary.update(extra_summary or {})
         (tmp / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
-        if out.exists():
-            trash = out.with_name(f".{out.name}.old-{os.getpid()}")
-            os.replace(out, trash)
-            os.replace(tmp, out)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
+        swap_in_dir(tmp, out)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
