@@ -137,16 +137,10 @@ def bench_mi_render(cam, mesh, gb, maps, lights, iters):
     """One iteration = 25 × mi.render (prb, 1 spp) of the plugin + log-L1 loss + backward + Adam."""
     import drjit as dr
     import mitsuba as mi
+    from mi_svbrdf.bsdfs import svbrdf_from_maps
     from mi_svbrdf.render.geometry import mesh_arrays, mitsuba_mesh
     img = maps.to_images(gb)
-    b = mi.load_dict({"type": "svbrdf", "camera_fov": cam.fov_deg,
-                      "camera_to_world": mi.ScalarTransform4f().look_at(origin=list(cam.origin),
-                                                                       target=list(cam.target), up=list(cam.up))})
-    p = mi.traverse(b)
-    for k in ("diffuse", "specular", "detail_normal", "base_normal"):
-        p[k] = mi.TensorXf(img[k])
-    p["roughness"] = mi.TensorXf(np.ascontiguousarray(img["roughness"][..., :1]))
-    p.update()
+    b = svbrdf_from_maps(cam, img)
     v, f = mesh_arrays(mesh)
     scenes = [mi.load_dict({"type": "scene", "integrator": {"type": "prb", "max_depth": 2},
                             "sensor": cam.to_sensor_dict(spp=1), "obj": mitsuba_mesh(v, f, "obj", b),

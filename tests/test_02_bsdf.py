@@ -9,6 +9,7 @@ import mitsuba as mi
 from mitsuba.chi2 import BSDFAdapter, ChiSquareTest, SphericalDomain
 
 import mi_svbrdf
+from mi_svbrdf.bsdfs import svbrdf_from_maps
 from mi_svbrdf.render import Camera
 import reference_model as ref
 
@@ -16,19 +17,8 @@ RTOL_EVAL = 1e-4
 ROOT = os.path.join(os.path.dirname(__file__), "..")
 
 
-def tensor(a):
-    return mi.TensorXf(np.ascontiguousarray(np.asarray(a, dtype=np.float32)))
-
-
 def camera_bsdf(cam: Camera, maps: dict):
-    b = mi.load_dict({"type": "svbrdf", "camera_fov": cam.fov_deg,
-                      "camera_to_world": mi.ScalarTransform4f().look_at(
-                          origin=list(cam.origin), target=list(cam.target), up=list(cam.up))})
-    params = mi.traverse(b)
-    for k, v in maps.items():
-        params[k] = tensor(v)
-    params.update()
-    return b
+    return svbrdf_from_maps(cam, maps)
 
 
 def make_si(p, ng, v):

@@ -8,6 +8,7 @@ import trimesh
 import drjit as dr
 import mitsuba as mi
 
+from mi_svbrdf.bsdfs import svbrdf_from_maps
 from mi_svbrdf.fit.optim import Adam
 from mi_svbrdf.render import (Camera, DeferredRenderer, GeometryError, MapError, SVBRDFMaps,
                               as_points, load_geometry, trace_gbuffer)
@@ -73,14 +74,7 @@ def test02_matches_mi_render_direct_with_point_emitters(rng):
     r = DeferredRenderer(scene2, gb2)
     ours = r.render_images(maps2, lights, 6.0, shadows=True)
     img = maps2.to_images(gb2)
-    b = mi.load_dict({"type": "svbrdf", "camera_fov": cam.fov_deg,
-                      "camera_to_world": mi.ScalarTransform4f().look_at(origin=list(cam.origin),
-                                                                       target=list(cam.target), up=list(cam.up))})
-    p = mi.traverse(b)
-    for k in ("diffuse", "specular", "detail_normal", "base_normal"):
-        p[k] = mi.TensorXf(img[k])
-    p["roughness"] = mi.TensorXf(np.ascontiguousarray(img["roughness"][..., :1]))
-    p.update()
+    b = svbrdf_from_maps(cam, img)
     v, f = mesh_arrays(both)
     assert (gb2.mask == gb.mask).all(), "the occluder must stay out of view"
     inner = cv2.erode(gb2.mask.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0).astype(bool)

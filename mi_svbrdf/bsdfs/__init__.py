@@ -1,4 +1,4 @@
 """Mitsuba BSDF plugins."""
-from .svbrdf import SVBRDFBSDF
+from .svbrdf import SVBRDFBSDF, svbrdf_from_maps
 
-__all__ = ["SVBRDFBSDF"]
+__all__ = ["SVBRDFBSDF", "svbrdf_from_maps"]

@@ -291,3 +291,25 @@ class SVBRDFBSDF(mi.BSDF):
     def to_string(self):
         shapes = {n: tuple(getattr(self, n).shape) for n in _CHANNELS}
         return f"SVBRDFBSDF[maps={shapes}, camera_lookup={self.has_camera}]"
+
+
+def svbrdf_from_maps(camera, maps: dict):
+    """An ``svbrdf`` BSDF (camera-projection lookup) holding image-space maps.
+
+    Args:
+        camera: the capture :class:`mi_svbrdf.render.Camera`.
+        maps: ``(H, W, C)`` numpy maps by name (``diffuse``, ``specular``, ``roughness`` (H, W) or
+            (H, W, 1|3), ``detail_normal``, ``base_normal``); missing ones keep their defaults.
+    """
+    b = mi.load_dict({"type": "svbrdf", "camera_fov": camera.fov_deg,
+                      "camera_to_world": mi.ScalarTransform4f().look_at(
+                          origin=list(camera.origin), target=list(camera.target), up=list(camera.up))})
+    params = mi.traverse(b)
+    for name, arr in maps.items():
+        if name not in _CHANNELS:
+            continue
+        a = np.asarray(arr, dtype=np.float32)
+        a = a[..., None] if a.ndim == 2 else a
+        params[name] = _tensor(a[..., :_CHANNELS[name]])
+    params.update()
+    return b

@@ -576,18 +576,21 @@ def _finish(name, inputs: InitInputs, cfg: MaterialInitConfig, mask, depth, posi
 
 
 # ================================================================================== initializers
+def object_mask(inputs: InitInputs, image: np.ndarray, cfg) -> tuple:
+    """(mask, info): the given mask (checked), or one derived from I_col with ``cfg``'s
+    ``mask_threshold``, ``fill_holes`` and ``mask_method``; ``info["mask_source"]`` says which."""
+    if inputs.mask is None:
+        mask = mask_from_collocated(image, cfg.mask_threshold, cfg.fill_holes, cfg.mask_method)
+        return mask, {"mask_source": "collocated"}
+    return _check_mask(inputs.mask, image.shape[:2]), {"mask_source": "given"}
+
+
 def init_image(inputs: InitInputs, config: ImageInitConfig | None = None) -> InitResult:
     """The ``image`` initializer: mask, inflated depth, normals and k_d from I_col alone."""
     cfg = config or ImageInitConfig()
     cam = inputs.camera
     c = _check_image(inputs.collocated, cam)
-    info = {}
-    if inputs.mask is None:
-        mask = mask_from_collocated(c, cfg.mask_threshold, cfg.fill_holes, cfg.mask_method)
-        info["mask_source"] = "collocated"
-    else:
-        mask = _check_mask(inputs.mask, c.shape[:2])
-        info["mask_source"] = "given"
+    mask, info = object_mask(inputs, c, cfg)
     depth, dinfo = depth_from_silhouette(mask, cam, inputs.distance, cfg)
     info.update(dinfo)
     # Difference against the silhouette depth outside the mask (the Dirichlet boundary of the

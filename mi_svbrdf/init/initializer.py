@@ -33,8 +33,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mi_svbrdf.fit.init import (InitInputs, InitResult, _check_image, _check_mask, luminance,
-                                mask_from_collocated, register_initializer, depth_to_positions)
+from mi_svbrdf.fit.init import (InitInputs, InitResult, _check_image, depth_to_positions, luminance,
+                                object_mask, register_initializer)
 
 
 @dataclass
@@ -230,13 +230,7 @@ def init_learned(inputs: InitInputs, config: LearnedInitConfig | None = None) ->
     cfg = config or LearnedInitConfig()
     cam = inputs.camera
     c = _check_image(inputs.collocated, cam)
-    info = {}
-    if inputs.mask is None:
-        mask = mask_from_collocated(c, cfg.mask_threshold, cfg.fill_holes, cfg.mask_method)
-        info["mask_source"] = "collocated"
-    else:
-        mask = _check_mask(inputs.mask, c.shape[:2])
-        info["mask_source"] = "given"
+    mask, info = object_mask(inputs, c, cfg)
     model = get_model(cfg.weights)
     out = run_network(model, c, mask, cam.fov_deg, cfg.work_res, cfg.tta)
     info["work_size"] = out.pop("work_size")
