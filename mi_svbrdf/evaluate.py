@@ -213,6 +213,53 @@ def run_evaluation(cfg: EvalConfig) -> dict:
     return result
 
 
+def init_rows(cfg: EvalConfig, folders=None, names=None) -> dict:
+    """The Init row of every initializer (no optimisation) on the uniform scans.
+
+    Returns ``{initializer: row}`` with the Table 1 columns (Render under the test lights with
+    the initial maps; Light is None). Cheap: one initialisation per object and initializer.
+    """
+    from .cli_fit import result_errors
+    from .fit.init import INITIALIZERS
+    from .fit.pipeline import FitResult, _init_maps, initialise, prepare_inputs
+    from .io.scan import load_scan
+    from .render import trace_gbuffer
+    folders = folders if folders is not None else ensure_objects(cfg)
+    names = list(names or INITIALIZERS)
+    out = {}
+    for name in names:
+        rows = []
+        for f in folders:
+            scan = load_scan(f / "uniform25")
+            fc = _fit_config(cfg, False, None, (0, 0))
+            fc.init = name
+            inputs = prepare_inputs(scan, fc)
+            scene, init, geometry = initialise(inputs, fc)
+            gb = trace_gbuffer(scene, inputs.camera)
+            maps = _init_maps(gb, init)
+            res = FitResult(camera=inputs.camera, mask=gb.mask, maps=maps, init_maps=maps,
+                            lights=np.zeros((len(inputs.frame_indices), 3)), lights_init=np.zeros((0, 3)),
+                            intensity=init.intensity, frame_files=inputs.frame_files,
+                            frame_indices=inputs.frame_indices, records=[], seconds={},
+                            geometry=geometry, frames=inputs.frames, config=fc.to_dict())
+            row = result_errors(res, scan)
+            row["light"] = None
+            rows.append(row)
+        out[name] = _mean_rows(rows)
+    return out
+
+
+def init_rows_markdown(rows: dict) -> str:
+    lines = ["| Init | diff | rou | spe | nrm [deg] | Render |", "|---|---|---|---|---|---|"]
+    for name, v in rows.items():
+        lines.append(f"| {name} | " + " | ".join(_fmt(v[c], 2 if c == "nrm" else 4)
+                                                 for c in COLUMNS if c != "light") + " |")
+    p = PAPER_TABLE1["Init"]
+    lines.append("| paper (Li et al.) | " + " | ".join(_fmt(p[c], 2 if c == "nrm" else 4)
+                                                    for c in COLUMNS if c != "light") + " |")
+    return "\n".join(lines) + "\n"
+
+
 def run_fig8(cfg: EvalConfig, folders) -> dict:
     """Errors against the number of key frames k, latent pipeline vs classic (Fig. 8)."""
     names = [f.name for f in folders]
@@ -303,6 +350,8 @@ def cmd_evaluate(sub):
     p.add_argument("--out", default="eval", help="output folder")
     p.add_argument("--init", default="image", help="initializer: image | geometry | learned")
     p.add_argument("--no-fig8", action="store_true", help="skip the Fig. 8 sweep over k")
+    p.add_argument("--init-rows", action="store_true",
+                   help="only the Init row of every initializer (no optimisation; fast)")
     p.add_argument("--objects", default=None, help="comma-separated object indices")
     p.add_argument("--json", action="store_true", help="print the table as JSON on the last line")
     p.add_argument("--variant", default="llvm_ad_rgb")
@@ -316,6 +365,17 @@ def cmd_evaluate(sub):
             kw["objects"] = tuple(int(x) for x in a.objects.split(","))
         cfg = EvalConfig.quick(**kw) if a.quick else EvalConfig(**kw)
         _setup(a)
+        if a.init_rows:
+            rows = init_rows(cfg)
+            out = Path(cfg.out)
+            out.mkdir(parents=True, exist_ok=True)
+            _write_atomic(out / "init_rows.json", json.dumps(rows, indent=1, default=float))
+            _write_atomic(out / "init_rows.md", init_rows_markdown(rows))
+            print(init_rows_markdown(rows))
+            print(f"wrote {cfg.out}/init_rows.md, init_rows.json")
+            if a.json:
+                print(json.dumps({"init_rows": rows}))
+            return
         res = run_evaluation(cfg)
         print(table_markdown(res["rows"]))
         print(f"wrote {cfg.out}/table1.md, table1.json, fig6.png" + (", fig8.png" if res["fig8"] else ""))

@@ -46,3 +46,17 @@ def test02_outputs_and_cache(tiny_eval, capsys):
     assert all(p.stat().st_mtime == t for p, t in mtimes.items())
     md = table_markdown(res["rows"])
     assert "Opt_3 (paper)" in md and f"{PAPER_TABLE1['Opt_1']['diff']:.4f}" in md
+
+
+def test03_init_rows_for_every_initializer(tiny_eval):
+    from pathlib import Path
+    from mi_svbrdf.evaluate import init_rows, init_rows_markdown
+    from mi_svbrdf.fit.init import INITIALIZERS
+    cfg, res = tiny_eval
+    rows = init_rows(cfg)
+    assert set(rows) == set(INITIALIZERS) >= {"geometry", "image", "learned"}
+    for r in rows.values():
+        assert all(np.isfinite(r[c]) for c in ("diff", "rou", "spe", "nrm", "render")) and r["light"] is None
+    # the geometry initializer's row is the Init row of the table (same objects, same maps)
+    assert rows["geometry"]["diff"] == pytest.approx(res["rows"]["Init"]["diff"], rel=1e-6)
+    assert "| learned |" in init_rows_markdown(rows)
