@@ -30,7 +30,6 @@ import common  # noqa: E402
 
 
 def scene_setup(res=256):
-    import mitsuba as mi
     import trimesh
     from mi_svbrdf.render import Camera, SVBRDFMaps, load_geometry, trace_gbuffer
     cam = Camera(fov_deg=60, width=res, height=res)
@@ -78,7 +77,6 @@ def bench_torch(gb, maps, lights, iters, threads=2):
     """A competent plain-PyTorch version: all lights vectorised, autograd, torch.optim.Adam."""
     import torch
     torch.set_num_threads(threads)
-    P = gb.count
     T = lambda a: torch.tensor(np.asarray(a, np.float32).T.copy())
     pos = T(gb.positions)                       # (P, 3)
     kd = T(maps.diffuse).requires_grad_()

@@ -195,7 +195,7 @@ def cmd_render(sub):
         light = parse_vec3(a.light, "--light") if a.light else None
         if a.envmap and not Path(a.envmap).is_file():
             raise FileNotFoundError(f"--envmap {a.envmap}: file not found")
-        mi = _setup(a)
+        _setup(a)
         img = relight(res, light=light, envmap=a.envmap, intensity=a.intensity, spp=a.spp)
         out = Path(a.out)
         (write_exr if out.suffix.lower() == ".exr" else write_png)(out, img)

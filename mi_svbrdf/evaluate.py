@@ -25,7 +25,7 @@ import hashlib
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -133,7 +133,7 @@ def _light_curve(res, gt_lights):
 def run_one(scan_dir, cfg: EvalConfig, mode: str, k: int | None = None, method: str = "latent",
             iters=None) -> dict:
     """One cached fit; returns its metric row (plus the Init row and the light curve)."""
-    from .cli_fit import result_errors, test_render_error
+    from .cli_fit import result_errors
     from .fit.pipeline import fit_scan
     from .io.scan import load_scan
     iters = tuple(iters or cfg.iters)

@@ -5,7 +5,6 @@ import os
 import numpy as np
 import pytest
 
-import drjit as dr
 import mitsuba as mi
 
 from mi_svbrdf.model import compose_normal, local_frame, shade_point_light

@@ -61,7 +61,6 @@ def test02_matches_mi_render_direct_with_point_emitters(rng):
     mesh, scene = sphere_scene()
     gb = trace_gbuffer(scene, cam)
     kd, ks, a, nd = random_maps(rng, 128, 128, rough=(0.25, 0.6), tilt=0.2)
-    maps = SVBRDFMaps.from_images(gb, kd, ks, a, nd)
     # an occluder so that shadows are exercised: a small box between light 0 and the sphere,
     # outside the camera's view (so no depth edges inside the mask)
     box = trimesh.creation.box(extents=[0.08, 0.08, 0.08])

@@ -1,7 +1,6 @@
 """The scan pipeline (issue 5): light search, stages, result folder, resume, bad input."""
 import json
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +11,7 @@ from mi_svbrdf.fit.lights import LightSearchConfig, search_lights
 from mi_svbrdf.fit.pipeline import FitConfig, fit_scan
 from mi_svbrdf.fit.refine import ClassicConfig, RefineConfig
 from mi_svbrdf.io.result import MAP_FILES, load_result
-from mi_svbrdf.io.scan import ScanError, load_scan, save_scan
+from mi_svbrdf.io.scan import ScanError, load_scan
 from mi_svbrdf.render import load_geometry
 from mi_svbrdf.synth.generate import generate_scan
 

@@ -49,7 +49,6 @@ def test02_outputs_and_cache(tiny_eval, capsys):
 
 
 def test03_init_rows_for_every_initializer(tiny_eval):
-    from pathlib import Path
     from mi_svbrdf.evaluate import init_rows, init_rows_markdown
     from mi_svbrdf.fit.init import INITIALIZERS
     cfg, res = tiny_eval

@@ -1,11 +1,8 @@
 """The torch ↔ Dr.Jit bridge and the latent stage (issue 4, items 6-7)."""
 import numpy as np
-import pytest
 import torch
 import trimesh
 
-import drjit as dr
-import mitsuba as mi
 
 from mi_svbrdf.fit.latent import LatentConfig, latent_stage
 from mi_svbrdf.fit.problem import build_problem

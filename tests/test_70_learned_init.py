@@ -9,7 +9,7 @@ import torch
 from mi_svbrdf.fit import init as fi
 from mi_svbrdf.init import data as D
 from mi_svbrdf.init import model as M
-from mi_svbrdf.init.initializer import LearnedInitConfig, init_learned
+from mi_svbrdf.init.initializer import init_learned
 from mi_svbrdf.render.camera import Camera
 
 #: Held-out pool for test 04 (neither the training pool nor the validation pool of the sheets).

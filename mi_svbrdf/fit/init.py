@@ -338,11 +338,9 @@ def inflate_silhouette(mask: np.ndarray, open_border: bool = True, tol: float = 
     mask = np.asarray(mask, dtype=bool)
     if not mask.any():
         raise ValueError("cannot inflate an empty mask")
-    deg = _degree(mask, open_border)
     # Without any silhouette pixel (mask = whole image) the Neumann problem is singular.
     if open_border and mask.all():
         open_border = False
-        deg = _degree(mask, False)
     levels = [mask]
     while min(levels[-1].shape) >= 64:
         m = levels[-1]

@@ -186,7 +186,7 @@ def prepare_inputs(scan: Scan, config: FitConfig) -> FitInputs:
 
 def initialise(inputs: FitInputs, config: FitConfig):
     """(scene, InitResult, geometry arrays) for the chosen initializer."""
-    from ..render.geometry import depth_to_mesh_arrays, mesh_arrays
+    from ..render.geometry import depth_to_mesh_arrays
     from .init import INITIALIZERS, InitInputs
     scan, cam = inputs.scan, inputs.camera
     name = config.init

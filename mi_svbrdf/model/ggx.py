@@ -17,7 +17,6 @@ vector, ``α`` the GGX roughness clamped to ``[ALPHA_MIN, ALPHA_MAX]``)::
 by a vanishing cosine.
 """
 import drjit as dr
-import mitsuba as mi
 
 ALPHA_MIN = 0.02
 ALPHA_MAX = 1.0

@@ -8,7 +8,7 @@ projected back into them with :meth:`Camera.project`.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 

@@ -489,7 +489,6 @@ def flash_preview(m: Material, light_height: float = 1.2, intensity: float = 2.0
     w = l / np.sqrt(d2)
     n = m.detail_normal
     cos = np.clip((n * w).sum(-1, keepdims=True), 0, 1)
-    h = w  # collocated: half vector = light direction
     a2 = (m.roughness ** 2)[..., None]
     t = cos ** 2 * (a2 - 1) + 1
     D = a2 / (np.pi * t * t)
