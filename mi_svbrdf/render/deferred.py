@@ -109,12 +109,13 @@ class DeferredRenderer:
         n = dr.width(lights)
         pix, li = self.lanes(n)
         n_world = compose_normal(maps.base_normal, maps.detail_normal)
-        # Reverse mode turns these gathers into scatter-adds: per-pixel maps are expanded per
-        # thread (no atomics on LLVM), the N light positions are pre-reduced per SIMD packet.
+        # Reverse mode turns these gathers into scatter-adds, expanded per thread on LLVM (no
+        # atomics). Measured on 2 cores at 256², 25 lights: maps + lights 67.8 ms per iteration
+        # with Expand for the lights, 75.8 ms with Local, 86.3 ms with Direct.
         g = lambda T, a: dr.gather(T, a, pix, mode=dr.ReduceMode.Expand)
         value = shade_point_light(
             g(mi.Point3f, self.gb.positions), self.camera_origin,
-            dr.gather(mi.Point3f, lights, li, mode=dr.ReduceMode.Local), g(mi.Vector3f, n_world),
+            dr.gather(mi.Point3f, lights, li, mode=dr.ReduceMode.Expand), g(mi.Vector3f, n_world),
             g(mi.Color3f, maps.diffuse), g(mi.Color3f, maps.specular),
             g(mi.Float, maps.roughness), intensity)
         if visibility is not None:
