@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from mi_svbrdf.io.exr import linear_to_srgb, srgb_to_linear, write_png
+from synthetic_sphere import render_sphere
 from mi_svbrdf.io.video import write_video
 from mi_svbrdf.keyframes import (NORMALIZATIONS, KeyframeConfig, frame_feature, plot_keyframes,
                                  select_keyframes)
@@ -15,32 +16,8 @@ SPACING = GRID[1] - GRID[0]
 
 def _render(lights, res=48, radius=0.6, ks=0.6, gain=2.0):
     """Textured sphere at the origin, camera at (0, 0, 2) (fov 60°), point lights, clipped LDR."""
-    t = np.tan(np.radians(30.0))
-    u = (np.arange(res) + 0.5) / res
-    d = np.stack(np.broadcast_arrays((2 * u - 1)[None, :] * t, (1 - 2 * u)[:, None] * t,
-                                     -np.ones((1, 1))), -1)
-    d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    o = np.array([0.0, 0.0, 2.0])
-    b = d @ o
-    disc = b * b - (o @ o - radius ** 2)
-    hit = disc > 0
-    p = o + d * (-b - np.sqrt(np.maximum(disc, 0)))[..., None]
-    n = p / radius
-    alb = np.stack([0.5 + 0.3 * np.sin(8 * p[..., 0]), 0.4 + 0.2 * np.cos(6 * p[..., 1]),
-                    0.3 + 0.2 * np.sin(5 * p[..., 0] + 3 * p[..., 1])], -1)
-    out = []
-    for light in lights:
-        w = light - p
-        dist = np.linalg.norm(w, axis=-1)
-        w /= dist[..., None]
-        cos = np.maximum((n * w).sum(-1), 0.0)
-        h = w - d
-        h /= np.linalg.norm(h, axis=-1, keepdims=True)
-        fall = 4.0 * cos / dist ** 2
-        spec = ks * np.maximum((n * h).sum(-1), 0) ** 50 * fall
-        img = alb / np.pi * fall[..., None] + spec[..., None]
-        out.append(np.where(hit[..., None], img, 0.0))
-    f = np.clip(np.asarray(out) * gain, 0.0, 1.0).astype(np.float32)
+    imgs, _ = render_sphere(lights, res, radius, ks, gain)
+    f = np.clip(imgs, 0.0, 1.0).astype(np.float32)
     return srgb_to_linear(np.round(linear_to_srgb(f) * 255) / 255)     # 8-bit quantised
 
 

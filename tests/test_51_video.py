@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from mi_svbrdf.io.exr import ImageError, linear_to_srgb, srgb_to_linear, write_png
+from synthetic_sphere import render_sphere
 from mi_svbrdf.io.video import (ExposureCheckConfig, VideoError, check_exposure_locked,
                                 exposure_statistics, list_photo_folder, read_photo_folder,
                                 read_video_frames, saturation_mask, video_codec,
@@ -23,35 +24,8 @@ def _sweep(n=60, res=64, textured=False, ks=0.0, gain=2.0):
     s = np.linspace(0.0, 1.0, n)
     lights = np.stack([0.9 * np.cos(2 * np.pi * s), 0.8 * np.sin(4 * np.pi * s),
                        np.full(n, 2.0)], -1)
-    t = np.tan(np.radians(30.0))
-    u = (np.arange(res) + 0.5) / res
-    d = np.stack(np.broadcast_arrays((2 * u - 1)[None, :] * t, (1 - 2 * u)[:, None] * t,
-                                     -np.ones((1, 1))), -1)
-    d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    o = np.array([0.0, 0.0, 2.0])
-    b = d @ o
-    disc = b * b - (o @ o - 0.36)
-    hit = disc > 0
-    p = o + d * (-b - np.sqrt(np.maximum(disc, 0)))[..., None]
-    nrm = p / 0.6
-    if textured:
-        alb = np.stack([0.5 + 0.3 * np.sin(8 * p[..., 0]), 0.4 + 0.2 * np.cos(6 * p[..., 1]),
-                        0.3 + 0.2 * np.sin(5 * p[..., 0] + 3 * p[..., 1])], -1)
-    else:
-        alb = np.broadcast_to([0.6, 0.45, 0.3], p.shape)
-    out = []
-    for light in lights:
-        w = light - p
-        dist = np.linalg.norm(w, axis=-1)
-        w /= dist[..., None]
-        cos = np.maximum((nrm * w).sum(-1), 0.0)
-        h = w - d
-        h /= np.linalg.norm(h, axis=-1, keepdims=True)
-        fall = 4.0 * cos / dist ** 2
-        spec = ks * np.maximum((nrm * h).sum(-1), 0) ** 50 * fall
-        img = alb / np.pi * fall[..., None] + spec[..., None]
-        out.append(np.where(hit[..., None], img, 0.0))
-    return np.asarray(out) * gain, hit, s
+    imgs, hit = render_sphere(lights, res, 0.6, ks, gain, textured)
+    return imgs, hit, s
 
 
 def _auto_exposure(f, hit, lag=0.5):

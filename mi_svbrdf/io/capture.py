@@ -35,7 +35,6 @@ Bad input raises :class:`CaptureError`, naming the file or parameter, before any
 """
 from __future__ import annotations
 
-import os
 import shutil
 import tempfile
 from dataclasses import asdict, dataclass
@@ -45,6 +44,7 @@ import numpy as np
 
 from .exr import ImageError, linear_to_srgb, srgb_to_linear, swap_in_dir
 from .video import (VIDEO_EXTENSIONS, ExposureCheckConfig, VideoError, check_exposure_locked,
+                    encode_frames,
                     is_video_path, iter_video_frames, list_photo_folder)
 
 STORES = ("frames", "video")
@@ -408,44 +408,17 @@ def write_h264(frames, path, fps: float = 30.0, crf: int = 18) -> Path:
         raise CaptureError("writing H.264 needs the imageio-ffmpeg package "
                            "(pip install imageio-ffmpeg); or use mi_svbrdf.io.video.write_video "
                            "(MPEG-4 Part 2)") from None
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + path.stem + ".", suffix=".mp4", dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp)
-    writer, size, count = None, None, 0
-    try:
-        for i, f in enumerate(frames):
-            a = np.asarray(f)
-            if a.ndim != 3 or a.shape[-1] != 3:
-                raise ValueError(f"{path}: frame {i} has shape {a.shape}, expected (H, W, 3)")
-            if a.dtype != np.uint8:
-                a = np.round(linear_to_srgb(a) * 255.0).astype(np.uint8)
-            if writer is None:
-                size = (a.shape[1], a.shape[0])
-                if size[0] % 2 or size[1] % 2:
-                    raise ValueError(f"{path}: H.264 (4:2:0) needs even sizes, got {size[0]}x{size[1]}")
-                writer = imageio_ffmpeg.write_frames(
-                    str(tmp), size, fps=float(fps), codec="libx264", pix_fmt_in="rgb24",
-                    pix_fmt_out="yuv420p", quality=None, macro_block_size=1,
-                    output_params=["-crf", str(int(crf))], ffmpeg_log_level="error")
-                writer.send(None)
-            elif (a.shape[1], a.shape[0]) != size:
-                raise ValueError(f"{path}: frame {i} is {a.shape[1]}x{a.shape[0]}, the first "
-                                 f"{size[0]}x{size[1]}")
-            writer.send(np.ascontiguousarray(a))
-            count += 1
-        if count == 0:
-            raise ValueError(f"{path}: no frames to write")
-        writer.close()
-        writer = None
-        os.replace(tmp, path)
-    finally:
-        if writer is not None:
-            writer.close()
-        if tmp.exists():
-            tmp.unlink()
-    return path
+
+    def open_writer(tmp, size):
+        if size[0] % 2 or size[1] % 2:
+            raise ValueError(f"{path}: H.264 (4:2:0) needs even sizes, got {size[0]}x{size[1]}")
+        w = imageio_ffmpeg.write_frames(
+            str(tmp), size, fps=float(fps), codec="libx264", pix_fmt_in="rgb24",
+            pix_fmt_out="yuv420p", quality=None, macro_block_size=1,
+            output_params=["-crf", str(int(crf))], ffmpeg_log_level="error")
+        w.send(None)
+        return (lambda a: w.send(np.ascontiguousarray(a))), w.close
+    return encode_frames(frames, Path(path), open_writer, srgb=True)
 
 
 def write_jpeg(path, image, quality: int = 95) -> Path:

@@ -423,16 +423,32 @@ def write_video(frames, path, fps: float = 30.0, srgb: bool = True,
     first FourCC of ``codecs`` that the OpenCV build can encode is used (H.264 ``avc1`` if
     available, else MPEG-4 Part 2 ``mp4v``). Odd sizes are fine for ``mp4v``; H.264 needs even ones.
     """
-    path = Path(path)
     if float(fps) <= 0:
         raise ValueError(f"fps must be positive, got {fps}")
+
+    def open_writer(tmp, size):
+        for c in codecs:
+            w = _writer(tmp, c, fps, size)
+            if w is not None:
+                return (lambda a: w.write(np.ascontiguousarray(a[..., ::-1]))), w.release
+        raise VideoError(f"{path}: no codec of {list(codecs)} can write this video")
+    return encode_frames(frames, path, open_writer, srgb=srgb)
+
+
+def encode_frames(frames, path, open_writer, srgb: bool = True) -> Path:
+    """The loop every video writer shares: check each ``(H, W, 3)`` frame (one size for all),
+    convert floats to 8-bit (sRGB-encoded when ``srgb``), and write to a temporary file beside
+    ``path`` that is renamed into place only when complete.
+
+    ``open_writer(tmp_path, (W, H)) -> (write(rgb_uint8), close)`` is called on the first frame.
+    """
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix="." + path.stem + ".", suffix=path.suffix or ".mp4",
                                dir=path.parent)
     os.close(fd)
     tmp = Path(tmp)
-    writer = None
-    size = None
+    write = close = size = None
     n = 0
     try:
         for i, f in enumerate(frames):
@@ -442,27 +458,22 @@ def write_video(frames, path, fps: float = 30.0, srgb: bool = True,
             if a.dtype != np.uint8:
                 a = linear_to_srgb(a) if srgb else np.clip(a.astype(np.float32), 0, 1)
                 a = np.round(a * 255.0).astype(np.uint8)
-            if writer is None:
+            if write is None:
                 size = (a.shape[1], a.shape[0])
-                for c in codecs:
-                    writer = _writer(tmp, c, fps, size)
-                    if writer is not None:
-                        break
-                if writer is None:
-                    raise VideoError(f"{path}: no codec of {list(codecs)} can write this video")
+                write, close = open_writer(tmp, size)
             elif (a.shape[1], a.shape[0]) != size:
                 raise ValueError(f"{path}: frame {i} is {a.shape[1]}x{a.shape[0]}, "
                                  f"the first frame {size[0]}x{size[1]}")
-            writer.write(np.ascontiguousarray(a[..., ::-1]))
+            write(a)
             n += 1
         if n == 0:
             raise ValueError(f"{path}: no frames to write")
-        writer.release()
-        writer = None
+        close()
+        close = None
         os.replace(tmp, path)
     finally:
-        if writer is not None:
-            writer.release()
+        if close is not None:
+            close()
         if tmp.exists():
             tmp.unlink()
     return path
