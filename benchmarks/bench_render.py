@@ -8,7 +8,9 @@ Scene: 256², fov 60°, camera at distance 2, a sphere filling ~45% of the frame
   (iii) torch_ms        a plain-PyTorch deferred implementation of the same model and loss
   (iv)  mi_render_ms    mi.render once per light (svbrdf plugin, prb, 1 spp) + backward
 
-plus the first-iteration (JIT) time of (ii) and the peak RSS. ``--json`` prints one JSON object;
+plus the first-iteration (JIT) time of (ii) — in this process, and in a fresh one with an empty
+Dr.Jit kernel cache — and the peak RSS. (i) and (ii) run the fitting loop's path:
+``DeferredRenderer.loss_grad`` (one frozen kernel, lights unrolled) and the fused Adam. ``--json`` prints one JSON object;
 ``--write`` updates BENCHMARKS.md.
 
     .venv/bin/python benchmarks/bench_render.py [--json] [--write] [--iters N]
@@ -47,6 +49,7 @@ def scene_setup(res=256):
 
 
 def bench_ours(scene, gb, maps, lights, iters, with_lights):
+    """The fitting loop's path: DeferredRenderer.loss_grad (fused, frozen) + the fused Adam."""
     import drjit as dr
     import mitsuba as mi
     from mi_svbrdf.fit.optim import Adam
@@ -54,21 +57,21 @@ def bench_ours(scene, gb, maps, lights, iters, with_lights):
     r = DeferredRenderer(scene, gb)
     target = r.make_target(np.clip(r.render_images(maps, lights, 8.0) * 1.1, 0, 1))
     L = as_points(lights)
-    vis = r.visibility(L)
+    vis = r.visibility(L, per_light=True)
     params = dict(maps.items())
     if with_lights:
         params["lights"] = as_points(lights + 0.05)
         params["intensity"] = mi.Float(7.5)
     opt = Adam(params, lr=1e-3, beta1=0.5)
+    I = dr.opaque(mi.Float, 8.0)
     times = []
     for _ in range(iters):
         t = time.perf_counter()
         m = SVBRDFMaps(opt["diffuse"], opt["specular"], opt["roughness"], opt["detail_normal"], opt["base_normal"])
-        loss = r.loss(r.shade(m, opt["lights"] if with_lights else L,
-                              opt["intensity"] if with_lights else 8.0, vis), target)
-        dr.backward(loss)
-        opt.step()
-        dr.sync_thread()
+        loss, g = r.loss_grad(m, opt["lights"] if with_lights else L, opt["intensity"] if with_lights else I,
+                              target, vis, wrt=tuple(params))
+        opt.step(grads=g)
+        float(loss[0])                       # the loop reads the loss every iteration
         times.append(time.perf_counter() - t)
     return times
 
@@ -167,12 +170,25 @@ def bench_mi_render(cam, mesh, gb, maps, lights, iters):
     return times
 
 
+def first_iteration_cold(threads: int) -> float:
+    """First iteration of (ii) in a fresh process with an empty Dr.Jit kernel cache (a new HOME),
+    i.e. including every LLVM compilation."""
+    import subprocess
+    import tempfile
+    with tempfile.TemporaryDirectory() as home:
+        env = dict(os.environ, HOME=home)
+        out = subprocess.run([sys.executable, __file__, "--first-only", "--threads", str(threads)],
+                             env=env, capture_output=True, text=True, check=True).stdout
+    return float(json.loads(out.strip().splitlines()[-1])["first_iter_s"])
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--write", action="store_true", help="update BENCHMARKS.md")
     ap.add_argument("--iters", type=int, default=30)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--first-only", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     import drjit as dr
     import mitsuba as mi
@@ -181,6 +197,9 @@ def main(argv=None):
     import mi_svbrdf
     mi_svbrdf.register()
     cam, mesh, scene, gb, maps, lights, _ = scene_setup()
+    if a.first_only:
+        print(json.dumps({"first_iter_s": bench_ours(scene, gb, maps, lights, 1, True)[0]}))
+        return None
     med = lambda t: float(np.median(t[3:])) * 1000
     t_maps = bench_ours(scene, gb, maps, lights, a.iters, False)
     t_ml = bench_ours(scene, gb, maps, lights, a.iters, True)
@@ -193,6 +212,7 @@ def main(argv=None):
            "peak_rss_mb": rss_ours, "peak_rss_all_mb": common.peak_rss_mb(), "object_fraction": gb.count / (256 * 256),
            "lights": len(lights), "pixels": gb.count, "machine": common.machine(),
            "load_average": common.load_average(), "date": common.today(), "threads": a.threads}
+    res["first_iter_cold_s"] = first_iteration_cold(a.threads)
     res["torch_over_ours"] = res["torch_ms"] / res["maps_lights_ms"]
     res["mi_render_over_ours"] = res["mi_render_ms"] / res["maps_lights_ms"]
     if a.json:
@@ -212,7 +232,8 @@ Median ms per iteration (forward + backward + Adam step).
 | (ii) this renderer, maps + lights + intensity | {res['maps_lights_ms']:.1f} ms | ≤ 25 ms |
 | (iii) plain PyTorch, same model and loss | {res['torch_ms']:.1f} ms | (iii)/(ii) ≥ 4: {res['torch_over_ours']:.1f} |
 | (iv) mi.render per light (prb, 1 spp) | {res['mi_render_ms']:.0f} ms | (iv)/(ii) ≥ 15: {res['mi_render_over_ours']:.1f} |
-| first iteration of (ii) (JIT) | {res['first_iter_s']:.2f} s | ≤ 2 s |
+| first iteration of (ii) (JIT), kernel cache warm | {res['first_iter_s']:.2f} s | ≤ 2 s |
+| first iteration of (ii), empty kernel cache (fresh process) | {res['first_iter_cold_s']:.2f} s | ≤ 2 s |
 | peak RSS after (i) + (ii) | {res['peak_rss_mb']:.0f} MB | ≤ 400 MB |
 | peak RSS of the whole script (with torch and mi.render) | {res['peak_rss_all_mb']:.0f} MB | |
 """

@@ -202,15 +202,15 @@ def test06_smoke_recovery_with_known_lights(rng):
     r = DeferredRenderer(scene, gb)
     imgs = np.clip(r.render_images(gt, lights, 5.0), 0, 1)
     target = r.make_target(imgs)
-    vis = r.visibility(as_points(lights))
+    vis = r.visibility(as_points(lights), per_light=True)
     init = SVBRDFMaps.constant(gb, diffuse=(0.3, 0.3, 0.3), specular=(0.1, 0.1, 0.1), roughness=0.4)
     clamp01 = lambda x: dr.clip(x, 0.0, 1.0)
     opt = Adam({"diffuse": init.diffuse}, lr=2e-2, beta1=0.9, project={"diffuse": clamp01})
     L = as_points(lights)
-    for _ in range(150):
+    for _ in range(150):     # the optimisation loop's path: fused loss_grad + Adam
         m = SVBRDFMaps(opt["diffuse"], init.specular, init.roughness, init.detail_normal, init.base_normal)
-        dr.backward(r.loss(r.shade(m, L, 5.0, vis), target))
-        opt.step()
+        _, g = r.loss_grad(m, L, 5.0, target, vis, wrt=("diffuse",))
+        opt.step(grads=g)
     est = np.asarray(opt["diffuse"]).T
     true = np.asarray(gt.diffuse).T
     rmse = float(np.sqrt(np.mean((est - true) ** 2)))
@@ -254,3 +254,38 @@ def test08_bad_input_gets_named_errors(tmp_path, rng):
         SVBRDFMaps.from_images(gb, np.abs(np.nan_to_num(kd)), ks, -a)
     with pytest.raises(GeometryError, match="depth.*camera"):
         load_geometry(depth=np.ones((8, 9)), camera=cam)
+
+
+#: relative agreement of the fused, frozen loss_grad with reverse-mode AD of shade + loss
+FUSED_RTOL = 1e-4
+
+
+def test09_fused_loss_grad_matches_reverse_mode_of_shade_and_loss(rng):
+    gb, scene, maps, lights, _ = _ad_setup(rng, H=32, W=32)
+    r = DeferredRenderer(scene, gb)
+    kd, ks, a, nd = random_maps(rng, 32, 32)
+    gt = SVBRDFMaps.from_images(gb, kd, ks, a, nd)
+    imgs = r.render_images(gt, lights, 5.0)
+    imgs[0, 16, 16] = 1.0                     # a saturated pixel is excluded in both paths
+    target = r.make_target(np.clip(imgs, 0, 1))
+    L, I = as_points(lights + 0.03), mi.Float(4.5)
+    params = dict(maps.items(), lights=L, intensity=I)
+    dr.enable_grad(*params.values())
+    m = SVBRDFMaps(*[params[k] for k in ("diffuse", "specular", "roughness", "detail_normal", "base_normal")])
+    ref_loss = r.loss(r.shade(m, L, I, r.visibility(L)), target)
+    dr.backward(ref_loss)
+    vis = r.visibility(L, per_light=True)
+    for _ in range(3):                        # the recording, then replays of it
+        loss, g = r.loss_grad(m, L, I, target, vis, wrt=tuple(params))
+    assert abs(float(loss[0]) - float(ref_loss[0])) <= FUSED_RTOL * float(ref_loss[0])
+    for k, x in params.items():
+        want, got = np.asarray(dr.grad(x)), np.asarray(g[k])
+        assert np.abs(want).max() > 0, k
+        assert np.abs(got - want).max() <= FUSED_RTOL * np.abs(want).max(), k
+    # a subset of parameters, and a replay that sees new values
+    loss2, g2 = r.loss_grad(m, L, 2.0 * I[0], target, vis, wrt=("diffuse",))
+    assert set(g2) == {"diffuse"} and float(loss2[0]) != float(loss[0])
+    with pytest.raises(ValueError, match="wrt.*albedo"):
+        r.loss_grad(m, L, I, target, vis, wrt=("albedo",))
+    with pytest.raises(ValueError, match="target"):
+        r.loss_grad(m, as_points(lights[:2]), I, target, vis[:2])

@@ -104,11 +104,11 @@ def test05_interrupted_fit_resumes_from_its_checkpoint(scan48, tmp_path, monkeyp
     real_step = optim.Adam.step
     calls = {"n": 0}
 
-    def flaky(self, keys=None):
+    def flaky(self, keys=None, grads=None):
         calls["n"] += 1
         if calls["n"] == 45:
             raise KeyboardInterrupt
-        return real_step(self, keys)
+        return real_step(self, keys, grads)
     monkeypatch.setattr(optim.Adam, "step", flaky)
     with pytest.raises(KeyboardInterrupt):
         run_fit(scan48, out, no_latent(), progress=False, quiet=True)
@@ -118,7 +118,7 @@ def test05_interrupted_fit_resumes_from_its_checkpoint(scan48, tmp_path, monkeyp
         assert int(f["__iteration__"]) == 40
     monkeypatch.setattr(optim.Adam, "step", real_step)
     calls["n"] = 0
-    monkeypatch.setattr(optim.Adam, "step", lambda self, keys=None: (calls.__setitem__("n", calls["n"] + 1), real_step(self, keys))[1])
+    monkeypatch.setattr(optim.Adam, "step", lambda self, keys=None, grads=None: (calls.__setitem__("n", calls["n"] + 1), real_step(self, keys, grads))[1])
     res, _ = run_fit(scan48, out, no_latent(), resume=True, progress=False, quiet=True)
     assert calls["n"] == 20, "resume must run only the remaining 20 iterations"
     assert res.records[0].iterations == 60 and out.is_dir() and not state.exists()

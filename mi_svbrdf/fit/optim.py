@@ -43,6 +43,7 @@ class Adam:
         dr.eval(self.params, self.m, self.v)
         for x in self.params.values():
             dr.enable_grad(x)
+        self._update = self._make_update()
 
     def keys(self):
         return self.params.keys()
@@ -56,30 +57,50 @@ class Adam:
         dr.enable_grad(value)
         self.params[key] = value
 
-    def step(self, keys=None):
-        """One Adam step on ``keys`` (default: all) from the gradients accumulated by backward."""
+    def step(self, keys=None, grads: dict | None = None):
+        """One Adam step on ``keys`` (default: all, or the keys of ``grads``).
+
+        The gradients are those accumulated by ``dr.backward``, or given explicitly as ``grads``
+        (name → array, e.g. from :meth:`DeferredRenderer.loss_grad`)."""
         import drjit as dr
         import mitsuba as mi
         self.t += 1
         b1, b2 = self.beta1, self.beta2
         # bias-corrected step size, opaque so the kernel does not change between iterations
         scale = dr.opaque(mi.Float, self.lr * np.sqrt(1 - b2 ** self.t) / (1 - b1 ** self.t))
-        out = []
-        for k in (self.params.keys() if keys is None else keys):
-            x = self.params[k]
-            g = dr.grad(x)
-            m = b1 * self.m[k] + (1 - b1) * g
-            v = b2 * self.v[k] + (1 - b2) * dr.square(g)
-            new = dr.detach(x) - (scale * self.lr_scale.get(k, 1.0)) * m / (dr.sqrt(v) + self.eps)
-            if k in self.project:
-                new = self.project[k](new)
-            new = type(x)(new)
-            self.m[k], self.v[k], self.params[k] = m, v, new
-            out += [m, v, new]
-        dr.schedule(out)
-        dr.eval()
-        for k in (self.params.keys() if keys is None else keys):
-            dr.enable_grad(self.params[k])
+        if keys is None:
+            keys = list(self.params.keys() if grads is None else grads.keys())
+        keys = tuple(keys)
+        g = {k: (dr.grad(self.params[k]) if grads is None else grads[k]) for k in keys}
+        sub = lambda d: {k: d[k] for k in keys}
+        det = {k: type(self.params[k])(dr.detach(self.params[k])) for k in keys}
+        new, m, v = self._update(det, sub(self.m), sub(self.v), g, scale)
+        self.params.update(new)
+        self.m.update(m)
+        self.v.update(v)
+        if grads is None:
+            for k in keys:
+                dr.enable_grad(self.params[k])
+
+    def _make_update(self):
+        """The update of every parameter in one kernel, as a ``dr.freeze`` recording (replayed
+        without Python tracing; re-recorded per set of keys). Pure: all arrays are arguments."""
+        import drjit as dr
+        b1, b2, eps = self.beta1, self.beta2, self.eps
+        lr_scale, project = dict(self.lr_scale), dict(self.project)
+
+        def update(x, m, v, g, scale):
+            out_x, out_m, out_v = {}, {}, {}
+            for k in x:
+                mk = b1 * m[k] + (1 - b1) * g[k]
+                vk = b2 * v[k] + (1 - b2) * dr.square(g[k])
+                nk = x[k] - (scale * lr_scale.get(k, 1.0)) * mk / (dr.sqrt(vk) + eps)
+                if k in project:
+                    nk = project[k](nk)
+                out_x[k], out_m[k], out_v[k] = type(x[k])(nk), mk, vk
+            dr.eval(out_x, out_m, out_v)
+            return out_x, out_m, out_v
+        return dr.freeze(update)
 
     def zero_grad(self):
         import drjit as dr

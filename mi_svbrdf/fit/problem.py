@@ -34,9 +34,10 @@ class FitProblem:
     def count(self) -> int:
         return int(self.images.shape[0])
 
-    def visibility(self, lights):
-        """Detached shadow visibility of every lane under ``lights`` (N, 3)."""
-        return self.renderer.visibility(as_points(lights))
+    def visibility(self, lights, per_light: bool = True):
+        """Detached shadow visibility under ``lights`` (N, 3): N width-P arrays (the form
+        :meth:`DeferredRenderer.loss_grad` takes), or one of width N·P."""
+        return self.renderer.visibility(as_points(lights), per_light=per_light)
 
     def maps_from_images(self, maps: dict) -> SVBRDFMaps:
         return SVBRDFMaps.from_images(self.gbuffer, maps["diffuse"], maps["specular"],

@@ -45,7 +45,9 @@ class ClassicConfig(RefineConfig):
 
 def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_maps, cfg,
          name: str, lights_key_known, progress: bool, checkpoint: Checkpoint | None,
-         stop=None) -> tuple:
+         stop=None, renames: dict | None = None) -> tuple:
+    """The Adam loop both stages share. ``renames`` maps a parameter name to the renderer
+    parameter (:data:`mi_svbrdf.render.deferred.GRAD_KEYS`) that carries its gradient."""
     import drjit as dr
     import mitsuba as mi
     r, target = problem.renderer, problem.target
@@ -59,8 +61,11 @@ def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_
                              "m": {k[2:]: v for k, v in arrays.items() if k.startswith("m_")},
                              "v": {k[2:]: v for k, v in arrays.items() if k.startswith("v_")}})
     lights_of = lambda: opt["lights"] if "lights" in opt.params else lights_key_known
-    intensity_of = lambda: opt["intensity"] if "intensity" in opt.params else dr.opaque(mi.Float, problem.intensity)
+    known_intensity = dr.opaque(mi.Float, problem.intensity)
+    intensity_of = lambda: opt["intensity"] if "intensity" in opt.params else known_intensity
     vis = problem.visibility(np.asarray(lights_of()).T)
+    renames = dict(renames or {})
+    wrt = {renames.get(k, k): k for k in opt.params}
     t0 = time.time()
     sample_every = max(1, cfg.iterations // max(cfg.light_samples, 1))
     rec.lights.append(np.asarray(lights_of()).T.copy())
@@ -70,9 +75,8 @@ def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_
         for it in range(start, cfg.iterations):
             if "lights" in opt.params and it % cfg.shadow_every == 0 and it > start:
                 vis = problem.visibility(np.asarray(opt["lights"]).T)
-            loss = r.loss(r.shade(make_maps(opt), lights_of(), intensity_of(), vis), target)
-            dr.backward(loss)
-            opt.step()
+            loss, g = r.loss_grad(make_maps(opt), lights_of(), intensity_of(), target, vis, wrt=tuple(wrt))
+            opt.step(grads={wrt[k]: v for k, v in g.items()})
             lv = float(loss[0])
             if not np.isfinite(lv):
                 raise FloatingPointError(f"{name}: the loss became {lv} at iteration {it}")
@@ -151,7 +155,7 @@ def classic(problem: FitProblem, maps: SVBRDFMaps, lights: np.ndarray, config: C
         return (a - b) < cfg.min_improvement * a
 
     opt, rec = _run(problem, params, project, {"lights": cfg.light_lr_scale}, make, cfg, "classic",
-                    L, progress, checkpoint, stop=stalled)
+                    L, progress, checkpoint, stop=stalled, renames={"normal": "base_normal"})
     out_lights = np.asarray(opt["lights"]).T.copy() if cfg.optimize_lights else np.asarray(lights)
     I = float(opt["intensity"][0]) if cfg.optimize_intensity else problem.intensity
     return make(opt), out_lights, I, rec

@@ -47,26 +47,32 @@ def fresnel_schlick(ks, cos_vh):
     return ks + (1.0 - ks) * (m2 * m2 * m)
 
 
+def brdf_cos_from_cosines(nv, nw, nh, vh, kd, ks, alpha, scale=None):
+    """``f · max(n·w, 0)`` (times ``scale`` when given) from the four cosines n·v, n·w, n·h and
+    v·h; 0 where ``n·v ≤ 0`` or ``n·w ≤ 0``. The one place the model's terms are combined:
+    :func:`brdf_cos` and :func:`shade_point_light` only differ in how they get the cosines."""
+    alpha = clamp_alpha(alpha)
+    nw_c = dr.maximum(nw, 0.0)
+    nv_c = dr.maximum(nv, 1e-7)
+    D = ggx_D(nh, alpha)
+    F = fresnel_schlick(ks, vh)
+    # D F G / (4 nw nv) * nw  ==  D F (G1(nw)/nw) (G1(nv)/nv) nw / 4
+    spec = D * smith_G1_over_cos(nw_c, alpha) * smith_G1_over_cos(nv_c, alpha) * (0.25 * nw_c)
+    diff = nw_c * dr.inv_pi
+    if scale is not None:            # scalar factors first: two products per pixel, not six
+        spec, diff = spec * scale, diff * scale
+    value = kd * diff + F * spec
+    return dr.select((nv > 0.0) & (nw > 0.0), value, 0.0)
+
+
 def brdf_cos(n, v, w, kd, ks, alpha):
     """``f(v, w) · max(n·w, 0)`` for unit vectors ``n``, ``v``, ``w``; 0 where ``n·v ≤ 0``.
 
     ``kd`` and ``ks`` are colours, ``alpha`` the (unclamped) roughness. This is the quantity the
     BSDF plugin's ``eval`` returns and the deferred renderer multiplies by ``I / d²``.
     """
-    alpha = clamp_alpha(alpha)
-    nv = dr.dot(n, v)
-    nw = dr.dot(n, w)
-    nw_c = dr.maximum(nw, 0.0)
-    nv_c = dr.maximum(nv, 1e-7)
     h = dr.normalize(v + w)
-    nh = dr.dot(n, h)
-    vh = dr.dot(v, h)
-    D = ggx_D(nh, alpha)
-    F = fresnel_schlick(ks, vh)
-    # D F G / (4 nw nv) * nw  ==  D F (G1(nw)/nw) (G1(nv)/nv) nw / 4
-    spec = D * smith_G1_over_cos(nw_c, alpha) * smith_G1_over_cos(nv_c, alpha) * (0.25 * nw_c)
-    value = kd * (nw_c * dr.inv_pi) + F * spec
-    return dr.select((nv > 0.0) & (nw > 0.0), value, 0.0)
+    return brdf_cos_from_cosines(dr.dot(n, v), dr.dot(n, w), dr.dot(n, h), dr.dot(v, h), kd, ks, alpha)
 
 
 def shade_point_light(p, camera, light, n, kd, ks, alpha, intensity):
@@ -74,9 +80,18 @@ def shade_point_light(p, camera, light, n, kd, ks, alpha, intensity):
 
     ``p`` surface points, ``camera`` the camera centre, ``light`` light positions (any of these may
     broadcast), ``n`` the composed unit normal.
+
+    The renderer evaluates this N times per pixel, so the half vector is never formed: with
+    ``t = light − p`` and unit ``v``, ``n·w = n·t / |t|``, ``|v + w|² = 2 + 2 v·w``,
+    ``n·h = (n·v + n·w) / |v + w|`` and ``v·h = (1 + v·w) / |v + w|``.
     """
     to_light = light - p
     d2 = dr.squared_norm(to_light)
-    w = to_light * dr.rsqrt(d2)
+    inv_d = dr.rsqrt(d2)
     v = dr.normalize(camera - p)
-    return brdf_cos(n, v, w, kd, ks, alpha) * (intensity / d2)
+    nv = dr.dot(n, v)
+    nw = dr.dot(n, to_light) * inv_d
+    vw = dr.dot(v, to_light) * inv_d
+    inv_h = dr.rsqrt(dr.maximum(2.0 + 2.0 * vw, 1e-12))
+    return brdf_cos_from_cosines(nv, nw, (nv + nw) * inv_h, (1.0 + vw) * inv_h, kd, ks, alpha,
+                                 scale=intensity / d2)

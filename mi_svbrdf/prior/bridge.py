@@ -1,17 +1,26 @@
 """The torch ↔ Dr.Jit bridge: decoded maps (torch) into the deferred renderer (Dr.Jit).
 
-:func:`make_render_loss` returns a torch-callable function, wrapped with
-``@dr.wrap(source="torch", target="drjit")``, that takes channel-major, contiguous torch tensors
-of the object pixels and returns the masked log-L1 loss as a scalar computed inside Dr.Jit.
-Gradients flow back to every torch input (maps, base normals, lights, intensity).
+:func:`make_render_loss` returns a torch-callable function (a ``torch.autograd.Function``) that
+takes channel-major, contiguous torch tensors of the object pixels and returns the masked log-L1
+loss computed inside Dr.Jit by :meth:`DeferredRenderer.loss_grad`. That call produces the loss
+and the gradients of every input torch asks for in one fused, frozen Dr.Jit step; torch's
+backward then only scales them by the incoming gradient. Gradients flow back to every torch
+input (maps, base normals, lights, intensity).
 """
 from __future__ import annotations
 
+import numpy as np
+
 from ..render import DeferredRenderer, SVBRDFMaps, Target
+
+#: Rows of the ``(10, P)`` decoded-maps tensor the bridge takes.
+ROWS = {"detail_normal": slice(0, 3), "diffuse": slice(3, 6), "roughness": slice(6, 7),
+        "specular": slice(7, 10)}
 
 
 class VisibilityHolder:
-    """The shadow visibility the bridge multiplies in (refreshed by the caller, detached)."""
+    """The shadow visibility the bridge multiplies in (refreshed by the caller, detached):
+    N per-light arrays (``renderer.visibility(lights, per_light=True)``), or one of width N·P."""
 
     def __init__(self, vis=None):
         self.vis = vis
@@ -21,29 +30,56 @@ def make_render_loss(renderer: DeferredRenderer, target: Target, visibility: Vis
     """Build ``loss(maps, base_normal, lights, intensity) -> torch scalar (1,)``.
 
     Args (of the returned function, torch float32 tensors):
-        maps: ``(10, P)`` channel-major, contiguous: n_d xyz, k_d rgb, α, k_s rgb.
+        maps: ``(10, P)`` channel-major: n_d xyz, k_d rgb, α, k_s rgb.
         base_normal: ``(3, P)`` unit world-space base normals.
         lights: ``(N, 3)`` light positions.
         intensity: ``(1,)`` flash intensity.
     """
-    import drjit as dr
-    import mitsuba as mi
-    P = renderer.P
+    import torch
 
-    @dr.wrap(source="torch", target="drjit")
-    def render_loss(maps, base_normal, lights, intensity):
-        flat = maps.array
-        idx = dr.arange(mi.UInt32, P)
-        ch = lambda c: dr.gather(mi.Float, flat, idx + c * P)
-        nb = base_normal.array
-        nbc = lambda c: dr.gather(mi.Float, nb, idx + c * P)
-        m = SVBRDFMaps(diffuse=mi.Color3f(ch(3), ch(4), ch(5)),
-                       specular=mi.Color3f(ch(7), ch(8), ch(9)),
-                       roughness=ch(6),
-                       detail_normal=mi.Vector3f(ch(0), ch(1), ch(2)),
-                       base_normal=mi.Vector3f(nbc(0), nbc(1), nbc(2)))
-        L = dr.unravel(mi.Point3f, lights.array)
-        value = renderer.shade(m, L, intensity.array, visibility.vis)
-        return renderer.loss(value, target)
+    def to_dr(x, T):
+        import mitsuba as mi
+        a = np.ascontiguousarray(x.detach().cpu().numpy(), dtype=np.float32)
+        return mi.Float(a.reshape(-1)) if T is None else T(a)
 
-    return render_loss
+    class _RenderLoss(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, maps, base_normal, lights, intensity):
+            import mitsuba as mi
+            if maps.shape != (10, renderer.P) or base_normal.shape != (3, renderer.P):
+                raise ValueError(f"maps/base_normal: expected (10, {renderer.P}) and (3, {renderer.P}), "
+                                 f"got {tuple(maps.shape)} and {tuple(base_normal.shape)}")
+            m = SVBRDFMaps(diffuse=to_dr(maps[ROWS["diffuse"]], mi.Color3f),
+                           specular=to_dr(maps[ROWS["specular"]], mi.Color3f),
+                           roughness=to_dr(maps[6], None),
+                           detail_normal=to_dr(maps[ROWS["detail_normal"]], mi.Vector3f),
+                           base_normal=to_dr(base_normal, mi.Vector3f))
+            L = to_dr(lights.T, mi.Point3f)
+            vis = visibility.vis
+            if vis is not None and not isinstance(vis, (list, tuple)):
+                vis = renderer.split_lanes(vis, lights.shape[0])
+            need_maps, need_nb, need_l, need_i = ctx.needs_input_grad
+            wrt = ((tuple(ROWS) if need_maps else ()) + (("base_normal",) if need_nb else ()) +
+                   (("lights",) if need_l else ()) + (("intensity",) if need_i else ()))
+            loss, g = renderer.loss_grad(m, L, to_dr(intensity, None), target, vis, wrt=wrt)
+            grads = [None] * 4
+            if need_maps:
+                gm = torch.empty(10, renderer.P)
+                for k, rows in ROWS.items():
+                    gm[rows] = torch.from_numpy(np.asarray(g[k], np.float32).reshape(rows.stop - rows.start, -1))
+                grads[0] = gm
+            if need_nb:
+                grads[1] = torch.from_numpy(np.asarray(g["base_normal"], np.float32))
+            if need_l:
+                grads[2] = torch.from_numpy(np.ascontiguousarray(np.asarray(g["lights"], np.float32).T))
+            if need_i:
+                grads[3] = torch.from_numpy(np.asarray(g["intensity"], np.float32).reshape(1))
+            ctx.grads = grads
+            return torch.tensor([float(loss[0])], dtype=torch.float32)
+
+        @staticmethod
+        def backward(ctx, grad_out):
+            s = grad_out.reshape(())
+            return tuple(None if g is None else g * s for g in ctx.grads)
+
+    return _RenderLoss.apply

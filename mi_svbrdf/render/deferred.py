@@ -1,12 +1,20 @@
 """The deferred multi-light renderer: the optimisation loop's renderer.
 
-Camera rays are traced once into a :class:`GBuffer`. Each iteration then shades all ``N`` lights
-for all ``P`` object pixels in one vectorised Dr.Jit computation of width ``N·P`` (light-major:
-lane ``i`` is light ``i // P``, pixel ``i % P``) with the model of :mod:`mi_svbrdf.model` — the
-same functions the ``svbrdf`` BSDF evaluates. Light positions and intensity are ordinary
-differentiable Dr.Jit arrays here (Mitsuba's ``point`` emitter does not differentiate its
-position). Shadow visibility comes from shadow rays against the geometry; it is detached from AD
-and refreshed by the caller on a schedule.
+Camera rays are traced once into a :class:`GBuffer`. Shading uses the model of
+:mod:`mi_svbrdf.model` — the same functions the ``svbrdf`` BSDF evaluates — in two forms:
+
+* :meth:`DeferredRenderer.shade` shades all ``N`` lights for all ``P`` object pixels in one
+  computation of width ``N·P`` (light-major: lane ``i`` is light ``i // P``, pixel ``i % P``).
+  It returns the lanes, takes ordinary AD, and serves rendering and validation.
+* :meth:`DeferredRenderer.loss_grad`, the optimisation loop's path, returns the loss *and* its
+  gradients from one kernel of width ``P`` in which the ``N`` lights are unrolled. Map gradients
+  then add up inside the kernel instead of through a scatter over ``N·P`` lanes, the forward
+  values are computed in the same kernel as the backward pass, and the whole step is a
+  ``dr.freeze`` recording that is replayed without Python tracing.
+
+Light positions and intensity are ordinary differentiable Dr.Jit arrays here (Mitsuba's
+``point`` emitter does not differentiate its position). Shadow visibility comes from shadow rays
+against the geometry; it is detached from AD and refreshed by the caller on a schedule.
 """
 from __future__ import annotations
 
@@ -37,6 +45,15 @@ def as_points(lights):
     return mi.Point3f(np.ascontiguousarray(a.T))
 
 
+#: Parameters :meth:`DeferredRenderer.loss_grad` can differentiate.
+GRAD_KEYS = ("diffuse", "specular", "roughness", "detail_normal", "base_normal", "lights", "intensity")
+#: The map parameters among :data:`GRAD_KEYS`.
+MAP_KEYS = GRAD_KEYS[:5]
+#: Lights per kernel in :meth:`DeferredRenderer.loss_grad`. Measured at 256², 25 lights, 2
+#: cores: 1 kernel of 25 lights compiles in 3.6 s; chunks of 5 compile one small kernel.
+LIGHTS_PER_KERNEL = 5
+
+
 @dataclass
 class Target:
     """Observed images compacted to the renderer's lanes (light-major, width N·P)."""
@@ -51,6 +68,10 @@ class Target:
     """``mi.Float`` (width 1, opaque): 1 / (3 · number of unsaturated lanes)."""
     count: int
     """Number of lights N."""
+    shifted_per_light: list = None
+    """N ``mi.Color3f`` of width P: images + 0.01 split per light (for :meth:`loss_grad`)."""
+    weight_per_light: list = None
+    """N ``mi.Float`` of width P: :attr:`weight` split per light."""
 
 
 class DeferredRenderer:
@@ -73,6 +94,9 @@ class DeferredRenderer:
         self._eps = SHADOW_EPS * (1.0 + float(dr.max(dr.abs(mi.ScalarVector3f(bbox.max)))) +
                                   float(dr.max(dr.abs(mi.ScalarVector3f(bbox.min)))))
         self._lanes = {}
+        self._frozen = {}
+        self._zero_index = dr.zeros(mi.UInt32, self.P)
+        dr.make_opaque(self._zero_index)
 
     # ------------------------------------------------------------------ lanes
     def lanes(self, n: int):
@@ -122,8 +146,9 @@ class DeferredRenderer:
             value = value * visibility
         return value
 
-    def visibility(self, lights):
-        """Shadow-ray visibility (1 lit, 0 shadowed) of every lane, detached, width N·P."""
+    def visibility(self, lights, per_light: bool = False):
+        """Shadow-ray visibility (1 lit, 0 shadowed), detached: one ``mi.Float`` of width N·P
+        (every lane), or with ``per_light`` a list of N width-P arrays (for :meth:`loss_grad`)."""
         import drjit as dr
         import mitsuba as mi
         with dr.suspend_grad():
@@ -143,7 +168,7 @@ class DeferredRenderer:
             occluded = self.scene.ray_test(ray)
             vis = dr.select(occluded, 0.0, 1.0)
             dr.eval(vis)
-        return vis
+        return self.split_lanes(vis, n) if per_light else vis
 
     # ------------------------------------------------------------------ targets and loss
     def make_target(self, images, saturation: float = SATURATION) -> Target:
@@ -165,8 +190,13 @@ class DeferredRenderer:
         norm = dr.opaque(mi.Float, 1.0 / (3.0 * count))
         images = mi.Color3f(np.ascontiguousarray(flat.T))
         log_images = dr.log(images + LOG_EPS)
-        dr.eval(log_images)
-        return Target(images=images, log_images=log_images, weight=mi.Float(w), norm=norm, count=n)
+        P = self.P
+        shifted = (flat + LOG_EPS).astype(np.float32)
+        shifted_per_light = [mi.Color3f(np.ascontiguousarray(shifted[i * P:(i + 1) * P].T)) for i in range(n)]
+        weight_per_light = [mi.Float(w[i * P:(i + 1) * P]) for i in range(n)]
+        dr.eval(log_images, shifted_per_light, weight_per_light)
+        return Target(images=images, log_images=log_images, weight=mi.Float(w), norm=norm, count=n,
+                      shifted_per_light=shifted_per_light, weight_per_light=weight_per_light)
 
     def loss(self, value, target: Target):
         """Masked log-L1: mean |log(x + 0.01) − log(y + 0.01)| over unsaturated lanes (a width-1
@@ -175,6 +205,93 @@ class DeferredRenderer:
         diff = dr.abs(dr.log(value + LOG_EPS) - target.log_images)
         per_lane = (diff[0] + diff[1] + diff[2]) * target.weight
         return dr.sum(per_lane) * target.norm
+
+    def split_lanes(self, lanes, n: int) -> list:
+        """A width-``n·P`` lane array (e.g. :meth:`visibility`) → ``n`` evaluated width-P arrays."""
+        import drjit as dr
+        import mitsuba as mi
+        idx = dr.arange(mi.UInt32, self.P)
+        out = [dr.gather(type(lanes), lanes, idx + i * self.P) for i in range(n)]
+        dr.eval(out)
+        return out
+
+    # ------------------------------------------------------------------ fused loss and gradient
+    def loss_grad(self, maps: SVBRDFMaps, lights, intensity, target: Target, visibility=None,
+                  wrt=MAP_KEYS):
+        """The masked log-L1 loss and its gradients, without a Dr.Jit AD graph left behind.
+
+        One kernel of width P evaluates all N lights (unrolled), the per-pixel loss, and the
+        reverse-mode derivatives of the parameters in ``wrt``; the step is recorded once with
+        ``dr.freeze`` per (N, ``wrt``, shadows on/off) and then replayed.
+
+        Args:
+            maps: the SVBRDF on the object pixels (values are detached).
+            lights: ``mi.Point3f`` of width N.
+            intensity: ``mi.Float`` of width 1 (or a float).
+            target: from :meth:`make_target`, with N lights.
+            visibility: None, or N width-P ``mi.Float`` arrays (:meth:`split_lanes` of
+                :meth:`visibility`).
+            wrt: names from :data:`GRAD_KEYS` to differentiate.
+
+        Returns:
+            ``(loss, grads)``: a width-1 ``mi.Float`` and a dict name → gradient (same types as
+            the inputs).
+        """
+        import drjit as dr
+        import mitsuba as mi
+        bad = set(wrt) - set(GRAD_KEYS)
+        if bad:
+            raise ValueError(f"wrt: unknown parameters {sorted(bad)} (expected names from {GRAD_KEYS})")
+        wrt = tuple(k for k in GRAD_KEYS if k in wrt)
+        lights = as_points(lights)
+        n = dr.width(lights)
+        if target.count != n or target.shifted_per_light is None:
+            raise ValueError(f"target: has {target.count} lights, the lights have {n}")
+        if visibility is not None and len(visibility) != n:
+            raise ValueError(f"visibility: expected {n} per-light arrays, got {len(visibility)}")
+        if not isinstance(intensity, mi.Float):
+            intensity = dr.opaque(mi.Float, float(intensity))
+        key = (n, wrt, visibility is not None)
+        fn = self._frozen.get(key)
+        if fn is None:
+            fn = self._frozen[key] = dr.freeze(_loss_grad_kernel)
+        det = lambda x: type(x)(dr.detach(x))
+        params = {k: det(v) for k, v in maps.items()}
+        params["lights"] = det(lights)
+        params["intensity"] = det(intensity)
+        dr.make_opaque(params)
+        shifted, weight = list(target.shifted_per_light), list(target.weight_per_light)
+        vis = None if visibility is None else list(visibility)
+        C = LIGHTS_PER_KERNEL
+        chunks = -(-n // C)
+        if chunks * C > n:                   # pad with weight-0 lights
+            pad = self._padding()
+            shifted += [pad["one"]] * (chunks * C - n)
+            weight += [pad["zero"]] * (chunks * C - n)
+            if vis is not None:
+                vis += [pad["zero"]] * (chunks * C - n)
+        offsets = self._offsets(chunks)
+        loss, grads = fn(wrt, params, vis, self.gb.positions, self.camera_origin, self._zero_index,
+                         offsets, shifted, weight, target.norm)
+        return loss, grads
+
+    def _padding(self):
+        import drjit as dr
+        import mitsuba as mi
+        if "pad" not in self._lanes:
+            one, zero = dr.full(mi.Color3f, 1.0, self.P), dr.zeros(mi.Float, self.P)
+            dr.make_opaque(one, zero)
+            self._lanes["pad"] = {"one": one, "zero": zero}
+        return self._lanes["pad"]
+
+    def _offsets(self, chunks: int) -> list:
+        """Opaque width-1 light offsets of the chunks (opaque so every chunk is the same kernel)."""
+        import drjit as dr
+        import mitsuba as mi
+        key = ("offsets", chunks)
+        if key not in self._lanes:
+            self._lanes[key] = [dr.opaque(mi.UInt32, c * LIGHTS_PER_KERNEL) for c in range(chunks)]
+        return self._lanes[key]
 
     # ------------------------------------------------------------------ images
     def to_images(self, value, n: int) -> np.ndarray:
@@ -193,6 +310,88 @@ class DeferredRenderer:
             vis = self.visibility(lights) if shadows else None
             val = self.shade(maps, lights, float(intensity), vis)
         return self.to_images(val, dr.width(lights))
+
+
+def _loss_grad_kernel(wrt, params, visibility, positions, camera, zero_index, chunk_offsets,
+                      shifted_target, weight, norm):
+    """The body :meth:`DeferredRenderer.loss_grad` freezes. Every array comes in as an argument
+    (nothing from closures), so a replay sees the current values.
+
+    The (padded) lights are shaded in chunks of :data:`LIGHTS_PER_KERNEL`, one kernel per chunk.
+    Every chunk kernel is the same code (its light offset is an opaque input, the gradients and
+    the per-pixel loss it adds to are evaluated arrays), so LLVM compiles one small kernel instead
+    of one with all N lights unrolled; padded lights have weight 0.
+
+    Per light and pixel the loss term is evaluated with one logarithm instead of three, by
+    ``Σ_c |log(x_c + ε) − log(y_c + ε)| = log Π_c max(a_c, 1/a_c)`` with
+    ``a_c = (x_c + ε) / (y_c + ε)``: the same value (to float32 rounding) and the same gradient
+    ``sign(x_c − y_c) / (x_c + ε)``, at a third of the cost of the logarithms, which dominated the
+    kernel. Each factor is at most (x + ε)/ε, so the product of three cannot overflow for pixel
+    values below 10⁵."""
+    import drjit as dr
+    import mitsuba as mi
+    P = dr.width(positions)
+    n_lights = dr.width(params["lights"])
+    expand = dr.ReduceMode.Expand
+    for k in wrt:
+        dr.enable_grad(params[k])
+        if k in ("base_normal", "detail_normal"):
+            continue
+        zero = dr.zeros(type(params[k]), dr.width(params[k]))
+        dr.make_opaque(zero)
+        dr.set_grad(params[k], zero)
+    lane_loss = dr.zeros(mi.Float, P)
+    dr.make_opaque(lane_loss)
+    # The composed normal is evaluated once, and the chunks differentiate with respect to that
+    # array; one small kernel then carries its gradient back to n_b and n_d.
+    n_graph = compose_normal(params["base_normal"], params["detail_normal"])
+    n_world = mi.Vector3f(dr.detach(n_graph))
+    dr.make_opaque(n_world)
+    normal_grad = "base_normal" in wrt or "detail_normal" in wrt
+    if normal_grad:
+        dr.enable_grad(n_world)
+        zero = dr.zeros(mi.Vector3f, P)
+        dr.make_opaque(zero)
+        dr.set_grad(n_world, zero)
+    C = LIGHTS_PER_KERNEL
+    for c, offset in enumerate(chunk_offsets):
+        # A width-P gather (not a broadcast of width 1) keeps the reverse-mode reduction of the
+        # light and intensity gradients inside the kernel, as an expanded scatter-add.
+        intensity = dr.gather(mi.Float, params["intensity"], zero_index, mode=expand)
+        acc = mi.Float(0.0)
+        for j in range(C):
+            i = c * C + j
+            index = dr.minimum(zero_index + offset + j, n_lights - 1)
+            light = dr.gather(mi.Point3f, params["lights"], index, mode=expand)
+            value = shade_point_light(positions, camera, light, n_world, params["diffuse"],
+                                      params["specular"], params["roughness"], intensity)
+            if visibility is not None:
+                value = value * visibility[i]
+            x = dr.detach(value) + LOG_EPS
+            a = x / shifted_target[i]
+            r = dr.maximum(a, dr.rcp(a))
+            term = dr.log(r[0] * r[1] * r[2])
+            if wrt:
+                # the exact derivative on a zero-valued AD term, instead of differentiating the
+                # product, the maximum and the logarithm
+                slope = dr.select(a > 1.0, 1.0, -1.0) * dr.rcp(x)
+                term = term + dr.sum(type(value)(value - dr.detach(value)) * slope)
+            acc = acc + term * weight[i]
+        grads = {}
+        if wrt:
+            dr.set_grad(acc, norm)
+            dr.enqueue(dr.ADMode.Backward, acc)
+            dr.traverse(dr.ADMode.Backward)
+            grads = {k: dr.grad(params[k]) for k in wrt if k not in ("base_normal", "detail_normal")}
+        lane_loss = lane_loss + dr.detach(acc)
+        dr.eval(lane_loss, grads, dr.grad(n_world) if normal_grad else None)
+    if normal_grad:
+        dr.set_grad(n_graph, dr.grad(n_world))
+        dr.enqueue(dr.ADMode.Backward, n_graph)
+        dr.traverse(dr.ADMode.Backward)
+        grads = {k: dr.grad(params[k]) for k in wrt}
+        dr.eval(grads)
+    return dr.sum(lane_loss) * norm, grads
 
 
 def render_images(scene, gbuffer: GBuffer, maps: SVBRDFMaps, lights, intensity: float,
