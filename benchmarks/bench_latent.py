@@ -46,7 +46,7 @@ def main(argv=None):
     model = load_prior(a.prior)
     r = DeferredRenderer(scene, gb)
     target = r.make_target(np.clip(r.render_images(maps, lights, 8.0), 0, 1))
-    vis = VisibilityHolder(r.visibility(lights))
+    vis = VisibilityHolder(r.visibility(lights, per_light=True))
     f = make_render_loss(r, target, vis)
     img = {"diffuse": kd, "specular": ks, "roughness": al, "detail_normal": np.broadcast_to([0, 0, 1.0], kd.shape)}
     z0, _ = encode_maps(model, img, gb.mask)
@@ -60,9 +60,9 @@ def main(argv=None):
     for _ in range(a.iters):
         t0 = time.perf_counter()
         opt.zero_grad(set_to_none=True)
-        m = model.decode(z)[0].reshape(10, -1).index_select(1, idx).contiguous()
+        m = model.decode(z).permute(0, 2, 3, 1).reshape(-1, 10).index_select(0, idx)
         t1 = time.perf_counter()
-        loss = f(m, torch.nn.functional.normalize(nb, dim=0).contiguous(), L, I)
+        loss = f(m, nb * torch.rsqrt((nb * nb).sum(0, keepdim=True)), L, I)
         loss.backward()
         opt.step()
         dr.sync_thread()

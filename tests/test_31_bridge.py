@@ -52,7 +52,7 @@ def test01_gradient_of_rendered_loss_wrt_a_latent_entry_matches_fd():
     I = torch.tensor([5.0], requires_grad=True)
 
     def loss():
-        m = model.decode(z)[0].reshape(10, -1).index_select(1, idx).contiguous()
+        m = model.decode(z).permute(0, 2, 3, 1).reshape(-1, 10).index_select(0, idx)
         return f(m, torch.nn.functional.normalize(nb, dim=0).contiguous(), L, I)
     loss().backward()
     # gradients reach every input

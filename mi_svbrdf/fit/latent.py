@@ -63,7 +63,6 @@ def latent_stage(problem: FitProblem, model, maps_img: dict, lights: np.ndarray,
     Returns (SVBRDFMaps of the object pixels, lights (N, 3), intensity, StageRecord, z).
     """
     import torch
-    import torch.nn.functional as F
     from ..prior.bridge import VisibilityHolder, make_render_loss
     cfg = config or LatentConfig()
     if cfg.threads:
@@ -100,8 +99,10 @@ def latent_stage(problem: FitProblem, model, maps_img: dict, lights: np.ndarray,
     render_loss = make_render_loss(problem.renderer, problem.target, vis)
 
     def decode():
-        m = model.decode(z)[0].reshape(10, -1).index_select(1, idx).contiguous()
-        return m, F.normalize(nb, dim=0).contiguous()
+        # rows of the channels-last output: a view, then a gather of 40-byte rows
+        m = model.decode(z).permute(0, 2, 3, 1).reshape(-1, 10).index_select(0, idx)
+        # (not F.normalize: its reduction over dim 0 costs 6 ms here, this 0.2 ms)
+        return m, nb * torch.rsqrt((nb * nb).sum(0, keepdim=True).clamp_min(1e-12))
 
     t0 = time.time()
     sample_every = max(1, cfg.iterations // max(cfg.light_samples, 1))
@@ -140,7 +141,7 @@ def latent_stage(problem: FitProblem, model, maps_img: dict, lights: np.ndarray,
     import mitsuba as mi
     with torch.no_grad():
         m, n = decode()
-    m, n = m.numpy(), n.numpy()
+    m, n = np.ascontiguousarray(m.numpy().T), n.numpy()
     maps = SVBRDFMaps(diffuse=mi.Color3f(m[3:6]), specular=mi.Color3f(m[7:10]), roughness=mi.Float(m[6]),
                       detail_normal=mi.Vector3f(m[0:3]), base_normal=mi.Vector3f(n))
     return maps, L.detach().numpy().astype(np.float64), float(I.detach()[0]), rec, z.detach()

@@ -91,7 +91,7 @@ def activate(raw: torch.Tensor) -> torch.Tensor:
     """The decoder's last step: 10 raw channels to valid maps (see the module docstring)."""
     pq = raw[:, 0:2]
     n = torch.cat([pq, torch.ones_like(raw[:, 0:1])], 1)
-    n = n / torch.linalg.vector_norm(n, dim=1, keepdim=True)
+    n = n * torch.rsqrt((n * n).sum(1, keepdim=True))     # ≥ 1: the z component is 1
     kd = torch.sigmoid(raw[:, 3:6])
     alpha = ALPHA_MIN + (ALPHA_MAX - ALPHA_MIN) * torch.sigmoid(raw[:, 6:7])
     ks = (1 - kd) * torch.sigmoid(raw[:, 7:10])

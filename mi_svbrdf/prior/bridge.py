@@ -1,7 +1,8 @@
 """The torch ↔ Dr.Jit bridge: decoded maps (torch) into the deferred renderer (Dr.Jit).
 
 :func:`make_render_loss` returns a torch-callable function (a ``torch.autograd.Function``) that
-takes channel-major, contiguous torch tensors of the object pixels and returns the masked log-L1
+takes torch tensors of the object pixels (the decoded maps pixel-major, as rows of the decoder's
+channels-last output) and returns the masked log-L1
 loss computed inside Dr.Jit by :meth:`DeferredRenderer.loss_grad`. That call produces the loss
 and the gradients of every input torch asks for in one fused, frozen Dr.Jit step; torch's
 backward then only scales them by the incoming gradient. Gradients flow back to every torch
@@ -13,7 +14,7 @@ import numpy as np
 
 from ..render import DeferredRenderer, SVBRDFMaps, Target
 
-#: Rows of the ``(10, P)`` decoded-maps tensor the bridge takes.
+#: Columns of the ``(P, 10)`` decoded-maps tensor the bridge takes.
 ROWS = {"detail_normal": slice(0, 3), "diffuse": slice(3, 6), "roughness": slice(6, 7),
         "specular": slice(7, 10)}
 
@@ -30,44 +31,47 @@ def make_render_loss(renderer: DeferredRenderer, target: Target, visibility: Vis
     """Build ``loss(maps, base_normal, lights, intensity) -> torch scalar (1,)``.
 
     Args (of the returned function, torch float32 tensors):
-        maps: ``(10, P)`` channel-major: n_d xyz, k_d rgb, α, k_s rgb.
+        maps: ``(P, 10)`` pixel-major (:data:`ROWS` columns: n_d xyz, k_d rgb, α, k_s rgb), e.g.
+            ``decoded.permute(0, 2, 3, 1).reshape(-1, 10).index_select(0, pixels)``.
         base_normal: ``(3, P)`` unit world-space base normals.
         lights: ``(N, 3)`` light positions.
         intensity: ``(1,)`` flash intensity.
     """
     import torch
 
-    def to_dr(x, T):
+    def to_dr(a, T):
         import mitsuba as mi
-        a = np.ascontiguousarray(x.detach().cpu().numpy(), dtype=np.float32)
+        a = np.ascontiguousarray(a, dtype=np.float32)
         return mi.Float(a.reshape(-1)) if T is None else T(a)
 
     class _RenderLoss(torch.autograd.Function):
         @staticmethod
         def forward(ctx, maps, base_normal, lights, intensity):
             import mitsuba as mi
-            if maps.shape != (10, renderer.P) or base_normal.shape != (3, renderer.P):
-                raise ValueError(f"maps/base_normal: expected (10, {renderer.P}) and (3, {renderer.P}), "
+            if maps.shape != (renderer.P, 10) or base_normal.shape != (3, renderer.P):
+                raise ValueError(f"maps/base_normal: expected ({renderer.P}, 10) and (3, {renderer.P}), "
                                  f"got {tuple(maps.shape)} and {tuple(base_normal.shape)}")
-            m = SVBRDFMaps(diffuse=to_dr(maps[ROWS["diffuse"]], mi.Color3f),
-                           specular=to_dr(maps[ROWS["specular"]], mi.Color3f),
-                           roughness=to_dr(maps[6], None),
-                           detail_normal=to_dr(maps[ROWS["detail_normal"]], mi.Vector3f),
-                           base_normal=to_dr(base_normal, mi.Vector3f))
-            L = to_dr(lights.T, mi.Point3f)
+            cols = maps.detach().cpu().numpy().T          # (10, P) view
+            m = SVBRDFMaps(diffuse=to_dr(cols[ROWS["diffuse"]], mi.Color3f),
+                           specular=to_dr(cols[ROWS["specular"]], mi.Color3f),
+                           roughness=to_dr(cols[6], None),
+                           detail_normal=to_dr(cols[ROWS["detail_normal"]], mi.Vector3f),
+                           base_normal=to_dr(base_normal.detach().cpu().numpy(), mi.Vector3f))
+            L = to_dr(lights.detach().cpu().numpy().T, mi.Point3f)
             vis = visibility.vis
             if vis is not None and not isinstance(vis, (list, tuple)):
                 vis = renderer.split_lanes(vis, lights.shape[0])
             need_maps, need_nb, need_l, need_i = ctx.needs_input_grad
             wrt = ((tuple(ROWS) if need_maps else ()) + (("base_normal",) if need_nb else ()) +
                    (("lights",) if need_l else ()) + (("intensity",) if need_i else ()))
-            loss, g = renderer.loss_grad(m, L, to_dr(intensity, None), target, vis, wrt=wrt)
+            loss, g = renderer.loss_grad(m, L, to_dr(intensity.detach().cpu().numpy(), None), target, vis,
+                                         wrt=wrt)
             grads = [None] * 4
             if need_maps:
-                gm = torch.empty(10, renderer.P)
+                gm = np.empty((renderer.P, 10), np.float32)
                 for k, rows in ROWS.items():
-                    gm[rows] = torch.from_numpy(np.asarray(g[k], np.float32).reshape(rows.stop - rows.start, -1))
-                grads[0] = gm
+                    gm[:, rows] = np.asarray(g[k], np.float32).reshape(rows.stop - rows.start, -1).T
+                grads[0] = torch.from_numpy(gm)
             if need_nb:
                 grads[1] = torch.from_numpy(np.asarray(g["base_normal"], np.float32))
             if need_l:
