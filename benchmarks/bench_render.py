@@ -224,7 +224,10 @@ def main(argv=None):
         body = f"""Command: `.venv/bin/python benchmarks/bench_render.py --write` — {res['date']}, {res['machine']},
 `llvm_ad_rgb`, {a.threads} threads, load average at the end {res['load_average']}.
 256², fov 60°, sphere covering {res['object_fraction']:.0%} of the frame ({res['pixels']} pixels), 25 lights.
-Median ms per iteration (forward + backward + Adam step).
+Median ms per iteration (forward + backward + Adam step). (i) and (ii) run the fitting loop's path,
+`DeferredRenderer.loss_grad`: the lights unrolled 5 per kernel, one logarithm per light and pixel,
+the step recorded once with `dr.freeze`, then the frozen fused Adam. The earlier form (one gather
+kernel over N·P lanes, reverse mode through scatter-adds) measured 49.7 / 67.7 ms on 2026-12-13.
 
 | measure | value | target |
 |---|---|---|

@@ -16,8 +16,10 @@ k ∈ {1, 2, 5, 10, 15, 25, 50} key frames. Every fit is cached as JSON under ``
 its settings, so an interrupted evaluation resumes and a changed setting recomputes.
 
 ``quick`` is the documented 2-core protocol: 6 objects (4 composed, 2 meshes: indices 0, 3, 7,
-11, 15, 17), fitted at 128² (the 256² scans area-downsampled), 1000 + 400 iterations, the baseline
-capped at 1500, and Fig. 8 on one object (15, the bunny) at 500 + 200 iterations.
+11, 15, 17), fitted at 128² (the 256² scans area-downsampled), 1000 latent + 1000 refinement
+iterations (the paper's refinement count; measured on object 00 with known lights, 1000 instead
+of 400 refinement iterations took diff 0.111 → 0.076 and nrm 3.79° → 2.24°), the baseline capped
+at 1500, and Fig. 8 on one object (15, the bunny) at 500 + 500 iterations.
 """
 from __future__ import annotations
 
@@ -81,8 +83,8 @@ class EvalConfig:
     @classmethod
     def quick(cls, **kw) -> "EvalConfig":
         """The 2-core protocol (≈30 minutes): see the module docstring."""
-        base = dict(objects=(0, 3, 7, 11, 15, 17), res=128, iters=(1000, 400), classic_iters=1500,
-                    fig8_objects=(15,), fig8_iters=(500, 200))
+        base = dict(objects=(0, 3, 7, 11, 15, 17), res=128, iters=(1000, 1000), classic_iters=1500,
+                    fig8_objects=(15,), fig8_iters=(500, 500))
         base.update(kw)
         return cls(**base)
 

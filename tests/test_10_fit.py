@@ -192,3 +192,37 @@ def test09_initializer_choice_and_the_scans_geometry(scan48):
     bare = load_scan(scan48)
     bare.mesh = bare.depth = None
     assert initialise(prepare_inputs(bare, cfg), cfg)[1].initializer == "learned"
+
+
+def test10_fixed_lights_do_not_move_in_the_latent_stage_or_the_refinement(scan48):
+    """The collocated frame's flash is a light at the camera that no stage may move."""
+    from mi_svbrdf.fit.latent import latent_stage
+    from mi_svbrdf.fit.problem import build_problem
+    from mi_svbrdf.fit.refine import refine
+    from mi_svbrdf.prior.autoencoder import load_prior
+    from mi_svbrdf.render import SVBRDFMaps, trace_gbuffer
+    scan = load_scan(scan48)
+    scene = load_geometry(mesh=scan.path(scan.mesh))
+    frames = scan.load_frames()[:4]
+    images = np.concatenate([frames, scan.load_collocated()[None]], 0)
+    fixed = np.array([False] * 4 + [True])
+    problem = build_problem(scene, scan.camera, images, scan.intensity, True, fixed_lights=fixed)
+    lights = np.concatenate([scan.lights()[:4] + 0.1, np.asarray(scan.camera.origin)[None]], 0)
+    gb = trace_gbuffer(scene, scan.camera)
+    maps = SVBRDFMaps.constant(gb)
+    _, out, _, _ = refine(problem, maps, lights, RefineConfig(iterations=30), progress=False)
+    assert np.array_equal(out[4], lights[4]) and np.abs(out[:4] - lights[:4]).max() > 1e-3
+    img = maps.to_images(gb)
+    _, out2, _, _, _ = latent_stage(problem, load_prior(), img, lights, LatentConfig(iterations=10),
+                                    progress=False)
+    assert np.allclose(out2[4], lights[4], atol=1e-7) and np.abs(out2[:4] - lights[:4]).max() > 1e-4
+    with pytest.raises(ValueError, match="fixed_lights"):
+        build_problem(scene, scan.camera, images, scan.intensity, True, fixed_lights=fixed[:3])
+
+
+def test11_collocated_frame_is_fitted_but_not_reported(scan48):
+    scan = load_scan(scan48)
+    for on in (True, False):
+        res = fit_scan(scan, no_latent(collocated_frame=on, refine=RefineConfig(iterations=10)),
+                       progress=False)
+        assert res.lights.shape == (25, 3) and all(np.shape(x) == (25, 3) for x in res.records[0].lights)

@@ -110,3 +110,32 @@ def test03_shipped_weights_load_without_network(monkeypatch):
     z = torch.zeros(1, model.config.latent_channels, 2, 2)
     out = model.decode(z)
     assert out.shape == (1, 10, 16, 16) and torch.isfinite(out).all()
+
+
+#: max abs difference between object pixels decoded from a crop of z and from the whole z
+CROP_ATOL = 1e-5
+
+
+def test04_cropped_latent_decodes_object_pixels_exactly():
+    from mi_svbrdf.fit.latent import latent_crop
+    model = load_prior()
+    torch.manual_seed(1)
+    z = 3.0 * torch.randn(1, model.config.latent_channels, 32, 32)
+    mask = np.zeros((256, 256), bool)
+    mask[90:170, 60:150] = True
+    r0, r1, c0, c1 = latent_crop(model, mask, z.shape[2:])
+    assert (r1 - r0) * (c1 - c0) < 0.5 * 32 * 32, "the crop should be much smaller than z"
+    with torch.no_grad():
+        full = model.decode(z)[0]
+        part = model.decode(z[:, :, r0:r1, c0:c1])[0]
+    rows, cols = np.nonzero(mask)
+    a = full[:, rows, cols]
+    b = part[:, rows - 8 * r0, cols - 8 * c0]
+    assert float((a - b).abs().max()) <= CROP_ATOL
+    # the margin is needed: without it the object pixels near the crop's border change
+    t0 = 90 // 8
+    with torch.no_grad():
+        tight = model.decode(z[:, :, t0:r1, c0:c1])[0]
+    d = tight[:, rows - 8 * t0, cols - 8 * c0] - full[:, rows, cols]
+    assert float(d.abs().max()) > 100 * CROP_ATOL
+    assert latent_crop(model, mask, z.shape[2:], crop=False) == (0, 32, 0, 32)

@@ -30,6 +30,11 @@ class LatentConfig(StageConfig):
     iterations."""
     threads: int = 0
     """torch intra-op threads (0: leave torch's setting)."""
+    decode_crop: bool = True
+    """Optimise and decode only the cells of z within the decoder's reach
+    (:meth:`SVBRDFAutoencoder.decoder_reach`) of the object's bounding box. Object pixels decode
+    exactly as from the whole z (the other cells cannot influence them), and the decoder, most of
+    an iteration's cost, runs on less area."""
 
 
 def _pad8(x):
@@ -55,6 +60,20 @@ def encode_maps(model, maps_img: dict, mask: np.ndarray):
         return model.encode(x), (ph, pw)
 
 
+def latent_crop(model, mask: np.ndarray, cells: tuple, crop: bool = True) -> tuple:
+    """Latent cells ``(r0, r1, c0, c1)`` to optimise: the object's bounding box in cells of 8
+    pixels plus the decoder's reach, clipped to the latent of ``cells`` (h, w); everything when
+    ``crop`` is False."""
+    import math
+    h, w = int(cells[0]), int(cells[1])
+    rr, cc = np.nonzero(mask)
+    if not crop or rr.size == 0:
+        return 0, h, 0, w
+    m = math.ceil(model.decoder_reach())
+    return (max(int(rr.min()) // 8 - m, 0), min(int(rr.max()) // 8 + 1 + m, h),
+            max(int(cc.min()) // 8 - m, 0), min(int(cc.max()) // 8 + 1 + m, w))
+
+
 def latent_stage(problem: FitProblem, model, maps_img: dict, lights: np.ndarray,
                  config: LatentConfig | None = None, progress: bool = True,
                  checkpoint: Checkpoint | None = None):
@@ -70,10 +89,11 @@ def latent_stage(problem: FitProblem, model, maps_img: dict, lights: np.ndarray,
     gb = problem.gbuffer
     H, W = gb.mask.shape
     z0, (ph, pw) = encode_maps(model, maps_img, gb.mask)
-    # object-pixel indices into the padded (H + ph) x (W + pw) decoder output
+    r0, r1, c0, c1 = latent_crop(model, gb.mask, z0.shape[2:], cfg.decode_crop)
+    # object-pixel indices into the decoder output of the crop (8 pixels per cell)
     rows, cols = np.divmod(gb.index, W)
-    idx = torch.from_numpy((rows * (W + pw) + cols).astype(np.int64))
-    z = z0.clone().requires_grad_(True)
+    idx = torch.from_numpy(((rows - 8 * r0) * 8 * (c1 - c0) + (cols - 8 * c0)).astype(np.int64))
+    z = z0[:, :, r0:r1, c0:c1].clone().requires_grad_(True)
     nb0 = np.asarray(maps_img["base_normal"], np.float32).reshape(-1, 3)[gb.index]
     nb = torch.tensor(np.ascontiguousarray(nb0.T), requires_grad=True)
     L = torch.tensor(np.asarray(lights, np.float32), requires_grad=cfg.optimize_lights)
@@ -88,6 +108,9 @@ def latent_stage(problem: FitProblem, model, maps_img: dict, lights: np.ndarray,
     start = 0
     if checkpoint is not None and (ck := checkpoint.load()) is not None:
         start, arrays, rec.losses = ck
+        if tuple(arrays["z"].shape) != tuple(z.shape):
+            raise ValueError(f"{checkpoint.path}: latent of shape {tuple(arrays['z'].shape)}, this fit "
+                             f"needs {tuple(z.shape)} (written with another decode_crop or resolution?)")
         with torch.no_grad():
             z.copy_(torch.from_numpy(arrays["z"]))
             nb.copy_(torch.from_numpy(arrays["nb"]))
@@ -95,6 +118,7 @@ def latent_stage(problem: FitProblem, model, maps_img: dict, lights: np.ndarray,
             I.copy_(torch.from_numpy(arrays["intensity"]))
         import io
         opt.load_state_dict(torch.load(io.BytesIO(arrays["opt"].tobytes()), weights_only=True))
+    fixed = None if problem.fixed_lights is None else torch.from_numpy(np.asarray(problem.fixed_lights, bool))
     vis = VisibilityHolder(problem.visibility(L.detach().numpy()))
     render_loss = make_render_loss(problem.renderer, problem.target, vis)
 
@@ -116,6 +140,8 @@ def latent_stage(problem: FitProblem, model, maps_img: dict, lights: np.ndarray,
             m, n = decode()
             loss = render_loss(m, n, L, I)
             loss.backward()
+            if fixed is not None and L.grad is not None:
+                L.grad[fixed] = 0.0                          # fixed lights get no step
             opt.step()
             lv = float(loss.detach()[0])
             if not np.isfinite(lv):
@@ -144,4 +170,6 @@ def latent_stage(problem: FitProblem, model, maps_img: dict, lights: np.ndarray,
     m, n = np.ascontiguousarray(m.numpy().T), n.numpy()
     maps = SVBRDFMaps(diffuse=mi.Color3f(m[3:6]), specular=mi.Color3f(m[7:10]), roughness=mi.Float(m[6]),
                       detail_normal=mi.Vector3f(m[0:3]), base_normal=mi.Vector3f(n))
-    return maps, L.detach().numpy().astype(np.float64), float(I.detach()[0]), rec, z.detach()
+    z_full = z0.clone()
+    z_full[:, :, r0:r1, c0:c1] = z.detach()
+    return maps, L.detach().numpy().astype(np.float64), float(I.detach()[0]), rec, z_full

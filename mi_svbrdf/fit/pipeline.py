@@ -53,6 +53,11 @@ class FitConfig:
     """Refinement settings (``iterations=0`` skips it)."""
     classic: ClassicConfig = field(default_factory=ClassicConfig)
     """Classic baseline settings (used by :func:`fit_classic`)."""
+    collocated_frame: bool = True
+    """Also fit the collocated image I_col, as one more frame whose light is known and fixed at
+    the camera centre. The paper uses I_col for the initialisation only; in the loss it pins the
+    overall brightness of the maps, which otherwise trades off against the distance of the
+    unknown lights (I/d²)."""
     saturation: float = 0.99
     """A frame pixel with any channel at or above this is saturated (excluded from the loss)."""
 
@@ -301,8 +306,16 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
     t = time.time()
     scene, init, geometry = initialise(inputs, cfg)
     seconds["init"] = time.time() - t
-    problem = build_problem(scene, inputs.camera, inputs.frames, init.intensity,
-                            intensity_known=scan.intensity is not None)
+    n_frames = len(inputs.frames)
+    images, fixed = inputs.frames, None
+    if cfg.collocated_frame:
+        if inputs.collocated.shape != inputs.frames.shape[1:]:
+            raise ScanError(f"collocated image: size {inputs.collocated.shape[:2]} does not match the "
+                            f"frames' {inputs.frames.shape[1:3]}")
+        images = np.concatenate([inputs.frames, inputs.collocated[None]], 0)
+        fixed = np.arange(n_frames + 1) == n_frames
+    problem = build_problem(scene, inputs.camera, images, init.intensity,
+                            intensity_known=scan.intensity is not None, fixed_lights=fixed)
     gb = problem.gbuffer
     init_maps = _init_maps(gb, init)
     maps0 = problem.maps_from_images(init_maps)
@@ -321,6 +334,9 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
     seconds["light_search"] = time.time() - t
     records = []
     maps, lights, intensity = maps0, lights0, init.intensity
+    if cfg.collocated_frame:
+        lights = np.concatenate([np.asarray(lights0, np.float64),
+                                 np.asarray(inputs.camera.origin, np.float64)[None]], 0)
     opt_lights = not cfg.known_lights
     opt_I = scan.intensity is None
     ck = lambda name: Checkpoint(Path(state_dir) / f"ckpt_{name}.npz") if state_dir is not None else None
@@ -332,7 +348,7 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
             if st is None:
                 from ..prior.autoencoder import load_prior
                 model = load_prior(cfg.prior)
-                lc = LatentConfig(**{**asdict(cfg.latent), "optimize_lights": opt_lights,
+                lc = LatentConfig(**{**asdict(cfg.latent), "optimize_lights": opt_lights and cfg.latent.optimize_lights,
                                      "optimize_intensity": opt_I})
                 maps, lights, intensity, rec, _ = _latent(problem, model, init_maps, lights, lc,
                                                           progress, ck("latent"))
@@ -346,7 +362,7 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
             t = time.time()
             st = _load_stage(state_dir, "refine")
             if st is None:
-                rc = RefineConfig(**{**asdict(cfg.refine), "optimize_lights": opt_lights,
+                rc = RefineConfig(**{**asdict(cfg.refine), "optimize_lights": opt_lights and cfg.refine.optimize_lights,
                                      "optimize_intensity": opt_I})
                 maps, lights, intensity, rec = refine(problem, maps, lights, rc, progress,
                                                       ck("refine"), intensity=intensity)
@@ -359,7 +375,7 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
         t = time.time()
         st = _load_stage(state_dir, "classic")
         if st is None:
-            cc = ClassicConfig(**{**asdict(cfg.classic), "optimize_lights": opt_lights,
+            cc = ClassicConfig(**{**asdict(cfg.classic), "optimize_lights": opt_lights and cfg.classic.optimize_lights,
                                   "optimize_intensity": opt_I})
             maps, lights, intensity, rec = classic(problem, maps, lights, cc, progress, ck("classic"))
             _save_stage(state_dir, "classic", gb, maps, lights, intensity, rec)
@@ -367,6 +383,9 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
             maps, lights, intensity, rec = st
         records.append(rec)
         seconds["classic"] = time.time() - t
+    lights = np.asarray(lights, np.float64)[:n_frames]          # without the collocated flash
+    for rec in records:
+        rec.lights = [np.asarray(x)[:n_frames] for x in rec.lights]
     return FitResult(camera=inputs.camera, mask=gb.mask.copy(), maps=_maps_dict(gb, maps),
                      init_maps=init_maps, lights=np.asarray(lights, np.float64),
                      lights_init=np.asarray(lights0, np.float64), intensity=float(intensity),

@@ -29,6 +29,17 @@ class FitProblem:
     """Flash intensity (known from the scan, or estimated by the initialiser)."""
     intensity_known: bool
     """Whether :attr:`intensity` came from the scan (then it is not optimised)."""
+    fixed_lights: np.ndarray | None = None
+    """``(N,)`` bool: lights every stage keeps where they are, even when it optimises the others
+    (the collocated frame's flash, which sits at the camera); None: none."""
+
+    def light_grad_mask(self):
+        """``mi.Float`` of width N, 0 for the fixed lights and 1 for the others (None: no fixed
+        lights); light gradients are multiplied by it."""
+        if self.fixed_lights is None or not np.any(self.fixed_lights):
+            return None
+        import mitsuba as mi
+        return mi.Float((~np.asarray(self.fixed_lights, bool)).astype(np.float32))
 
     @property
     def count(self) -> int:
@@ -47,10 +58,16 @@ class FitProblem:
 
 
 def build_problem(scene, camera: Camera, images: np.ndarray, intensity: float,
-                  intensity_known: bool) -> FitProblem:
-    """Trace the G-buffer of ``scene`` and compact ``images`` ((N, H, W, 3) linear)."""
+                  intensity_known: bool, fixed_lights=None) -> FitProblem:
+    """Trace the G-buffer of ``scene`` and compact ``images`` ((N, H, W, 3) linear);
+    ``fixed_lights`` is an optional (N,) bool mask (:attr:`FitProblem.fixed_lights`)."""
     gb = trace_gbuffer(scene, camera)
     r = DeferredRenderer(scene, gb)
+    if fixed_lights is not None:
+        fixed_lights = np.asarray(fixed_lights, bool)
+        if fixed_lights.shape != (len(images),):
+            raise ValueError(f"fixed_lights: expected ({len(images)},) bools, got shape {fixed_lights.shape}")
     return FitProblem(camera=camera, scene=scene, gbuffer=gb, renderer=r,
                       images=np.asarray(images, np.float32), target=r.make_target(images),
-                      intensity=float(intensity), intensity_known=bool(intensity_known))
+                      intensity=float(intensity), intensity_known=bool(intensity_known),
+                      fixed_lights=fixed_lights)

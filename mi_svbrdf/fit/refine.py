@@ -66,6 +66,7 @@ def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_
     vis = problem.visibility(np.asarray(lights_of()).T)
     renames = dict(renames or {})
     wrt = {renames.get(k, k): k for k in opt.params}
+    light_mask = problem.light_grad_mask()
     t0 = time.time()
     sample_every = max(1, cfg.iterations // max(cfg.light_samples, 1))
     rec.lights.append(np.asarray(lights_of()).T.copy())
@@ -76,6 +77,8 @@ def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_
             if "lights" in opt.params and it % cfg.shadow_every == 0 and it > start:
                 vis = problem.visibility(np.asarray(opt["lights"]).T)
             loss, g = r.loss_grad(make_maps(opt), lights_of(), intensity_of(), target, vis, wrt=tuple(wrt))
+            if light_mask is not None and "lights" in g:
+                g["lights"] = g["lights"] * light_mask     # fixed lights get no step
             opt.step(grads={wrt[k]: v for k, v in g.items()})
             lv = float(loss[0])
             if not np.isfinite(lv):

@@ -189,6 +189,18 @@ class SVBRDFAutoencoder(nn.Module):
         z = z.contiguous(memory_format=torch.channels_last)
         return self.dec(z) + self.dec_lin(z)
 
+    def decoder_reach(self) -> float:
+        """Receptive radius of the decoder in latent cells: an output pixel depends only on the
+        cells of z within this distance of its own cell (so a crop of z with this margin decodes
+        the pixels inside it exactly)."""
+        reach, cells_per_px = 0.0, 1.0
+        for m in self.dec.modules():
+            if isinstance(m, nn.Conv2d):
+                reach += (m.kernel_size[0] // 2) * cells_per_px
+            elif isinstance(m, nn.PixelShuffle):
+                cells_per_px /= m.upscale_factor
+        return reach
+
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         """z (B, C, h, w) -> valid maps (B, 10, 8h, 8w)."""
         return activate(self.decode_raw(z))
