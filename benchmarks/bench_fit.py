@@ -74,7 +74,9 @@ Scan `{a.scan}` ({out['frames']} frames, fitted at {out['res']}²), init `{a.ini
 | stage | iterations | seconds | per iteration |
 |---|---|---|---|
 {rows}
-""" + (f"\nAt these per-iteration rates a full-protocol fit (6000 + 1000 iterations) would take "
+""" + (f"\nThis is the full protocol (6000 + 1000 iterations), run: {total / 60:.1f} minutes of wall time; "
+       f"target ≤ 8 minutes.\n" if [li, ri] == [6000, 1000] else
+       f"\nAt these per-iteration rates a full-protocol fit (6000 + 1000 iterations) would take "
        f"{proj / 60:.1f} minutes (projected from the measured rates, not run); target ≤ 8 minutes.\n" if proj else "")
         common.update_benchmarks_md(f"Full fit (`benchmarks/bench_fit.py`, {out['res']}²)", body)
     return out
