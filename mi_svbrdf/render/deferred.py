@@ -7,10 +7,10 @@ Camera rays are traced once into a :class:`GBuffer`. Shading uses the model of
   computation of width ``N·P`` (light-major: lane ``i`` is light ``i // P``, pixel ``i % P``).
   It returns the lanes, takes ordinary AD, and serves rendering and validation.
 * :meth:`DeferredRenderer.loss_grad`, the optimisation loop's path, returns the loss *and* its
-  gradients from one kernel of width ``P`` in which the ``N`` lights are unrolled. Map gradients
-  then add up inside the kernel instead of through a scatter over ``N·P`` lanes, the forward
-  values are computed in the same kernel as the backward pass, and the whole step is a
-  ``dr.freeze`` recording that is replayed without Python tracing.
+  gradients from kernels of width ``P`` with :data:`LIGHTS_PER_KERNEL` lights unrolled in each.
+  Map gradients then add up inside the kernel instead of through a scatter over ``N·P`` lanes,
+  the forward values are computed in the same kernel as the backward pass, and the whole step is
+  a ``dr.freeze`` recording that is replayed without Python tracing.
 
 Light positions and intensity are ordinary differentiable Dr.Jit arrays here (Mitsuba's
 ``point`` emitter does not differentiate its position). Shadow visibility comes from shadow rays
@@ -50,7 +50,8 @@ GRAD_KEYS = ("diffuse", "specular", "roughness", "detail_normal", "base_normal",
 #: The map parameters among :data:`GRAD_KEYS`.
 MAP_KEYS = GRAD_KEYS[:5]
 #: Lights per kernel in :meth:`DeferredRenderer.loss_grad`. Measured at 256², 25 lights, 2
-#: cores: 1 kernel of 25 lights compiles in 3.6 s; chunks of 5 compile one small kernel.
+#: cores (fwd + bwd + Adam; first iteration with an empty kernel cache): 25 per kernel 11.5 ms /
+#: 3.6 s, 13 per kernel 11.9 ms / 2.4 s, 5 per kernel 11.9 ms / 0.84 s.
 LIGHTS_PER_KERNEL = 5
 
 
@@ -220,9 +221,9 @@ class DeferredRenderer:
                   wrt=MAP_KEYS):
         """The masked log-L1 loss and its gradients, without a Dr.Jit AD graph left behind.
 
-        One kernel of width P evaluates all N lights (unrolled), the per-pixel loss, and the
-        reverse-mode derivatives of the parameters in ``wrt``; the step is recorded once with
-        ``dr.freeze`` per (N, ``wrt``, shadows on/off) and then replayed.
+        Kernels of width P evaluate the lights (:data:`LIGHTS_PER_KERNEL` unrolled in each), the
+        per-pixel loss and the reverse-mode derivatives of the parameters in ``wrt``; the step is
+        recorded once with ``dr.freeze`` per (N, ``wrt``, shadows on/off) and then replayed.
 
         Args:
             maps: the SVBRDF on the object pixels (values are detached).
