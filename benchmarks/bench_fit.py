@@ -28,14 +28,7 @@ def main(argv=None):
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--write", action="store_true")
     a = ap.parse_args(argv)
-    import drjit as dr
-    import mitsuba as mi
-    import torch
-    mi.set_variant("llvm_ad_rgb")
-    dr.set_thread_count(2)
-    torch.set_num_threads(2)
-    import mi_svbrdf
-    mi_svbrdf.register()
+    common.setup(2)
     from mi_svbrdf.cli_fit import parse_iters
     from mi_svbrdf.fit.latent import LatentConfig
     from mi_svbrdf.fit.pipeline import FitConfig, fit_scan

@@ -29,14 +29,9 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--prior", default=None)
     a = ap.parse_args(argv)
+    common.setup(a.threads)
     import drjit as dr
-    import mitsuba as mi
     import torch
-    mi.set_variant("llvm_ad_rgb")
-    dr.set_thread_count(a.threads)
-    torch.set_num_threads(a.threads)
-    import mi_svbrdf
-    mi_svbrdf.register()
     from bench_render import scene_setup
     from mi_svbrdf.fit.latent import encode_maps
     from mi_svbrdf.prior.autoencoder import load_prior

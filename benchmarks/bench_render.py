@@ -190,12 +190,7 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--first-only", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
-    import drjit as dr
-    import mitsuba as mi
-    mi.set_variant("llvm_ad_rgb")
-    dr.set_thread_count(a.threads)
-    import mi_svbrdf
-    mi_svbrdf.register()
+    common.setup(a.threads, torch_threads=False)       # (iii) sets torch's threads itself
     cam, mesh, scene, gb, maps, lights, _ = scene_setup()
     if a.first_only:
         print(json.dumps({"first_iter_s": bench_ours(scene, gb, maps, lights, 1, True)[0]}))

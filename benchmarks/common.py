@@ -11,6 +11,20 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def setup(threads: int = 2, torch_threads: bool = True):
+    """What every benchmark does first: ``llvm_ad_rgb``, ``threads`` Dr.Jit (and torch) threads,
+    the plugins registered."""
+    import drjit as dr
+    import mitsuba as mi
+    mi.set_variant("llvm_ad_rgb")
+    dr.set_thread_count(threads)
+    if torch_threads:
+        import torch
+        torch.set_num_threads(threads)
+    import mi_svbrdf
+    mi_svbrdf.register()
+
+
 def machine() -> str:
     model = platform.processor() or "cpu"
     try:

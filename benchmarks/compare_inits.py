@@ -13,7 +13,12 @@ import json
 import os
 from pathlib import Path
 
+import sys
+
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+sys.path.insert(0, os.path.dirname(__file__))
+
+import common  # noqa: E402
 
 
 def main(argv=None):
@@ -23,12 +28,7 @@ def main(argv=None):
     ap.add_argument("--data", default="data/synth")
     ap.add_argument("--out", default="eval/quick_inits")
     a = ap.parse_args(argv)
-    import drjit as dr
-    import mitsuba as mi
-    mi.set_variant("llvm_ad_rgb")
-    dr.set_thread_count(2)
-    import mi_svbrdf
-    mi_svbrdf.register()
+    common.setup(2, torch_threads=False)
     from mi_svbrdf.evaluate import EvalConfig, _mean_rows, ensure_objects, run_one
     objs = tuple(int(x) for x in a.objects.split(","))
     out = {}

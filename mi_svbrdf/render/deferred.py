@@ -49,6 +49,8 @@ def as_points(lights):
 GRAD_KEYS = ("diffuse", "specular", "roughness", "detail_normal", "base_normal", "lights", "intensity")
 #: The map parameters among :data:`GRAD_KEYS`.
 MAP_KEYS = GRAD_KEYS[:5]
+#: The two normals, whose gradients :func:`_loss_grad_kernel` reaches through the composed normal.
+NORMAL_KEYS = ("detail_normal", "base_normal")
 #: Lights per kernel in :meth:`DeferredRenderer.loss_grad`. Measured at 256², 25 lights, 2
 #: cores (fwd + bwd + Adam; first iteration with an empty kernel cache): 25 per kernel 11.5 ms /
 #: 3.6 s, 13 per kernel 11.9 ms / 2.4 s, 5 per kernel 11.9 ms / 0.84 s.
@@ -96,6 +98,8 @@ class DeferredRenderer:
                                   float(dr.max(dr.abs(mi.ScalarVector3f(bbox.min)))))
         self._lanes = {}
         self._frozen = {}
+        self._pad = None
+        self._chunk_offsets = {}
         self._zero_index = dr.zeros(mi.UInt32, self.P)
         dr.make_opaque(self._zero_index)
 
@@ -111,12 +115,6 @@ class DeferredRenderer:
             dr.eval(pix, light)
             self._lanes[n] = (pix, light)
         return self._lanes[n]
-
-    def expand(self, arr, n: int):
-        """Broadcast a per-pixel array (width P) to the n·P lanes."""
-        import drjit as dr
-        pix, _ = self.lanes(n)
-        return dr.gather(type(arr), arr, pix)
 
     # ------------------------------------------------------------------ shading
     def shade(self, maps: SVBRDFMaps, lights, intensity, visibility=None):
@@ -277,22 +275,22 @@ class DeferredRenderer:
         return loss, grads
 
     def _padding(self):
+        """Opaque width-P ones (target) and zeros (weight, visibility) for the padded lights."""
         import drjit as dr
         import mitsuba as mi
-        if "pad" not in self._lanes:
+        if self._pad is None:
             one, zero = dr.full(mi.Color3f, 1.0, self.P), dr.zeros(mi.Float, self.P)
             dr.make_opaque(one, zero)
-            self._lanes["pad"] = {"one": one, "zero": zero}
-        return self._lanes["pad"]
+            self._pad = {"one": one, "zero": zero}
+        return self._pad
 
     def _offsets(self, chunks: int) -> list:
         """Opaque width-1 light offsets of the chunks (opaque so every chunk is the same kernel)."""
         import drjit as dr
         import mitsuba as mi
-        key = ("offsets", chunks)
-        if key not in self._lanes:
-            self._lanes[key] = [dr.opaque(mi.UInt32, c * LIGHTS_PER_KERNEL) for c in range(chunks)]
-        return self._lanes[key]
+        if chunks not in self._chunk_offsets:
+            self._chunk_offsets[chunks] = [dr.opaque(mi.UInt32, c * LIGHTS_PER_KERNEL) for c in range(chunks)]
+        return self._chunk_offsets[chunks]
 
     # ------------------------------------------------------------------ images
     def to_images(self, value, n: int) -> np.ndarray:
@@ -336,7 +334,7 @@ def _loss_grad_kernel(wrt, params, visibility, positions, camera, zero_index, ch
     expand = dr.ReduceMode.Expand
     for k in wrt:
         dr.enable_grad(params[k])
-        if k in ("base_normal", "detail_normal"):
+        if k in NORMAL_KEYS:
             continue
         zero = dr.zeros(type(params[k]), dr.width(params[k]))
         dr.make_opaque(zero)
@@ -348,7 +346,7 @@ def _loss_grad_kernel(wrt, params, visibility, positions, camera, zero_index, ch
     n_graph = compose_normal(params["base_normal"], params["detail_normal"])
     n_world = mi.Vector3f(dr.detach(n_graph))
     dr.make_opaque(n_world)
-    normal_grad = "base_normal" in wrt or "detail_normal" in wrt
+    normal_grad = any(k in wrt for k in NORMAL_KEYS)
     if normal_grad:
         dr.enable_grad(n_world)
         zero = dr.zeros(mi.Vector3f, P)
@@ -383,7 +381,7 @@ def _loss_grad_kernel(wrt, params, visibility, positions, camera, zero_index, ch
             dr.set_grad(acc, norm)
             dr.enqueue(dr.ADMode.Backward, acc)
             dr.traverse(dr.ADMode.Backward)
-            grads = {k: dr.grad(params[k]) for k in wrt if k not in ("base_normal", "detail_normal")}
+            grads = {k: dr.grad(params[k]) for k in wrt if k not in NORMAL_KEYS}
         lane_loss = lane_loss + dr.detach(acc)
         dr.eval(lane_loss, grads, dr.grad(n_world) if normal_grad else None)
     if normal_grad:
