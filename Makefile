@@ -5,6 +5,6 @@ setup:
 demo: setup
 	.venv/bin/mi-svbrdf demo --out out
 test: setup
-	.venv/bin/python -m pytest -q tests
+	.venv/bin/python -m pytest -q -rs tests
 bench: setup
 	.venv/bin/python benchmarks/bench_render.py

@@ -215,10 +215,15 @@ def _pipeline_commands():
     return fit_commands
 
 
+def _export_commands():
+    from .cli_export import COMMANDS as export_commands
+    return export_commands
+
+
 COMMANDS = [_cmd_render_scene, _cmd_materials, _cmd_train_prior, _cmd_prior_eval, _cmd_generate,
             _cmd_train_init,
             _cmd_scan_from_video,
-            *_pipeline_commands()]
+            *_pipeline_commands(), *_export_commands()]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,410 @@
+"""Round trip of the glTF export through an independent renderer (issue 16): Blender/Cycles.
+
+For a dielectric and a metal result (synthetic scans of the ``paint`` and ``metal`` material
+families, fitted with the known lights), the script
+
+1. exports the result with ``mi_svbrdf.io.export`` (``--format glb``);
+2. imports the .glb headless in Blender (``blender -b -P this_file -- job.json``, the glTF
+   importer Blender ships) and renders it with Cycles on the CPU, direct light only, from the
+   capture camera, with a point light (radius 0) at the capture camera, then at two off-axis
+   positions of the capture grid;
+3. renders the result with mi_svbrdf's own deferred renderer under the same lights (shadows on);
+4. compares them on the object pixels (the result's mask, eroded by one pixel, where Blender's
+   alpha is 1): relative L1 ``Σ|B − M| / ΣM`` over pixels and channels, and the bias ``ΣB / ΣM``.
+
+Light units: our pixel value is ``I · f · cos / d²`` for a point light of intensity ``I``. A
+Cycles point light of power ``P`` watts has radiant intensity ``P / (4π)`` per steradian, so the
+script sets ``P = 4π · I`` (checked by ``--calibrate``: a white Lambertian plane 1 unit under a
+4π W light renders at 1/π).
+
+Blender is Debian's (3.4), installed with apt-get when missing. Blender's glTF importer maps
+``KHR_materials_specular`` to the Principled BSDF's scalar "Specular" (F0 = 0.08 · Specular) and
+"Specular Tint" (towards the base colour), so a coloured k_s is not representable there; it also
+reads the sRGB specular-colour texture without linearising it (see BENCHMARKS.md). ``--fix-specular``
+additionally renders with the Principled "Specular" input rebuilt from the linear k_s texture
+(F0 = luminance of k_s), which is what a corrected importer would do.
+
+    nice -n 10 .venv/bin/python benchmarks/blender_roundtrip.py [--res 128] [--samples 8]
+        [--out /tmp/blender_rt] [--json] [--write] [--sheet docs/blender_roundtrip.png]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+try:
+    import bpy  # noqa: F401  (inside Blender)
+    IN_BLENDER = True
+except ImportError:
+    IN_BLENDER = False
+
+
+# ============================================================================ inside Blender
+def _gltf_to_blender(p):
+    """glTF is +Y up; Blender's importer turns (x, y, z) into (x, -z, y)."""
+    return (p[0], -p[2], p[1])
+
+
+def blender_main(job_path: str):
+    import bpy
+    from mathutils import Matrix, Vector
+    job = json.loads(Path(job_path).read_text())
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    sc = bpy.context.scene
+    sc.render.engine = "CYCLES"
+    cy = sc.cycles
+    cy.device = "CPU"
+    cy.samples = int(job["samples"])
+    cy.use_denoising = False
+    cy.use_adaptive_sampling = False
+    cy.max_bounces = 0                      # direct light only, like our renderer
+    cy.transparent_max_bounces = 16         # alpha-masked texels let rays through
+    cy.pixel_filter_type = "BOX"
+    cy.filter_width = 0.01                  # ~ one ray through the pixel centre, as ours
+    cy.seed = 0
+    sc.render.threads_mode = "FIXED"
+    sc.render.threads = int(job.get("threads", 2))
+    cam = job["camera"]
+    sc.render.resolution_x, sc.render.resolution_y = cam["width"], cam["height"]
+    sc.render.resolution_percentage = 100
+    sc.render.film_transparent = True
+    sc.view_settings.view_transform = "Standard"
+    sc.render.image_settings.file_format = "OPEN_EXR"
+    sc.render.image_settings.color_depth = "32"
+    sc.render.image_settings.color_mode = "RGBA"
+    world = bpy.data.worlds.new("black")
+    sc.world = world
+    world.use_nodes = True
+    world.node_tree.nodes["Background"].inputs[1].default_value = 0.0
+
+    if job.get("calibrate"):
+        bpy.ops.mesh.primitive_plane_add(size=10, location=(0, 0, 0))
+        mat = bpy.data.materials.new("white")
+        mat.use_nodes = True
+        nt = mat.node_tree
+        nt.nodes.clear()
+        d = nt.nodes.new("ShaderNodeBsdfDiffuse")
+        d.inputs[0].default_value = (1, 1, 1, 1)
+        d.inputs[1].default_value = 0.0
+        o = nt.nodes.new("ShaderNodeOutputMaterial")
+        nt.links.new(d.outputs[0], o.inputs[0])
+        bpy.context.object.data.materials.append(mat)
+        cam_loc, cam_fwd, cam_up, lights = (0, 0, 3), (0, 0, -1), (0, 1, 0), [[0, 0, 1]]
+        world_pts = False
+    else:
+        import numpy as np
+        if not hasattr(np, "bool"):       # Blender 3.4's importer uses np.bool (gone in numpy 1.24)
+            np.bool = bool
+        bpy.ops.import_scene.gltf(filepath=job["glb"])
+        for ob in list(sc.objects):          # the glTF's own camera: ours is set up below
+            if ob.type == "CAMERA":
+                bpy.data.objects.remove(ob)
+        cam_loc, world_pts = cam["origin"], True
+        o, t, u = (Vector(cam[k]) for k in ("origin", "target", "up"))
+        cam_fwd, cam_up = tuple((t - o).normalized()), tuple(u)
+        lights = job["lights"]
+    # the capture camera (horizontal fov), in Blender's frame
+    conv = _gltf_to_blender if world_pts else (lambda p: tuple(p))
+    loc, fwd, up = Vector(conv(cam_loc)), Vector(conv(cam_fwd)).normalized(), Vector(conv(cam_up))
+    right = fwd.cross(up).normalized()
+    up = right.cross(fwd).normalized()
+    R = Matrix((right, up, -fwd)).transposed()
+    cd = bpy.data.cameras.new("capture")
+    cd.sensor_fit = "HORIZONTAL"
+    cd.angle = math.radians(cam.get("fov_deg", 60.0)) if world_pts else 0.05
+    cd.clip_start = 1e-3
+    co = bpy.data.objects.new("capture", cd)
+    co.matrix_world = Matrix.Translation(loc) @ R.to_4x4()
+    sc.collection.objects.link(co)
+    sc.camera = co
+
+    fixes = [False]
+    if job.get("fix_specular") and not job.get("calibrate"):
+        fixes.append(True)
+    ld = bpy.data.lights.new("flash", "POINT")
+    ld.energy = 4.0 * math.pi * float(job.get("intensity", 1.0))
+    ld.shadow_soft_size = 0.0
+    lo = bpy.data.objects.new("flash", ld)
+    sc.collection.objects.link(lo)
+    info = {"materials": []}
+    for fix in fixes:
+        if fix:
+            _fix_specular(bpy)
+        for i, p in enumerate(lights):
+            lo.location = Vector(conv(p))
+            sc.render.filepath = str(Path(job["out_dir"]) / f"{'fixed' if fix else 'import'}_{i:02d}.exr")
+            bpy.ops.render.render(write_still=True)
+    for m in bpy.data.materials:
+        if m.use_nodes:
+            for n in m.node_tree.nodes:
+                if n.type == "BSDF_PRINCIPLED":
+                    info["materials"].append({
+                        "name": m.name, "distribution": n.distribution, "blend_method": m.blend_method,
+                        "specular_linked": n.inputs["Specular"].is_linked,
+                        "specular": float(n.inputs["Specular"].default_value),
+                        "specular_tint_linked": n.inputs["Specular Tint"].is_linked,
+                        "specular_tint": float(n.inputs["Specular Tint"].default_value),
+                        "metallic": float(n.inputs["Metallic"].default_value)})
+    info["blender"] = bpy.app.version_string
+    (Path(job["out_dir"]) / "blender_info.json").write_text(json.dumps(info, indent=1))
+
+
+def _fix_specular(bpy):
+    """Drive the Principled "Specular" input by the linear k_s: F0 = 0.08 · Specular =
+    luminance(k_s) (the importer's own luminance weights), with no tint."""
+    for m in bpy.data.materials:
+        if not m.use_nodes:
+            continue
+        nt = m.node_tree
+        pr = [n for n in nt.nodes if n.type == "BSDF_PRINCIPLED"]
+        tex = [n for n in nt.nodes if n.type == "TEX_IMAGE" and n.image is not None
+               and "specular_color" in n.image.name]
+        if not pr or not tex:
+            continue
+        pr = pr[0]
+        src = tex[0]           # the specularColorTexture (sRGB): Blender linearises it on sampling
+        sep = nt.nodes.new("ShaderNodeSeparateColor")
+        nt.links.new(src.outputs["Color"], sep.inputs[0])
+        acc = None
+        for ch, w in zip(range(3), (0.3, 0.6, 0.1)):
+            mul = nt.nodes.new("ShaderNodeMath")
+            mul.operation = "MULTIPLY"
+            nt.links.new(sep.outputs[ch], mul.inputs[0])
+            mul.inputs[1].default_value = w / 0.08
+            if acc is None:
+                acc = mul
+            else:
+                add = nt.nodes.new("ShaderNodeMath")
+                add.operation = "ADD"
+                nt.links.new(acc.outputs[0], add.inputs[0])
+                nt.links.new(mul.outputs[0], add.inputs[1])
+                acc = add
+        nt.links.new(acc.outputs[0], pr.inputs["Specular"])
+        for link in list(nt.links):
+            if link.to_socket == pr.inputs["Specular Tint"]:
+                nt.links.remove(link)
+        pr.inputs["Specular Tint"].default_value = 0.0
+
+
+# ============================================================================ driver
+def _blender_has_numpy(exe) -> bool:
+    r = subprocess.run([exe, "-b", "--factory-startup", "--python-expr", "import numpy"],
+                       capture_output=True, text=True)
+    return r.returncode == 0 and "Error" not in r.stdout + r.stderr
+
+
+def ensure_blender() -> str:
+    """Debian's blender, and python3-numpy (its glTF importer needs numpy)."""
+    exe = shutil.which("blender")
+    if exe and _blender_has_numpy(exe):
+        return exe
+    print("[blender_roundtrip] installing Debian's blender and python3-numpy (apt-get)", file=sys.stderr)
+    sudo = [] if os.geteuid() == 0 else ["sudo"]
+    subprocess.run(sudo + ["apt-get", "update", "-qq"], check=True)
+    subprocess.run(sudo + ["apt-get", "install", "-y", "-qq", "blender", "python3-numpy"], check=True)
+    exe = shutil.which("blender")
+    if not exe:
+        raise SystemExit("blender not found after apt-get install blender")
+    return exe
+
+
+def run_blender(exe: str, job: dict, out_dir: Path) -> dict:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    job = dict(job, out_dir=str(out_dir))
+    jp = out_dir / "job.json"
+    jp.write_text(json.dumps(job))
+    t = time.perf_counter()
+    r = subprocess.run(["nice", "-n", "10", exe, "-b", "--factory-startup", "-noaudio", "-P",
+                        str(Path(__file__).resolve()), "--", str(jp)],
+                       capture_output=True, text=True)
+    (out_dir / "blender.log").write_text(r.stdout + r.stderr)
+    if r.returncode != 0 or "Traceback" in r.stdout + r.stderr:
+        raise SystemExit(f"blender failed (see {out_dir / 'blender.log'}):\n{(r.stdout + r.stderr)[-3000:]}")
+    info = json.loads((out_dir / "blender_info.json").read_text()) if (out_dir / "blender_info.json").is_file() else {}
+    info["seconds"] = round(time.perf_counter() - t, 1)
+    return info
+
+
+def _read_rgba(path):
+    import OpenEXR
+    import numpy as np
+    with OpenEXR.File(str(path)) as f:
+        ch = f.channels()
+        if "RGBA" in ch:
+            a = np.asarray(ch["RGBA"].pixels, np.float32)
+            return a[..., :3], a[..., 3]
+        rgb = np.stack([np.asarray(ch[k].pixels, np.float32) for k in "RGB"], -1)
+        al = np.asarray(ch["A"].pixels, np.float32) if "A" in ch else np.ones(rgb.shape[:2], np.float32)
+        return rgb, al
+
+
+def make_result(family: str, seed: int, res: int, iters: int, work: Path) -> Path:
+    """A synthetic scan of one material family, fitted with the known lights (refine only)."""
+    from mi_svbrdf.cli_fit import run_fit
+    from mi_svbrdf.fit.latent import LatentConfig
+    from mi_svbrdf.fit.pipeline import FitConfig
+    from mi_svbrdf.fit.refine import RefineConfig
+    from mi_svbrdf.synth.generate import GenerateConfig, generate_scan
+    scan, result = work / f"scan_{family}", work / f"result_{family}"
+    if not (scan / "scan.json").is_file():
+        generate_scan(seed, scan, res=res, config=GenerateConfig(material_family=family))
+    if not (result / "lights.json").is_file():
+        cfg = FitConfig(latent=LatentConfig(iterations=0), refine=RefineConfig(iterations=iters),
+                        init="geometry", known_lights=True)
+        run_fit(scan, result, cfg, progress=False, quiet=True, overwrite=True)
+    return result
+
+
+def pick_lights(result: Path):
+    """The capture camera, then two off-axis positions of the capture grid: the farthest one
+    and the one nearest half that distance."""
+    import numpy as np
+    summary = json.loads((result / "summary.json").read_text())
+    grid = np.asarray(json.loads((result / "lights.json").read_text())["positions"], float)
+    o = np.asarray(summary["camera"]["origin"], float)
+    d = np.linalg.norm(grid - o, axis=1)
+    far = int(np.argmax(d))
+    mid = int(np.argmin(np.abs(d - 0.5 * d[far]) + (np.arange(len(d)) == far) * 1e9))
+    return [o.tolist(), grid[far].tolist(), grid[mid].tolist()], summary["camera"]
+
+
+def our_renders(result: Path, lights) -> "np.ndarray":
+    import numpy as np
+    from mi_svbrdf.io.result import load_result
+    from mi_svbrdf.render import Camera, SVBRDFMaps, load_geometry, render_images, trace_gbuffer
+    r = load_result(result)
+    cam = Camera(**r["summary"]["camera"])
+    scene = load_geometry(mesh=str(result / "object.ply"))
+    gb = trace_gbuffer(scene, cam)
+    maps = SVBRDFMaps.from_images(gb, r["diffuse"], r["specular"], r["roughness"][..., 0],
+                                  r["detail_normal"], r["base_normal"])
+    return np.asarray(render_images(scene, gb, maps, np.asarray(lights), r["lights"]["intensity"], True)), r
+
+
+def compare(ours, blender, alpha, mask):
+    import numpy as np
+    m = mask.copy()
+    er = m.copy()
+    er[1:] &= m[:-1]; er[:-1] &= m[1:]; er[:, 1:] &= m[:, :-1]; er[:, :-1] &= m[:, 1:]
+    sel = er & (alpha > 0.999)
+    o, b = ours[sel], blender[sel]
+    return {"rel_l1": float(np.abs(b - o).sum() / max(o.sum(), 1e-12)),
+            "bias": float(b.sum() / max(o.sum(), 1e-12)), "pixels": int(sel.sum())}
+
+
+def sheet(path: Path, rows: list, title: str):
+    """Rows of (label, [images]) as one PNG (Figure API)."""
+    import numpy as np
+    from matplotlib.figure import Figure
+    from mi_svbrdf.io.exr import linear_to_srgb
+    ncol = max(len(r[1]) for r in rows)
+    fig = Figure(figsize=(2.0 * ncol, 2.1 * len(rows)), dpi=100)
+    for i, (label, imgs) in enumerate(rows):
+        for j, (name, img) in enumerate(imgs):
+            ax = fig.add_subplot(len(rows), ncol, i * ncol + j + 1)
+            ax.axis("off")
+            ax.imshow(np.clip(linear_to_srgb(img) if name != "diff" else img, 0, 1))
+            ax.set_title(f"{label}: {name}", fontsize=7)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="/tmp/blender_roundtrip", help="work folder (kept)")
+    ap.add_argument("--res", type=int, default=128, help="scan and render resolution (default 128)")
+    ap.add_argument("--samples", type=int, default=8, help="Cycles samples per pixel (default 8)")
+    ap.add_argument("--iters", type=int, default=150, help="refine iterations of each fit (default 150)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--families", default="paint,metal", help="dielectric,metal material families")
+    ap.add_argument("--no-fix-specular", action="store_true", help="skip the corrected-importer renders")
+    ap.add_argument("--calibrate", action="store_true", help="only check Blender's light units")
+    ap.add_argument("--sheet", default=None, help="also write the comparison sheet here (e.g. docs/blender_roundtrip.png)")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--write", action="store_true", help="update BENCHMARKS.md")
+    a = ap.parse_args(argv)
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    sys.path.insert(0, os.path.dirname(__file__))
+    import numpy as np
+    import common
+    exe = ensure_blender()
+    work = Path(a.out)
+    work.mkdir(parents=True, exist_ok=True)
+    if a.calibrate:
+        run_blender(exe, {"calibrate": True, "samples": 4, "camera": {"width": 16, "height": 16}},
+                    work / "calibrate")
+        rgb, _ = _read_rgba(work / "calibrate" / "import_00.exr")
+        out = {"calibration_plane": float(rgb.mean()), "expected": 1 / math.pi,
+               "ratio": float(rgb.mean() * math.pi)}
+        print(json.dumps(out))
+        return out
+    common.setup()
+    from mi_svbrdf.io.export import export_glb
+    report = {"date": common.today(), "machine": common.machine(), "res": a.res, "samples": a.samples,
+              "results": {}}
+    rows = []
+    for kind, fam in zip(("dielectric", "metal"), a.families.split(",")):
+        t0 = time.perf_counter()
+        result = make_result(fam, a.seed, a.res, a.iters, work)
+        t_fit = time.perf_counter() - t0
+        glb = work / f"{kind}.glb"
+        export_glb(result, glb, overwrite=True)
+        lights, cam = pick_lights(result)
+        ours, r = our_renders(result, lights)
+        bdir = work / f"blender_{kind}"
+        info = run_blender(exe, {"glb": str(glb), "camera": cam, "lights": lights,
+                                 "intensity": 1.0, "samples": a.samples,
+                                 "fix_specular": not a.no_fix_specular}, bdir)
+        I = float(r["lights"]["intensity"])
+        ks = r["specular"][r["mask"]]
+        entry = {"family": fam, "result": str(result), "glb": str(glb), "intensity": I,
+                 "k_s_mean": ks.mean(axis=0).round(4).tolist(), "k_d_mean": r["diffuse"][r["mask"]].mean(axis=0).round(4).tolist(),
+                 "lights": lights, "blender": info, "fit_seconds": round(t_fit, 1), "per_light": []}
+        imgs = []
+        for i, p in enumerate(lights):
+            rec = {"light": [round(x, 3) for x in p]}
+            for tag in ("import", "fixed"):
+                f = bdir / f"{tag}_{i:02d}.exr"
+                if not f.is_file():
+                    continue
+                rgb, al = _read_rgba(f)
+                rgb = rgb * I                           # the job renders with I = 1
+                rec[tag] = compare(ours[i], rgb, al, r["mask"])
+                if tag == "import":
+                    b_img = rgb
+            entry["per_light"].append(rec)
+            name = "camera" if i == 0 else f"grid {i}"
+            diff = np.abs(b_img - ours[i]).mean(-1, keepdims=True) / max(float(ours[i][r["mask"]].mean()), 1e-6)
+            imgs += [(f"mi_svbrdf, {name}", np.clip(ours[i], 0, None)), (f"Blender, {name}", b_img)]
+        rows.append((kind, imgs))
+        report["results"][kind] = entry
+    if a.sheet or True:
+        sheet(work / "sheet.png", rows, "exported .glb in Blender 3.4 Cycles (import as is) vs mi_svbrdf's renderer")
+        if a.sheet:
+            shutil.copy2(work / "sheet.png", a.sheet)
+    (work / "report.json").write_text(json.dumps(report, indent=1))
+    if a.json:
+        print(json.dumps(report))
+    else:
+        for kind, e in report["results"].items():
+            for rec in e["per_light"]:
+                s = "  ".join(f"{t}: rel L1 {rec[t]['rel_l1']:.3f} bias {rec[t]['bias']:.3f}"
+                              for t in ("import", "fixed") if t in rec)
+                print(f"{kind:10s} light {rec['light']}: {s}")
+    return report
+
+
+if __name__ == "__main__":
+    if IN_BLENDER:
+        blender_main(sys.argv[sys.argv.index("--") + 1])
+    else:
+        main()

@@ -1,0 +1,44 @@
+"""``mi-svbrdf export``: a fit result as glTF 2.0 (.glb), a PNG texture set, or a Mitsuba folder.
+
+The work is :mod:`mi_svbrdf.io.export`; this module only declares the sub-command.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def cmd_export(sub):
+    p = sub.add_parser("export", help="export a fit result: glTF 2.0 .glb, PNG texture set, or Mitsuba folder")
+    p.add_argument("result", help="result folder written by 'fit'")
+    p.add_argument("--format", default="glb", choices=("glb", "textures", "mitsuba"),
+                   help="glb: one .glb file (default); textures: PNG maps + mesh.obj + material.json "
+                        "in a folder; mitsuba: scene.xml + maps + mesh in a folder")
+    p.add_argument("--out", required=True, help="output .glb file (glb) or folder (textures, mitsuba)")
+    p.add_argument("--ior", type=float, default=1.5,
+                   help="ior written in KHR_materials_ior; the specular factors keep F0 = k_s (default 1.5)")
+    p.add_argument("--no-camera", action="store_true", help="glb: leave out the capture camera node")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    p.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant (default llvm_ad_rgb)")
+
+    def run(a):
+        from .io.export import ExportConfig, export
+        res, out = Path(a.result), Path(a.out)
+        if not (res / "lights.json").is_file():
+            raise FileNotFoundError(f"{res}: not a fit result (no lights.json)")
+        if a.format == "glb" and out.suffix.lower() != ".glb":
+            raise ValueError(f"--out {out}: --format glb writes a file ending in .glb")
+        if out.exists() and not a.overwrite:
+            raise FileExistsError(f"{out}: exists; pass --overwrite to replace it")
+        if not a.ior > 1.0:
+            raise ValueError(f"--ior must be > 1, got {a.ior}")
+        cfg = ExportConfig(ior=a.ior, camera=not a.no_camera)
+        if a.format != "mitsuba":
+            from .cli import set_variant
+            set_variant(a.variant)
+        info = export(res, out, a.format, cfg, overwrite=a.overwrite)
+        extra = "" if a.format == "mitsuba" else f": {info['faces']} faces, {info['vertices']} vertices"
+        print(f"wrote {out} ({a.format}){extra}")
+    p.set_defaults(func=run)
+
+
+COMMANDS = [cmd_export]

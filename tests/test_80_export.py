@@ -1,0 +1,315 @@
+"""Export of a fit result (issue 16): glTF 2.0 .glb, PNG texture set, Mitsuba folder.
+
+The checks read the files back with independent code (pygltflib, trimesh, OpenCV, Khronos'
+validator), not with the exporter's own helpers.
+"""
+import json
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mi_svbrdf.cli import main as cli_main
+from mi_svbrdf.cli_fit import run_fit
+from mi_svbrdf.fit.latent import LatentConfig
+from mi_svbrdf.fit.pipeline import FitConfig
+from mi_svbrdf.fit.refine import RefineConfig
+from mi_svbrdf.io.exr import read_exr, srgb_to_linear
+from mi_svbrdf.io.export import ExportConfig, export
+from mi_svbrdf.render.camera import Camera
+from mi_svbrdf.synth.generate import generate_scan
+
+ROOT = Path(__file__).resolve().parent.parent
+#: the tangent frame must reproduce the fitted normal to this angle (8-bit texture quantisation
+#: alone gives at most ~0.4 degrees)
+NORMAL_MAX_DEG = 1.0
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory):
+    d = tmp_path_factory.mktemp("export")
+    generate_scan(3, d / "scan", res=48)
+    cfg = FitConfig(latent=LatentConfig(iterations=0), refine=RefineConfig(iterations=20),
+                    init="geometry", known_lights=True)
+    run_fit(d / "scan", d / "result", cfg, progress=False, quiet=True)
+    return d / "result"
+
+
+@pytest.fixture(scope="module")
+def glb(result, tmp_path_factory):
+    out = tmp_path_factory.mktemp("glb") / "object.glb"
+    info = export(result, out, "glb")
+    assert out.is_file() and info["faces"] > 0
+    return out
+
+
+def _gltf(path):
+    import pygltflib
+    return pygltflib.GLTF2().load_binary(str(path))
+
+
+def _accessor(doc, index):
+    import pygltflib
+    acc = doc.accessors[index]
+    view = doc.bufferViews[acc.bufferView]
+    blob = doc.binary_blob()
+    dtype = {pygltflib.FLOAT: np.float32, pygltflib.UNSIGNED_INT: np.uint32,
+             pygltflib.UNSIGNED_SHORT: np.uint16}[acc.componentType]
+    width = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}[acc.type]
+    start = view.byteOffset + (acc.byteOffset or 0)
+    a = np.frombuffer(blob, dtype=dtype, count=acc.count * width, offset=start)
+    return a.reshape(acc.count, width) if width > 1 else a
+
+
+def _image(doc, texture_index):
+    import cv2
+    img = doc.images[doc.textures[texture_index].source]
+    view = doc.bufferViews[img.bufferView]
+    data = doc.binary_blob()[view.byteOffset:view.byteOffset + view.byteLength]
+    assert img.mimeType == "image/png"
+    a = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    return a[..., [2, 1, 0, 3]] if a.shape[-1] == 4 else a[..., ::-1]
+
+
+def _mesh(doc):
+    prim = doc.meshes[0].primitives[0]
+    at = prim.attributes
+    return (_accessor(doc, prim.indices).reshape(-1, 3), _accessor(doc, at.POSITION),
+            _accessor(doc, at.NORMAL), _accessor(doc, at.TANGENT), _accessor(doc, at.TEXCOORD_0))
+
+
+def _in_interval(x, lo, hi, eps=1e-6):
+    return bool(np.all((x >= np.minimum(lo, hi) - eps) & (x <= np.maximum(lo, hi) + eps)))
+
+
+def test01_glb_mesh_accessors_counts_bounds_and_uvs(result, glb):
+    doc = _gltf(glb)
+    faces, pos, nrm, tan, uv = _mesh(doc)
+    prim = doc.meshes[0].primitives[0]
+    assert doc.accessors[prim.indices].count == faces.size and faces.max() < len(pos)
+    for k in (prim.attributes.NORMAL, prim.attributes.TANGENT, prim.attributes.TEXCOORD_0):
+        assert doc.accessors[k].count == len(pos)
+    acc = doc.accessors[prim.attributes.POSITION]
+    assert np.allclose(acc.min, pos.min(axis=0)) and np.allclose(acc.max, pos.max(axis=0))
+    assert uv.min() >= 0.0 and uv.max() <= 1.0
+    assert np.allclose(np.linalg.norm(nrm, axis=1), 1, atol=1e-5)
+    assert np.allclose(np.linalg.norm(tan[:, :3], axis=1), 1, atol=1e-5)
+    assert np.all(np.abs(tan[:, 3]) == 1) and np.abs(np.sum(tan[:, :3] * nrm, axis=1)).max() < 1e-4
+    # every vertex is a vertex of object.ply, and its UV is its capture-camera projection
+    import trimesh
+    ply = trimesh.load(str(result / "object.ply"), process=False)
+    cam = Camera(**json.loads((result / "summary.json").read_text())["camera"])
+    d = np.linalg.norm(pos[:, None, :].astype(np.float64) - ply.vertices[None, ::1], axis=2).min(axis=1)
+    assert d.max() < 1e-5
+    assert np.abs(uv - cam.project_np(pos)).max() < 1e-5
+    # counter-clockwise seen from the camera: every face's normal points towards it
+    p = pos[faces].astype(np.float64)
+    fn = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    assert np.all(np.sum(fn * (np.asarray(cam.origin) - p.mean(axis=1)), axis=1) > 0)
+    # the glTF camera node is the capture camera: it projects the vertices to their UVs
+    node = [n for n in doc.nodes if n.camera is not None][0]
+    M = np.asarray(node.matrix, np.float64).reshape(4, 4).T
+    persp = doc.cameras[node.camera].perspective
+    q = (np.c_[pos, np.ones(len(pos))] @ np.linalg.inv(M).T)[:, :3]       # camera space, -Z forward
+    ty = np.tan(persp.yfov / 2)
+    u = 0.5 + 0.5 * q[:, 0] / (-q[:, 2] * ty * persp.aspectRatio)
+    v = 0.5 - 0.5 * q[:, 1] / (-q[:, 2] * ty)
+    assert np.abs(np.c_[u, v] - uv).max() < 1e-5
+
+
+def test02_textures_decode_to_the_maps_within_8_bit_quantisation(result, glb):
+    import pygltflib
+    doc = _gltf(glb)
+    mat = doc.materials[0]
+    pbr = mat.pbrMetallicRoughness
+    assert pbr.metallicFactor == 0.0 and pbr.roughnessFactor == 1.0
+    assert mat.alphaMode == pygltflib.MASK
+    base = _image(doc, pbr.baseColorTexture.index)
+    mr = _image(doc, pbr.metallicRoughnessTexture.index)
+    spec_ext = mat.extensions["KHR_materials_specular"]
+    ior = mat.extensions["KHR_materials_ior"]["ior"]
+    spec = _image(doc, spec_ext["specularColorTexture"]["index"])
+    maps = {k: read_exr(result / f"{k}.exr") for k in ("diffuse", "specular", "roughness")}
+    m = base[..., 3] == 255
+    assert m.sum() > 0.9 * (read_exr(result / "normal.exr").any(axis=-1)).sum()
+    assert np.all(base[..., 3][~m] == 0)
+    q = base[..., :3][m].astype(np.float64) / 255
+    lo, hi = srgb_to_linear(np.clip(q - 0.5 / 255, 0, 1)), srgb_to_linear(np.clip(q + 0.5 / 255, 0, 1))
+    assert _in_interval(np.clip(maps["diffuse"][m], 0, 1), lo, hi)
+    # roughness: G = sqrt(alpha); metallic (B) = 0
+    g = mr[..., 1][m].astype(np.float64) / 255
+    alpha = maps["roughness"][..., 0][m]
+    assert _in_interval(alpha, np.clip(g - 0.5 / 255, 0, 1) ** 2, (g + 0.5 / 255) ** 2)
+    assert np.all(mr[..., 2] == 0)
+    # F0 = min(F0(ior) * specularColorFactor * texture, 1) * specularFactor = k_s
+    f0_ior = ((ior - 1) / (ior + 1)) ** 2
+    fac = np.asarray(spec_ext["specularColorFactor"]) * f0_ior * spec_ext.get("specularFactor", 1.0)
+    s = spec[m].astype(np.float64) / 255
+    lo = np.minimum(srgb_to_linear(np.clip(s - 0.5 / 255, 0, 1)) * fac, 1)
+    hi = np.minimum(srgb_to_linear(np.clip(s + 0.5 / 255, 0, 1)) * fac, 1)
+    assert _in_interval(maps["specular"][m], lo, hi)
+
+
+def _uv_face_per_texel(faces, pos, uv, cam):
+    """Independent point-in-triangle search: for each texel centre, the nearest face (from the
+    camera) whose UV triangle holds it, and its UV barycentrics."""
+    H, W = cam.height, cam.width
+    jj, ii = np.mgrid[0:H, 0:W]
+    c = np.c_[(ii.ravel() + 0.5) / W, (jj.ravel() + 0.5) / H]
+    t = uv[faces].astype(np.float64)
+    a, b, cc = t[:, 0], t[:, 1], t[:, 2]
+    depth = (pos.astype(np.float64) - np.asarray(cam.origin)) @ cam.axes()[2]
+    best = np.full(len(c), -1)
+    bary = np.zeros((len(c), 3))
+    bestd = np.full(len(c), np.inf)
+    den = (b[:, 1] - cc[:, 1]) * (a[:, 0] - cc[:, 0]) + (cc[:, 0] - b[:, 0]) * (a[:, 1] - cc[:, 1])
+    for s in range(0, len(c), 256):
+        p = c[s:s + 256, None, :]
+        l0 = ((b[:, 1] - cc[:, 1]) * (p[..., 0] - cc[:, 0]) + (cc[:, 0] - b[:, 0]) * (p[..., 1] - cc[:, 1])) / den
+        l1 = ((cc[:, 1] - a[:, 1]) * (p[..., 0] - cc[:, 0]) + (a[:, 0] - cc[:, 0]) * (p[..., 1] - cc[:, 1])) / den
+        l2 = 1 - l0 - l1
+        inside = (l0 >= -1e-9) & (l1 >= -1e-9) & (l2 >= -1e-9)
+        z = np.where(inside, l0 * depth[faces[:, 0]] + l1 * depth[faces[:, 1]] + l2 * depth[faces[:, 2]], np.inf)
+        k = np.argmin(z, axis=1)
+        ok = np.isfinite(z[np.arange(len(k)), k])
+        rows = np.arange(s, s + len(k))
+        best[rows[ok]] = k[ok]
+        bestd[rows[ok]] = z[np.arange(len(k)), k][ok]
+        bary[rows] = np.stack([l0, l1, l2], -1)[np.arange(len(k)), k]
+    return best.reshape(H, W), bary.reshape(H, W, 3)
+
+
+def test03_tangent_frame_reproduces_the_fitted_normal_at_texel_centres(result, glb):
+    doc = _gltf(glb)
+    faces, pos, nrm, tan, uv = _mesh(doc)
+    cam = Camera(**json.loads((result / "summary.json").read_text())["camera"])
+    mat = doc.materials[0]
+    ntex = _image(doc, mat.normalTexture.index).astype(np.float64) / 255 * 2 - 1
+    m = _image(doc, mat.pbrMetallicRoughness.baseColorTexture.index)[..., 3] == 255
+    face, bary = _uv_face_per_texel(faces, pos, uv, cam)
+    assert np.all(face[m] >= 0)
+    f = faces[face[m]]
+    w = bary[m][..., None]
+    unit = lambda v: v / np.linalg.norm(v, axis=-1, keepdims=True)
+    N = unit(np.sum(w * nrm[f], axis=1))
+    T = unit(np.sum(w * tan[f][..., :3], axis=1))
+    B = unit(np.sum(w * np.cross(nrm[f], tan[f][..., :3]) * tan[f][..., 3:], axis=1))
+    x = ntex[m]
+    n = unit(x[:, :1] * T + x[:, 1:2] * B + x[:, 2:3] * N)
+    fitted = unit(read_exr(result / "normal.exr")[m].astype(np.float64))
+    err = np.degrees(np.arccos(np.clip(np.sum(n * fitted, axis=1), -1, 1)))
+    assert err.max() < NORMAL_MAX_DEG, f"max {err.max():.3f} deg, mean {err.mean():.3f}"
+    # +Y up the image: for a surface facing the camera, B points along the camera's up
+    facing = N @ -cam.axes()[2] > 0.95
+    assert facing.any() and np.all(B[facing] @ cam.axes()[1] > 0.5)
+
+
+def test04_trimesh_loads_the_glb(glb):
+    import trimesh
+    scene = trimesh.load(str(glb))
+    geoms = list(scene.geometry.values())
+    doc = _gltf(glb)
+    faces, pos, *_ = _mesh(doc)
+    assert len(geoms) == 1 and len(geoms[0].faces) == len(faces)
+    assert geoms[0].visual.uv is not None and len(geoms[0].visual.uv) == len(geoms[0].vertices)
+
+
+def _validator():
+    node = shutil.which("node")
+    lib = ROOT / ".tools" / "node_modules" / "gltf-validator"
+    return node, lib
+
+
+def test05_khronos_validator_reports_no_errors_or_warnings(glb):
+    node, lib = _validator()
+    if node is None:
+        pytest.skip("glTF-Validator not run: node is not installed (scripts/setup.sh installs "
+                    "npm's gltf-validator into .tools/ when node and npm are present)")
+    if not lib.is_dir():
+        if os.environ.get("CI"):
+            pytest.fail(f"{lib}: missing although node is installed (scripts/setup.sh installs it)")
+        pytest.skip(f"glTF-Validator not run: {lib} missing (run scripts/setup.sh with npm present)")
+    r = subprocess.run([node, str(ROOT / "scripts" / "gltf_validate.js"), str(glb)],
+                       capture_output=True, text=True, timeout=120)
+    report = json.loads(r.stdout)
+    issues = report["issues"]
+    bad = [m for m in issues["messages"] if m["severity"] <= 1]
+    assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, bad
+    assert r.returncode == 0
+    assert report["info"]["totalTriangleCount"] == len(_mesh(_gltf(glb))[0])
+
+
+def test06_texture_set_files_and_conventions(result, glb, tmp_path):
+    import cv2
+    import trimesh
+    out = tmp_path / "tex"
+    export(result, out, "textures")
+    meta = json.loads((out / "material.json").read_text())
+    for name, spec in meta["files"].items():
+        assert (out / name).is_file(), name
+    assert meta["files"]["base_color.png"]["colorspace"] == "sRGB"
+    assert meta["files"]["roughness.png"]["colorspace"] == "linear"
+    assert "OpenGL" in meta["files"]["normal.png"]["convention"]
+    alpha16 = cv2.imread(str(out / "alpha.png"), cv2.IMREAD_UNCHANGED)
+    rough8 = cv2.imread(str(out / "roughness.png"), cv2.IMREAD_UNCHANGED)
+    mask = cv2.imread(str(out / "mask.png"), cv2.IMREAD_UNCHANGED) > 0
+    assert alpha16.dtype == np.uint16 and rough8.dtype == np.uint8
+    alpha = read_exr(result / "roughness.exr")[..., 0]
+    assert np.abs(alpha16[mask] / 65535.0 - alpha[mask]).max() <= 0.5 / 65535 + 1e-6
+    assert np.abs(rough8[mask] / 255.0 - np.sqrt(alpha[mask])).max() <= 0.5 / 255 + 1e-6
+    doc = _gltf(glb)
+    # the same tangent-space normal texture as in the .glb
+    n_png = cv2.imread(str(out / "normal.png"))[..., ::-1]
+    assert np.array_equal(n_png, _image(doc, doc.materials[0].normalTexture.index))
+    obj = trimesh.load(str(out / "mesh.obj"), process=False)
+    uv_glb = _mesh(doc)[4]
+    assert len(obj.faces) == len(_mesh(doc)[0])
+    assert np.allclose(np.sort(obj.visual.uv[:, 0]), np.sort(uv_glb[:, 0]), atol=1e-5)
+
+
+def test07_mitsuba_folder_loads_from_any_working_directory(result, tmp_path, monkeypatch):
+    import mitsuba as mi
+    out = tmp_path / "deep" / "mitsuba"
+    export(result, out, "mitsuba")
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    scene = mi.load_file(str(out / "scene.xml"), spp=2)
+    img = mi.render(scene).numpy()
+    assert np.isfinite(img).all() and img.max() > 0.01
+    # a relative path from another folder works too
+    monkeypatch.chdir(tmp_path / "deep")
+    assert mi.load_file("mitsuba/scene.xml", spp=2) is not None
+
+
+def test08_cli_exports_all_formats_and_never_overwrites_silently(result, tmp_path, capsys):
+    g = tmp_path / "o.glb"
+    assert cli_main(["export", str(result), "--out", str(g)]) == 0
+    before = g.read_bytes()
+    assert cli_main(["export", str(result), "--out", str(g)]) == 2
+    assert "exists" in capsys.readouterr().err and g.read_bytes() == before
+    assert cli_main(["export", str(result), "--out", str(g), "--overwrite", "--no-camera"]) == 0
+    assert _gltf(g).cameras == []
+    assert cli_main(["export", str(result), "--format", "textures", "--out", str(tmp_path / "t")]) == 0
+    assert cli_main(["export", str(result), "--format", "mitsuba", "--out", str(tmp_path / "m")]) == 0
+    assert (tmp_path / "t" / "material.json").is_file() and (tmp_path / "m" / "scene.xml").is_file()
+    # bad input: clear errors naming the file, nothing written
+    assert cli_main(["export", str(tmp_path), "--out", str(tmp_path / "x.glb")]) == 2
+    assert "not a fit result" in capsys.readouterr().err
+    assert cli_main(["export", str(result), "--out", str(tmp_path / "x.gltf")]) == 2
+    assert not (tmp_path / "x.glb").exists() and not (tmp_path / "x.gltf").exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+def test09_specular_factors_follow_the_ior(result, tmp_path):
+    out = tmp_path / "ior.glb"
+    export(result, out, "glb", ExportConfig(ior=1.8))
+    ext = _gltf(out).materials[0].extensions
+    f0 = ((1.8 - 1) / (1.8 + 1)) ** 2
+    assert ext["KHR_materials_ior"]["ior"] == pytest.approx(1.8)
+    assert np.allclose(np.asarray(ext["KHR_materials_specular"]["specularColorFactor"]) * f0, 1.0)
+    with pytest.raises(ValueError, match="ior"):
+        export(result, tmp_path / "bad.glb", "glb", ExportConfig(ior=1.0))
