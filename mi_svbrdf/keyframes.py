@@ -323,6 +323,8 @@ def plot_keyframes(result: KeyframeResult, lights, path, title: str | None = Non
     os.close(fd)
     try:
         fig.savefig(tmp, format="png")
+        from .io.guard import honour_umask
+        honour_umask(tmp, folder=False)              # mkstemp made it 0600
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -170,7 +170,7 @@ def test08_cli_set_is_resumable(tmp_path, variant):
     (out / ".tmp-01_composed-stale").mkdir()           # left by an interrupted run
     assert main(args + ["--only", "2"]) == 0
     assert (first / G.UNIFORM / "scan.json").stat().st_mtime_ns == stamp  # skipped
-    assert sorted(p.name for p in out.iterdir()) == ["00_composed", "01_composed"]
+    assert sorted(p.name for p in out.iterdir()) == [".mi_svbrdf.json", "00_composed", "01_composed"]
     info = json.loads((out / "01_composed" / "gt" / "info.json").read_text())
     assert info["kind"] == "composed" and info["intensity"] > 0
     assert main(["generate", "--set", "nope", "--out", str(out), "--variant", variant]) == 2

@@ -36,12 +36,12 @@ Bad input raises :class:`CaptureError`, naming the file or parameter, before any
 from __future__ import annotations
 
 import shutil
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
+from . import guard
 from .exr import ImageError, linear_to_srgb, srgb_to_linear, swap_in_dir
 from .video import (VIDEO_EXTENSIONS, ExposureCheckConfig, VideoError, check_exposure_locked,
                     encode_frames,
@@ -290,8 +290,12 @@ def scan_from_capture(source, collocated, out, config: CaptureConfig | None = No
     cfg = config or CaptureConfig()
     cfg.validate()
     source, out = Path(source), Path(out)
-    if out.exists() and not overwrite:
-        raise CaptureError(f"{out}: already exists; pass --overwrite to replace it")
+    try:
+        guard.check_output(out, inputs=[source, collocated, mask], overwrite=overwrite,
+                           command="scan-from-video")
+    except guard.OutputError as e:
+        raise CaptureError(str(e)) from None
+    guard.clean_leftovers(out)
     if cfg.store == "video" and source.is_dir():
         raise CaptureError("store='video' needs a video source, got a folder of photos")
     # ---- cheap checks first: the collocated shot, the mask, the frame count
@@ -321,8 +325,7 @@ def scan_from_capture(source, collocated, out, config: CaptureConfig | None = No
             raise CaptureError(f"mask {mask} is empty (no nonzero pixel)")
     size = _target_size(W, H, cfg.width)
     # ---- assemble in a temporary folder beside out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    tmp = guard.staging_dir(out)
     try:
         col_enc, col_sat = prepare_8bit(col8, cfg.saturation_level, size)
         _write_png8(tmp / "collocated.png", col_enc)
@@ -383,6 +386,7 @@ def scan_from_capture(source, collocated, out, config: CaptureConfig | None = No
                     collocated=Frame("collocated.png", None), mask="mask.png",
                     extra={"capture": info})
         save_scan(scan, tmp)
+        guard.write_marker(tmp, "scan-from-video", {"source": str(source), "collocated": str(collocated)})
         swap_in_dir(tmp, out)
     finally:
         if tmp.exists():

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .guard import honour_umask
+
 
 class ImageError(ValueError):
     """A missing, unreadable or malformed image; the message names the file."""
@@ -26,6 +28,7 @@ def atomic_write(path, write) -> Path:
     tmp = Path(tmp)
     try:
         write(tmp)
+        honour_umask(tmp, folder=False)          # mkstemp made it 0600
         os.replace(tmp, path)
     finally:
         if tmp.exists():
@@ -35,9 +38,13 @@ def atomic_write(path, write) -> Path:
 
 def swap_in_dir(tmp, out) -> Path:
     """Move the finished folder ``tmp`` to ``out`` (same parent), replacing an existing ``out``
-    only after the new one is complete: readers see the old folder or the new one, never a mix."""
+    only after the new one is complete: readers see the old folder or the new one, never a mix.
+
+    ``tmp`` gets the umask's permissions first (``tempfile.mkdtemp`` made it 0700). Replacing
+    is for outputs the guard (:func:`mi_svbrdf.io.guard.check_output`) has let through."""
     import shutil
     tmp, out = Path(tmp), Path(out)
+    honour_umask(tmp, folder=True)
     if out.exists():
         trash = out.with_name(f".{out.name}.old-{os.getpid()}")
         os.replace(out, trash)

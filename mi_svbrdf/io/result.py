@@ -15,18 +15,20 @@ Layout (maps in the scan format's ``gt/`` conventions, image space, float32 RGB 
     scene.xml           a Mitsuba scene of the result (svbrdf BSDF + a point emitter)
     summary.json        seconds per stage, final losses, the full config
 
+    .mi_svbrdf.json     the marker: which command wrote the folder (:mod:`mi_svbrdf.io.guard`)
+
 The folder is assembled next to its destination and renamed into place; an existing result is
-replaced only with ``overwrite=True``.
+replaced only with ``overwrite=True``, and only when this tool wrote it.
 """
 from __future__ import annotations
 
 import json
 import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from . import guard
 from .exr import linear_to_srgb, swap_in_dir, write_exr, write_mask, write_png
 
 MAP_FILES = ("diffuse", "specular", "roughness", "normal", "base_normal", "detail_normal")
@@ -138,20 +140,22 @@ def contact_sheet(path, inputs, maps: dict, renders, relit, mask=None, max_cols:
 
 
 def write_result(result, out, overwrite: bool = False, renders=None, relit=None,
-                 relit_lights=None, extra_summary: dict | None = None) -> Path:
+                 relit_lights=None, extra_summary: dict | None = None, command: str = "fit",
+                 marker_info: dict | None = None) -> Path:
     """Write a :class:`mi_svbrdf.fit.pipeline.FitResult` to the folder ``out`` atomically.
+
+    ``out`` passes :func:`mi_svbrdf.io.guard.check_output` (an existing folder is replaced only
+    with ``overwrite`` and only when this tool wrote it); the folder gets the guard's marker,
+    naming ``command`` (and ``marker_info``, e.g. the scan).
 
     ``renders``/``relit``: precomputed ``(N, H, W, 3)`` images under the input / novel lights
     (computed here when None; needs an active Mitsuba variant).
     """
     import trimesh
-    out = Path(out)
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"{out}: exists; pass overwrite=True (--overwrite) to replace it")
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out = guard.check_output(out, overwrite=overwrite, command=command, flag="result folder")
     if renders is None or relit is None:
         renders, relit, relit_lights = render_result(result, relit_lights)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    tmp = guard.staging_dir(out)
     try:
         for k in MAP_FILES:
             write_exr(tmp / f"{k}.exr", result.maps[k])
@@ -189,6 +193,7 @@ def write_result(result, out, overwrite: bool = False, renders=None, relit=None,
         }
         summary.update(extra_summary or {})
         (tmp / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+        guard.write_marker(tmp, command, marker_info)
         swap_in_dir(tmp, out)
     finally:
         if tmp.exists():

@@ -445,6 +445,8 @@ def save_scan(scan: Scan, folder) -> Path:
     try:
         with os.fdopen(fd, "w") as f:
             f.write(text)
+        from .guard import honour_umask
+        honour_umask(tmp, folder=False)              # mkstemp made it 0600
         os.replace(tmp, target)
     finally:
         if os.path.exists(tmp):

@@ -470,6 +470,8 @@ def encode_frames(frames, path, open_writer, srgb: bool = True) -> Path:
             raise ValueError(f"{path}: no frames to write")
         close()
         close = None
+        from .guard import honour_umask
+        honour_umask(tmp, folder=False)              # mkstemp made it 0600
         os.replace(tmp, path)
     finally:
         if close is not None:

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mi_svbrdf.io.guard import honour_umask
 from mi_svbrdf.io.scan import Frame, Scan, save_scan
 from mi_svbrdf.synth import protocol as P
 from mi_svbrdf.synth.shapes import MESHES, ShapeConfig, load_mesh, random_shape
@@ -296,6 +297,7 @@ class _Atomic:
             raise FileExistsError(f"{self.dest}: already exists")
         self.dest.parent.mkdir(parents=True, exist_ok=True)
         self.tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{self.dest.name}-", dir=self.dest.parent))
+        honour_umask(self.tmp, folder=True)          # mkdtemp made it 0700
         return self.tmp
 
     def __exit__(self, exc_type, exc, tb):
@@ -339,6 +341,8 @@ def generate_scan(seed: int, out_dir, res: int = 256, kind: str = "composed", de
     with _Atomic(Path(out_dir)) as tmp:
         files = _rebase(write_gt(obj, tmp / "gt"), "gt/")
         write_scan(obj, tmp, lights, files, config)
+        from mi_svbrdf.io.guard import write_marker
+        write_marker(tmp, "generate", {"seed": int(seed), "index": int(index), "kind": kind})
     return Path(out_dir)
 
 
@@ -351,6 +355,15 @@ def set_objects(name: str = "benchmark") -> list:
            [(n_composed + j, m) for j, m in enumerate(meshes)]
 
 
+def is_set_folder(folder) -> bool:
+    """True when ``folder`` holds only object folders of a set (``NN_kind``) and leftovers:
+    a set written before result markers existed, which ``generate`` may add to."""
+    import re
+    entries = [p for p in Path(folder).iterdir() if not p.name.startswith(".")]
+    return bool(entries) and all(p.is_dir() and re.fullmatch(r"\d{2,}_[A-Za-z0-9_-]+", p.name)
+                                 for p in entries)
+
+
 def generate_set(name: str = "benchmark", seed: int = 0, out="data/synth",
                  config: GenerateConfig | None = None, only: int | None = None,
                  progress: bool = True) -> list:
@@ -360,17 +373,20 @@ def generate_set(name: str = "benchmark", seed: int = 0, out="data/synth",
     Stale temporary folders of an interrupted run are removed first.
     """
     from tqdm import tqdm
+    from mi_svbrdf.io import guard
     config = config or GenerateConfig()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    for stale in out.glob(".tmp-*"):
-        if stale.is_dir():
-            shutil.rmtree(stale, ignore_errors=True)
     items = set_objects(name)
     if only is not None:
         if only < 1:
             raise ValueError(f"--only must be >= 1, got {only}")
         items = items[:only]
+    out = guard.check_output(out, command="generate", into=True, recognise=is_set_folder)
+    out.mkdir(parents=True, exist_ok=True)
+    if not (out / guard.MARKER).is_file():
+        guard.write_marker(out, "generate", {"set": name, "seed": int(seed)})
+    for stale in out.glob(".tmp-*"):
+        if stale.is_dir():
+            shutil.rmtree(stale, ignore_errors=True)
     done = []
     bar = tqdm(items, desc=f"generate {name}", unit="object", disable=not progress)
     for index, kind in bar:

@@ -1,0 +1,275 @@
+"""The output guard: what a command may write, replace and clean up, checked before any long work.
+
+Every command that writes a folder (``fit``, ``scan-from-video``, ``generate``, ``evaluate``,
+``demo``, ``train-*``, ``export``) goes through :func:`check_output` first, then builds its
+output beside the destination (:func:`staging_dir`) and moves it into place
+(:func:`mi_svbrdf.io.exr.swap_in_dir`), leaving a :data:`MARKER` inside::
+
+    from mi_svbrdf.io import guard
+    out = guard.check_output(args.out, inputs=[scan_dir], overwrite=args.overwrite,
+                             command="fit")                    # refuses before any work
+    tmp = guard.staging_dir(out)                                # .OUT.tmp-XXXX, umask honoured
+    ...write into tmp...
+    guard.write_marker(tmp, "fit", {"scan": str(scan_dir)})    # who wrote it
+    swap_in_dir(tmp, out)
+
+The rules (README, "Bad input"):
+
+* the output may never be, contain, or sit inside an input (resolved real paths: symlinks and
+  ``..`` count);
+* a plain file at the output is refused;
+* an existing folder is replaced (``overwrite=True``) only when it holds this tool's
+  :data:`MARKER`; any other folder is refused, whatever the flags;
+* ``into=True`` is for commands that add to a folder of their own (``generate`` adds objects to
+  a set folder, ``evaluate`` fills its output folder): an existing folder is accepted when it is
+  empty or holds the marker;
+* leftovers of dead runs into the same output (``.OUT.tmp-*``, ``.OUT.old-*``, and the
+  ``.OUT.partial`` checkpoints unless the run resumes from them) are removed by
+  :func:`clean_leftovers`.
+
+Folders and files are created with the permissions the user's umask allows, as ``mkdir`` and
+``cp`` do (:func:`make_dir`, :func:`honour_umask`).
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+#: File inside every folder this tool writes, naming the command that wrote it.
+MARKER = ".mi_svbrdf.json"
+#: Value of the marker's ``tool`` key.
+TOOL = "mi_svbrdf"
+
+
+class OutputError(ValueError):
+    """An output path that may not be written; the message names it, says why and what to do."""
+
+
+# ---------------------------------------------------------------------- permissions
+def umask() -> int:
+    """The process umask (read without changing it for longer than a moment)."""
+    m = os.umask(0o022)
+    os.umask(m)
+    return m
+
+
+def honour_umask(path, folder: bool | None = None) -> Path:
+    """Give ``path`` the mode a plain ``mkdir``/``open`` would (0777/0666 minus the umask).
+
+    ``tempfile`` creates 0700 folders and 0600 files; call this before a staged file or folder
+    is moved into place. ``folder=None`` looks at the path."""
+    path = Path(path)
+    if folder is None:
+        folder = path.is_dir()
+    os.chmod(path, (0o777 if folder else 0o666) & ~umask())
+    return path
+
+
+def honour_umask_tree(root) -> Path:
+    """:func:`honour_umask` on ``root`` and everything below it (links are left alone)."""
+    root = Path(root)
+    mask = umask()
+    for dirpath, dirnames, filenames in os.walk(root):
+        os.chmod(dirpath, 0o777 & ~mask)
+        for f in filenames:
+            p = os.path.join(dirpath, f)
+            if not os.path.islink(p):
+                os.chmod(p, 0o666 & ~mask)
+    return root
+
+
+def make_dir(path) -> Path:
+    """``mkdir -p`` (the umask applies, as it does for ``mkdir``)."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+# ---------------------------------------------------------------------- names beside the output
+def partial_dir(out) -> Path:
+    """``.OUT.partial`` beside ``out``: the checkpoints of a run in progress (for ``--resume``)."""
+    out = Path(out)
+    return out.parent / f".{out.name}.partial"
+
+
+def staging_dir(out) -> Path:
+    """A new, empty ``.OUT.tmp-XXXX`` folder beside ``out`` to assemble the output in (umask
+    honoured). Move it into place with :func:`mi_svbrdf.io.exr.swap_in_dir`."""
+    out = Path(out)
+    make_dir(out.parent)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    honour_umask(tmp, folder=True)
+    return tmp
+
+
+def leftovers(out, include_partial: bool = True) -> list:
+    """Leftovers of earlier runs into ``out``: ``.OUT.tmp-*``, ``.OUT.old-*`` (and
+    ``.OUT.partial`` when ``include_partial``), whose writer is no longer running."""
+    out = Path(out)
+    parent = out.parent
+    if not parent.is_dir():
+        return []
+    found = []
+    for pat in (f".{out.name}.tmp-*", f".{out.name}.old-*"):
+        for p in parent.glob(pat):
+            if p.name.startswith(f".{out.name}.old-") and _pid_alive(p.name.rsplit("-", 1)[-1]):
+                continue
+            found.append(p)
+    if include_partial and partial_dir(out).exists():
+        found.append(partial_dir(out))
+    return sorted(found)
+
+
+def _pid_alive(text: str) -> bool:
+    try:
+        pid = int(text)
+    except ValueError:
+        return False
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def clean_leftovers(out, keep_partial: bool = False) -> list:
+    """Remove the :func:`leftovers` of dead runs into ``out`` (the ``.OUT.partial`` checkpoints
+    too, unless ``keep_partial``, as ``--resume`` wants). Returns what was removed."""
+    gone = []
+    for p in leftovers(out, include_partial=not keep_partial):
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+        gone.append(p)
+    return gone
+
+
+# ---------------------------------------------------------------------- the marker
+def write_marker(folder, command: str, info: dict | None = None) -> Path:
+    """Write :data:`MARKER` into ``folder``: which command (and version) wrote it, and when.
+    ``info`` (JSON-serialisable) is kept beside, e.g. the inputs."""
+    from .. import __version__
+    folder = Path(folder)
+    d = {"tool": TOOL, "command": str(command), "version": __version__,
+         "written": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    if info:
+        d["info"] = info
+    path = folder / MARKER
+    path.write_text(json.dumps(d, indent=1, default=str) + "\n")
+    honour_umask(path, folder=False)
+    return path
+
+
+def read_marker(folder) -> dict | None:
+    """The marker of ``folder`` as a dict, or None when it has none (or an unreadable one)."""
+    p = Path(folder) / MARKER
+    try:
+        d = json.loads(p.read_text())
+    except (OSError, ValueError):
+        return None
+    return d if isinstance(d, dict) and d.get("tool") == TOOL else None
+
+
+def is_tool_output(folder) -> bool:
+    """True when ``folder`` is a folder this tool wrote (it holds a valid :data:`MARKER`)."""
+    return Path(folder).is_dir() and read_marker(folder) is not None
+
+
+# ---------------------------------------------------------------------- the check
+def _real(p) -> Path:
+    return Path(os.path.realpath(os.path.expanduser(str(p))))
+
+
+def _overlaps(a: Path, b: Path) -> str | None:
+    """How ``a`` (the output) overlaps ``b`` (an input), or None."""
+    if a == b:
+        return "is"
+    if b.is_relative_to(a):
+        return "contains"
+    if a.is_relative_to(b) and b.is_dir():
+        return "is inside"
+    return None
+
+
+def check_output(out, inputs=(), overwrite: bool = False, resume: bool = False,
+                 command: str = "", into: bool = False, flag: str = "--out",
+                 recognise=None) -> Path:
+    """Check that ``out`` may be written; call it before any long work. Returns ``Path(out)``.
+
+    Args:
+        out: the output folder.
+        inputs: every file or folder the command reads (scan folder, its frames, the video,
+            the collocated image, the mesh ...); ``out`` may not be, contain or sit inside
+            any of them (compared as resolved real paths).
+        overwrite: an existing output that this tool wrote may be replaced.
+        resume: the run continues from ``.OUT.partial`` (an existing result still needs
+            ``overwrite``).
+        command: the command's name, for messages.
+        into: the command adds to the folder (``generate``, ``evaluate``): an existing folder
+            is fine when it is empty or this tool wrote it.
+        flag: the option that named ``out``, for messages.
+        recognise: optional ``folder -> bool`` for ``into`` commands: True accepts an existing
+            folder without a marker that the command knows as its own (e.g. a set folder written
+            before markers existed).
+
+    Raises:
+        OutputError: the output may not be written; the message says why and what to do.
+    """
+    raw = str(out)
+    if not raw.strip():
+        raise OutputError(f"{flag} is empty: name a folder")
+    out = Path(out)
+    real = _real(out)
+    if real == Path(real.anchor):
+        raise OutputError(f"{flag} {raw}: is the root folder; name a new folder")
+    if out.name in ("", ".", "..") or real == _real(Path.cwd()) or _real(Path.cwd()).is_relative_to(real):
+        raise OutputError(f"{flag} {raw}: is the current folder or one above it; name a new folder "
+                          "(e.g. results/NAME)")
+    home = _real(Path.home())
+    if real == home or home.is_relative_to(real):
+        raise OutputError(f"{flag} {raw}: is your home folder or one above it; name a new folder")
+    for inp in inputs:
+        if inp is None:
+            continue
+        how = _overlaps(real, _real(inp))
+        if how:
+            raise OutputError(f"{flag} {raw}: {how} the input {inp}; write the output somewhere "
+                              "else (the input is never replaced)")
+    if out.is_symlink() and not out.exists():
+        raise OutputError(f"{flag} {raw}: is a broken symbolic link; remove it or name another folder")
+    if out.exists():
+        if not out.is_dir():
+            raise OutputError(f"{flag} {raw}: is a file, not a folder; name a folder "
+                              "(an existing file is never replaced)")
+        mine = is_tool_output(out)
+        empty = not any(out.iterdir())
+        if into:
+            if not (mine or empty or (recognise is not None and recognise(out))):
+                raise OutputError(f"{flag} {raw}: exists and was not written by mi-svbrdf (no {MARKER}); "
+                                  "name a new or empty folder")
+        elif not mine:
+            raise OutputError(f"{flag} {raw}: exists and was not written by mi-svbrdf (no {MARKER}); "
+                              "it is never replaced, even with --overwrite: name a new folder")
+        elif not overwrite:
+            what = read_marker(out).get("command") or "mi-svbrdf"
+            raise OutputError(f"{flag} {raw}: already exists (written by '{what}'); pass --overwrite to replace it"
+                              + (" or" if resume else ", or") + " name a new folder")
+    parent = real.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise OutputError(f"{flag} {raw}: {parent} is not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputError(f"{flag} {raw}: cannot write into {parent} (permission denied)")
+    if out.exists() and not os.access(real, os.W_OK | os.X_OK):
+        raise OutputError(f"{flag} {raw}: cannot write into it (permission denied)")
+    return out
