@@ -8,6 +8,7 @@ variant (``--variant``, default ``llvm_ad_rgb``).
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 
@@ -16,6 +17,68 @@ import sys
 # decoder's forward+backward at 128² went from 62 ms to 1.25 s with a second process running).
 # Must be set before torch is first imported.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+# ------------------------------------------------------------------------------ numeric flags
+def _number(kind, lo=None, hi=None, lo_open=False, name=None):
+    """An argparse ``type`` for a finite ``kind`` (int or float) in [lo, hi] (or (lo, hi] with
+    ``lo_open``): the flag is refused at parse time with its range."""
+    def parse(text):
+        try:
+            v = kind(text)
+        except (TypeError, ValueError):
+            raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'} "
+                                             f"{describe_range(lo, hi, lo_open)}, got {text!r}") from None
+        if (not math.isfinite(v) or (lo is not None and (v <= lo if lo_open else v < lo))
+                or (hi is not None and v > hi)):
+            raise argparse.ArgumentTypeError(f"must be {describe_range(lo, hi, lo_open)}, got {text!r}")
+        return v
+    parse.__name__ = name or kind.__name__
+    return parse
+
+
+def describe_range(lo=None, hi=None, lo_open=False) -> str:
+    """``">= 1"``, ``"in [1, 64]"``, ``"> 0"`` ... for help texts and messages."""
+    if lo is not None and hi is not None:
+        return f"in {'(' if lo_open else '['}{lo:g}, {hi:g}]"
+    if lo is not None:
+        return f"{'>' if lo_open else '>='} {lo:g}"
+    if hi is not None:
+        return f"<= {hi:g}"
+    return "finite"
+
+
+def number_arg(p, *flags, kind=int, lo=None, hi=None, lo_open=False, help="", **kw):
+    """``p.add_argument`` for a numeric flag validated at parse time; its range joins ``help``."""
+    rng = describe_range(lo, hi, lo_open)
+    return p.add_argument(*flags, type=_number(kind, lo, hi, lo_open), help=f"{help} (allowed: {rng})".strip(), **kw)
+
+
+def vec3_type(text):
+    """argparse ``type`` for ``X,Y,Z`` (three finite numbers)."""
+    try:
+        v = [float(x) for x in str(text).split(",")]
+    except ValueError:
+        v = []
+    if len(v) != 3 or not all(math.isfinite(x) for x in v):
+        raise argparse.ArgumentTypeError(f"expected three finite numbers 'X,Y,Z', got {text!r}")
+    return tuple(v)
+
+
+def param_type(text):
+    """argparse ``type`` for ``NAME=VALUE`` (an XML ``<default>`` override)."""
+    name, eq, value = str(text).partition("=")
+    if not eq or not name.strip() or not name.strip().replace("_", "").isalnum() or value == "":
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE (e.g. lx=1.5), got {text!r}")
+    return name.strip(), value
+
+
+#: Upper bound of --threads (a typo guard; Dr.Jit and torch would accept more).
+MAX_THREADS = 1024
+
+
+def threads_arg(p, default=0, help="Dr.Jit/torch threads (0: all cores)"):
+    number_arg(p, "--threads", lo=0, hi=MAX_THREADS, default=default, help=help)
 
 
 def set_variant(name: str = "llvm_ad_rgb"):
@@ -37,29 +100,58 @@ def _cmd_render_scene(sub):
     p = sub.add_parser("render-scene", help="render a Mitsuba scene XML (with the svbrdf plugins registered)")
     p.add_argument("scene", help="scene XML file")
     p.add_argument("--out", required=True, help="output image (.exr or .png)")
-    p.add_argument("--spp", type=int, default=64)
-    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+    number_arg(p, "--spp", lo=1, hi=1 << 16, default=64, help="samples per pixel")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", type=param_type,
                    help="override an XML <default> (repeatable)")
     _variant_arg(p)
 
     def run(a):
-        mi = set_variant(a.variant)
         from pathlib import Path
-        from mi_svbrdf.io.exr import write_exr, write_png
-        kw = dict(kv.split("=", 1) for kv in a.param)
-        scene = mi.load_file(a.scene, **kw)
-        img = mi.render(scene, spp=a.spp).numpy()
+        scene_file = Path(a.scene)
+        if not scene_file.is_file():
+            raise FileNotFoundError(f"{scene_file}: scene file not found")
         out = Path(a.out)
+        check_image_out(out, inputs=[scene_file])
+        mi = set_variant(a.variant)
+        from mi_svbrdf.io.exr import write_exr, write_png
+        scene = load_scene_file(mi, scene_file, **dict(a.param))
+        img = mi.render(scene, spp=a.spp).numpy()
         (write_exr if out.suffix.lower() == ".exr" else write_png)(out, img)
         print(f"wrote {out}")
     p.set_defaults(func=run)
 
 
+def check_image_out(out, inputs=()):
+    """Refuse an output image that is an input, a folder, or has an unknown suffix."""
+    from pathlib import Path
+    out = Path(out)
+    if out.suffix.lower() not in (".exr", ".png"):
+        raise ValueError(f"--out {out}: the image must end in .exr or .png")
+    if out.is_dir():
+        raise ValueError(f"--out {out}: is a folder; name an image file")
+    for i in inputs:
+        if i is not None and Path(os.path.realpath(i)) == Path(os.path.realpath(out)):
+            raise ValueError(f"--out {out}: is the input {i}; name another file")
+
+
+def load_scene_file(mi, path, **params):
+    """``mi.load_file`` whose errors name the file (Mitsuba's parser message, first lines)."""
+    try:
+        return mi.load_file(str(path), **params)
+    except Exception as e:
+        msg = " ".join(str(e).split())
+        raise SceneError(f"{path}: cannot load the scene: {msg}") from None
+
+
+class SceneError(ValueError):
+    """A scene XML Mitsuba's parser refused; the message names the file."""
+
+
 def _cmd_materials(sub):
     p = sub.add_parser("materials", help="draw procedural SVBRDF materials (contact sheet and/or map folders)")
-    p.add_argument("--count", type=int, default=16, help="number of materials (default 16)")
-    p.add_argument("--seed", type=int, default=0, help="material i uses seed SEED + i (default 0)")
-    p.add_argument("--res", type=int, default=256, help="side length in pixels (default 256)")
+    number_arg(p, "--count", lo=1, hi=100000, default=16, help="number of materials (default 16)")
+    number_arg(p, "--seed", lo=0, default=0, help="material i uses seed SEED + i (default 0)")
+    number_arg(p, "--res", lo=16, hi=8192, default=256, help="side length in pixels (default 256)")
     p.add_argument("--family", default=None, help="family (or two joined by '+'); default: random")
     p.add_argument("--out", default=None, help="contact sheet PNG")
     p.add_argument("--maps-out", default=None, help="folder for one sub-folder of EXR maps per material")
@@ -89,12 +181,12 @@ def _cmd_materials(sub):
 
 def _cmd_train_prior(sub):
     p = sub.add_parser("train-prior", help="train the SVBRDF auto-encoder on procedural materials")
-    p.add_argument("--minutes", type=float, default=40.0, help="wall-clock budget (default 40)")
+    number_arg(p, "--minutes", kind=float, lo=0, lo_open=True, default=40.0, help="wall-clock budget (default 40)")
     p.add_argument("--out", default="mi_svbrdf/prior/weights/prior.pt", help="checkpoint path")
-    p.add_argument("--seed", type=int, default=0)
+    number_arg(p, "--seed", lo=0, default=0)
     p.add_argument("--log-dir", default="logs/prior", help="loss curve, held-out sheet, history.json")
     p.add_argument("--exclude-family", default=None, help="leave this family out of training")
-    p.add_argument("--threads", type=int, default=2)
+    threads_arg(p, default=2, help="torch threads (default 2)")
     p.add_argument("--no-progress", action="store_true")
 
     def run(a):
@@ -146,23 +238,25 @@ def _cmd_prior_eval(sub):
 
 def _cmd_generate(sub):
     p = sub.add_parser("generate", help="write a named set of synthetic scans with ground truth")
-    p.add_argument("--set", default="benchmark", dest="set_name",
+    p.add_argument("--set", default="benchmark", dest="set_name", choices=("benchmark", "mini"),
                    help="object set: benchmark (15 composed + 6 meshes) or mini (default benchmark)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the set's shapes and materials (default 0)")
+    number_arg(p, "--seed", lo=0, default=0, help="seed of the set's shapes and materials (default 0)")
     p.add_argument("--out", default="data/synth", help="output folder (default data/synth)")
-    p.add_argument("--res", type=int, default=256, help="image width and height (default 256)")
-    p.add_argument("--only", type=int, default=None, metavar="N", help="only the set's first N objects")
+    number_arg(p, "--res", lo=16, hi=8192, default=256, help="image width and height (default 256)")
+    number_arg(p, "--only", lo=1, default=None, metavar="N", help="only the set's first N objects")
     p.add_argument("--png", action="store_true", help="8-bit sRGB PNG frames instead of linear EXR")
     p.add_argument("--video", action="store_true", help="also a video scan (mp4 of a flashlight sweep)")
     p.add_argument("--family", default=None, help="material family for every object (default: random)")
     _variant_arg(p)
 
     def run(a):
-        set_variant(a.variant)
-        from mi_svbrdf.synth.generate import GenerateConfig, generate_set
+        from mi_svbrdf.io import guard
+        from mi_svbrdf.synth.generate import GenerateConfig, generate_set, is_set_folder
+        from mi_svbrdf.synth.materials import check_family
         from mi_svbrdf.synth.protocol import ProtocolConfig
-        if a.res < 16:
-            raise ValueError(f"--res must be >= 16, got {a.res}")
+        check_family(a.family, "--family")
+        guard.check_output(a.out, command="generate", into=True, recognise=is_set_folder)
+        set_variant(a.variant)
         cfg = GenerateConfig(protocol=ProtocolConfig(res=a.res), material_family=a.family,
                              frame_format="png" if a.png else "exr", video=a.video)
         done = generate_set(a.set_name, a.seed, a.out, cfg, only=a.only)
@@ -174,17 +268,17 @@ def _cmd_scan_from_video(sub):
     p = sub.add_parser("scan-from-video", help="a video (or photo folder) + collocated shot -> a scan folder")
     p.add_argument("video", help="video file (.mp4, .mov, ...) or a folder of photos, 8-bit sRGB")
     p.add_argument("--collocated", required=True, metavar="IMG", help="photo lit by a flash at the camera")
-    p.add_argument("--fov", type=float, default=None, metavar="F",
-                   help="horizontal field of view of the camera in degrees (required)")
+    number_arg(p, "--fov", kind=float, lo=0, hi=179.9, lo_open=True, default=None, metavar="F",
+               help="horizontal field of view of the camera in degrees (required)")
     p.add_argument("--out", required=True, metavar="SCAN", help="scan folder to write")
-    p.add_argument("--distance", type=float, default=2.0, metavar="D",
-                   help="camera-to-object distance in scene units (default 2)")
+    number_arg(p, "--distance", kind=float, lo=0, lo_open=True, default=2.0, metavar="D",
+               help="camera-to-object distance in scene units (default 2)")
     p.add_argument("--mask", default=None, metavar="M", help="object mask image (default: from the collocated shot)")
-    p.add_argument("--k", type=int, default=None, metavar="K",
-                   help="key frames the fit will pick: fail if the capture has fewer frames")
-    p.add_argument("--width", type=int, default=None, help="resize everything to this width")
-    p.add_argument("--step", type=int, default=1, help="keep every STEP-th frame (default 1)")
-    p.add_argument("--max-frames", type=int, default=None, help="keep at most this many frames")
+    number_arg(p, "--k", lo=1, default=None, metavar="K",
+               help="key frames the fit will pick: fail if the capture has fewer frames")
+    number_arg(p, "--width", lo=16, hi=16384, default=None, help="resize everything to this width")
+    number_arg(p, "--step", lo=1, default=1, help="keep every STEP-th frame (default 1)")
+    number_arg(p, "--max-frames", lo=1, default=None, help="keep at most this many frames")
     p.add_argument("--store", default="frames", choices=("frames", "video"),
                    help="frames: PNG frames, saturated pixels white (default); video: copy the video")
     p.add_argument("--no-exposure-check", action="store_true", help="skip the AE/AWB checks")
@@ -226,24 +320,68 @@ COMMANDS = [_cmd_render_scene, _cmd_materials, _cmd_train_prior, _cmd_prior_eval
             *_pipeline_commands(), *_export_commands()]
 
 
+EPILOG = """exit codes: 0 done, 2 bad input (one line naming the file or flag), 130 interrupted
+(Ctrl-C), 1 internal error. --debug (anywhere on the line) shows the traceback of an error."""
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mi-svbrdf", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="mi-svbrdf", description=__doc__.splitlines()[0], epilog=EPILOG)
+    parser.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     sub = parser.add_subparsers(dest="command", required=True)
     for add in COMMANDS:
         add(sub)
     return parser
 
 
+#: Errors that mean bad input or a failing environment (exit 2); anything else is a bug (exit 1).
+INPUT_ERRORS = (ValueError, OSError, ArithmeticError, EOFError)
+
+
+def describe_error(e: BaseException) -> str:
+    """One line for an error: an ``OSError`` as ``FILE: cause``, others as their message."""
+    if isinstance(e, OSError) and e.strerror:
+        where = e.filename if e.filename is not None else ""
+        if getattr(e, "filename2", None):
+            where = f"{where} -> {e.filename2}"
+        text = f"{where}: {e.strerror}" if where else e.strerror
+    else:
+        text = str(e) or type(e).__name__
+    return " ".join(text.split())
+
+
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    """Run the CLI; returns the exit code (0 done, 2 bad input, 130 interrupted, 1 a bug)."""
+    import traceback
+    from . import interrupts
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    argv = [x for x in argv if x != "--debug"]
+    interrupts.install()
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as e:                 # argparse: bad flag (2) or --help (0)
+        return int(e.code or 0) if not isinstance(e.code, str) else 2
     try:
         rc = args.func(args)
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+    except SystemExit:
+        raise
+    except KeyboardInterrupt as e:
+        if debug:
+            traceback.print_exc()
+        print(str(e) if str(e) else "interrupted", file=sys.stderr)
         return 130
-    except (ValueError, FileNotFoundError, FileExistsError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    except BaseException as e:  # one line per error, the traceback only with --debug
+        if debug:
+            traceback.print_exc()
+        if interrupts.seen():
+            print("interrupted", file=sys.stderr)
+            return 130
+        if isinstance(e, INPUT_ERRORS):
+            print(f"error: {describe_error(e)}", file=sys.stderr)
+            return 2
+        print(f"internal error: {type(e).__name__}: {describe_error(e)} (rerun with --debug for the "
+              "traceback and report it)", file=sys.stderr)
+        return 1
     return int(rc or 0)
 
 

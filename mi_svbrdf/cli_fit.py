@@ -13,15 +13,30 @@ from pathlib import Path
 import numpy as np
 
 
-def parse_iters(text: str) -> tuple[int, int]:
+#: Upper bound of each --iters count (a typo guard: 10^6 iterations are days of fitting).
+MAX_ITERS = 1_000_000
+
+
+def parse_iters(text) -> tuple[int, int]:
     """``"6000,1000"`` → (latent, refine) iterations."""
+    if isinstance(text, tuple):
+        return text
     try:
         parts = [int(x) for x in str(text).split(",")]
     except ValueError:
         raise ValueError(f"--iters {text!r}: expected two integers 'LATENT,REFINE'") from None
-    if len(parts) != 2 or min(parts) < 0:
-        raise ValueError(f"--iters {text!r}: expected two non-negative integers 'LATENT,REFINE'")
+    if len(parts) != 2 or min(parts) < 0 or max(parts) > MAX_ITERS:
+        raise ValueError(f"--iters {text!r}: expected two integers 'LATENT,REFINE' in [0, {MAX_ITERS}]")
     return parts[0], parts[1]
+
+
+def iters_type(text):
+    """argparse ``type`` of ``--iters`` (refused at parse time)."""
+    import argparse
+    try:
+        return parse_iters(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e).split(": ", 1)[-1]) from None
 
 
 def parse_vec3(text: str, name: str) -> np.ndarray:
@@ -45,20 +60,22 @@ def build_fit_config(args):
 
 
 def add_fit_args(p):
-    p.add_argument("--frames", type=int, default=None, metavar="K",
-                   help="pick K key frames by k-means (default: use every frame)")
+    from .cli import number_arg, threads_arg
+    number_arg(p, "--frames", lo=1, hi=100000, default=None, metavar="K",
+               help="pick K key frames by k-means (default: use every frame)")
     p.add_argument("--known-lights", action="store_true", help="use the scan's light positions (fixed)")
-    p.add_argument("--iters", default="6000,1000", metavar="LATENT,REFINE",
-                   help="iterations of the latent and refinement stages (default 6000,1000)")
-    p.add_argument("--res", type=int, default=None, metavar="R", help="fit at width R (integer downscale)")
+    p.add_argument("--iters", default="6000,1000", metavar="LATENT,REFINE", type=iters_type,
+                   help=f"iterations of the latent and refinement stages (default 6000,1000; allowed: each in [0, {MAX_ITERS}])")
+    number_arg(p, "--res", lo=8, hi=16384, default=None, metavar="R",
+               help="fit at width R; must divide the scan's width (never rounded)")
     p.add_argument("--init", default="auto",
                    help="initializer: auto (geometry if the scan has a mesh/depth, else learned) | "
                         "geometry | learned | image")
-    p.add_argument("--distance", type=float, default=None,
-                   help="camera-to-object distance for --init image (default: the camera's)")
+    number_arg(p, "--distance", kind=float, lo=0, lo_open=True, default=None,
+               help="camera-to-object distance for --init image (default: the camera's)")
     p.add_argument("--prior", default=None, help="auto-encoder weights (default: shipped)")
     p.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant (default llvm_ad_rgb)")
-    p.add_argument("--threads", type=int, default=0, help="Dr.Jit/torch threads (0: all cores)")
+    threads_arg(p)
 
 
 def _setup(args):
@@ -72,29 +89,100 @@ def _setup(args):
     return mi
 
 
-def run_fit(scan_path, out, config, overwrite=False, resume=False, progress=True, quiet=False):
-    """Fit ``scan_path`` into the result folder ``out``; returns (FitResult, out)."""
+#: Settings of a fit named by their flag in ``--resume`` messages.
+RESUME_FLAGS = {"frames": "--frames", "resolution": "--res", "init": "--init",
+                "known_lights": "--known-lights", "prior": "--prior", "distance": "--distance",
+                "latent.iterations": "--iters (latent)", "refine.iterations": "--iters (refine)"}
+
+
+def scan_inputs(scan) -> list:
+    """Every path a fit reads: the scan folder, ``scan.json`` and each file it names."""
+    return [scan.root, scan.root / "scan.json"] + [scan.path(rel) for _, rel in scan.files()]
+
+
+def check_resolution(scan, res) -> None:
+    """Refuse ``--res`` unless it divides the scan's width (and the factor divides its height)."""
+    if res is None:
+        return
+    W, H = scan.camera.width, scan.camera.height
+    res = int(res)
+    if res > W or W % res or H % (W // res):
+        divs = [d for d in range(8, W + 1) if W % d == 0 and H % (W // d) == 0]
+        raise ValueError(f"--res {res}: must divide the scan's width {W} (scan {W}x{H}: "
+                         f"--res one of {', '.join(map(str, divs)) or 'none'}); it is never rounded")
+
+
+def prepare_state(scan, out, config, resume=False, restart=False, overwrite=False) -> Path:
+    """The checkpoint folder ``.OUT.partial`` of a fit into ``out``, checked for ``--resume``.
+
+    Leftovers of dead runs (``.OUT.tmp-*``) are removed. Existing checkpoints are reused only
+    with ``resume`` and when their fingerprint (scan files, settings) matches; ``restart`` or
+    ``overwrite`` start over; without any of the three, checkpoints are kept and the run refused.
+    """
+    from .io import fingerprint, guard
+    state = guard.partial_dir(out)
+    fp = fingerprint.of_scan(scan, settings=config.to_dict())
+    has_ckpt = state.is_dir() and any(state.iterdir())
+    if has_ckpt and resume and not restart:
+        fingerprint.check(state, fp, flags=RESUME_FLAGS)
+    elif has_ckpt and not (restart or overwrite):
+        raise FileExistsError(f"{state}: checkpoints of an interrupted fit into {out}; pass --resume to "
+                              "continue it or --restart to start over")
+    guard.clean_leftovers(out, keep_partial=resume and not restart)
+    state.mkdir(parents=True, exist_ok=True)
+    fingerprint.save(state, fp)
+    return state
+
+
+class FitInterrupted(KeyboardInterrupt):
+    """Ctrl-C during a fit; the message says where the checkpoints are."""
+
+
+def run_fit(scan_path, out, config, overwrite=False, resume=False, progress=True, quiet=False,
+            restart=False, command="fit"):
+    """Fit ``scan_path`` into the result folder ``out``; returns (FitResult, out).
+
+    Every check (output guard, ``--res``, ``--resume`` fingerprint) runs before any long work.
+    Once the fit is done, its result is written whatever happens to the optional extras (the
+    errors against ground truth are skipped with a warning if they fail).
+    """
+    from . import interrupts
     from .fit.pipeline import fit_scan
+    from .io import guard
     from .io.result import write_result
     from .io.scan import load_scan
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"{out}: result exists; pass --overwrite to replace it")
     scan = load_scan(scan_path)
-    state = out.parent / f".{out.name}.partial"
-    if state.exists() and not resume:
-        shutil.rmtree(state)
-    state.mkdir(parents=True, exist_ok=True)
+    guard.check_output(out, inputs=scan_inputs(scan), overwrite=overwrite, resume=resume, command=command)
+    check_resolution(scan, config.resolution)
+    state = prepare_state(scan, out, config, resume=resume, restart=restart, overwrite=overwrite)
     try:
         res = fit_scan(scan, config, progress=progress, state_dir=state)
-    except KeyboardInterrupt:
-        print(f"\ninterrupted: checkpoints kept in {state}; rerun with --resume to continue",
-              file=sys.stderr)
+    except BaseException as e:
+        _drop_if_empty(state)
+        if isinstance(e, KeyboardInterrupt) or (isinstance(e, Exception) and interrupts.seen()):
+            raise FitInterrupted(f"interrupted: checkpoints kept in {state}; rerun the same command "
+                                 "with --resume to continue") from None
         raise
     extra = {}
     if scan.gt:
-        extra["errors"] = result_errors(res, scan)
-    write_result(res, out, overwrite=overwrite, extra_summary=extra)
+        try:
+            extra["errors"] = result_errors(res, scan)
+        except (KeyboardInterrupt, SystemExit):
+            raise
+        except Exception as e:
+            print(f"warning: errors against the ground truth skipped ({type(e).__name__}: {e})",
+                  file=sys.stderr)
+    try:
+        write_result(res, out, overwrite=overwrite, extra_summary=extra, command=command,
+                     marker_info={"scan": str(Path(scan.root).resolve())})
+    except KeyboardInterrupt:
+        raise FitInterrupted(f"interrupted while writing {out}: the fit is saved in {state}; rerun the "
+                             "same command with --resume to write it") from None
+    except Exception:
+        print(f"note: the fit is saved in {state}; rerun the same command with --resume to write "
+              "the result", file=sys.stderr)
+        raise
     shutil.rmtree(state, ignore_errors=True)
     if not quiet:
         total = sum(res.seconds.values())
@@ -103,6 +191,15 @@ def run_fit(scan_path, out, config, overwrite=False, resume=False, progress=True
             print("errors vs ground truth: " + json.dumps({k: (round(v, 4) if v is not None else None)
                                                            for k, v in extra["errors"].items()}))
     return res, out
+
+
+def _drop_if_empty(state: Path):
+    """Remove a checkpoint folder that holds nothing but its fingerprint."""
+    try:
+        if state.is_dir() and all(p.name == "fingerprint.json" for p in state.iterdir()):
+            shutil.rmtree(state, ignore_errors=True)
+    except OSError:
+        pass
 
 
 def result_errors(res, scan, renders_est=None, test=None) -> dict:
@@ -162,89 +259,158 @@ def cmd_fit(sub):
     p.add_argument("scan", help="scan folder (with scan.json) or scan.json")
     p.add_argument("--out", required=True, help="result folder")
     add_fit_args(p)
-    p.add_argument("--resume", action="store_true", help="continue an interrupted fit from its checkpoints")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing result folder")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted fit from its checkpoints (refused when the scan or a "
+                        "setting changed since)")
+    p.add_argument("--restart", action="store_true",
+                   help="discard the checkpoints of an interrupted fit and start over")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing result folder (only one that mi-svbrdf wrote)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
     def run(a):
-        cfg = build_fit_config(a)          # validates --iters before any work
-        if Path(a.out).exists() and not a.overwrite:
-            raise FileExistsError(f"{a.out}: result exists; pass --overwrite to replace it")
+        from .io import guard
+        from .io.scan import load_scan
+        cfg = build_fit_config(a)
+        scan = load_scan(a.scan)           # every check before the variant and any long work
+        guard.check_output(a.out, inputs=scan_inputs(scan), overwrite=a.overwrite, resume=a.resume,
+                           command="fit")
+        check_resolution(scan, cfg.resolution)
         _setup(a)
-        run_fit(a.scan, a.out, cfg, overwrite=a.overwrite, resume=a.resume, progress=not a.quiet)
+        run_fit(a.scan, a.out, cfg, overwrite=a.overwrite, resume=a.resume, restart=a.restart,
+                progress=not a.quiet)
     p.set_defaults(func=run)
 
 
 def cmd_render(sub):
     p = sub.add_parser("render", help="relight a fit result with a point light or an environment map")
     p.add_argument("result", help="result folder written by 'fit'")
-    p.add_argument("--light", default=None, metavar="X,Y,Z", help="point light position")
-    p.add_argument("--intensity", type=float, default=None, help="light intensity (default: the fitted one)")
+    from .cli import number_arg, vec3_type
+    p.add_argument("--light", default=None, metavar="X,Y,Z", type=vec3_type, help="point light position")
+    number_arg(p, "--intensity", kind=float, lo=0, lo_open=True, default=None,
+               help="light intensity (default: the fitted one)")
     p.add_argument("--envmap", default=None, help="environment map (EXR/HDR) instead of a point light")
-    p.add_argument("--spp", type=int, default=64)
+    number_arg(p, "--spp", lo=1, hi=1 << 16, default=64, help="samples per pixel")
     p.add_argument("--out", required=True, help="output image (.png or .exr)")
     p.add_argument("--variant", default="llvm_ad_rgb")
 
     def run(a):
+        from .cli import check_image_out
         from .io.exr import write_exr, write_png
         res = Path(a.result)
         if not (res / "scene.xml").is_file():
             raise FileNotFoundError(f"{res}: not a fit result (no scene.xml)")
         if a.light is None and a.envmap is None:
             raise ValueError("give --light X,Y,Z or --envmap FILE")
-        light = parse_vec3(a.light, "--light") if a.light else None
-        if a.envmap and not Path(a.envmap).is_file():
-            raise FileNotFoundError(f"--envmap {a.envmap}: file not found")
+        light = np.asarray(a.light, np.float64) if a.light else None
+        if a.envmap:
+            check_envmap(a.envmap)
+        out = Path(a.out)
+        check_image_out(out, inputs=[res / f"{k}.exr" for k in ("diffuse", "specular", "roughness",
+                                                                "normal", "base_normal", "detail_normal")]
+                        + [a.envmap])
+        check_result_files(res)
         _setup(a)
         img = relight(res, light=light, envmap=a.envmap, intensity=a.intensity, spp=a.spp)
-        out = Path(a.out)
         (write_exr if out.suffix.lower() == ".exr" else write_png)(out, img)
         print(f"wrote {out}")
     p.set_defaults(func=run)
 
 
+def check_envmap(path):
+    """Refuse an ``--envmap`` that is missing or not a readable EXR/HDR image (cheap)."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"--envmap {p}: file not found")
+    if p.suffix.lower() not in (".exr", ".hdr", ".rgbe", ".pfm", ".png", ".jpg", ".jpeg"):
+        raise ValueError(f"--envmap {p}: expected an .exr or .hdr image")
+    if p.suffix.lower() == ".exr":
+        from .io.exr import read_exr
+        read_exr(p)
+    else:
+        import cv2
+        if cv2.imread(str(p), cv2.IMREAD_UNCHANGED) is None:
+            raise ValueError(f"--envmap {p}: not a readable image")
+
+
+def check_result_files(result_dir):
+    """Refuse a result folder with a missing or unreadable map, mesh or lights.json (naming it)."""
+    from .io.exr import read_exr
+    from .io.result import MAP_FILES
+    d = Path(result_dir)
+    for k in MAP_FILES:
+        read_exr(d / f"{k}.exr")                       # ImageError names the file
+    lj = d / "lights.json"
+    try:
+        v = json.loads(lj.read_text())["intensity"]
+        float(v)
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{lj}: missing or malformed ({type(e).__name__}: {e})") from None
+    if not (d / "object.ply").is_file():
+        raise FileNotFoundError(f"{d / 'object.ply'}: file not found (not a complete fit result)")
+
+
 def relight(result_dir, light=None, envmap=None, intensity=None, spp=64):
     """Render a result folder with Mitsuba (``direct`` + point light, or ``path`` + envmap)."""
     import mitsuba as mi
+    from .cli import load_scene_file
     result_dir = Path(result_dir)
     lj = json.loads((result_dir / "lights.json").read_text())
     I = float(intensity if intensity is not None else lj["intensity"])
     if envmap is None:
-        scene = mi.load_file(str(result_dir / "scene.xml"), lx=float(light[0]), ly=float(light[1]),
-                             lz=float(light[2]), intensity=I, spp=spp)
+        scene = load_scene_file(mi, result_dir / "scene.xml", lx=float(light[0]), ly=float(light[1]),
+                                lz=float(light[2]), intensity=I, spp=spp)
         return mi.render(scene).numpy()
-    scene = mi.load_file(str(result_dir / "scene.xml"), spp=spp)
+    scene = load_scene_file(mi, result_dir / "scene.xml", spp=spp)
     params = {"type": "scene", "integrator": {"type": "path", "max_depth": 4},
               "sensor": scene.sensors()[0], "emitter": {"type": "envmap", "filename": str(envmap)}}
     for i, s in enumerate(scene.shapes()):
         params[f"shape{i}"] = s
-    return mi.render(mi.load_dict(params), spp=spp).numpy()
+    try:
+        scene = mi.load_dict(params)
+    except Exception as e:
+        raise ValueError(f"--envmap {envmap}: Mitsuba cannot load it: {' '.join(str(e).split())}") from None
+    return mi.render(scene, spp=spp).numpy()
 
 
 def cmd_demo(sub):
     p = sub.add_parser("demo", help="the bundled default: generate a small scan and fit it")
     p.add_argument("--out", default="out", help="output folder (scan/ and result/ inside)")
-    p.add_argument("--res", type=int, default=128, help="resolution of the demo scan")
-    p.add_argument("--iters", default="1500,300", help="latent,refine iterations")
+    from .cli import number_arg, threads_arg
+    number_arg(p, "--res", lo=16, hi=8192, default=128, help="resolution of the demo scan")
+    p.add_argument("--iters", default="1500,300", type=iters_type, help="latent,refine iterations")
     p.add_argument("--variant", default="llvm_ad_rgb")
-    p.add_argument("--threads", type=int, default=0)
+    threads_arg(p)
 
     def run(a):
         from .fit.pipeline import FitConfig
         from .fit.latent import LatentConfig
         from .fit.refine import RefineConfig
+        from .io import guard
         latent, refine = parse_iters(a.iters)
+        out = guard.check_output(a.out, command="demo", into=True, recognise=_is_demo_folder)
         _setup(a)
         from .synth.generate import generate_scan
-        out = Path(a.out)
+        guard.make_dir(out)
+        if not (out / guard.MARKER).is_file():
+            guard.write_marker(out, "demo")
         scan_dir = out / "scan"
         if not (scan_dir / "scan.json").is_file():
+            if scan_dir.exists() and not guard.is_tool_output(scan_dir) and any(scan_dir.iterdir()):
+                raise guard.OutputError(f"{scan_dir}: exists and was not written by mi-svbrdf; "
+                                        "name another --out")
             print(f"generating the default scan (seed 0, {a.res}x{a.res}) in {scan_dir}")
             generate_scan(0, scan_dir, res=a.res, kind="composed")
         cfg = FitConfig(latent=LatentConfig(iterations=latent), refine=RefineConfig(iterations=refine))
-        run_fit(scan_dir, out / "result", cfg, overwrite=True)
+        run_fit(scan_dir, out / "result", cfg, overwrite=True, restart=True, command="demo")
         print(f"look at {out / 'result' / 'sheet.png'} (inputs, maps, renders, relit)")
     p.set_defaults(func=run)
+
+
+def _is_demo_folder(folder) -> bool:
+    """A demo folder written before markers existed: only ``scan/`` and ``result/`` inside."""
+    names = {p.name for p in Path(folder).iterdir() if not p.name.startswith(".")}
+    return bool(names) and names <= {"scan", "result"}
 
 
 def cmd_evaluate(sub):

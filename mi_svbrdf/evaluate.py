@@ -344,9 +344,17 @@ def plot_fig8(fig8: dict, path):
     fig.savefig(path)
 
 
+def _is_eval_folder(folder) -> bool:
+    """An evaluation folder written before markers existed (its tables, figures and runs/)."""
+    known = {"runs", "table1.md", "table1.json", "fig6.png", "fig8.png", "init_rows.md", "init_rows.json"}
+    names = {p.name for p in Path(folder).iterdir() if not p.name.startswith(".")}
+    return bool(names) and names <= known
+
+
 def cmd_evaluate(sub):
+    from .cli import threads_arg
     p = sub.add_parser("evaluate", help="run the synthetic benchmark: Table 1, Fig. 6 and Fig. 8")
-    p.add_argument("--set", default="benchmark")
+    p.add_argument("--set", default="benchmark", choices=("benchmark", "mini"))
     p.add_argument("--quick", action="store_true", help="the 2-core protocol (about 30 minutes)")
     p.add_argument("--data", default="data/synth", help="scan folder (missing scans are generated)")
     p.add_argument("--out", default="eval", help="output folder")
@@ -357,15 +365,30 @@ def cmd_evaluate(sub):
     p.add_argument("--objects", default=None, help="comma-separated object indices")
     p.add_argument("--json", action="store_true", help="print the table as JSON on the last line")
     p.add_argument("--variant", default="llvm_ad_rgb")
-    p.add_argument("--threads", type=int, default=0)
+    threads_arg(p)
 
     def run(a):
         from .cli_fit import _setup
+        from .io import guard
+        from .synth.generate import is_set_folder, set_objects
         kw = dict(set=a.set, data=a.data, out=a.out, init=a.init, fig8=not a.no_fig8,
                   progress=not a.json)
+        n = len(set_objects(a.set))
         if a.objects:
-            kw["objects"] = tuple(int(x) for x in a.objects.split(","))
+            try:
+                kw["objects"] = tuple(int(x) for x in a.objects.split(","))
+            except ValueError:
+                raise ValueError(f"--objects {a.objects!r}: expected comma-separated integers") from None
+            bad = [i for i in kw["objects"] if not 0 <= i < n]
+            if bad:
+                raise ValueError(f"--objects {a.objects!r}: the set {a.set!r} has objects 0..{n - 1}, got {bad[0]}")
         cfg = EvalConfig.quick(**kw) if a.quick else EvalConfig(**kw)
+        guard.check_output(cfg.data, command="evaluate", into=True, recognise=is_set_folder, flag="--data")
+        guard.check_output(cfg.out, inputs=[cfg.data], command="evaluate", into=True,
+                           recognise=_is_eval_folder)
+        guard.make_dir(cfg.out)
+        if not (Path(cfg.out) / guard.MARKER).is_file():
+            guard.write_marker(cfg.out, "evaluate")
         _setup(a)
         if a.init_rows:
             rows = init_rows(cfg)

@@ -84,7 +84,8 @@ def test03_fit_writes_a_complete_result_atomically(scan48, tmp_path):
     r = load_result(out)
     assert r["diffuse"].shape == (48, 48, 3)
     # never overwritten without overwrite=True; nothing half-written beside it
-    with pytest.raises(FileExistsError):
+    from mi_svbrdf.io.guard import OutputError
+    with pytest.raises(OutputError, match="already exists"):
         run_fit(scan48, out, no_latent(), progress=False, quiet=True)
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
 

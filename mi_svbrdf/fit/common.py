@@ -84,10 +84,32 @@ def clamp_positive(x):
 
 
 def progress_bar(total: int, desc: str, enabled: bool = True, initial: int = 0):
-    """A tqdm bar (disabled cleanly when ``enabled`` is False)."""
+    """A tqdm bar (disabled cleanly when ``enabled`` is False) over an optimisation loop.
+
+    While it is open a Ctrl-C is deferred (:mod:`mi_svbrdf.interrupts`) and raised by
+    ``update()``, between iterations, never inside a Dr.Jit kernel."""
     from tqdm.auto import tqdm
-    return tqdm(total=total, desc=desc, disable=not enabled, initial=initial, dynamic_ncols=True,
-                leave=True, mininterval=0.5)
+    from .. import interrupts
+
+    class _LoopBar(tqdm):
+        def __init__(self, *args, **kw):
+            super().__init__(*args, **kw)
+            interrupts.defer_begin()
+            self._deferring = True
+
+        def update(self, n=1):
+            out = super().update(n)
+            interrupts.check()
+            return out
+
+        def close(self):
+            super().close()
+            if getattr(self, "_deferring", False):
+                self._deferring = False
+                interrupts.defer_end()
+
+    return _LoopBar(total=total, desc=desc, disable=not enabled, initial=initial, dynamic_ncols=True,
+                    leave=True, mininterval=0.5)
 
 
 class Checkpoint:
@@ -105,6 +127,8 @@ class Checkpoint:
         try:
             np.savez(tmp, __iteration__=np.int64(iteration), __losses__=np.asarray(losses, np.float64),
                      **{k: np.asarray(v) for k, v in arrays.items()})
+            from ..io.guard import honour_umask
+            honour_umask(tmp, folder=False)          # mkstemp made it 0600
             os.replace(tmp, self.path)
         finally:
             if os.path.exists(tmp):

@@ -417,6 +417,17 @@ def _finish(layer, rng, res, family) -> Material:
                     n.astype(np.float32), h.astype(np.float32), family)
 
 
+def check_family(family: str | None, flag: str = "family") -> None:
+    """Raise ``ValueError`` naming ``flag`` unless ``family`` is None, a family or two joined by
+    ``+`` (cheap: call it before any work)."""
+    if family is None:
+        return
+    try:
+        _check_family(str(family))
+    except ValueError as e:
+        raise ValueError(f"{flag} {family!r}: {e}") from None
+
+
 def _check_family(family: str) -> list[str]:
     parts = family.split("+")
     for p in parts:

@@ -1,0 +1,70 @@
+"""Ctrl-C that never lands inside a Dr.Jit kernel.
+
+A ``KeyboardInterrupt`` raised while Dr.Jit is inside a frozen function or a kernel launch can
+surface as a Dr.Jit ``RuntimeError`` (``FlatVariables::assign()`` ...) and leave its state
+half-updated. Entry points (the CLI) call :func:`install`; from then on SIGINT
+
+* inside a :func:`deferred` block (the optimisation loops) only sets a flag, and
+  :func:`check` raises ``KeyboardInterrupt`` at the next safe point between iterations (a
+  second Ctrl-C raises at once);
+* elsewhere raises ``KeyboardInterrupt`` as usual.
+
+:func:`seen` tells an error handler that a SIGINT arrived, so that an error Dr.Jit raised
+while unwinding from it is reported as the interruption it is. Library code only calls
+:func:`check` and :func:`deferred`, which do nothing when no handler is installed.
+"""
+from __future__ import annotations
+
+import signal
+from contextlib import contextmanager
+
+_state = {"installed": False, "depth": 0, "pending": False, "seen": False}
+
+
+def _handler(signum, frame):
+    _state["seen"] = True
+    if _state["depth"] > 0 and not _state["pending"]:
+        _state["pending"] = True
+        return
+    _state["pending"] = False
+    raise KeyboardInterrupt
+
+
+def install():
+    """Route SIGINT through this module (call once, from the main thread of an entry point)."""
+    signal.signal(signal.SIGINT, _handler)
+    _state["installed"] = True
+
+
+def seen() -> bool:
+    """True once a SIGINT has arrived since :func:`install`."""
+    return _state["seen"]
+
+
+def check():
+    """Raise ``KeyboardInterrupt`` if a Ctrl-C was deferred: call between iterations."""
+    if _state["pending"]:
+        _state["pending"] = False
+        raise KeyboardInterrupt
+
+
+def defer_begin():
+    """Start deferring Ctrl-C (pair with :func:`defer_end`; :func:`deferred` does both)."""
+    _state["depth"] += 1
+
+
+def defer_end():
+    """Stop deferring Ctrl-C (once per :func:`defer_begin`)."""
+    _state["depth"] = max(0, _state["depth"] - 1)
+
+
+@contextmanager
+def deferred():
+    """Within this block a Ctrl-C waits for the next :func:`check` (or the block's end)."""
+    defer_begin()
+    try:
+        yield
+    finally:
+        defer_end()
+    if _state["depth"] == 0:
+        check()
