@@ -358,10 +358,10 @@ def main(argv=None) -> int:
     argv = [x for x in argv if x != "--debug"]
     interrupts.install()
     try:
-        args = build_parser().parse_args(argv)
-    except SystemExit as e:                 # argparse: bad flag (2) or --help (0)
-        return int(e.code or 0) if not isinstance(e.code, str) else 2
-    try:
+        try:
+            args = build_parser().parse_args(argv)
+        except SystemExit as e:             # argparse: bad flag (2) or --help (0)
+            return int(e.code or 0) if not isinstance(e.code, str) else 2
         rc = args.func(args)
     except SystemExit:
         raise
@@ -385,5 +385,17 @@ def main(argv=None) -> int:
     return int(rc or 0)
 
 
+def entry():
+    """The ``mi-svbrdf`` console script: :func:`main`, then exit with its code. After a Ctrl-C the
+    process ends at once (``os._exit``): Dr.Jit, interrupted inside native code, may not survive
+    the interpreter's shutdown, and nothing is left to clean up (outputs are atomic)."""
+    code = main()
+    if code == 130:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -203,7 +203,10 @@ def _drop_if_empty(state: Path):
 
 
 def result_errors(res, scan, renders_est=None, test=None) -> dict:
-    """Table 1 metrics of a fit against the scan's ground truth (at the fit resolution)."""
+    """Table 1 metrics of a fit against the scan's ground truth (at the fit resolution).
+
+    Works on whatever ground truth the scan has: a metric whose map is absent is None (a scan
+    with only ``gt.normal``, as photometric-stereo data sets give, gets ``nrm`` alone)."""
     from . import metrics
     from .fit.lights import area_downsample
     gt = scan.load_gt()
@@ -216,17 +219,23 @@ def result_errors(res, scan, renders_est=None, test=None) -> dict:
         if "normal" in k:
             v = v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-8)
         g[k] = v
-    mask = res.mask & (np.linalg.norm(g["normal"], axis=-1) > 0.5)
+    mask = res.mask.copy()
+    if "normal" in g:
+        mask &= np.linalg.norm(g["normal"], axis=-1) > 0.5
     if scan.mask is not None:
         m = scan.load_mask()
         if f > 1:
             m = area_downsample(m[None, ..., None].astype(np.float32), f)[0, ..., 0] > 0.99
         mask &= m
-    out = {"diff": metrics.map_rmse(res.maps["diffuse"], g["diffuse"], mask),
-           "rou": metrics.map_rmse(res.maps["roughness"][..., 0], g["roughness"][..., 0], mask),
-           "spe": metrics.map_rmse(res.maps["specular"], g["specular"], mask),
-           "nrm": metrics.normal_error_deg(res.maps["normal"], g["normal"], mask),
-           "render": None, "light": None}
+    out = {"diff": None, "rou": None, "spe": None, "nrm": None, "render": None, "light": None}
+    if "diffuse" in g:
+        out["diff"] = metrics.map_rmse(res.maps["diffuse"], g["diffuse"], mask)
+    if "roughness" in g:
+        out["rou"] = metrics.map_rmse(res.maps["roughness"][..., 0], g["roughness"][..., 0], mask)
+    if "specular" in g:
+        out["spe"] = metrics.map_rmse(res.maps["specular"], g["specular"], mask)
+    if "normal" in g:
+        out["nrm"] = metrics.normal_error_deg(res.maps["normal"], g["normal"], mask)
     gl = scan.lights()
     if gl is not None:
         out["light"] = metrics.light_error(res.lights, gl[res.frame_indices])

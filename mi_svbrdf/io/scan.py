@@ -37,6 +37,11 @@ gt             ground-truth maps: ``diffuse``, ``specular``, ``roughness``, ``no
 
 Unknown keys are kept (:attr:`Scan.extra`) and written back by :func:`save_scan`. A malformed
 file raises :class:`ScanError` naming the file and the key.
+
+Images (frames, test frames, the collocated image) are light: a pixel value below
+:data:`NEGATIVE_FLOOR` (-1e-3) is refused on load, naming the file and the fraction of such
+pixels; values in [-1e-3, 0), the noise floor of a denoiser or a dark-frame subtraction, are
+clipped to 0.
 """
 from __future__ import annotations
 
@@ -61,6 +66,8 @@ GT_MAPS = ("diffuse", "specular", "roughness", "normal", "base_normal", "detail_
 _KNOWN_KEYS = {"version", "camera", "colorspace", "intensity", "frames", "video", "collocated",
                "mask", "depth", "mesh", "test", "gt"}
 _CAMERA_KEYS = ("fov_deg", "width", "height", "origin", "target", "up")
+#: Image values below this are refused; values in [NEGATIVE_FLOOR, 0) are clipped to 0 (noise).
+NEGATIVE_FLOOR = -1e-3
 
 
 class ScanError(ValueError):
@@ -156,7 +163,21 @@ class Scan:
         except ImageError as e:
             raise ScanError(f"{self._json()}: {what}: {e}") from None
         self._check_shape(img, p, what)
-        return img.astype(np.float32, copy=False)
+        return self._check_negative(img, p, what).astype(np.float32, copy=False)
+
+    def _check_negative(self, img, p, what):
+        """Refuse values below :data:`NEGATIVE_FLOOR`; clip the noise floor above it to 0."""
+        with np.errstate(invalid="ignore"):
+            neg = img < 0
+            if not neg.any():
+                return img
+            bad = (img < NEGATIVE_FLOOR).any(axis=-1)
+        if bad.any():
+            frac = float(bad.mean())
+            raise ScanError(f"{self._json()}: {what}: {p} has negative values in {100 * frac:.3g}% of its "
+                            f"pixels (min {float(np.nanmin(img)):.3g}); light cannot be negative: values "
+                            f"below {NEGATIVE_FLOOR:g} are refused, the noise above it is clipped to 0")
+        return np.where(neg, np.float32(0), img)
 
     def _check_shape(self, img, p, what):
         if img.shape[:2] != self.resolution:

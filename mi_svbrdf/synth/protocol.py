@@ -164,6 +164,27 @@ def compose_normal_np(nb: np.ndarray, nd: np.ndarray) -> np.ndarray:
     return nd[..., :1] * x + nd[..., 1:2] * y + nd[..., 2:3] * z
 
 
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Angle-weighted vertex normals ``(V, 3)`` float32 (as Mitsuba's
+    ``recompute_vertex_normals``), summed in a fixed order so that the result is bit-identical
+    from run to run. Vertices on no face get ``(0, 0, 1)``."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    p = v[f]                                                   # (F, 3 corners, 3)
+    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+    acc = np.zeros_like(v)
+    for c in range(3):
+        e1 = p[:, (c + 1) % 3] - p[:, c]
+        e2 = p[:, (c + 2) % 3] - p[:, c]
+        cos = np.sum(e1 * e2, axis=1) / np.maximum(np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1), 1e-30)
+        angle = np.arccos(np.clip(cos, -1.0, 1.0))
+        np.add.at(acc, f[:, c], n * angle[:, None])
+    length = np.linalg.norm(acc, axis=1, keepdims=True)
+    out = np.where(length > 0, acc / np.where(length > 0, length, 1.0), [0.0, 0.0, 1.0])
+    return out.astype(np.float32)
+
+
 def smooth_normals(vertices: np.ndarray, faces: np.ndarray, gb, max_angle: float = 60.0) -> np.ndarray:
     """Interpolated vertex normals ``(P, 3)`` at the object pixels of the G-buffer ``gb``.
 
@@ -180,8 +201,10 @@ def smooth_normals(vertices: np.ndarray, faces: np.ndarray, gb, max_angle: float
     params = mi.traverse(mesh)
     params["vertex_positions"] = dr.ravel(mi.Point3f(np.ascontiguousarray(v.T)))
     params["faces"] = dr.ravel(mi.Vector3u(np.ascontiguousarray(f.T)))
+    # Not mesh.recompute_vertex_normals(): on LLVM it sums face normals with parallel atomic
+    # adds, whose order (and so the last bit) changes from run to run.
+    params["vertex_normals"] = dr.ravel(mi.Normal3f(np.ascontiguousarray(vertex_normals(v, f).T)))
     params.update()
-    mesh.recompute_vertex_normals()
     scene = mi.load_dict({"type": "scene", "object": mesh})
     cam = gb.camera
     d = cam.pixel_directions().reshape(-1, 3).astype(np.float32)[gb.index]
