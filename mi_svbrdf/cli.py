@@ -304,6 +304,11 @@ def _cmd_train_init(sub):
     add_train_init(sub)
 
 
+def _cmd_fit_batch(sub):
+    from .cluster.cli import add_fit_batch
+    add_fit_batch(sub)
+
+
 def _pipeline_commands():
     from .cli_fit import COMMANDS as fit_commands
     return fit_commands
@@ -317,7 +322,7 @@ def _export_commands():
 COMMANDS = [_cmd_render_scene, _cmd_materials, _cmd_train_prior, _cmd_prior_eval, _cmd_generate,
             _cmd_train_init,
             _cmd_scan_from_video,
-            *_pipeline_commands(), *_export_commands()]
+            *_pipeline_commands(), *_export_commands(), _cmd_fit_batch]
 
 
 EPILOG = """exit codes: 0 done, 2 bad input (one line naming the file or flag), 130 interrupted

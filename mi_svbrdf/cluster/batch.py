@@ -1,0 +1,179 @@
+"""``fit-batch``: fit many scans, one unit of work per scan, in-process or on Ray.
+
+:func:`fit_unit` is the unit: a pure function of a scan and a :class:`~mi_svbrdf.fit.pipeline.FitConfig`
+that returns the result folder's contents (``{relative path: bytes}``, written by the usual
+:func:`~mi_svbrdf.io.result.write_result` into a scratch folder of the worker). :func:`fit_batch`
+is the driver: it checks every input first, skips results already written with the same
+settings (so an interrupted run resumes), runs the rest through an executor and writes each
+result atomically as it arrives; a scan that fails is listed in ``batch.json`` with its error
+and does not stop the others.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .executor import Executor, InProcessExecutor, Shared, Task
+from .folders import local_scan, pack_scan, scratch_folder, write_folder
+from .worker import run_unit
+
+#: Name of the batch report written into the output folder.
+REPORT = "batch.json"
+
+
+def settings_of(config) -> dict:
+    """The settings a result is checked against on a rerun (its ``summary.json`` ``config``)."""
+    return json.loads(json.dumps(config.to_dict(), default=str))
+
+
+def result_state(folder, config) -> str:
+    """``"missing"``, ``"done"`` (a complete result written with these settings) or
+    ``"different"`` (a result with other settings, or not a result). The resume check of a
+    batch: one call, shared with ``fit --resume``'s notion of the same settings."""
+    folder = Path(folder)
+    if not folder.exists():
+        return "missing"
+    summary = folder / "summary.json"
+    try:
+        saved = json.loads(summary.read_text()).get("config")
+    except (OSError, ValueError):
+        return "different"
+    return "done" if saved == settings_of(config) else "different"
+
+
+def fit_unit(scan, config) -> dict:
+    """Fit one scan (a folder path, or a :func:`~mi_svbrdf.cluster.folders.pack_scan` value) and
+    return its result folder as ``{relative path: bytes}``. Needs an active variant (see
+    :func:`~mi_svbrdf.cluster.worker.run_unit`)."""
+    from ..cli_fit import result_errors
+    from ..fit.pipeline import fit_scan
+    from ..io.result import write_result
+    from ..io.scan import load_scan
+    from .folders import pack_folder
+    with local_scan(scan) as scan_dir:
+        s = load_scan(scan_dir)
+        res = fit_scan(s, config, progress=False)
+        extra = {"errors": result_errors(res, s)} if s.gt else {}
+        with scratch_folder() as tmp:
+            write_result(res, tmp / "result", extra_summary=extra)
+            return pack_folder(tmp / "result")
+
+
+def result_names(scans) -> list:
+    """One result folder name per scan: the scan folder's name, prefixed by its parent's when
+    two scans share a name (``00_composed_uniform25``)."""
+    dirs = [Path(s).parent if Path(s).name == "scan.json" else Path(s) for s in scans]
+    names = [d.resolve().name for d in dirs]
+    if len(set(names)) < len(names):
+        names = [f"{d.resolve().parent.name}_{d.resolve().name}" for d in dirs]
+    if len(set(names)) < len(names):
+        dup = sorted({n for n in names if names.count(n) > 1})
+        raise ValueError(f"fit-batch: two scans would write the same result folder ({', '.join(dup)}); "
+                         "fit them into different --out folders")
+    return names
+
+
+@dataclass
+class BatchReport:
+    """What a :func:`fit_batch` run did, one row per scan (also written as ``batch.json``)."""
+
+    rows: list = field(default_factory=list)
+    """``{"scan", "result", "status" (fitted | skipped | failed), "seconds", "error"}``."""
+    seconds: float = 0.0
+    """Wall time of the run."""
+
+    def count(self, status: str) -> int:
+        return sum(r["status"] == status for r in self.rows)
+
+    def table(self) -> str:
+        """Plain-text table of the rows (failures with their error)."""
+        w = max([len(Path(r["result"]).name) for r in self.rows] + [6])
+        lines = [f"{'result':{w}s}  {'status':8s} {'seconds':>8s}  error"]
+        for r in self.rows:
+            sec = f"{r['seconds']:8.1f}" if r["seconds"] is not None else f"{'-':>8s}"
+            lines.append(f"{Path(r['result']).name:{w}s}  {r['status']:8s} {sec}  {r['error'] or ''}")
+        return "\n".join(lines)
+
+
+def fit_batch(scans, out, config, executor: Executor | None = None, variant: str = "llvm_ad_rgb",
+              threads: int = 1, overwrite: bool = False, progress: bool = True,
+              unit=fit_unit) -> BatchReport:
+    """Fit every scan of ``scans`` into ``out/<name>/`` (see :func:`result_names`).
+
+    Args:
+        scans: scan folders (or ``scan.json`` files); all are validated before any fit starts.
+        out: output folder; a result already there with the same settings is skipped, one with
+            other settings is an error unless ``overwrite``.
+        config: the :class:`~mi_svbrdf.fit.pipeline.FitConfig` of every fit.
+        executor: where units run (default: in-process).
+        variant, threads: Mitsuba variant and Dr.Jit/torch threads of each unit (a Ray task asks
+            for ``threads`` CPUs, and one GPU with a ``cuda`` variant).
+        overwrite: replace results written with other settings.
+        unit: the unit function (tests wrap it to inject faults).
+    """
+    from ..io.scan import load_scan
+    t0 = time.time()
+    executor = executor or InProcessExecutor()
+    if not scans:
+        raise ValueError("fit-batch: give at least one scan")
+    if threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
+    for s in scans:                                   # every input checked before any work
+        load_scan(s)
+    names = result_names(scans)
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"--out {out}: exists and is not a folder")
+    rows, tasks = [], []
+    different = []
+    for s, name in zip(scans, names):
+        dest = out / name
+        state = result_state(dest, config)
+        rows.append({"scan": str(s), "result": str(dest), "status": "skipped" if state == "done" else "pending",
+                     "seconds": None, "error": None})
+        if state == "different":
+            different.append(str(dest))
+        if state != "done":
+            scan_dir = Path(s).parent if Path(s).name == "scan.json" else Path(s)
+            arg = Shared(lambda p=scan_dir: pack_scan(p)) if executor.ships_files else str(scan_dir)
+            tasks.append(Task(name, run_unit, (unit, variant, threads, arg, config),
+                              num_cpus=threads, num_gpus=1 if variant.startswith("cuda") else 0))
+    if different and not overwrite:
+        raise FileExistsError(f"{', '.join(different)}: exists with other settings (or is not a fit "
+                              "result); pass --overwrite to replace, or choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in out.glob(".*.tmp-*"):               # temp folders of an interrupted write
+        if stale.is_dir():
+            shutil.rmtree(stale, ignore_errors=True)
+    by_name = {Path(r["result"]).name: r for r in rows}
+
+    def store(task, outcome):
+        row = by_name[task.key]
+        row["seconds"] = round(outcome.seconds, 3)
+        if outcome.ok:
+            write_folder(outcome.value, out / task.key, overwrite=True)
+            row["status"] = "fitted"
+        else:
+            row["status"], row["error"] = "failed", outcome.error
+
+    report = BatchReport(rows)
+    try:
+        executor.run(tasks, on_done=store, progress=progress, desc="fit-batch")
+    finally:
+        for r in rows:
+            if r["status"] == "pending":
+                r["status"] = "not run"
+        report.seconds = time.time() - t0
+        _write_report(out / REPORT, report, config)
+    return report
+
+
+def _write_report(path: Path, report: BatchReport, config):
+    tmp = path.with_name(f".{path.name}.{os.getpid()}")
+    tmp.write_text(json.dumps({"rows": report.rows, "seconds": round(report.seconds, 3),
+                               "config": settings_of(config)}, indent=1))
+    os.replace(tmp, path)

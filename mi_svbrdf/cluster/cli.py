@@ -1,0 +1,83 @@
+"""The ``--ray`` options shared by ``evaluate``, ``generate`` and ``fit-batch``, and the
+``fit-batch`` command itself."""
+from __future__ import annotations
+
+import os
+import re
+import sys
+
+_ADDRESS = re.compile(r"^(auto|local|ray://[^\s]+|[A-Za-z0-9_.\-]+:\d+)$")
+
+
+def add_cluster_args(p):
+    """``--ray [ADDRESS]``, ``--max-retries``, ``--timeout``, ``--shared-fs``."""
+    g = p.add_argument_group("cluster (Ray)")
+    g.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="run every unit as a Ray task: no ADDRESS starts a local Ray with this "
+                        "machine's cores; 'auto' or 'ray://host:port' joins a running cluster "
+                        "(needs pip install 'mi_svbrdf[cluster]')")
+    g.add_argument("--max-retries", type=int, default=2, metavar="N",
+                   help="with --ray: retries of a unit whose worker died (default 2)")
+    g.add_argument("--timeout", type=float, default=None, metavar="S",
+                   help="a unit running longer than S seconds is stopped and reported as failed")
+    g.add_argument("--shared-fs", action="store_true",
+                   help="with --ray: the workers see the driver's files, so inputs are passed as "
+                        "paths instead of being shipped through Ray's object store")
+
+
+def unit_threads(a) -> int:
+    """Threads of one unit: ``--threads``, else 1 per Ray task, all cores in-process."""
+    if getattr(a, "threads", 0):
+        return int(a.threads)
+    return 1 if a.ray is not None else (os.cpu_count() or 1)
+
+
+def executor_from_args(a):
+    """The executor the command line asks for; ``--ray`` without Ray exits with status 2 and
+    the install command."""
+    from .executor import RayMissing, make_executor
+    if a.max_retries < 0:
+        raise ValueError(f"--max-retries must be >= 0, got {a.max_retries}")
+    if a.timeout is not None and not a.timeout > 0:
+        raise ValueError(f"--timeout must be > 0 seconds, got {a.timeout}")
+    if a.ray is None:
+        return make_executor(False, timeout=a.timeout)
+    if not _ADDRESS.match(a.ray):
+        raise ValueError(f"--ray {a.ray!r}: expected no value, 'auto', 'ray://host:port' or "
+                         "'host:port' (put --ray after the positional arguments)")
+    try:
+        return make_executor(a.ray, max_retries=a.max_retries, timeout=a.timeout,
+                             ships_files=not a.shared_fs, env={"OMP_WAIT_POLICY": "PASSIVE"})
+    except RayMissing as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+def add_fit_batch(sub):
+    p = sub.add_parser("fit-batch", help="fit many scans (in-process, or as Ray tasks with --ray)")
+    p.add_argument("scans", nargs="+", metavar="SCAN", help="scan folders (or scan.json files)")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="output folder: one result folder per scan, and batch.json")
+    from ..cli_fit import add_fit_args
+    add_fit_args(p)
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace results written with other settings (same settings: skipped)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_cluster_args(p)
+
+    def run(a):
+        from ..cli_fit import build_fit_config
+        from .batch import fit_batch
+        cfg = build_fit_config(a)                 # validates --iters before any work
+        threads = unit_threads(a)
+        if a.ray is None:
+            from ..cli_fit import _setup
+            _setup(a)
+        with executor_from_args(a) as ex:
+            rep = fit_batch(a.scans, a.out, cfg, ex, variant=a.variant, threads=threads,
+                            overwrite=a.overwrite, progress=not a.quiet)
+        print(rep.table())
+        print(f"{rep.count('fitted')} fitted, {rep.count('skipped')} already there, "
+              f"{rep.count('failed')} failed in {rep.seconds:.1f} s; wrote {a.out}/batch.json")
+        return 1 if rep.count("failed") else 0
+    p.set_defaults(func=run)

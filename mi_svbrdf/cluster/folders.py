@@ -1,0 +1,125 @@
+"""Folders as values: a unit of work returns its result folder as ``{relative path: bytes}``,
+and inputs travel to workers without a shared file system the same way.
+
+:func:`write_folder` is the driver's side: it builds the folder beside its destination and
+renames it into place (:func:`mi_svbrdf.io.exr.swap_in_dir`), so a reader sees the whole folder
+or none of it.
+"""
+from __future__ import annotations
+
+import contextlib
+import shutil
+import tempfile
+from pathlib import Path
+
+from ..io.exr import swap_in_dir
+
+
+def pack_folder(folder, include=None, exclude_hidden: bool = True) -> dict:
+    """``{posix relative path: bytes}`` of every file under ``folder``.
+
+    ``include``: top-level entries to take (None: all); hidden entries (``.name``: temporary or
+    partial folders) are left out unless ``exclude_hidden=False``.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: folder not found")
+    out = {}
+    tops = [folder / n for n in include] if include is not None else sorted(folder.iterdir())
+    for top in tops:
+        if exclude_hidden and top.name.startswith("."):
+            continue
+        if not top.exists():
+            raise FileNotFoundError(f"{top}: not found")
+        files = [top] if top.is_file() else sorted(p for p in top.rglob("*") if p.is_file())
+        for p in files:
+            rel = p.relative_to(folder).as_posix()
+            if exclude_hidden and any(part.startswith(".") for part in Path(rel).parts):
+                continue
+            out[rel] = p.read_bytes()
+    return out
+
+
+def _safe(rel: str) -> Path:
+    p = Path(rel)
+    if p.is_absolute() or ".." in p.parts or not p.parts:
+        raise ValueError(f"folder entry {rel!r}: not a relative path inside the folder")
+    return p
+
+
+def unpack_folder(files: dict, folder) -> Path:
+    """Write ``files`` (from :func:`pack_folder`) under ``folder`` (created); returns it."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    for rel, data in files.items():
+        p = folder / _safe(rel)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_bytes(data)
+    return folder
+
+
+def write_folder(files: dict, out, overwrite: bool = False) -> Path:
+    """Write ``files`` as the folder ``out`` atomically; an existing ``out`` is replaced only
+    with ``overwrite`` (and only once the new one is complete)."""
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out}: exists; pass --overwrite to replace it")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        unpack_folder(files, tmp)
+        swap_in_dir(tmp, out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
+@contextlib.contextmanager
+def local_folder(ref, sub: str | None = None):
+    """A path to work in: ``ref`` itself when it is a path, else (a packed folder) a temporary
+    copy removed afterwards. ``sub`` names a sub-folder of it to yield."""
+    if isinstance(ref, (str, Path)):
+        yield Path(ref) / sub if sub else Path(ref)
+        return
+    tmp = Path(tempfile.mkdtemp(prefix="mi_svbrdf-unit-"))
+    try:
+        unpack_folder(ref, tmp)
+        yield tmp / sub if sub else tmp
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def scratch_folder():
+    """A temporary folder for a unit to write its result into before packing it."""
+    tmp = Path(tempfile.mkdtemp(prefix="mi_svbrdf-out-"))
+    try:
+        yield tmp
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def pack_scan(scan_dir) -> dict:
+    """A scan folder with every file its ``scan.json`` names (also those outside it, such as a
+    benchmark object's ``../gt/``), as ``{"files": {rel: bytes}, "scan": rel of the scan folder}``
+    relative to the files' common folder. :func:`local_scan` turns it back into a path."""
+    import os
+    from ..io.scan import load_scan
+    scan = load_scan(scan_dir)
+    root_scan = Path(scan.root).resolve()
+    paths = [root_scan / "scan.json"] + sorted({scan.path(rel) for _, rel in scan.files()})
+    common = Path(os.path.commonpath([str(p.parent) for p in paths]))
+    files = {p.relative_to(common).as_posix(): p.read_bytes() for p in paths}
+    return {"files": files, "scan": root_scan.relative_to(common).as_posix()}
+
+
+@contextlib.contextmanager
+def local_scan(ref):
+    """The scan folder of ``ref``: a path as it is, or a :func:`pack_scan` value unpacked into a
+    temporary folder (removed afterwards)."""
+    if isinstance(ref, (str, Path)):
+        yield Path(ref)
+        return
+    with local_folder(ref["files"]) as tmp:
+        yield tmp / ref["scan"] if ref["scan"] not in ("", ".") else tmp
