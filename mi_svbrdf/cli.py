@@ -248,18 +248,27 @@ def _cmd_generate(sub):
     p.add_argument("--video", action="store_true", help="also a video scan (mp4 of a flashlight sweep)")
     p.add_argument("--family", default=None, help="material family for every object (default: random)")
     _variant_arg(p)
+    threads_arg(p, help="Dr.Jit threads of each object (0: Dr.Jit's default in-process, 1 per Ray task)")
+    from .cluster.cli import add_cluster_args
+    add_cluster_args(p)
 
     def run(a):
         from mi_svbrdf.io import guard
         from mi_svbrdf.synth.generate import GenerateConfig, generate_set, is_set_folder
         from mi_svbrdf.synth.materials import check_family
         from mi_svbrdf.synth.protocol import ProtocolConfig
+        from .cluster.cli import executor_from_args, unit_threads
         check_family(a.family, "--family")
         guard.check_output(a.out, command="generate", into=True, recognise=is_set_folder)
-        set_variant(a.variant)
         cfg = GenerateConfig(protocol=ProtocolConfig(res=a.res), material_family=a.family,
                              frame_format="png" if a.png else "exr", video=a.video)
-        done = generate_set(a.set_name, a.seed, a.out, cfg, only=a.only)
+        set_variant(a.variant)
+        if a.ray is None and a.timeout is None and not a.threads:   # the plain in-process loop
+            done = generate_set(a.set_name, a.seed, a.out, cfg, only=a.only)
+        else:
+            with executor_from_args(a) as ex:
+                done = generate_set(a.set_name, a.seed, a.out, cfg, only=a.only, executor=ex,
+                                    variant=a.variant, threads=unit_threads(a))
         print(f"{len(done)} objects in {a.out}")
     p.set_defaults(func=run)
 

@@ -79,6 +79,8 @@ class EvalConfig:
     """Latent and refinement iterations of the Fig. 8 fits (None: ``iters``)."""
     progress: bool = True
     """Show progress bars."""
+    keep_maps: bool = False
+    """Also keep every cell's fitted maps (and lights) as ``runs/<object>/<cell>.npz``."""
 
     @classmethod
     def quick(cls, **kw) -> "EvalConfig":
@@ -93,13 +95,17 @@ def _key(d: dict) -> str:
     return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
-def ensure_objects(cfg: EvalConfig) -> list:
-    """Folders of the chosen objects, generating the missing ones (resumable, atomic)."""
-    from .synth.generate import GenerateConfig, generate_object, make_object, set_objects
+def ensure_objects(cfg: EvalConfig, executor=None, variant: str | None = None, threads: int = 0) -> list:
+    """Folders of the chosen objects, generating the missing ones (resumable, atomic); with an
+    ``executor`` (:mod:`mi_svbrdf.cluster.executor`) each missing object is a unit of work."""
+    from .synth.generate import GenerateConfig, generate_object, generate_objects, make_object, set_objects
     items = set_objects(cfg.set)
     chosen = items if cfg.objects is None else [items[i] for i in cfg.objects]
     out = Path(cfg.data)
     out.mkdir(parents=True, exist_ok=True)
+    if executor is not None:
+        return generate_objects(chosen, cfg.seed, out, GenerateConfig(), executor, variant, threads,
+                                cfg.progress)
     folders = []
     for index, kind in chosen:
         folder = out / f"{index:02d}_{kind}"
@@ -132,22 +138,80 @@ def _light_curve(res, gt_lights):
     return curve
 
 
-def run_one(scan_dir, cfg: EvalConfig, mode: str, k: int | None = None, method: str = "latent",
-            iters=None) -> dict:
-    """One cached fit; returns its metric row (plus the Init row and the light curve)."""
-    from .cli_fit import result_errors
-    from .fit.pipeline import fit_scan
-    from .io.scan import load_scan
+@dataclass(frozen=True)
+class Cell:
+    """One fit of the benchmark: a scan of an object, a mode of Table 1 (or ``Fig8``), its k,
+    method and iterations."""
+
+    scan_dir: str
+    """The scan folder (``<object>/uniform25`` or ``<object>/dense400``)."""
+    mode: str
+    """``Opt_1`` | ``Opt_2`` | ``Opt_3`` | ``Classic`` | ``Fig8``."""
+    k: int | None = None
+    """Key frames (None: every frame)."""
+    method: str = "latent"
+    """``latent`` or ``classic``."""
+    iters: tuple | None = None
+    """Latent and refinement iterations (None: the config's)."""
+
+    @property
+    def name(self) -> str:
+        return f"{Path(self.scan_dir).parent.name} {self.mode}" + \
+            (f" {self.method} k={self.k}" if self.mode == "Fig8" else "")
+
+
+def cell_spec(scan_dir, cfg: EvalConfig, mode: str, k: int | None = None, method: str = "latent",
+              iters=None) -> tuple:
+    """``(spec, FitConfig, cache file)`` of one cell: the cache is keyed by the spec."""
     iters = tuple(iters or cfg.iters)
     known = mode == "Opt_1"
     fc = _fit_config(cfg, known, k, iters)
     spec = {"scan": str(scan_dir), "mode": mode, "method": method, "k": k, "fit": fc.to_dict()}
     cache = Path(cfg.out) / "runs" / Path(scan_dir).parent.name / f"{mode}_{method}_k{k}_{_key(spec)}.json"
+    return spec, fc, cache
+
+
+def run_one(scan_dir, cfg: EvalConfig, mode: str, k: int | None = None, method: str = "latent",
+            iters=None) -> dict:
+    """One cached fit; returns its metric row (plus the Init row and the light curve)."""
+    spec, fc, cache = cell_spec(scan_dir, cfg, mode, k, method, iters)
     if cache.is_file():
         return json.loads(cache.read_text())
+    out = compute_cell(scan_dir, spec, fc, mode, method, cfg.progress)
+    _store_cell(cache, out)
+    return out
+
+
+def compute_cell(scan, spec: dict, fc, mode: str, method: str = "latent", progress: bool = False,
+                 keep_maps: bool = False) -> dict:
+    """The unit of work of a benchmark cell: fit ``scan`` (a folder, or a packed scan from
+    :func:`mi_svbrdf.cluster.folders.pack_scan`) with ``fc`` and return the cell's cache
+    content; with ``keep_maps`` also its fitted maps under ``"maps"`` (arrays)."""
+    from .cluster.folders import local_scan
+    with local_scan(scan) as scan_dir:
+        return _compute_cell(scan_dir, spec, fc, mode, method, progress, keep_maps)
+
+
+def _store_cell(cache: Path, out: dict):
+    maps = out.pop("maps", None)
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    if maps is not None:
+        tmp = cache.with_name(cache.stem + ".maps.tmp.npz")
+        np.savez_compressed(tmp, **maps)
+        os.replace(tmp, cache.with_suffix(".npz"))
+    tmp = cache.with_suffix(".tmp")
+    tmp.write_text(json.dumps(out, indent=1, default=float))
+    os.replace(tmp, cache)
+
+
+def _compute_cell(scan_dir, spec, fc, mode, method, progress, keep_maps) -> dict:
+    from .cli_fit import result_errors
+    from .fit.pipeline import fit_scan
+    from .io.scan import load_scan
+    known = mode == "Opt_1"
     scan = load_scan(scan_dir)
     t = time.time()
-    res = fit_scan(scan, fc, progress=cfg.progress, method=method)
+    res = fit_scan(scan, fc, progress=progress, method=method)
     row = result_errors(res, scan)
     if known:
         row["light"] = None
@@ -162,10 +226,9 @@ def run_one(scan_dir, cfg: EvalConfig, mode: str, k: int | None = None, method: 
     out = {"row": row, "init": init_row, "seconds": time.time() - t, "fit_seconds": res.seconds,
            "lights_curve": _light_curve(res, scan.lights()), "spec": spec,
            "frame_indices": list(map(int, res.frame_indices))}
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    tmp = cache.with_suffix(".tmp")
-    tmp.write_text(json.dumps(out, indent=1, default=float))
-    os.replace(tmp, cache)
+    if keep_maps:
+        out["maps"] = {k: np.asarray(v) for k, v in res.maps.items()}
+        out["maps"]["lights"] = np.asarray(res.lights)
     return out
 
 
@@ -177,37 +240,110 @@ def _mean_rows(rows: list) -> dict:
     return out
 
 
-def run_evaluation(cfg: EvalConfig) -> dict:
-    """Run the benchmark; writes table1.md/json, fig6.png, fig8.png into ``cfg.out``."""
+def table_cells(cfg: EvalConfig, folders) -> list:
+    """The Table 1 cells of every object: Opt_1, Opt_2, Opt_3 and Classic."""
+    cells = []
+    for f in folders:
+        uni, dense = str(Path(f) / "uniform25"), str(Path(f) / "dense400")
+        cells += [Cell(uni, "Opt_1"), Cell(uni, "Opt_2"), Cell(dense, "Opt_3", k=cfg.k),
+                  Cell(uni, "Classic", method="classic")]
+    return cells
+
+
+def _fig8_folders(cfg: EvalConfig, folders) -> list:
+    chosen = folders if cfg.fig8_objects is None else \
+        [f for f in folders if int(Path(f).name.split("_")[0]) in set(cfg.fig8_objects)]
+    return chosen or folders[:1]
+
+
+def fig8_cells(cfg: EvalConfig, folders) -> list:
+    """The Fig. 8 cells: every k, latent and classic, on the Fig. 8 objects."""
+    iters = tuple(cfg.fig8_iters or cfg.iters)
+    return [Cell(str(Path(f) / "dense400"), "Fig8", k=k, method=m, iters=iters)
+            for m in ("latent", "classic") for k in cfg.fig8_k for f in _fig8_folders(cfg, folders)]
+
+
+def run_cells(cfg: EvalConfig, cells, executor=None, variant: str | None = None, threads: int = 0) -> dict:
+    """Fit the ``cells`` whose cache is missing as units of ``executor`` (default in-process,
+    one after another) and write each cache file as it arrives. Returns ``{cell name: error}``
+    of the cells that failed (the others are run regardless)."""
+    from tqdm import tqdm
+    from .cluster.executor import InProcessExecutor, Shared, Task
+    from .cluster.folders import pack_scan
+    from .cluster.worker import run_unit
+    executor = executor or InProcessExecutor()
+    gpu = 1 if (variant or "").startswith("cuda") else 0
+    shared, caches, tasks = {}, {}, []
+    for c in cells:
+        spec, fc, cache = cell_spec(c.scan_dir, cfg, c.mode, c.k, c.method, c.iters)
+        if cache.is_file() or c.name in caches:
+            continue
+        if executor.ships_files:      # the scan (and its ../gt) travels once per scan folder
+            arg = shared.setdefault(c.scan_dir, Shared(lambda p=c.scan_dir: pack_scan(p)))
+        else:
+            arg = c.scan_dir
+        caches[c.name] = cache
+        tasks.append(Task(c.name, run_unit, (compute_cell, variant, threads, arg, spec, fc, c.mode,
+                                             c.method, False, cfg.keep_maps),
+                          num_cpus=max(threads, 1), num_gpus=gpu))
+
+    def store(task, outcome):
+        if not outcome.ok:
+            return
+        _store_cell(caches[task.key], outcome.value)
+        if cfg.progress:
+            r = outcome.value["row"]
+            tqdm.write(f"{task.key:28s} " + " ".join(f"{c} {_fmt(r.get(c), 2 if c == 'nrm' else 4)}"
+                                                   for c in COLUMNS) + f"  ({outcome.seconds:.0f} s)")
+    outs = executor.run(tasks, on_done=store, progress=cfg.progress, desc="evaluate")
+    return {o.key: o.error for o in outs if not o.ok}
+
+
+def _cached(scan_dir, cfg: EvalConfig, mode: str, k: int | None = None, method: str = "latent",
+            iters=None):
+    """A cell's cache content, None when it failed (not written)."""
+    cache = cell_spec(scan_dir, cfg, mode, k, method, iters)[2]
+    return json.loads(cache.read_text()) if cache.is_file() else None
+
+
+def run_evaluation(cfg: EvalConfig, executor=None, variant: str | None = None, threads: int = 0) -> dict:
+    """Run the benchmark; writes table1.md/json, fig6.png, fig8.png into ``cfg.out``.
+
+    Every cell (one fit) is a unit of work of ``executor`` (default: in-process, one after
+    another; a :class:`~mi_svbrdf.cluster.executor.RayExecutor` runs them as Ray tasks), with
+    the Mitsuba ``variant`` (None: the active one) and ``threads`` (0: unchanged) of each unit.
+    A cell that fails is listed under ``"failed"`` (and in table1.md) and left out of the means.
+    """
     t0 = time.time()
-    folders = ensure_objects(cfg)
+    folders = ensure_objects(cfg, executor, variant, threads) if executor is not None else ensure_objects(cfg)
+    cells = table_cells(cfg, folders) + (fig8_cells(cfg, folders) if cfg.fig8 else [])
+    failed = run_cells(cfg, cells, executor, variant, threads)
     per = {r: [] for r in ROWS}
     curves = []
     for f in folders:
         uni, dense = f / "uniform25", f / "dense400"
-        print(f"== {f.name}")
-        o1 = run_one(uni, cfg, "Opt_1")
-        o2 = run_one(uni, cfg, "Opt_2")
-        o3 = run_one(dense, cfg, "Opt_3", k=cfg.k)
-        oc = run_one(uni, cfg, "Classic", method="classic")
-        per["Init"].append(o2["init"])
-        per["Opt_1"].append(o1["row"])
-        per["Opt_2"].append(o2["row"])
-        per["Opt_3"].append(o3["row"])
-        per["Classic"].append(oc["row"])
-        if o2["lights_curve"]:
+        o1 = _cached(uni, cfg, "Opt_1")
+        o2 = _cached(uni, cfg, "Opt_2")
+        o3 = _cached(dense, cfg, "Opt_3", k=cfg.k)
+        oc = _cached(uni, cfg, "Classic", method="classic")
+        per["Init"].append(o2 and o2["init"])
+        per["Opt_1"].append(o1 and o1["row"])
+        per["Opt_2"].append(o2 and o2["row"])
+        per["Opt_3"].append(o3 and o3["row"])
+        per["Classic"].append(oc and oc["row"])
+        if o2 and o2["lights_curve"]:
             curves.append(o2["lights_curve"])
     rows = {r: _mean_rows(per[r]) for r in ROWS}
     fig8 = None
     if cfg.fig8:
-        fig8 = run_fig8(cfg, folders)
+        fig8 = run_fig8(cfg, folders, cell=_cached)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     result = {"rows": rows, "paper": PAPER_TABLE1, "objects": [f.name for f in folders],
               "per_object": {r: per[r] for r in ROWS}, "fig8": fig8, "config": asdict(cfg),
-              "seconds": time.time() - t0}
+              "failed": failed, "seconds": time.time() - t0}
     _write_atomic(out / "table1.json", json.dumps(result, indent=1, default=float))
-    _write_atomic(out / "table1.md", table_markdown(rows))
+    _write_atomic(out / "table1.md", table_markdown(rows) + failed_markdown(failed))
     if curves:
         plot_fig6(curves, out / "fig6.png")
     if fig8:
@@ -262,21 +398,19 @@ def init_rows_markdown(rows: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run_fig8(cfg: EvalConfig, folders) -> dict:
-    """Errors against the number of key frames k, latent pipeline vs classic (Fig. 8)."""
-    names = [f.name for f in folders]
-    chosen = folders if cfg.fig8_objects is None else \
-        [f for f in folders if int(f.name.split("_")[0]) in set(cfg.fig8_objects)]
-    if not chosen:
-        chosen = folders[:1]
+def run_fig8(cfg: EvalConfig, folders, cell=None) -> dict:
+    """Errors against the number of key frames k, latent pipeline vs classic (Fig. 8).
+
+    ``cell(scan_dir, cfg, mode, k=, method=, iters=)`` gives a cell's cache content (default
+    :func:`run_one`, which fits missing cells in-process; None content: a failed cell)."""
+    cell = cell or run_one
+    chosen = _fig8_folders(cfg, folders)
     iters = cfg.fig8_iters or cfg.iters
     out = {"k": list(cfg.fig8_k), "objects": [f.name for f in chosen], "latent": {}, "classic": {}}
     for method in ("latent", "classic"):
         for k in cfg.fig8_k:
-            rows = [run_one(f / "dense400", cfg, "Fig8", k=k, method=method, iters=iters)["row"]
-                    for f in chosen]
-            out[method][str(k)] = _mean_rows(rows)
-    del names
+            rows = [cell(f / "dense400", cfg, "Fig8", k=k, method=method, iters=iters) for f in chosen]
+            out[method][str(k)] = _mean_rows([r and r["row"] for r in rows])
     return out
 
 
@@ -288,6 +422,14 @@ def _write_atomic(path: Path, text: str):
 
 def _fmt(v, nd=4):
     return "-" if v is None else (f"{v:.2f}" if nd == 2 else f"{v:.4f}")
+
+
+def failed_markdown(failed: dict) -> str:
+    """The failed cells under the table (empty when none failed)."""
+    if not failed:
+        return ""
+    return ("\nFailed cells (left out of the means):\n\n" +
+            "".join(f"- {k}: {v}\n" for k, v in failed.items()))
 
 
 def table_markdown(rows: dict) -> str:
@@ -364,15 +506,20 @@ def cmd_evaluate(sub):
                    help="only the Init row of every initializer (no optimisation; fast)")
     p.add_argument("--objects", default=None, help="comma-separated object indices")
     p.add_argument("--json", action="store_true", help="print the table as JSON on the last line")
+    p.add_argument("--keep-maps", action="store_true",
+                   help="also keep each cell's fitted maps as runs/<object>/<cell>.npz")
     p.add_argument("--variant", default="llvm_ad_rgb")
-    threads_arg(p)
+    threads_arg(p, help="Dr.Jit/torch threads of each fit (0: all cores in-process, 1 per Ray task)")
+    from .cluster.cli import add_cluster_args
+    add_cluster_args(p)
 
     def run(a):
         from .cli_fit import _setup
+        from .cluster.cli import executor_from_args, unit_threads
         from .io import guard
         from .synth.generate import is_set_folder, set_objects
         kw = dict(set=a.set, data=a.data, out=a.out, init=a.init, fig8=not a.no_fig8,
-                  progress=not a.json)
+                  progress=not a.json, keep_maps=a.keep_maps)
         n = len(set_objects(a.set))
         if a.objects:
             try:
@@ -401,9 +548,11 @@ def cmd_evaluate(sub):
             if a.json:
                 print(json.dumps({"init_rows": rows}))
             return
-        res = run_evaluation(cfg)
-        print(table_markdown(res["rows"]))
+        with executor_from_args(a) as ex:
+            res = run_evaluation(cfg, ex, variant=a.variant, threads=unit_threads(a))
+        print(table_markdown(res["rows"]) + failed_markdown(res["failed"]))
         print(f"wrote {cfg.out}/table1.md, table1.json, fig6.png" + (", fig8.png" if res["fig8"] else ""))
         if a.json:
-            print(json.dumps({"rows": res["rows"]}))
+            print(json.dumps({"rows": res["rows"], "failed": res["failed"]}))
+        return 1 if res["failed"] else 0
     p.set_defaults(func=run)

@@ -32,6 +32,16 @@ class RayMissing(RuntimeError):
     """Ray was asked for but is not installed."""
 
 
+class UnitsFailed(ValueError):
+    """Some units failed for good (the others were run and written); ``failures`` maps each
+    failed unit's key to its error."""
+
+    def __init__(self, what: str, failures: dict, total: int):
+        self.failures = dict(failures)
+        lines = "; ".join(f"{k}: {v}" for k, v in self.failures.items())
+        super().__init__(f"{len(self.failures)} of {total} {what} failed ({lines})")
+
+
 class TaskTimeout(RuntimeError):
     """A task ran longer than its executor's ``timeout``."""
 

@@ -10,10 +10,15 @@ from __future__ import annotations
 import os
 
 
-def setup_worker(variant: str, threads: int):
-    """Variant + plugins + thread counts for one unit (idempotent)."""
+def setup_worker(variant: str | None, threads: int):
+    """Variant + plugins + thread counts for one unit (idempotent). ``variant`` None keeps the
+    active one; ``threads`` 0 keeps the current thread counts."""
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")   # before torch's first import
     import mitsuba as mi
+    if variant is None:
+        if mi.variant() is None:
+            raise RuntimeError("run_unit: no Mitsuba variant is active and none was given")
+        variant = mi.variant()
     if mi.variant() != variant:
         if variant not in mi.variants():
             raise ValueError(f"variant {variant!r} is not available on this worker "
@@ -29,7 +34,7 @@ def setup_worker(variant: str, threads: int):
             torch.set_num_threads(int(threads))
 
 
-def run_unit(unit, variant: str, threads: int, *args, **kwargs):
+def run_unit(unit, variant: str | None, threads: int, *args, **kwargs):
     """``unit(*args, **kwargs)`` after :func:`setup_worker` (``variant``, ``threads``)."""
     setup_worker(variant, threads)
     return unit(*args, **kwargs)

@@ -364,13 +364,52 @@ def is_set_folder(folder) -> bool:
                                  for p in entries)
 
 
+def object_files(seed: int, index: int, kind: str, name: str, config: GenerateConfig | None = None) -> dict:
+    """The unit of work of a set: object ``index`` as its folder's contents, ``{relative path:
+    bytes}`` (rendered into a scratch folder; needs an active variant)."""
+    from mi_svbrdf.cluster.folders import pack_folder, scratch_folder
+    obj = make_object(seed, kind, config, name=name, index=index)
+    with scratch_folder() as tmp:
+        generate_object(obj, tmp / name, config)
+        return pack_folder(tmp / name)
+
+
+def generate_objects(items, seed: int, out, config: GenerateConfig | None, executor,
+                     variant: str | None = None, threads: int = 0, progress: bool = True) -> list:
+    """Generate the ``(index, kind)`` objects missing from ``out`` as units of ``executor``
+    (:mod:`mi_svbrdf.cluster.executor`); each folder is written atomically by this process as it
+    arrives. Returns the folders; raises :class:`~mi_svbrdf.cluster.executor.UnitsFailed` after
+    the others are written when some fail."""
+    from mi_svbrdf.cluster.executor import Task, UnitsFailed
+    from mi_svbrdf.cluster.folders import write_folder
+    from mi_svbrdf.cluster.worker import run_unit
+    out = Path(out)
+    folders = [out / f"{index:02d}_{kind}" for index, kind in items]
+    gpu = 1 if (variant or "").startswith("cuda") else 0
+    tasks = [Task(f.name, run_unit, (object_files, variant, threads, seed, index, kind, f.name, config),
+                  num_cpus=max(threads, 1), num_gpus=gpu)
+             for f, (index, kind) in zip(folders, items) if not f.exists()]
+
+    def store(task, outcome):
+        if outcome.ok:
+            write_folder(outcome.value, out / task.key)
+    outs = executor.run(tasks, on_done=store, progress=progress, desc="generate")
+    failed = {o.key: o.error for o in outs if not o.ok}
+    if failed:
+        raise UnitsFailed("objects", failed, len(items))
+    return folders
+
+
 def generate_set(name: str = "benchmark", seed: int = 0, out="data/synth",
                  config: GenerateConfig | None = None, only: int | None = None,
-                 progress: bool = True) -> list:
+                 progress: bool = True, executor=None, variant: str | None = None,
+                 threads: int = 0) -> list:
     """Generate a named set into ``out``; objects already there are skipped (resumable).
 
     ``only`` limits the run to the set's first ``only`` objects. Returns the object folders.
-    Stale temporary folders of an interrupted run are removed first.
+    Stale temporary folders of an interrupted run are removed first. With an ``executor``
+    (e.g. a Ray one) each object is a unit of work run there (see :func:`generate_objects`,
+    ``variant``/``threads`` of each unit).
     """
     from tqdm import tqdm
     from mi_svbrdf.io import guard
@@ -384,9 +423,11 @@ def generate_set(name: str = "benchmark", seed: int = 0, out="data/synth",
     out.mkdir(parents=True, exist_ok=True)
     if not (out / guard.MARKER).is_file():
         guard.write_marker(out, "generate", {"set": name, "seed": int(seed)})
-    for stale in out.glob(".tmp-*"):
+    for stale in [*out.glob(".tmp-*"), *out.glob(".*.tmp-*")]:   # _Atomic's and write_folder's
         if stale.is_dir():
             shutil.rmtree(stale, ignore_errors=True)
+    if executor is not None:
+        return generate_objects(items, seed, out, config, executor, variant, threads, progress)
     done = []
     bar = tqdm(items, desc=f"generate {name}", unit="object", disable=not progress)
     for index, kind in bar:

@@ -1,0 +1,249 @@
+"""Scale-out (issue 15): units of work run in-process, on local Ray and on a simulated 2-node
+Ray cluster give the same bytes; a dying worker is retried, a failing unit is reported without
+stopping the others, an interrupted batch resumes, and ``--ray`` without Ray says how to install it.
+
+Everything is tiny (32² scans, a few iterations) and Ray runs with 2 CPUs and a 200 MB object
+store so that it fits a shared 2-core machine; every Ray instance is shut down by its fixture.
+"""
+import functools
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mi_svbrdf.cluster.batch import fit_batch, fit_unit, result_state
+from mi_svbrdf.cluster.executor import InProcessExecutor, RayExecutor, Task
+from mi_svbrdf.evaluate import EvalConfig, run_evaluation
+from mi_svbrdf.fit.latent import LatentConfig
+from mi_svbrdf.fit.pipeline import FitConfig
+from mi_svbrdf.fit.refine import ClassicConfig, RefineConfig
+from mi_svbrdf.io.result import MAP_FILES
+from mi_svbrdf.synth.generate import GenerateConfig, generate_scan, generate_set
+from mi_svbrdf.synth.protocol import ProtocolConfig
+
+RES = 32
+OBJECT_STORE = 200 * 1024 ** 2
+FIT = FitConfig(latent=LatentConfig(iterations=4), refine=RefineConfig(iterations=4),
+                classic=ClassicConfig(iterations=4))
+WORKER_ENV = {"OMP_WAIT_POLICY": "PASSIVE"}
+
+
+@pytest.fixture(scope="module")
+def scans(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scans")
+    return [str(generate_scan(i, root / f"s{i}", res=RES)) for i in range(3)]
+
+
+@pytest.fixture(scope="module")
+def objects(tmp_path_factory):
+    """Two benchmark-layout objects (gt/, uniform25/, dense400/) at 32²."""
+    data = tmp_path_factory.mktemp("data")
+    generate_set("mini", 0, data, GenerateConfig(protocol=ProtocolConfig(res=RES)), only=2, progress=False)
+    return data
+
+
+@pytest.fixture(scope="module")
+def in_process(scans, tmp_path_factory):
+    """fit-batch of the 3 scans in-process, one thread per unit (the reference bytes)."""
+    out = tmp_path_factory.mktemp("ref") / "out"
+    rep = fit_batch(scans, out, FIT, InProcessExecutor(), threads=1, progress=False)
+    assert rep.count("fitted") == 3
+    return out
+
+
+def ship_this_module():
+    """The units below live in this test module, which Ray workers cannot import: pickle them
+    by value."""
+    from ray import cloudpickle
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])
+
+
+@pytest.fixture
+def local_ray():
+    import ray
+    ship_this_module()
+    ray.init(num_cpus=2, object_store_memory=OBJECT_STORE, include_dashboard=False,
+             runtime_env={"env_vars": WORKER_ENV}, configure_logging=False)
+    try:
+        yield ray
+    finally:
+        ray.shutdown()
+
+
+def maps_equal(a, b) -> list:
+    """Names of the map files whose bytes differ between result folders a and b."""
+    return [k for k in MAP_FILES if (Path(a) / f"{k}.exr").read_bytes() != (Path(b) / f"{k}.exr").read_bytes()]
+
+
+# ---------------------------------------------------------------- units injected by the tests
+def exit_once(flag, scan, config):
+    """Kills its worker process the first time (flag file absent), then fits normally."""
+    if not os.path.exists(flag):
+        Path(flag).write_text("died once")
+        os._exit(1)
+    return fit_unit(scan, config)
+
+
+def fail_on(bad_name, flag_dir, scan, config):
+    """Fails for good on the scan named ``bad_name``; kills its worker once on ``s0``."""
+    name = Path(scan).name
+    if name == bad_name:
+        raise RuntimeError(f"unit {name} always fails")
+    if name == "s0":
+        return exit_once(os.path.join(flag_dir, "s0.flag"), scan, config)
+    return fit_unit(scan, config)
+
+
+def stop_after_first(calls, scan, config):
+    """Fits the first scan, then interrupts the driver (as Ctrl-C would) on the second."""
+    calls.append(Path(scan).name)
+    if len(calls) == 2:
+        raise KeyboardInterrupt
+    return fit_unit(scan, config)
+
+
+def counting(calls, scan, config):
+    calls.append(Path(scan).name)
+    return fit_unit(scan, config)
+
+
+def on_node(scan, config):
+    """fit_unit, plus the id of the Ray node it ran on as an extra file."""
+    import ray
+    files = fit_unit(scan, config)
+    files["node.txt"] = ray.get_runtime_context().get_node_id().encode()
+    return files
+
+
+def sleep_for(seconds):
+    time.sleep(seconds)
+    return seconds
+
+
+def boom():
+    raise ValueError("boom")
+
+
+# ---------------------------------------------------------------- tests
+def test01_in_process_executor_reports_failures_and_timeouts_without_stopping():
+    tasks = [Task("a", sleep_for, (0.01,)), Task("b", boom), Task("c", sleep_for, (5.0,)),
+             Task("d", sleep_for, (0.02,))]
+    seen = []
+    outs = InProcessExecutor(timeout=0.5).run(tasks, on_done=lambda t, o: seen.append(t.key), progress=False)
+    assert [o.ok for o in outs] == [True, False, False, True] and seen == ["a", "b", "c", "d"]
+    assert outs[1].error == "ValueError: boom" and "Traceback" in outs[1].detail
+    assert "timeout" in outs[2].error and outs[2].seconds < 2.0
+    assert outs[3].value == 0.02
+
+
+def test02_without_ray_the_in_process_path_works_and_ray_says_how_to_install(scans, tmp_path, monkeypatch, capsys):
+    from mi_svbrdf.cli import main
+    monkeypatch.setitem(sys.modules, "ray", None)            # import ray -> ImportError
+    out = tmp_path / "b"
+    rc = main(["fit-batch", scans[0], "--out", str(out), "--iters", "2,2", "--threads", "1", "--quiet"])
+    assert rc == 0 and (out / "s0" / "summary.json").is_file()
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        main(["fit-batch", scans[0], "--out", str(tmp_path / "c"), "--iters", "2,2", "--ray"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "pip install 'mi_svbrdf[cluster]'" in err and not (tmp_path / "c").exists()
+    for cmd in (["evaluate", "--ray"], ["generate", "--ray", "--out", str(tmp_path / "g")]):
+        with pytest.raises(SystemExit) as e:
+            main(cmd)
+        assert e.value.code == 2
+
+
+def test03_interrupted_batch_resumes_with_only_the_missing_units(scans, in_process, tmp_path):
+    out = tmp_path / "out"
+    calls = []
+    with pytest.raises(KeyboardInterrupt):
+        fit_batch(scans, out, FIT, InProcessExecutor(), threads=1, progress=False,
+                  unit=functools.partial(stop_after_first, calls))
+    # nothing half-written: the first result whole, no other entry but the report
+    assert sorted(p.name for p in out.iterdir()) == ["batch.json", "s0"]
+    assert result_state(out / "s0", FIT) == "done"
+    rows = {Path(r["result"]).name: r["status"] for r in json.loads((out / "batch.json").read_text())["rows"]}
+    assert rows == {"s0": "fitted", "s1": "not run", "s2": "not run"}
+    calls = []
+    rep = fit_batch(scans, out, FIT, InProcessExecutor(), threads=1, progress=False,
+                    unit=functools.partial(counting, calls))
+    assert calls == ["s1", "s2"]
+    assert [r["status"] for r in rep.rows] == ["skipped", "fitted", "fitted"]
+    for s in ("s0", "s1", "s2"):
+        assert maps_equal(out / s, in_process / s) == [], s
+    # other settings: an error before any work, unless overwrite
+    other = FitConfig(latent=LatentConfig(iterations=3), refine=RefineConfig(iterations=4))
+    with pytest.raises(FileExistsError, match="other settings"):
+        fit_batch(scans, out, other, InProcessExecutor(), threads=1, progress=False,
+                  unit=functools.partial(counting, calls))
+    assert calls == ["s1", "s2"]
+
+
+def test04_local_ray_evaluate_equals_in_process_bit_for_bit(objects, tmp_path, local_ray):
+    kw = dict(set="mini", objects=(0, 1), data=str(objects), res=None, iters=(4, 4), classic_iters=4,
+              k=5, init="geometry", fig8=False, progress=False, keep_maps=True)
+    ref = run_evaluation(EvalConfig(out=str(tmp_path / "inproc"), **kw), InProcessExecutor(),
+                         variant="llvm_ad_rgb", threads=1)
+    with RayExecutor(ships_files=True) as ex:       # joins the fixture's 2-CPU instance
+        ray_res = run_evaluation(EvalConfig(out=str(tmp_path / "ray"), **kw), ex,
+                                 variant="llvm_ad_rgb", threads=1)
+    assert ref["failed"] == {} and ray_res["failed"] == {}
+    assert ray_res["rows"] == ref["rows"] and ray_res["per_object"] == ref["per_object"]
+    a = sorted((tmp_path / "inproc" / "runs").rglob("*.npz"))
+    b = sorted((tmp_path / "ray" / "runs").rglob("*.npz"))
+    assert len(a) == len(b) == 8                     # 2 objects x 4 cells
+    for fa, fb in zip(a, b):
+        assert fa.name == fb.name
+        ma, mb = np.load(fa), np.load(fb)
+        assert set(ma.files) >= {"diffuse", "specular", "roughness", "normal", "lights"}
+        for k in ma.files:
+            assert np.array_equal(ma[k], mb[k]), (fa.name, k)
+
+
+def test05_dead_worker_is_retried_and_a_failing_unit_does_not_stop_the_others(scans, in_process, tmp_path, local_ray):
+    out = tmp_path / "out"
+    flags = tmp_path / "flags"
+    flags.mkdir()
+    with RayExecutor(max_retries=2, ships_files=False) as ex:
+        rep = fit_batch(scans, out, FIT, ex, threads=1, progress=False,
+                        unit=functools.partial(fail_on, "s2", str(flags)))
+    status = {Path(r["result"]).name: r for r in rep.rows}
+    assert (flags / "s0.flag").is_file()                        # the first attempt died ...
+    assert status["s0"]["status"] == "fitted" and maps_equal(out / "s0", in_process / "s0") == []
+    assert status["s1"]["status"] == "fitted"
+    assert status["s2"]["status"] == "failed" and "always fails" in status["s2"]["error"]
+    assert not (out / "s2").exists()
+    saved = json.loads((out / "batch.json").read_text())
+    assert [r["status"] for r in saved["rows"]] == ["fitted", "fitted", "failed"]
+    # a unit past the per-task timeout is cancelled and reported; the other one completes
+    with RayExecutor(timeout=3.0) as ex:
+        outs = ex.run([Task("slow", sleep_for, (60.0,)), Task("quick", sleep_for, (0.1,))], progress=False)
+    assert not outs[0].ok and "timeout" in outs[0].error and outs[0].seconds < 30
+    assert outs[1].ok and outs[1].value == 0.1
+
+
+def test06_simulated_two_node_cluster_runs_fit_batch_with_the_same_bytes(scans, in_process, tmp_path):
+    import ray
+    from ray.cluster_utils import Cluster
+    ship_this_module()
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "object_store_memory": OBJECT_STORE // 2})
+    try:
+        cluster.add_node(num_cpus=1, object_store_memory=OBJECT_STORE // 2)
+        ray.init(address=cluster.address, runtime_env={"env_vars": WORKER_ENV}, configure_logging=False)
+        assert len([n for n in ray.nodes() if n["Alive"]]) == 2
+        out = tmp_path / "out"
+        with RayExecutor(address=cluster.address) as ex:      # files shipped via the object store
+            rep = fit_batch(scans, out, FIT, ex, threads=1, progress=False, unit=on_node)
+        assert [r["status"] for r in rep.rows] == ["fitted"] * 3
+        nodes = {(out / s / "node.txt").read_text() for s in ("s0", "s1", "s2")}
+        assert len(nodes) == 2, "both nodes ran units"
+        for s in ("s0", "s1", "s2"):
+            assert maps_equal(out / s, in_process / s) == [], s
+    finally:
+        ray.shutdown()
+        cluster.shutdown()
