@@ -21,7 +21,9 @@ from mi_svbrdf.evaluate import EvalConfig, run_evaluation
 from mi_svbrdf.fit.latent import LatentConfig
 from mi_svbrdf.fit.pipeline import FitConfig
 from mi_svbrdf.fit.refine import ClassicConfig, RefineConfig
+from mi_svbrdf.io import fingerprint
 from mi_svbrdf.io.result import MAP_FILES
+from mi_svbrdf.io.scan import load_scan
 from mi_svbrdf.synth.generate import GenerateConfig, generate_scan, generate_set
 from mi_svbrdf.synth.protocol import ProtocolConfig
 
@@ -164,9 +166,11 @@ def test03_interrupted_batch_resumes_with_only_the_missing_units(scans, in_proce
     with pytest.raises(KeyboardInterrupt):
         fit_batch(scans, out, FIT, InProcessExecutor(), threads=1, progress=False,
                   unit=functools.partial(stop_after_first, calls))
-    # nothing half-written: the first result whole, no other entry but the report
-    assert sorted(p.name for p in out.iterdir()) == ["batch.json", "s0"]
-    assert result_state(out / "s0", FIT) == "done"
+    # nothing half-written: the first result whole, no other entry but the report (and marker)
+    assert sorted(p.name for p in out.iterdir()) == [".mi_svbrdf.json", "batch.json", "s0"]
+    fp = fingerprint.of_scan(load_scan(scans[0]), FIT.to_dict())
+    assert result_state(out / "s0", fp) == ("done", [])
+    assert fingerprint.load(out / "s0") == fp
     rows = {Path(r["result"]).name: r["status"] for r in json.loads((out / "batch.json").read_text())["rows"]}
     assert rows == {"s0": "fitted", "s1": "not run", "s2": "not run"}
     calls = []
@@ -178,7 +182,7 @@ def test03_interrupted_batch_resumes_with_only_the_missing_units(scans, in_proce
         assert maps_equal(out / s, in_process / s) == [], s
     # other settings: an error before any work, unless overwrite
     other = FitConfig(latent=LatentConfig(iterations=3), refine=RefineConfig(iterations=4))
-    with pytest.raises(FileExistsError, match="other settings"):
+    with pytest.raises(FileExistsError, match="latent.iterations was 4, now 3"):
         fit_batch(scans, out, other, InProcessExecutor(), threads=1, progress=False,
                   unit=functools.partial(counting, calls))
     assert calls == ["s1", "s2"]

@@ -3,16 +3,17 @@
 :func:`fit_unit` is the unit: a pure function of a scan and a :class:`~mi_svbrdf.fit.pipeline.FitConfig`
 that returns the result folder's contents (``{relative path: bytes}``, written by the usual
 :func:`~mi_svbrdf.io.result.write_result` into a scratch folder of the worker). :func:`fit_batch`
-is the driver: it checks every input first, skips results already written with the same
-settings (so an interrupted run resumes), runs the rest through an executor and writes each
-result atomically as it arrives; a scan that fails is listed in ``batch.json`` with its error
-and does not stop the others.
+is the driver: it checks every input and output first (the output guard of
+:mod:`mi_svbrdf.io.guard`), skips results already written from the same scan files with the same
+settings (the fingerprint of :mod:`mi_svbrdf.io.fingerprint` that ``fit --resume`` checks, kept
+in each result as ``fingerprint.json``), runs the rest through an executor and writes each result
+atomically as it arrives; a scan that fails is listed in ``batch.json`` with its error and does
+not stop the others.
 """
 from __future__ import annotations
 
 import json
 import os
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,23 +27,24 @@ REPORT = "batch.json"
 
 
 def settings_of(config) -> dict:
-    """The settings a result is checked against on a rerun (its ``summary.json`` ``config``)."""
+    """The settings of a fit as JSON (``batch.json``)."""
     return json.loads(json.dumps(config.to_dict(), default=str))
 
 
-def result_state(folder, config) -> str:
-    """``"missing"``, ``"done"`` (a complete result written with these settings) or
-    ``"different"`` (a result with other settings, or not a result). The resume check of a
-    batch: one call, shared with ``fit --resume``'s notion of the same settings."""
+def result_state(folder, fp: dict) -> tuple:
+    """``(state, differences)`` of a result folder against the fingerprint ``fp`` of the fit
+    asked for (:func:`mi_svbrdf.io.fingerprint.of_scan`): ``"missing"``; ``"done"`` (written by
+    this tool from the same scan files with the same settings); ``"different"`` (another fit, or
+    no fingerprint: ``differences`` says what)."""
+    from ..io import fingerprint, guard
     folder = Path(folder)
     if not folder.exists():
-        return "missing"
-    summary = folder / "summary.json"
-    try:
-        saved = json.loads(summary.read_text()).get("config")
-    except (OSError, ValueError):
-        return "different"
-    return "done" if saved == settings_of(config) else "different"
+        return "missing", []
+    saved = fingerprint.load(folder) if guard.is_tool_output(folder) else None
+    if saved is None:
+        return "different", ["no fingerprint.json (not a fit-batch result)"]
+    diff = fingerprint.differences(saved, fp)
+    return ("different", diff) if diff else ("done", [])
 
 
 def fit_unit(scan, config) -> dict:
@@ -115,6 +117,8 @@ def fit_batch(scans, out, config, executor: Executor | None = None, variant: str
         overwrite: replace results written with other settings.
         unit: the unit function (tests wrap it to inject faults).
     """
+    from ..cli_fit import check_resolution, scan_inputs
+    from ..io import fingerprint, guard
     from ..io.scan import load_scan
     t0 = time.time()
     executor = executor or InProcessExecutor()
@@ -122,40 +126,45 @@ def fit_batch(scans, out, config, executor: Executor | None = None, variant: str
         raise ValueError("fit-batch: give at least one scan")
     if threads < 1:
         raise ValueError(f"threads must be >= 1, got {threads}")
-    for s in scans:                                   # every input checked before any work
-        load_scan(s)
+    loaded = [load_scan(s) for s in scans]            # every input checked before any work
+    for scan in loaded:
+        check_resolution(scan, config.resolution)
     names = result_names(scans)
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise FileExistsError(f"--out {out}: exists and is not a folder")
-    rows, tasks = [], []
-    different = []
-    for s, name in zip(scans, names):
+    inputs = [p for scan in loaded for p in scan_inputs(scan)]
+    out = guard.check_output(out, inputs=inputs, command="fit-batch", into=True)
+    rows, tasks, fps = [], [], {}
+    for scan, s, name in zip(loaded, scans, names):
         dest = out / name
-        state = result_state(dest, config)
+        fps[name] = fp = fingerprint.of_scan(scan, settings=config.to_dict())
+        state, diff = result_state(dest, fp)
+        if state == "different":
+            if not overwrite:
+                raise FileExistsError(f"{dest}: a result of another fit ({'; '.join(diff[:4])}); pass "
+                                      "--overwrite to replace it, or choose another --out")
+            guard.check_output(dest, inputs=inputs, overwrite=True, command="fit-batch")
         rows.append({"scan": str(s), "result": str(dest), "status": "skipped" if state == "done" else "pending",
                      "seconds": None, "error": None})
-        if state == "different":
-            different.append(str(dest))
         if state != "done":
-            scan_dir = Path(s).parent if Path(s).name == "scan.json" else Path(s)
-            arg = Shared(lambda p=scan_dir: pack_scan(p)) if executor.ships_files else str(scan_dir)
+            arg = Shared(lambda p=scan.root: pack_scan(p)) if executor.ships_files else str(scan.root)
             tasks.append(Task(name, run_unit, (unit, variant, threads, arg, config),
                               num_cpus=threads, num_gpus=1 if variant.startswith("cuda") else 0))
-    if different and not overwrite:
-        raise FileExistsError(f"{', '.join(different)}: exists with other settings (or is not a fit "
-                              "result); pass --overwrite to replace, or choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
-    for stale in out.glob(".*.tmp-*"):               # temp folders of an interrupted write
-        if stale.is_dir():
-            shutil.rmtree(stale, ignore_errors=True)
+    guard.make_dir(out)
+    if not (out / guard.MARKER).is_file():
+        guard.write_marker(out, "fit-batch")
+    for name in names:                                # leftovers of an interrupted write
+        guard.clean_leftovers(out / name)
     by_name = {Path(r["result"]).name: r for r in rows}
 
     def store(task, outcome):
         row = by_name[task.key]
         row["seconds"] = round(outcome.seconds, 3)
         if outcome.ok:
-            write_folder(outcome.value, out / task.key, overwrite=True)
+            scan_dir = str(Path(by_name[task.key]["scan"]).resolve())
+
+            def finish(tmp, fp=fps[task.key]):
+                fingerprint.save(tmp, fp)
+                guard.write_marker(tmp, "fit-batch", {"scan": scan_dir})
+            write_folder(outcome.value, out / task.key, overwrite=True, finish=finish)
             row["status"] = "fitted"
         else:
             row["status"], row["error"] = "failed", outcome.error

@@ -16,10 +16,11 @@ def add_cluster_args(p):
                    help="run every unit as a Ray task: no ADDRESS starts a local Ray with this "
                         "machine's cores; 'auto' or 'ray://host:port' joins a running cluster "
                         "(needs pip install 'mi_svbrdf[cluster]')")
-    g.add_argument("--max-retries", type=int, default=2, metavar="N",
-                   help="with --ray: retries of a unit whose worker died (default 2)")
-    g.add_argument("--timeout", type=float, default=None, metavar="S",
-                   help="a unit running longer than S seconds is stopped and reported as failed")
+    from ..cli import number_arg
+    number_arg(g, "--max-retries", lo=0, hi=100, default=2, metavar="N",
+               help="with --ray: retries of a unit whose worker died (default 2)")
+    number_arg(g, "--timeout", kind=float, lo=0, lo_open=True, default=None, metavar="S",
+               help="a unit running longer than S seconds is stopped and reported as failed")
     g.add_argument("--shared-fs", action="store_true",
                    help="with --ray: the workers see the driver's files, so inputs are passed as "
                         "paths instead of being shipped through Ray's object store")
@@ -36,10 +37,6 @@ def executor_from_args(a):
     """The executor the command line asks for; ``--ray`` without Ray exits with status 2 and
     the install command."""
     from .executor import RayMissing, make_executor
-    if a.max_retries < 0:
-        raise ValueError(f"--max-retries must be >= 0, got {a.max_retries}")
-    if a.timeout is not None and not a.timeout > 0:
-        raise ValueError(f"--timeout must be > 0 seconds, got {a.timeout}")
     if a.ray is None:
         return make_executor(False, timeout=a.timeout)
     if not _ADDRESS.match(a.ray):
@@ -61,7 +58,8 @@ def add_fit_batch(sub):
     from ..cli_fit import add_fit_args
     add_fit_args(p)
     p.add_argument("--overwrite", action="store_true",
-                   help="replace results written with other settings (same settings: skipped)")
+                   help="replace results of other fits (a result of the same scan files and "
+                        "settings is skipped: a rerun resumes)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_cluster_args(p)
 

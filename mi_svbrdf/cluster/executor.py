@@ -158,6 +158,11 @@ def _report(bar: _Bar, task: Task, out: Outcome, on_done):
             bar.write(f"failed: {task.key}: {out.error}")
 
 
+def _interrupted() -> bool:
+    from .. import interrupts
+    return interrupts.seen()
+
+
 class InProcessExecutor(Executor):
     """Run the tasks one after another in this process (no Ray).
 
@@ -196,6 +201,8 @@ class InProcessExecutor(Executor):
                 try:
                     out = Outcome(task.key, True, self._call(task))
                 except Exception as e:
+                    if _interrupted():         # an error raised while unwinding from Ctrl-C
+                        raise KeyboardInterrupt from e
                     out = Outcome(task.key, False, None, _one_line(e), traceback.format_exc())
                 out.seconds = time.perf_counter() - t
                 bar.running = 0

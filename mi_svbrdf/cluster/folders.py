@@ -12,14 +12,16 @@ import shutil
 import tempfile
 from pathlib import Path
 
+from ..io import guard
 from ..io.exr import swap_in_dir
 
 
 def pack_folder(folder, include=None, exclude_hidden: bool = True) -> dict:
     """``{posix relative path: bytes}`` of every file under ``folder``.
 
-    ``include``: top-level entries to take (None: all); hidden entries (``.name``: temporary or
-    partial folders) are left out unless ``exclude_hidden=False``.
+    ``include``: top-level entries to take (None: all). Hidden folders (``.name``: staging,
+    partial or old folders) are left out unless ``exclude_hidden=False``; hidden files (the
+    guard's marker) are kept.
     """
     folder = Path(folder)
     if not folder.is_dir():
@@ -27,14 +29,14 @@ def pack_folder(folder, include=None, exclude_hidden: bool = True) -> dict:
     out = {}
     tops = [folder / n for n in include] if include is not None else sorted(folder.iterdir())
     for top in tops:
-        if exclude_hidden and top.name.startswith("."):
+        if exclude_hidden and top.is_dir() and top.name.startswith("."):
             continue
         if not top.exists():
             raise FileNotFoundError(f"{top}: not found")
         files = [top] if top.is_file() else sorted(p for p in top.rglob("*") if p.is_file())
         for p in files:
             rel = p.relative_to(folder).as_posix()
-            if exclude_hidden and any(part.startswith(".") for part in Path(rel).parts):
+            if exclude_hidden and any(part.startswith(".") for part in Path(rel).parts[:-1]):
                 continue
             out[rel] = p.read_bytes()
     return out
@@ -58,16 +60,19 @@ def unpack_folder(files: dict, folder) -> Path:
     return folder
 
 
-def write_folder(files: dict, out, overwrite: bool = False) -> Path:
-    """Write ``files`` as the folder ``out`` atomically; an existing ``out`` is replaced only
-    with ``overwrite`` (and only once the new one is complete)."""
+def write_folder(files: dict, out, overwrite: bool = False, finish=None) -> Path:
+    """Write ``files`` as the folder ``out`` atomically: assembled in the guard's staging folder
+    beside it, ``finish(staging folder)`` called last (e.g. to add the marker), then moved into
+    place. An existing ``out`` is replaced only with ``overwrite`` (once the new one is
+    complete); the caller has checked it with :func:`mi_svbrdf.io.guard.check_output`."""
     out = Path(out)
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out}: exists; pass --overwrite to replace it")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    tmp = guard.staging_dir(out)
     try:
         unpack_folder(files, tmp)
+        if finish is not None:
+            finish(tmp)
         swap_in_dir(tmp, out)
     finally:
         if tmp.exists():
