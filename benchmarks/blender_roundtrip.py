@@ -76,8 +76,10 @@ def blender_main(job_path: str):
     sc.render.resolution_percentage = 100
     sc.render.film_transparent = True
     sc.view_settings.view_transform = "Standard"
-    sc.render.image_settings.file_format = "OPEN_EXR"
+    sc.render.image_settings.file_format = "OPEN_EXR_MULTILAYER"
     sc.render.image_settings.color_depth = "32"
+    sc.view_layers[0].use_pass_normal = True     # Cycles' shading normal, for the normal check
+    sc.view_layers[0].use_pass_uv = True
     sc.render.image_settings.color_mode = "RGBA"
     world = bpy.data.worlds.new("black")
     sc.world = world
@@ -125,21 +127,26 @@ def blender_main(job_path: str):
     sc.collection.objects.link(co)
     sc.camera = co
 
-    fixes = [False]
+    variants = ["import"]
     if job.get("fix_specular") and not job.get("calibrate"):
-        fixes.append(True)
+        variants += ["fixed", "fixed_closest"]
     ld = bpy.data.lights.new("flash", "POINT")
     ld.energy = 4.0 * math.pi * float(job.get("intensity", 1.0))
     ld.shadow_soft_size = 0.0
     lo = bpy.data.objects.new("flash", ld)
     sc.collection.objects.link(lo)
     info = {"materials": []}
-    for fix in fixes:
-        if fix:
+    for var in variants:
+        if var == "fixed":
             _fix_specular(bpy)
+        if var == "fixed_closest":        # diagnostic: texel values, no filtering, as ours
+            for m in bpy.data.materials:
+                for n in (m.node_tree.nodes if m.use_nodes else []):
+                    if n.type == "TEX_IMAGE":
+                        n.interpolation = "Closest"
         for i, p in enumerate(lights):
             lo.location = Vector(conv(p))
-            sc.render.filepath = str(Path(job["out_dir"]) / f"{'fixed' if fix else 'import'}_{i:02d}.exr")
+            sc.render.filepath = str(Path(job["out_dir"]) / f"{var}_{i:02d}.exr")
             bpy.ops.render.render(write_still=True)
     for m in bpy.data.materials:
         if m.use_nodes:
@@ -232,17 +239,20 @@ def run_blender(exe: str, job: dict, out_dir: Path) -> dict:
     return info
 
 
-def _read_rgba(path):
+def _read_exr_layers(path):
+    """(rgb, alpha, shading normal in glTF's frame or None) of a Blender EXR (multilayer or not)."""
     import OpenEXR
     import numpy as np
     with OpenEXR.File(str(path)) as f:
-        ch = f.channels()
-        if "RGBA" in ch:
-            a = np.asarray(ch["RGBA"].pixels, np.float32)
-            return a[..., :3], a[..., 3]
-        rgb = np.stack([np.asarray(ch[k].pixels, np.float32) for k in "RGB"], -1)
-        al = np.asarray(ch["A"].pixels, np.float32) if "A" in ch else np.ones(rgb.shape[:2], np.float32)
-        return rgb, al
+        ch = {k: np.asarray(v.pixels, np.float32) for k, v in f.channels().items()}
+    rgba = ch.get("ViewLayer.Combined", ch.get("RGBA"))
+    n = uv = None
+    if "ViewLayer.UV.U" in ch:          # Blender's v runs up: glTF v = 1 - V
+        uv = np.stack([ch["ViewLayer.UV.U"], 1.0 - ch["ViewLayer.UV.V"]], -1)
+    if "ViewLayer.Normal.X" in ch:      # Blender is Z-up: glTF (x, y, z) = Blender (x, z, -y)
+        n = np.stack([ch["ViewLayer.Normal.X"], ch["ViewLayer.Normal.Z"], -ch["ViewLayer.Normal.Y"]], -1)
+        n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    return rgba[..., :3], rgba[..., 3], n, uv
 
 
 def make_result(family: str, seed: int, res: int, iters: int, work: Path) -> Path:
@@ -275,7 +285,8 @@ def pick_lights(result: Path):
     return [o.tolist(), grid[far].tolist(), grid[mid].tolist()], summary["camera"]
 
 
-def our_renders(result: Path, lights) -> "np.ndarray":
+def our_renders(result: Path, lights):
+    """mi_svbrdf's deferred renderer (shadows on) of a result under ``lights``."""
     import numpy as np
     from mi_svbrdf.io.result import load_result
     from mi_svbrdf.render import Camera, SVBRDFMaps, load_geometry, render_images, trace_gbuffer
@@ -288,15 +299,98 @@ def our_renders(result: Path, lights) -> "np.ndarray":
     return np.asarray(render_images(scene, gb, maps, np.asarray(lights), r["lights"]["intensity"], True)), r
 
 
-def compare(ours, blender, alpha, mask):
+def shade_np(P, origin, light, n, kd, ks, alpha, intensity, diffuse="lambert"):
+    """Our model in numpy (pixels ``(P, 3)`` arrays), with its Lambert diffuse or, as a
+    diagnostic, the diffuse of Cycles 3.4's Principled BSDF (Burley's, with retro-reflection:
+    ``k_d/π [(1 − F_L/2)(1 − F_V/2) + R (F_L + F_V + F_L F_V (R − 1))]``, ``F = (1 − cos)^5``,
+    ``R = 2 r (l·h)²``, ``r = sqrt(α)``)."""
     import numpy as np
+    a = np.clip(alpha, 0.02, 1.0)[:, None]
+    t = light - P
+    d2 = np.sum(t * t, axis=1, keepdims=True)
+    w = t / np.sqrt(d2)
+    v = origin - P
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    h = v + w
+    h /= np.linalg.norm(h, axis=1, keepdims=True)
+    nv, nw = np.sum(n * v, 1, keepdims=True), np.sum(n * w, 1, keepdims=True)
+    nh, vh = np.sum(n * h, 1, keepdims=True), np.sum(v * h, 1, keepdims=True)
+    nwc, nvc = np.maximum(nw, 0), np.maximum(nv, 1e-7)
+    a2 = a * a
+    D = a2 / (np.pi * (nh * nh * (a2 - 1) + 1) ** 2)
+    g1 = lambda c: 2.0 / (c + np.sqrt(a2 + (1 - a2) * c * c))
+    F = ks + (1 - ks) * np.clip(1 - vh, 0, 1) ** 5
+    spec = F * D * g1(nwc) * g1(nvc) * 0.25 * nwc
+    if diffuse == "lambert":
+        fd = kd / np.pi
+    else:
+        FL, FV = (1 - nwc) ** 5, (1 - np.clip(nv, 0, 1)) ** 5
+        R = 2.0 * np.sqrt(a) * vh * vh
+        fd = kd / np.pi * ((1 - 0.5 * FL) * (1 - 0.5 * FV) + R * (FL + FV + FL * FV * (R - 1)))
+    val = (fd * nwc + spec) * intensity / d2
+    return np.where((nv > 0) & (nw > 0), val, 0.0)
+
+
+def explained_render(result: Path, light, normal, uv, diffuse="lambert"):
+    """Our model fed what Blender's Principled BSDF gets: Blender's shading normals, the maps
+    sampled bilinearly at Blender's UVs, k_s grey (its luminance, the importer's 0.3/0.6/0.1),
+    and the diffuse ``diffuse`` (see :func:`shade_np`); shadows from our renderer."""
+    import numpy as np
+    from mi_svbrdf.io.result import load_result
+    from mi_svbrdf.render import Camera, SVBRDFMaps, load_geometry, render_images, trace_gbuffer
+    r = load_result(result)
+    cam = Camera(**r["summary"]["camera"])
+    scene = load_geometry(mesh=str(result / "object.ply"))
+    gb = trace_gbuffer(scene, cam)
+    ok = np.linalg.norm(normal, axis=-1) > 0.5
+    n = np.where(ok[..., None], normal, r["normal"])
+    kd, ks, al = (bilinear(x, uv) for x in (r["diffuse"], r["specular"], r["roughness"][..., 0]))
+    ks = np.repeat((ks @ np.array([0.3, 0.6, 0.1]))[..., None], 3, axis=-1)
+    g = lambda img: gb.gather(img).astype(np.float64)
+    P = gb.positions_np().astype(np.float64)
+    nn = g(n)
+    nn /= np.maximum(np.linalg.norm(nn, axis=1, keepdims=True), 1e-12)
+    val = shade_np(P, np.asarray(cam.origin), np.asarray(light, float), nn, g(kd), g(ks), g(al),
+                   float(r["lights"]["intensity"]), diffuse)
+    # shadows: where our renderer (its own maps) is dark with shadows and lit without
+    maps = SVBRDFMaps.from_images(gb, r["diffuse"], r["specular"], r["roughness"][..., 0],
+                                  r["detail_normal"], r["base_normal"])
+    with_s = render_images(scene, gb, maps, np.asarray([light]), r["lights"]["intensity"], True)[0]
+    without = render_images(scene, gb, maps, np.asarray([light]), r["lights"]["intensity"], False)[0]
+    lit = ~((with_s.sum(-1) <= 1e-9) & (without.sum(-1) > 1e-9))
+    return gb.scatter(val.astype(np.float32)) * lit[..., None]
+
+
+def bilinear(img, uv):
+    """``img (H, W[, C])`` sampled bilinearly at glTF UVs ``uv (H, W, 2)`` (texel centres at
+    ((i + 0.5) / W, (j + 0.5) / H)), clamped at the border."""
+    import numpy as np
+    H, W = img.shape[:2]
+    x = np.clip(uv[..., 0] * W - 0.5, 0, W - 1)
+    y = np.clip(uv[..., 1] * H - 0.5, 0, H - 1)
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    x1, y1 = np.minimum(x0 + 1, W - 1), np.minimum(y0 + 1, H - 1)
+    fx, fy = x - x0, y - y0
+    if img.ndim == 3:
+        fx, fy = fx[..., None], fy[..., None]
+    return ((img[y0, x0] * (1 - fx) + img[y0, x1] * fx) * (1 - fy) +
+            (img[y1, x0] * (1 - fx) + img[y1, x1] * fx) * fy)
+
+
+def object_pixels(mask, alpha):
+    """The result's mask eroded by one pixel (no silhouette pixels), where Blender's alpha is 1."""
     m = mask.copy()
     er = m.copy()
     er[1:] &= m[:-1]; er[:-1] &= m[1:]; er[:, 1:] &= m[:, :-1]; er[:, :-1] &= m[:, 1:]
-    sel = er & (alpha > 0.999)
+    return er & (alpha > 0.999)
+
+
+def compare(ours, blender, sel):
+    """Relative L1 Σ|B − M| / ΣM and bias ΣB / ΣM over the pixels ``sel`` and the channels."""
+    import numpy as np
     o, b = ours[sel], blender[sel]
-    return {"rel_l1": float(np.abs(b - o).sum() / max(o.sum(), 1e-12)),
-            "bias": float(b.sum() / max(o.sum(), 1e-12)), "pixels": int(sel.sum())}
+    return {"rel_l1": round(float(np.abs(b - o).sum() / max(o.sum(), 1e-12)), 4),
+            "bias": round(float(b.sum() / max(o.sum(), 1e-12)), 4), "pixels": int(sel.sum())}
 
 
 def sheet(path: Path, rows: list, title: str):
@@ -342,9 +436,15 @@ def main(argv=None):
     if a.calibrate:
         run_blender(exe, {"calibrate": True, "samples": 4, "camera": {"width": 16, "height": 16}},
                     work / "calibrate")
-        rgb, _ = _read_rgba(work / "calibrate" / "import_00.exr")
-        out = {"calibration_plane": float(rgb.mean()), "expected": 1 / math.pi,
-               "ratio": float(rgb.mean() * math.pi)}
+        rgb, _, _, _ = _read_exr_layers(work / "calibrate" / "import_00.exr")
+        # expected: (1/π) cos / d² at each pixel's plane point (camera 3 above, fov 0.05 rad)
+        h = 3.0 * math.tan(0.025)
+        x = (np.arange(16) + 0.5) / 16 * 2 * h - h
+        r2 = x[None, :] ** 2 + x[:, None] ** 2
+        expected = (1.0 / math.pi) / (1.0 + r2) ** 1.5
+        out = {"calibration_plane_mean": float(rgb[..., 0].mean()), "expected_mean": float(expected.mean()),
+               "ratio": float(rgb[..., 0].mean() / expected.mean()),
+               "max_pixel_rel_err": float(np.abs(rgb[..., 0] / expected - 1).max())}
         print(json.dumps(out))
         return out
     common.setup()
@@ -365,32 +465,45 @@ def main(argv=None):
                                  "intensity": 1.0, "samples": a.samples,
                                  "fix_specular": not a.no_fix_specular}, bdir)
         I = float(r["lights"]["intensity"])
-        ks = r["specular"][r["mask"]]
+        m = r["mask"]
         entry = {"family": fam, "result": str(result), "glb": str(glb), "intensity": I,
-                 "k_s_mean": ks.mean(axis=0).round(4).tolist(), "k_d_mean": r["diffuse"][r["mask"]].mean(axis=0).round(4).tolist(),
+                 "k_s_mean": r["specular"][m].mean(axis=0).round(4).tolist(),
+                 "k_d_mean": r["diffuse"][m].mean(axis=0).round(4).tolist(),
+                 "alpha_mean": round(float(r["roughness"][m][:, 0].mean()), 4),
                  "lights": lights, "blender": info, "fit_seconds": round(t_fit, 1), "per_light": []}
         imgs = []
         for i, p in enumerate(lights):
             rec = {"light": [round(x, 3) for x in p]}
-            for tag in ("import", "fixed"):
+            for tag in ("import", "fixed", "fixed_closest"):
                 f = bdir / f"{tag}_{i:02d}.exr"
                 if not f.is_file():
                     continue
-                rgb, al = _read_rgba(f)
-                rgb = rgb * I                           # the job renders with I = 1
-                rec[tag] = compare(ours[i], rgb, al, r["mask"])
+                rgb, al, nb, uvb = _read_exr_layers(f)
+                rgb = rgb * I                           # Blender rendered with I = 1
+                sel = object_pixels(m, al)
+                rec[tag] = compare(ours[i], rgb, sel)
+                if tag == "fixed" and nb is not None:
+                    # what remains once our model is fed what Blender's BSDF gets
+                    for dif in ("lambert", "principled_v1"):
+                        ex = explained_render(result, p, nb, uvb, dif)
+                        rec[f"fixed_vs_explained_{dif}"] = compare(ex, rgb, sel)
                 if tag == "import":
                     b_img = rgb
+                if i == 0 and nb is not None:           # Blender's shading normal vs the fit's
+                    nf = r["normal"] / np.maximum(np.linalg.norm(r["normal"], axis=-1, keepdims=True), 1e-12)
+                    ang = np.degrees(np.arccos(np.clip(np.sum(nb[sel] * nf[sel], -1), -1, 1)))
+                    entry.setdefault("normal_deg", {})[tag] = {
+                        "mean": round(float(ang.mean()), 3), "median": round(float(np.median(ang)), 3),
+                        "p95": round(float(np.percentile(ang, 95)), 3)}
             entry["per_light"].append(rec)
-            name = "camera" if i == 0 else f"grid {i}"
-            diff = np.abs(b_img - ours[i]).mean(-1, keepdims=True) / max(float(ours[i][r["mask"]].mean()), 1e-6)
+            name = "camera light" if i == 0 else f"grid light {i}"
             imgs += [(f"mi_svbrdf, {name}", np.clip(ours[i], 0, None)), (f"Blender, {name}", b_img)]
         rows.append((kind, imgs))
         report["results"][kind] = entry
-    if a.sheet or True:
-        sheet(work / "sheet.png", rows, "exported .glb in Blender 3.4 Cycles (import as is) vs mi_svbrdf's renderer")
-        if a.sheet:
-            shutil.copy2(work / "sheet.png", a.sheet)
+    sheet(work / "sheet.png", rows, "exported .glb rendered by Blender 3.4 Cycles (imported as is) "
+          "beside mi_svbrdf's own renderer")
+    if a.sheet:
+        shutil.copy2(work / "sheet.png", a.sheet)
     (work / "report.json").write_text(json.dumps(report, indent=1))
     if a.json:
         print(json.dumps(report))
@@ -398,7 +511,7 @@ def main(argv=None):
         for kind, e in report["results"].items():
             for rec in e["per_light"]:
                 s = "  ".join(f"{t}: rel L1 {rec[t]['rel_l1']:.3f} bias {rec[t]['bias']:.3f}"
-                              for t in ("import", "fixed") if t in rec)
+                              for t in ("import", "fixed", "fixed_closest", "fixed_vs_explained_lambert", "fixed_vs_explained_principled_v1") if t in rec)
                 print(f"{kind:10s} light {rec['light']}: {s}")
     return report
 
