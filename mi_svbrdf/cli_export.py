@@ -21,16 +21,18 @@ def cmd_export(sub):
     p.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant (default llvm_ad_rgb)")
 
     def run(a):
-        from .io.export import ExportConfig, export
+        from .io import guard
+        from .io.export import ExportConfig, check_glb_output, export
         res, out = Path(a.result), Path(a.out)
         if not (res / "lights.json").is_file():
             raise FileNotFoundError(f"{res}: not a fit result (no lights.json)")
-        if a.format == "glb" and out.suffix.lower() != ".glb":
-            raise ValueError(f"--out {out}: --format glb writes a file ending in .glb")
-        if out.exists() and not a.overwrite:
-            raise FileExistsError(f"{out}: exists; pass --overwrite to replace it")
         if not a.ior > 1.0:
             raise ValueError(f"--ior must be > 1, got {a.ior}")
+        # the output rules, before any work
+        if a.format == "glb":
+            check_glb_output(out, res, a.overwrite)
+        else:
+            guard.check_output(out, inputs=[res], overwrite=a.overwrite, command="export")
         cfg = ExportConfig(ior=a.ior, camera=not a.no_camera)
         if a.format != "mitsuba":
             from .cli import set_variant

@@ -313,3 +313,26 @@ def test09_specular_factors_follow_the_ior(result, tmp_path):
     assert np.allclose(np.asarray(ext["KHR_materials_specular"]["specularColorFactor"]) * f0, 1.0)
     with pytest.raises(ValueError, match="ior"):
         export(result, tmp_path / "bad.glb", "glb", ExportConfig(ior=1.0))
+
+
+def test10_output_guard_rules(result, tmp_path, capsys):
+    from mi_svbrdf.io import guard
+    # never inside the result it reads
+    assert cli_main(["export", str(result), "--out", str(result / "object.glb")]) == 2
+    assert "inside the result" in capsys.readouterr().err and not (result / "object.glb").exists()
+    # a file this tool did not write is never replaced, even with --overwrite
+    foreign = tmp_path / "foreign.glb"
+    foreign.write_bytes(b"not mine")
+    assert cli_main(["export", str(result), "--out", str(foreign), "--overwrite"]) == 2
+    assert "not written by mi-svbrdf" in capsys.readouterr().err and foreign.read_bytes() == b"not mine"
+    # folders: marker written; a foreign folder is refused whatever the flags
+    out = tmp_path / "tex"
+    export(result, out, "textures")
+    assert guard.is_tool_output(out) and guard.read_marker(out)["command"] == "export"
+    export(result, out, "textures", overwrite=True)
+    other = tmp_path / "someone_elses"
+    other.mkdir()
+    (other / "keep.txt").write_text("x")
+    with pytest.raises(guard.OutputError, match="not written by mi-svbrdf"):
+        export(result, other, "mitsuba", overwrite=True)
+    assert (other / "keep.txt").read_text() == "x"

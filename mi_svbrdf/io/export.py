@@ -39,13 +39,14 @@ copies files only.
 from __future__ import annotations
 
 import json
+import os
 import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from . import guard
 from .exr import atomic_write, linear_to_srgb, swap_in_dir
 from .tangents import (barycentric_2d, interpolated_frame, vertex_normals, vertex_tangents,
                        world_to_tangent)
@@ -405,7 +406,7 @@ def gltf_document(mesh: ExportMesh, em: ExportMaps, config: ExportConfig | None 
                                                       znear=0.01))]
         nodes.append(g.Node(camera=0, matrix=_camera_matrix(cam), name="capture_camera"))
     doc = g.GLTF2(
-        asset=g.Asset(version="2.0", generator=f"mi_svbrdf {__version__} (pygltflib)"),
+        asset=g.Asset(version="2.0", generator=f"{GENERATOR} {__version__} (pygltflib)"),
         extensionsUsed=["KHR_materials_specular", "KHR_materials_ior"],
         scene=0, scenes=[g.Scene(nodes=list(range(len(nodes))), name="scan")], nodes=nodes,
         meshes=[g.Mesh(primitives=[prim], name="object")], materials=[material],
@@ -416,22 +417,71 @@ def gltf_document(mesh: ExportMesh, em: ExportMaps, config: ExportConfig | None 
 
 
 # ------------------------------------------------------------------------------ writers
-def _check_out(out: Path, overwrite: bool):
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"{out}: exists; pass overwrite=True (--overwrite) to replace it")
+#: ``asset.generator`` of the .glb files this module writes (an existing .glb is replaced only
+#: when its generator starts with it: the file's equivalent of the output guard's marker)
+GENERATOR = "mi_svbrdf"
+
+
+def glb_generator(path) -> str | None:
+    """``asset.generator`` of a .glb file (read from its JSON chunk), or None if unreadable."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(20)
+            if len(head) < 20 or head[:4] != b"glTF":
+                return None
+            n = int.from_bytes(head[12:16], "little")
+            if head[16:20] != b"JSON" or n > 64 << 20:
+                return None
+            doc = json.loads(f.read(n))
+        return str(doc.get("asset", {}).get("generator", "")) or None
+    except (OSError, ValueError):
+        return None
+
+
+def check_glb_output(out, result_dir, overwrite: bool = False, flag: str = "--out") -> Path:
+    """The output rules of :mod:`mi_svbrdf.io.guard`, for a single .glb file: it ends in .glb,
+    is not a folder, does not sit inside the result it is made from, and an existing file is
+    replaced only with ``overwrite`` and only when this tool wrote it (its ``asset.generator``)."""
+    out = Path(out)
+    if out.suffix.lower() != ".glb":
+        raise guard.OutputError(f"{flag} {out}: a glb export is one file ending in .glb")
+    if out.is_dir():
+        raise guard.OutputError(f"{flag} {out}: is a folder; name a .glb file")
+    real = Path(os.path.realpath(out))
+    src = Path(os.path.realpath(result_dir))
+    if real.is_relative_to(src):
+        raise guard.OutputError(f"{flag} {out}: is inside the result {result_dir}; write the export "
+                                "somewhere else (a result folder is replaced whole by fit --overwrite)")
+    if out.is_symlink() and not out.exists():
+        raise guard.OutputError(f"{flag} {out}: is a broken symbolic link; remove it or name another file")
+    if out.exists():
+        gen = glb_generator(out)
+        if gen is None or not gen.startswith(GENERATOR):
+            raise guard.OutputError(f"{flag} {out}: exists and was not written by mi-svbrdf; it is "
+                                    "never replaced, even with --overwrite: name a new file")
+        if not overwrite:
+            raise guard.OutputError(f"{flag} {out}: already exists; pass --overwrite to replace it, "
+                                    "or name a new file")
+    parent = real.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise guard.OutputError(f"{flag} {out}: cannot write into {parent} (permission denied)")
+    return out
 
 
 def export_glb(result_dir, out, config: ExportConfig | None = None, overwrite: bool = False) -> dict:
     """Write ``out`` (.glb) from a result folder, atomically; returns a summary dict."""
-    out = Path(out)
-    if out.suffix.lower() != ".glb":
-        raise ValueError(f"{out}: a glb export needs a file name ending in .glb")
-    _check_out(out, overwrite)
+    out = check_glb_output(out, result_dir, overwrite)
     mesh, em = build_export(result_dir, config)
     doc = gltf_document(mesh, em, config)
     atomic_write(out, lambda tmp: doc.save_binary(str(tmp)))
     return {"out": str(out), "vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces)),
             **em.extras}
+
+
+def _check_folder_out(out, result_dir, overwrite: bool) -> Path:
+    return guard.check_output(out, inputs=[result_dir], overwrite=overwrite, command="export")
 
 
 def _write_obj(path: Path, mesh: ExportMesh):
@@ -468,12 +518,10 @@ def export_textures(result_dir, out, config: ExportConfig | None = None,
                     overwrite: bool = False) -> dict:
     """Write the PNG texture set, ``mesh.obj`` and ``material.json`` to the folder ``out``."""
     cfg = config or ExportConfig()
-    out = Path(out)
-    _check_out(out, overwrite)
+    out = _check_folder_out(out, result_dir, overwrite)
     mesh, em = build_export(result_dir, cfg)
     tex = texture_images(em, cfg)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    tmp = guard.staging_dir(out)
     try:
         files = {"base_color.png": tex["base_color"], "roughness.png": tex["roughness"],
                  "alpha.png": tex["alpha"], "specular_color.png": tex["specular_color"],
@@ -495,6 +543,8 @@ def export_textures(result_dir, out, config: ExportConfig | None = None,
             "counts": {"vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces)), **em.extras},
         }
         (tmp / "material.json").write_text(json.dumps(meta, indent=1))
+        guard.write_marker(tmp, "export", {"result": str(result_dir), "format": "textures"})
+        guard.honour_umask_tree(tmp)
         swap_in_dir(tmp, out)
     finally:
         if tmp.exists():
@@ -516,12 +566,13 @@ def export_mitsuba(result_dir, out, overwrite: bool = False) -> dict:
     missing = [f for f in MITSUBA_FILES if not (result_dir / f).is_file()]
     if missing:
         raise ExportError(f"{result_dir}: missing {', '.join(missing)}")
-    _check_out(out, overwrite)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    out = _check_folder_out(out, result_dir, overwrite)
+    tmp = guard.staging_dir(out)
     try:
         for f in MITSUBA_FILES:
             shutil.copy2(result_dir / f, tmp / f)
+        guard.write_marker(tmp, "export", {"result": str(result_dir), "format": "mitsuba"})
+        guard.honour_umask_tree(tmp)
         swap_in_dir(tmp, out)
     finally:
         if tmp.exists():
