@@ -264,25 +264,40 @@ def fig8_cells(cfg: EvalConfig, folders) -> list:
 
 
 def run_cells(cfg: EvalConfig, cells, executor=None, variant: str | None = None, threads: int = 0) -> dict:
-    """Fit the ``cells`` whose cache is missing as units of ``executor`` (default in-process,
-    one after another) and write each cache file as it arrives. Returns ``{cell name: error}``
-    of the cells that failed (the others are run regardless)."""
+    """Fit the ``cells`` whose cache is missing or stale as units of ``executor`` (default
+    in-process, one after another) and write each cache file as it arrives. Returns
+    ``{cell name: error}`` of the cells that failed (the others are run regardless).
+
+    A cache is keyed by the cell's settings; it also records the fingerprint of the scan's files
+    (:func:`mi_svbrdf.io.fingerprint.of_scan`, the check of ``fit --resume``), and a cache whose
+    scan files changed since is computed again."""
     from tqdm import tqdm
     from .cluster.executor import InProcessExecutor, Shared, Task
     from .cluster.folders import pack_scan
     from .cluster.worker import run_unit
+    from .io import fingerprint
+    from .io.scan import load_scan
     executor = executor or InProcessExecutor()
     gpu = 1 if (variant or "").startswith("cuda") else 0
-    shared, caches, tasks = {}, {}, []
+    shared, caches, tasks, inputs = {}, {}, [], {}
+
+    def files_of(scan_dir):
+        if scan_dir not in inputs:
+            inputs[scan_dir] = fingerprint.of_scan(load_scan(scan_dir), {})["inputs"]
+        return inputs[scan_dir]
     for c in cells:
         spec, fc, cache = cell_spec(c.scan_dir, cfg, c.mode, c.k, c.method, c.iters)
-        if cache.is_file() or c.name in caches:
+        if c.name in caches:
             continue
+        if cache.is_file():
+            saved = json.loads(cache.read_text()).get("inputs")
+            if saved is None or saved == files_of(c.scan_dir):    # (older caches have none)
+                continue
         if executor.ships_files:      # the scan (and its ../gt) travels once per scan folder
             arg = shared.setdefault(c.scan_dir, Shared(lambda p=c.scan_dir: pack_scan(p)))
         else:
             arg = c.scan_dir
-        caches[c.name] = cache
+        caches[c.name] = (cache, files_of(c.scan_dir))
         tasks.append(Task(c.name, run_unit, (compute_cell, variant, threads, arg, spec, fc, c.mode,
                                              c.method, False, cfg.keep_maps),
                           num_cpus=max(threads, 1), num_gpus=gpu))
@@ -290,7 +305,9 @@ def run_cells(cfg: EvalConfig, cells, executor=None, variant: str | None = None,
     def store(task, outcome):
         if not outcome.ok:
             return
-        _store_cell(caches[task.key], outcome.value)
+        cache, files = caches[task.key]
+        outcome.value["inputs"] = files
+        _store_cell(cache, outcome.value)
         if cfg.progress:
             r = outcome.value["row"]
             tqdm.write(f"{task.key:28s} " + " ".join(f"{c} {_fmt(r.get(c), 2 if c == 'nrm' else 4)}"
@@ -299,8 +316,8 @@ def run_cells(cfg: EvalConfig, cells, executor=None, variant: str | None = None,
     return {o.key: o.error for o in outs if not o.ok}
 
 
-def _cached(scan_dir, cfg: EvalConfig, mode: str, k: int | None = None, method: str = "latent",
-            iters=None):
+def _cached_cell(scan_dir, cfg: EvalConfig, mode: str, k: int | None = None, method: str = "latent",
+                 iters=None):
     """A cell's cache content, None when it failed (not written)."""
     cache = cell_spec(scan_dir, cfg, mode, k, method, iters)[2]
     return json.loads(cache.read_text()) if cache.is_file() else None
@@ -318,6 +335,11 @@ def run_evaluation(cfg: EvalConfig, executor=None, variant: str | None = None, t
     folders = ensure_objects(cfg, executor, variant, threads) if executor is not None else ensure_objects(cfg)
     cells = table_cells(cfg, folders) + (fig8_cells(cfg, folders) if cfg.fig8 else [])
     failed = run_cells(cfg, cells, executor, variant, threads)
+
+    def _cached(scan_dir, cfg, mode, k=None, method="latent", iters=None):
+        if Cell(str(scan_dir), mode, k, method, iters).name in failed:   # (a stale cache stays out)
+            return None
+        return _cached_cell(scan_dir, cfg, mode, k, method, iters)
     per = {r: [] for r in ROWS}
     curves = []
     for f in folders:

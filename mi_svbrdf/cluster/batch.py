@@ -12,6 +12,7 @@ not stop the others.
 """
 from __future__ import annotations
 
+import functools
 import json
 import os
 import time
@@ -19,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .executor import Executor, InProcessExecutor, Shared, Task
-from .folders import local_scan, pack_scan, scratch_folder, write_folder
+from .folders import WRITTEN, Finish, local_scan, pack_scan, scratch_folder, write_folder, write_in_worker
 from .worker import run_unit
 
 #: Name of the batch report written into the output folder.
@@ -145,8 +146,12 @@ def fit_batch(scans, out, config, executor: Executor | None = None, variant: str
         rows.append({"scan": str(s), "result": str(dest), "status": "skipped" if state == "done" else "pending",
                      "seconds": None, "error": None})
         if state != "done":
-            arg = Shared(lambda p=scan.root: pack_scan(p)) if executor.ships_files else str(scan.root)
-            tasks.append(Task(name, run_unit, (unit, variant, threads, arg, config),
+            if executor.ships_files:      # the scan travels to the worker, the result back
+                fn, arg = unit, Shared(lambda p=scan.root: pack_scan(p))
+            else:                         # shared file system: read and write in the worker
+                finish = Finish("fit-batch", {"scan": str(Path(scan.root).resolve())}, fp)
+                fn, arg = functools.partial(write_in_worker, unit, str(dest), finish, True), str(scan.root)
+            tasks.append(Task(name, run_unit, (fn, variant, threads, arg, config),
                               num_cpus=threads, num_gpus=1 if variant.startswith("cuda") else 0))
     guard.make_dir(out)
     if not (out / guard.MARKER).is_file():
@@ -159,12 +164,10 @@ def fit_batch(scans, out, config, executor: Executor | None = None, variant: str
         row = by_name[task.key]
         row["seconds"] = round(outcome.seconds, 3)
         if outcome.ok:
-            scan_dir = str(Path(by_name[task.key]["scan"]).resolve())
-
-            def finish(tmp, fp=fps[task.key]):
-                fingerprint.save(tmp, fp)
-                guard.write_marker(tmp, "fit-batch", {"scan": scan_dir})
-            write_folder(outcome.value, out / task.key, overwrite=True, finish=finish)
+            if WRITTEN not in outcome.value:
+                scan_dir = str(Path(by_name[task.key]["scan"]).resolve())
+                write_folder(outcome.value, out / task.key, overwrite=True,
+                             finish=Finish("fit-batch", {"scan": scan_dir}, fps[task.key]))
             row["status"] = "fitted"
         else:
             row["status"], row["error"] = "failed", outcome.error

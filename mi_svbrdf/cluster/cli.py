@@ -22,8 +22,9 @@ def add_cluster_args(p):
     number_arg(g, "--timeout", kind=float, lo=0, lo_open=True, default=None, metavar="S",
                help="a unit running longer than S seconds is stopped and reported as failed")
     g.add_argument("--shared-fs", action="store_true",
-                   help="with --ray: the workers see the driver's files, so inputs are passed as "
-                        "paths instead of being shipped through Ray's object store")
+                   help="with --ray: every node sees the driver's files at the same paths, so "
+                        "inputs are passed as paths and each unit writes its result itself, "
+                        "instead of both travelling through Ray's object store")
 
 
 def unit_threads(a) -> int:

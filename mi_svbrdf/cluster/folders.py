@@ -128,3 +128,31 @@ def local_scan(ref):
         return
     with local_folder(ref["files"]) as tmp:
         yield tmp / ref["scan"] if ref["scan"] not in ("", ".") else tmp
+
+
+class Finish:
+    """The last step of writing a result folder (picklable, so a worker can do it): save the
+    fingerprint ``fp`` (:mod:`mi_svbrdf.io.fingerprint`) when given, and the guard's marker
+    naming ``command`` (and ``info``)."""
+
+    def __init__(self, command: str, info: dict | None = None, fp: dict | None = None):
+        self.command, self.info, self.fp = command, info, fp
+
+    def __call__(self, tmp):
+        from ..io import fingerprint
+        if self.fp is not None:
+            fingerprint.save(tmp, self.fp)
+        guard.write_marker(tmp, self.command, self.info)
+
+
+#: Key of the value a unit returns when it wrote its result itself (:func:`write_in_worker`).
+WRITTEN = "__written__"
+
+
+def write_in_worker(unit, dest, finish, overwrite, *args, **kwargs) -> dict:
+    """Run ``unit(*args, **kwargs)`` and write the folder it returns to ``dest`` right there (on a
+    shared file system, from the worker), atomically, with ``finish`` (see :func:`write_folder`
+    for ``overwrite``); returns ``{WRITTEN: dest}``: only a few bytes travel back to the driver."""
+    files = unit(*args, **kwargs)
+    write_folder(files, dest, overwrite=overwrite, finish=finish)
+    return {WRITTEN: str(dest)}

@@ -380,18 +380,22 @@ def generate_objects(items, seed: int, out, config: GenerateConfig | None, execu
     (:mod:`mi_svbrdf.cluster.executor`); each folder is written atomically by this process as it
     arrives. Returns the folders; raises :class:`~mi_svbrdf.cluster.executor.UnitsFailed` after
     the others are written when some fail."""
+    import functools
     from mi_svbrdf.cluster.executor import Task, UnitsFailed
-    from mi_svbrdf.cluster.folders import write_folder
+    from mi_svbrdf.cluster.folders import WRITTEN, write_folder, write_in_worker
     from mi_svbrdf.cluster.worker import run_unit
     out = Path(out)
     folders = [out / f"{index:02d}_{kind}" for index, kind in items]
     gpu = 1 if (variant or "").startswith("cuda") else 0
-    tasks = [Task(f.name, run_unit, (object_files, variant, threads, seed, index, kind, f.name, config),
+    # without shipping (in-process, or a shared file system) the unit writes its folder itself
+    unit = (lambda f: object_files) if executor.ships_files else \
+        (lambda f: functools.partial(write_in_worker, object_files, str(f), None, False))
+    tasks = [Task(f.name, run_unit, (unit(f), variant, threads, seed, index, kind, f.name, config),
                   num_cpus=max(threads, 1), num_gpus=gpu)
              for f, (index, kind) in zip(folders, items) if not f.exists()]
 
     def store(task, outcome):
-        if outcome.ok:
+        if outcome.ok and WRITTEN not in outcome.value:
             write_folder(outcome.value, out / task.key)
     outs = executor.run(tasks, on_done=store, progress=progress, desc="generate")
     failed = {o.key: o.error for o in outs if not o.ok}
