@@ -68,6 +68,7 @@ def blender_main(job_path: str):
     cy.transparent_max_bounces = 16         # alpha-masked texels let rays through
     cy.pixel_filter_type = "BOX"
     cy.filter_width = 0.01                  # ~ one ray through the pixel centre, as ours
+    cy.light_sampling_threshold = 0.0       # the default 0.01 drops dim light samples at random
     cy.seed = 0
     sc.render.threads_mode = "FIXED"
     sc.render.threads = int(job.get("threads", 2))
@@ -80,13 +81,29 @@ def blender_main(job_path: str):
     sc.render.image_settings.color_depth = "32"
     sc.view_layers[0].use_pass_normal = True     # Cycles' shading normal, for the normal check
     sc.view_layers[0].use_pass_uv = True
+    sc.view_layers[0].use_pass_diffuse_color = True
     sc.render.image_settings.color_mode = "RGBA"
     world = bpy.data.worlds.new("black")
     sc.world = world
     world.use_nodes = True
     world.node_tree.nodes["Background"].inputs[1].default_value = 0.0
 
-    if job.get("calibrate"):
+    if job.get("bsdf_check"):          # a smooth sphere, one Principled BSDF, light at the camera
+        bpy.ops.mesh.primitive_uv_sphere_add(radius=1, segments=256, ring_count=128, location=(0, 0, 0))
+        bpy.ops.object.shade_smooth()
+        mat = bpy.data.materials.new("principled")
+        mat.use_nodes = True
+        pr = mat.node_tree.nodes["Principled BSDF"]
+        c = job["bsdf_check"]
+        pr.inputs["Base Color"].default_value = (c["kd"], c["kd"], c["kd"], 1)
+        pr.inputs["Specular"].default_value = c["specular"]
+        pr.inputs["Roughness"].default_value = c["roughness"]
+        pr.inputs["Specular Tint"].default_value = 0.0
+        pr.inputs["Sheen Tint"].default_value = 0.0
+        bpy.context.object.data.materials.append(mat)
+        cam_loc, cam_fwd, cam_up, lights = (0, -3, 0), (0, 1, 0), (0, 0, 1), [[0, -3, 0]]
+        world_pts = False
+    elif job.get("calibrate"):
         bpy.ops.mesh.primitive_plane_add(size=10, location=(0, 0, 0))
         mat = bpy.data.materials.new("white")
         mat.use_nodes = True
@@ -120,7 +137,8 @@ def blender_main(job_path: str):
     R = Matrix((right, up, -fwd)).transposed()
     cd = bpy.data.cameras.new("capture")
     cd.sensor_fit = "HORIZONTAL"
-    cd.angle = math.radians(cam.get("fov_deg", 60.0)) if world_pts else 0.05
+    cd.angle = math.radians(cam.get("fov_deg", 60.0)) if world_pts else \
+        (2 * math.atan(1.05 / math.sqrt(8)) if job.get("bsdf_check") else 0.05)
     cd.clip_start = 1e-3
     co = bpy.data.objects.new("capture", cd)
     co.matrix_world = Matrix.Translation(loc) @ R.to_4x4()
@@ -272,6 +290,31 @@ def make_result(family: str, seed: int, res: int, iters: int, work: Path) -> Pat
     return result
 
 
+def make_constant(result: Path, work: Path) -> Path:
+    """A copy of ``result`` with constant maps (k_d 0.5, k_s 0.04, α 0.3) and the geometric
+    normals: checks the export (mesh, UVs, tangents, units) without texture filtering."""
+    import numpy as np
+    from mi_svbrdf.io.exr import write_exr
+    from mi_svbrdf.render import Camera, load_geometry, trace_gbuffer
+    out = work / "result_constant"
+    if out.exists():
+        shutil.rmtree(out)
+    shutil.copytree(result, out)
+    cam = Camera(**json.loads((out / "summary.json").read_text())["camera"])
+    gb = trace_gbuffer(load_geometry(mesh=str(out / "object.ply")), cam)
+    m = gb.mask[..., None]
+    for name, v in (("diffuse", 0.5), ("specular", 0.04), ("roughness", 0.3)):
+        write_exr(out / f"{name}.exr", np.where(m, v, 0.0).astype(np.float32))
+    n = gb.scatter(gb.normals_np())
+    dn = np.zeros_like(n)
+    dn[..., 2] = 1.0
+    for name, v in (("normal", n), ("base_normal", n), ("detail_normal", dn)):
+        write_exr(out / f"{name}.exr", v)
+    from mi_svbrdf.io.exr import write_mask
+    write_mask(out / "mask.png", gb.mask)
+    return out
+
+
 def pick_lights(result: Path):
     """The capture camera, then two off-axis positions of the capture grid: the farthest one
     and the one nearest half that distance."""
@@ -331,7 +374,7 @@ def shade_np(P, origin, light, n, kd, ks, alpha, intensity, diffuse="lambert"):
     return np.where((nv > 0) & (nw > 0), val, 0.0)
 
 
-def explained_render(result: Path, light, normal, uv, diffuse="lambert"):
+def explained_render(result: Path, light, normal, uv, diffuse="lambert", encoded=True):
     """Our model fed what Blender's Principled BSDF gets: Blender's shading normals, the maps
     sampled bilinearly at Blender's UVs, k_s grey (its luminance, the importer's 0.3/0.6/0.1),
     and the diffuse ``diffuse`` (see :func:`shade_np`); shadows from our renderer."""
@@ -344,7 +387,13 @@ def explained_render(result: Path, light, normal, uv, diffuse="lambert"):
     gb = trace_gbuffer(scene, cam)
     ok = np.linalg.norm(normal, axis=-1) > 0.5
     n = np.where(ok[..., None], normal, r["normal"])
-    kd, ks, al = (bilinear(x, uv) for x in (r["diffuse"], r["specular"], r["roughness"][..., 0]))
+    if encoded:       # filter the textures as stored (sRGB colours, sqrt(alpha)), then decode
+        from mi_svbrdf.io.exr import linear_to_srgb, srgb_to_linear
+        kd, ks = (srgb_to_linear(np.clip(bilinear(linear_to_srgb(x), uv), 0, 1))
+                  for x in (r["diffuse"], r["specular"]))
+        al = bilinear(np.sqrt(np.clip(r["roughness"][..., 0], 0, 1)), uv) ** 2
+    else:
+        kd, ks, al = (bilinear(x, uv) for x in (r["diffuse"], r["specular"], r["roughness"][..., 0]))
     ks = np.repeat((ks @ np.array([0.3, 0.6, 0.1]))[..., None], 3, axis=-1)
     g = lambda img: gb.gather(img).astype(np.float64)
     P = gb.positions_np().astype(np.float64)
@@ -412,6 +461,159 @@ def sheet(path: Path, rows: list, title: str):
     fig.savefig(path)
 
 
+def calibrate_figures(exr) -> dict:
+    """The calibration render against (1/π) cos / d² at each pixel's plane point (camera 3
+    above the plane, fov 0.05 rad, light 1 above it, 16² pixels)."""
+    import numpy as np
+    rgb, _, _, _ = _read_exr_layers(exr)
+    h = 3.0 * math.tan(0.025)
+    x = (np.arange(16) + 0.5) / 16 * 2 * h - h
+    r2 = x[None, :] ** 2 + x[:, None] ** 2
+    expected = (1.0 / math.pi) / (1.0 + r2) ** 1.5
+    return {"calibration_plane_mean": float(rgb[..., 0].mean()), "expected_mean": float(expected.mean()),
+            "ratio": float(rgb[..., 0].mean() / expected.mean()),
+            "max_pixel_rel_err": float(np.abs(rgb[..., 0] / expected - 1).max())}
+
+
+EXPLANATION = """What the figures say (measured with this script's diagnostics):
+
+* **The export itself is faithful.** With constant maps the corrected import matches our model
+  fed Blender's shading normals and Burley's diffuse to 0.5–0.7 %. With the textures sampled at
+  the texels (Closest), Blender's shading normals are within 0.2° (median) of the fitted ones,
+  so Blender's own MikkTSpace tangents agree with the `TANGENT` attribute written.
+* **Blender 3.4's importer mishandles KHR_materials_specular** (its
+  `gltf2_blender_KHR_materials_specular.py`): it computes the Principled "Specular" from the
+  *sRGB-encoded* specular-colour texture values (Blender's `Image.pixels` of an 8-bit image)
+  times `specularColorFactor`, keeps only their luminance, and stores the result in an 8-bit
+  image, so Specular is clipped to 1 (F0 ≤ 0.08; every object texel of all three .glb files
+  here reads 1.0 in Blender). It also derives a Specular Tint (towards the base colour) from
+  those values: 1 on the grey constant result, median 0.54 on the fitted dielectric.
+  A dielectric with k_s = 0.04 comes out too bright (bias 1.05–1.06, constant row), a fitted
+  k_s of 0.1–0.2 too dark (bias 0.79–0.94). "Corrected" (`--no-fix-specular` skips it) drives
+  Specular by the luminance of the linearised texture / 0.08, with no tint: bias 0.99–1.05.
+* **Principled BSDF v1 has no coloured F0**: Specular is a scalar, Specular Tint only tints
+  towards the base colour. Coloured k_s (both fitted results here) becomes its luminance.
+* **Principled v1's diffuse is Burley's, not Lambert**: brighter towards grazing, 2–3 % over
+  these objects (constant row: corrected vs ours 2.7–3.4 %, vs our model with Burley's diffuse
+  0.5–0.7 %). On the sphere (`--bsdf-check` table) Cycles matches our model with Burley's
+  diffuse within 0.5 % and is 22 % above Lambert at n·v 0.25–0.35, 81 % at 0.05–0.15; its
+  specular alone matches our GGX/Smith/Schlick within 1 %.
+  The sum matches too: Cycles 3.4's Principled v1 adds diffuse and specular without the
+  (1 − F) layering glTF specifies, so that difference of the glTF model from ours does not
+  show here; a viewer that follows the spec darkens the diffuse by about k_s at normal
+  incidence (not measured).
+* **Texture filtering** of per-pixel fitted maps: Cycles looks the maps up bilinearly at the
+  hit point's UV, ours uses each pixel's own values. On the fitted results this is the largest
+  remaining per-pixel term (corrected → Closest: 0.109 → 0.068 on the dielectric, camera light);
+  about 5–6 % per pixel remains against our model fed Blender's normals, UVs and bilinear maps,
+  with the bias within 3 %, which this script does not explain further.
+* **The metal** is a fitted `metal`-family result whose k_s (0.12–0.19) the fit kept
+  dielectric-like (metallic = 0 always): its figures have the same causes, the importer's
+  specular clipping weighing more (bias 0.79–0.86 as imported).
+
+The 5 % target on the dielectric holds for constant maps with the importer's specular corrected
+(2.7–3.4 %), not as imported (5.6–6.3 %) and not for the fitted dielectric (12.5–19.7 % as
+imported, 10.9–14.9 % corrected), for the reasons above.
+"""
+
+
+BSDF_CASES = {"diffuse": {"kd": 0.5, "specular": 0.0, "roughness": 0.6},
+              "specular": {"kd": 0.0, "specular": 0.5, "roughness": 0.6},
+              "both": {"kd": 0.5, "specular": 0.5, "roughness": 0.6}}
+
+
+def bsdf_check(exe, work: Path) -> dict:
+    """Cycles' Principled BSDF on a unit sphere (camera and light 3 units away, 64²) against
+    :func:`shade_np` with Lambert's and with Burley's diffuse: relative L1, and the median ratio
+    Cycles / ours per band of n·v."""
+    import numpy as np
+    out = {}
+    t = 1.05 / math.sqrt(8)
+    ii, jj = np.meshgrid(np.arange(64), np.arange(64))
+    d = np.stack([((ii + .5) / 64 * 2 - 1) * t, np.ones((64, 64)), (1 - (jj + .5) / 64 * 2) * t], -1)
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    o = np.array([0.0, -3.0, 0.0])
+    b = d @ o
+    disc = b * b - (o @ o - 1)
+    p = o + (-b - np.sqrt(np.maximum(disc, 0)))[..., None] * d
+    for name, c in BSDF_CASES.items():
+        run_blender(exe, {"bsdf_check": c, "samples": 4, "camera": {"width": 64, "height": 64}},
+                    work / f"bsdf_{name}")
+        rgb, al, _, _ = _read_exr_layers(work / f"bsdf_{name}" / "import_00.exr")
+        sel = (al > 0.999) & (disc > 0)
+        P = p[sel]
+        n = P / np.linalg.norm(P, axis=1, keepdims=True)
+        nv = np.sum(n * (o - P) / np.linalg.norm(o - P, axis=1, keepdims=True), 1)
+        m = len(P)
+        rec = {}
+        for dif in ("lambert", "principled_v1"):
+            v = shade_np(P, o, o, n, np.full((m, 3), c["kd"]), np.full((m, 3), 0.08 * c["specular"]),
+                         np.full(m, c["roughness"] ** 2), 1.0, dif)
+            bl = rgb[sel]
+            ratio = bl[:, 0] / np.maximum(v[:, 0], 1e-12)
+            rec[dif] = {"rel_l1": round(float(np.abs(bl - v).sum() / v.sum()), 4),
+                        "median_ratio_by_nv": {f"{lo:.2f}-{hi:.2f}": round(float(np.median(ratio[(nv >= lo) & (nv < hi)])), 3)
+                                               for lo, hi in ((0.9, 1.0), (0.5, 0.7), (0.25, 0.35), (0.05, 0.15))}}
+        out[name] = rec
+    return out
+
+
+COMMAND = ("nice -n 10 .venv/bin/python benchmarks/blender_roundtrip.py --res 128 --iters 150 "
+           "--samples 8 --sheet docs/blender_roundtrip.png --write")
+
+
+def benchmarks_md(report: dict, calibration: dict, bsdf: dict) -> str:
+    """The BENCHMARKS.md section of a report."""
+    lines = [
+        f"Command: `{COMMAND}` — {report['date']}, {report['machine']}, Blender "
+        f"{next(iter(report['results'].values()))['blender'].get('blender', '?')} (Debian), Cycles CPU, "
+        f"{report['res']}², {report['samples']} spp, direct light only, pixel filter 0.01 px, "
+        "light threshold 0.",
+        "",
+        "Each result (a synthetic scan of the `paint` or `metal` family, fitted with the known "
+        "lights, 150 refine iterations; and the dielectric's mesh with constant maps k_d 0.5, "
+        "k_s 0.04, α 0.3 and the geometric normals) is exported with `mi-svbrdf export --format glb`, "
+        "imported by Blender's own glTF importer and rendered from the capture camera under a point "
+        "light at the camera, then at two positions of the capture grid. Figures: relative L1 "
+        "Σ|B − M| / ΣM over the object pixels (mask eroded by 1 px, Blender alpha 1) and channels, "
+        "and the bias ΣB / ΣM, against mi_svbrdf's renderer M (shadows on).",
+        "",
+        "| result | k_s mean (RGB) | light | as imported | importer's specular corrected | + texel lookups (Closest) | corrected vs our model fed Blender's inputs, Lambert / Principled diffuse |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    f = lambda d: f"{d['rel_l1']:.3f} (bias {d['bias']:.3f})"
+    for kind, e in report["results"].items():
+        for i, rec in enumerate(e["per_light"]):
+            name = "camera" if i == 0 else "grid " + ",".join(f"{x:g}" for x in rec["light"])
+            ks = ", ".join(f"{x:.3f}" for x in e["k_s_mean"])
+            lines.append(f"| {kind} ({e['family']}) | {ks} | {name} | {f(rec['import'])} | {f(rec['fixed'])} | "
+                         f"{f(rec['fixed_closest'])} | {rec['fixed_vs_explained_lambert']['rel_l1']:.3f} / "
+                         f"{rec['fixed_vs_explained_principled_v1']['rel_l1']:.3f} |")
+    lines += ["", "Blender's shading normal (its normal pass) against the fitted normal, camera light, degrees:", "",
+              "| result | as imported (Linear textures): mean / median / p95 | Closest: mean / median / p95 |",
+              "| --- | --- | --- |"]
+    for kind, e in report["results"].items():
+        nd = e.get("normal_deg", {})
+        g = lambda d: f"{d['mean']:.2f} / {d['median']:.2f} / {d['p95']:.2f}" if d else "-"
+        lines.append(f"| {kind} | {g(nd.get('import'))} | {g(nd.get('fixed_closest'))} |")
+    lines += ["", "Cycles' Principled BSDF alone (`--bsdf-check`: a smooth unit sphere, camera and point light "
+              "3 units away, Base Color k_d, Specular 0.5 = F0 0.04, Roughness 0.6) against our model "
+              "with Lambert's or with Burley's diffuse: relative L1, and the median ratio Cycles / ours "
+              "per band of n·v:", "",
+              "| case | diffuse model | rel L1 | n·v 0.9–1 | 0.5–0.7 | 0.25–0.35 | 0.05–0.15 |",
+              "| --- | --- | --- | --- | --- | --- | --- |"]
+    for name, rec in bsdf.items():
+        for dif, r in rec.items():
+            q = list(r["median_ratio_by_nv"].values())
+            lines.append(f"| {name} | {'Lambert (ours)' if dif == 'lambert' else 'Burley (Principled v1)'} | "
+                         f"{r['rel_l1']:.4f} | " + " | ".join(f"{x:.3f}" for x in q) + " |")
+    lines += ["", f"Light units: `--calibrate` (a white Lambertian plane 1 unit under a 4π W point light) "
+              f"renders at {calibration['ratio']:.5f} × the expected (1/π) cos/d² (largest pixel error "
+              f"{calibration['max_pixel_rel_err']:.1e}): a Cycles point light of P watts is our intensity "
+              "I = P / (4π).", ""]
+    return "\n".join(lines)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="/tmp/blender_roundtrip", help="work folder (kept)")
@@ -422,6 +624,8 @@ def main(argv=None):
     ap.add_argument("--families", default="paint,metal", help="dielectric,metal material families")
     ap.add_argument("--no-fix-specular", action="store_true", help="skip the corrected-importer renders")
     ap.add_argument("--calibrate", action="store_true", help="only check Blender's light units")
+    ap.add_argument("--bsdf-check", action="store_true",
+                    help="only compare Cycles' Principled BSDF with our model on a sphere")
     ap.add_argument("--sheet", default=None, help="also write the comparison sheet here (e.g. docs/blender_roundtrip.png)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--write", action="store_true", help="update BENCHMARKS.md")
@@ -433,18 +637,14 @@ def main(argv=None):
     exe = ensure_blender()
     work = Path(a.out)
     work.mkdir(parents=True, exist_ok=True)
+    if a.bsdf_check:
+        out = bsdf_check(exe, work)
+        print(json.dumps(out))
+        return out
     if a.calibrate:
         run_blender(exe, {"calibrate": True, "samples": 4, "camera": {"width": 16, "height": 16}},
                     work / "calibrate")
-        rgb, _, _, _ = _read_exr_layers(work / "calibrate" / "import_00.exr")
-        # expected: (1/π) cos / d² at each pixel's plane point (camera 3 above, fov 0.05 rad)
-        h = 3.0 * math.tan(0.025)
-        x = (np.arange(16) + 0.5) / 16 * 2 * h - h
-        r2 = x[None, :] ** 2 + x[:, None] ** 2
-        expected = (1.0 / math.pi) / (1.0 + r2) ** 1.5
-        out = {"calibration_plane_mean": float(rgb[..., 0].mean()), "expected_mean": float(expected.mean()),
-               "ratio": float(rgb[..., 0].mean() / expected.mean()),
-               "max_pixel_rel_err": float(np.abs(rgb[..., 0] / expected - 1).max())}
+        out = calibrate_figures(work / "calibrate" / "import_00.exr")
         print(json.dumps(out))
         return out
     common.setup()
@@ -452,9 +652,14 @@ def main(argv=None):
     report = {"date": common.today(), "machine": common.machine(), "res": a.res, "samples": a.samples,
               "results": {}}
     rows = []
-    for kind, fam in zip(("dielectric", "metal"), a.families.split(",")):
+    fams = a.families.split(",")
+    cases = [("dielectric", fams[0]), ("metal", fams[1]), ("constant", fams[0])]
+    for kind, fam in cases:
         t0 = time.perf_counter()
         result = make_result(fam, a.seed, a.res, a.iters, work)
+        if kind == "constant":
+            result = make_constant(result, work)
+            fam = "constant maps on the dielectric's mesh"
         t_fit = time.perf_counter() - t0
         glb = work / f"{kind}.glb"
         export_glb(result, glb, overwrite=True)
@@ -505,6 +710,16 @@ def main(argv=None):
     if a.sheet:
         shutil.copy2(work / "sheet.png", a.sheet)
     (work / "report.json").write_text(json.dumps(report, indent=1))
+    if a.write:
+        run_blender(exe, {"calibrate": True, "samples": 4, "camera": {"width": 16, "height": 16}},
+                    work / "calibrate")
+        cal = calibrate_figures(work / "calibrate" / "import_00.exr")
+        report["calibration"] = cal
+        report["bsdf_check"] = bsdf_check(exe, work)
+        (work / "report.json").write_text(json.dumps(report, indent=1))
+        body = benchmarks_md(report, cal, report["bsdf_check"])
+        common.update_benchmarks_md("glTF export round trip in Blender (`benchmarks/blender_roundtrip.py`)",
+                                    body + "\n" + EXPLANATION)
     if a.json:
         print(json.dumps(report))
     else:
