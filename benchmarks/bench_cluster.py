@@ -61,9 +61,9 @@ def empty_overhead(ex, scan_dir, n: int, nbytes: int) -> dict:
 def child(a) -> dict:
     """One way, in this (fresh) process."""
     import resource
-    from mi_svbrdf.cli_fit import parse_iters
+    from mi_svbrdf.cli.fit import parse_iters
     from mi_svbrdf.cluster.executor import InProcessExecutor, RayExecutor
-    from mi_svbrdf.evaluate import EvalConfig, run_evaluation
+    from mi_svbrdf.evaluation.table1 import EvalConfig, run_evaluation
     common.setup(2)
     iters = parse_iters(a.iters)
     objects = tuple(int(x) for x in a.objects.split(","))

@@ -29,7 +29,7 @@ def main(argv=None):
     ap.add_argument("--out", default="eval/quick_inits")
     a = ap.parse_args(argv)
     common.setup(2, torch_threads=False)
-    from mi_svbrdf.evaluate import EvalConfig, _mean_rows, ensure_objects, run_one
+    from mi_svbrdf.evaluation.table1 import EvalConfig, _mean_rows, ensure_objects, run_one
     objs = tuple(int(x) for x in a.objects.split(","))
     out = {}
     for init in a.inits.split(","):

@@ -13,6 +13,10 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
+from . import moved as _moved
+
+_moved.install()  # old import paths of moved modules (one release)
+
 _registered_variants: set = set()
 
 

@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from mi_svbrdf.evaluate import COLUMNS, PAPER_TABLE1, ROWS, EvalConfig, run_evaluation, table_markdown
+from mi_svbrdf.evaluation.table1 import COLUMNS, PAPER_TABLE1, ROWS, EvalConfig, run_evaluation, table_markdown
 
 
 @pytest.fixture(scope="module")
@@ -49,8 +49,8 @@ def test02_outputs_and_cache(tiny_eval, capsys):
 
 
 def test03_init_rows_for_every_initializer(tiny_eval):
-    from mi_svbrdf.evaluate import init_rows, init_rows_markdown
-    from mi_svbrdf.fit.init import INITIALIZERS
+    from mi_svbrdf.evaluation.table1 import init_rows, init_rows_markdown
+    from mi_svbrdf.initializers.builtin import INITIALIZERS
     cfg, res = tiny_eval
     rows = init_rows(cfg)
     assert set(rows) == set(INITIALIZERS) >= {"geometry", "image", "learned"}

@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from mi_svbrdf import metrics
+from mi_svbrdf.evaluation import metrics
 
 
 def _mask():

@@ -1,4 +1,4 @@
-"""Stage-1 initializers (fit/init.py): silhouette inflation, k_d from I_col, the geometry path,
+"""Stage-1 initializers (initializers/builtin.py): silhouette inflation, k_d from I_col, the geometry path,
 depth_to_mesh, and the 12 real collocated photos."""
 from pathlib import Path
 
@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from mi_svbrdf.fit import init as fi
+from mi_svbrdf.initializers import builtin as fi
 from mi_svbrdf.io.exr import linear_to_srgb, read_ldr, read_mask, srgb_to_linear
 from mi_svbrdf.render.camera import Camera
 

@@ -1,4 +1,4 @@
-"""The learned single-image initializer (mi_svbrdf/init): network outputs, shipped weights,
+"""The learned single-image initializer (mi_svbrdf/initializers/learned): network outputs, shipped weights,
 gradients, held-out accuracy, seed disjointness, registration and the 12 real photos."""
 import socket
 
@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from mi_svbrdf.fit import init as fi
-from mi_svbrdf.init import data as D
-from mi_svbrdf.init import model as M
-from mi_svbrdf.init.initializer import init_learned
+from mi_svbrdf.initializers import builtin as fi
+from mi_svbrdf.initializers.learned import data as D
+from mi_svbrdf.initializers.learned import model as M
+from mi_svbrdf.initializers.learned.initializer import init_learned
 from mi_svbrdf.render.camera import Camera
 
 #: Held-out pool for test 04 (neither the training pool nor the validation pool of the sheets).
@@ -184,7 +184,7 @@ def test06_registered_and_returns_init_result():
 def test07_real_photos():
     """All 12 real photos: nothing NaN, >= 95% of mask pixels face the camera, smooth depth."""
     import cv2
-    from mi_svbrdf.init.evaluate import run_real
+    from mi_svbrdf.initializers.learned.evaluate import run_real
     results = run_real()
     assert len(results) == 12
     for name, img, r, cam in results:

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from mi_svbrdf.cli import main as cli_main
-from mi_svbrdf.cli_fit import run_fit
+from mi_svbrdf.cli.fit import run_fit
 from mi_svbrdf.fit.latent import LatentConfig
 from mi_svbrdf.fit.pipeline import FitConfig
 from mi_svbrdf.fit.refine import RefineConfig

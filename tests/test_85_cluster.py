@@ -17,7 +17,7 @@ import pytest
 
 from mi_svbrdf.cluster.batch import fit_batch, fit_unit, result_state
 from mi_svbrdf.cluster.executor import InProcessExecutor, RayExecutor, Task
-from mi_svbrdf.evaluate import EvalConfig, run_evaluation
+from mi_svbrdf.evaluation.table1 import EvalConfig, run_evaluation
 from mi_svbrdf.fit.latent import LatentConfig
 from mi_svbrdf.fit.pipeline import FitConfig
 from mi_svbrdf.fit.refine import ClassicConfig, RefineConfig

@@ -16,7 +16,7 @@ def add_cluster_args(p):
                    help="run every unit as a Ray task: no ADDRESS starts a local Ray with this "
                         "machine's cores; 'auto' or 'ray://host:port' joins a running cluster "
                         "(needs pip install 'mi_svbrdf[cluster]')")
-    from ..cli import number_arg
+    from ..cli.main import number_arg
     number_arg(g, "--max-retries", lo=0, hi=100, default=2, metavar="N",
                help="with --ray: retries of a unit whose worker died (default 2)")
     number_arg(g, "--timeout", kind=float, lo=0, lo_open=True, default=None, metavar="S",
@@ -56,7 +56,7 @@ def add_fit_batch(sub):
     p.add_argument("scans", nargs="+", metavar="SCAN", help="scan folders (or scan.json files)")
     p.add_argument("--out", required=True, metavar="DIR",
                    help="output folder: one result folder per scan, and batch.json")
-    from ..cli_fit import add_fit_args
+    from ..cli.fit import add_fit_args
     add_fit_args(p)
     p.add_argument("--overwrite", action="store_true",
                    help="replace results of other fits (a result of the same scan files and "
@@ -65,12 +65,12 @@ def add_fit_batch(sub):
     add_cluster_args(p)
 
     def run(a):
-        from ..cli_fit import build_fit_config
+        from ..cli.fit import build_fit_config
         from .batch import fit_batch
         cfg = build_fit_config(a)                 # validates --iters before any work
         threads = unit_threads(a)
         if a.ray is None:
-            from ..cli_fit import _setup
+            from ..cli.fit import _setup
             _setup(a)
         with executor_from_args(a) as ex:
             rep = fit_batch(a.scans, a.out, cfg, ex, variant=a.variant, threads=threads,

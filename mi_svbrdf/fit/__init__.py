@@ -1,7 +1,7 @@
 """The fit stages: initialisation (:mod:`.init`), light search (:mod:`.lights`), latent-space
 inverse rendering (:mod:`.latent`), per-pixel refinement and the classic baseline
 (:mod:`.refine`), and the pipeline that chains them (:mod:`.pipeline`)."""
-from .init import INITIALIZERS, InitInputs, InitResult, initialize, register_initializer
+from ..initializers.builtin import INITIALIZERS, InitInputs, InitResult, initialize, register_initializer
 from .latent import LatentConfig, latent_stage
 from .lights import LightSearchConfig, LightSearchResult, search_lights
 from .optim import Adam
@@ -15,8 +15,8 @@ __all__ = ["INITIALIZERS", "InitInputs", "InitResult", "initialize", "register_i
 
 
 def _register_learned() -> None:
-    """Register the ``learned`` initializer (mi_svbrdf.init; torch is imported only when it runs)."""
-    from ..init import initializer  # noqa: F401  (registers itself)
+    """Register the ``learned`` initializer (mi_svbrdf.initializers.learned; torch is imported only when it runs)."""
+    from ..initializers.learned import initializer  # noqa: F401  (registers itself)
 
 
 _register_learned()

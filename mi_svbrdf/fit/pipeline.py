@@ -28,7 +28,7 @@ class FitConfig:
 
     init: str = "auto"
     """Initializer: ``geometry`` (the scan's mesh/depth), ``learned`` (the single-image network
-    of :mod:`mi_svbrdf.init`), ``image`` (the silhouette heuristic), or ``auto`` (geometry when
+    of :mod:`mi_svbrdf.initializers.learned`), ``image`` (the silhouette heuristic), or ``auto`` (geometry when
     the scan has any, else learned)."""
     geometry_from_scan: bool = True
     """When the scan gives a mesh or depth, the renderer traces it even with an initializer that
@@ -192,7 +192,7 @@ def prepare_inputs(scan: Scan, config: FitConfig) -> FitInputs:
 def initialise(inputs: FitInputs, config: FitConfig):
     """(scene, InitResult, geometry arrays) for the chosen initializer."""
     from ..render.geometry import depth_to_mesh_arrays
-    from .init import INITIALIZERS, InitInputs
+    from ..initializers.builtin import INITIALIZERS, InitInputs
     scan, cam = inputs.scan, inputs.camera
     name = config.init
     has_geo = scan.mesh is not None or scan.depth is not None

@@ -174,7 +174,7 @@ def load_pool(cache_dir, pool_seed: int, max_samples: int | None = None) -> dict
     files = [f for f in files if not f.name.endswith(".tmp.npz")]
     if not files:
         raise FileNotFoundError(f"{cache_dir}: no cached samples of pool {pool_seed} "
-                                f"(run `python -m mi_svbrdf.init.data`)")
+                                f"(run `python -m mi_svbrdf.initializers.learned.data`)")
     parts = [dict(np.load(f)) for f in files]
     out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     if max_samples is not None:
@@ -222,7 +222,7 @@ def expose(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator,
 
 
 def main(argv=None):
-    """Fill the cache: ``python -m mi_svbrdf.init.data CACHE POOL_SEED FIRST_SHARD LAST_SHARD``."""
+    """Fill the cache: ``python -m mi_svbrdf.initializers.learned.data CACHE POOL_SEED FIRST_SHARD LAST_SHARD``."""
     import argparse
     p = argparse.ArgumentParser(description=main.__doc__)
     p.add_argument("cache")

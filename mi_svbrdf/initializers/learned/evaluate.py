@@ -1,6 +1,6 @@
 """Init-row figures (Table 1's columns diff, rou, spe, nrm) of initializers on benchmark objects.
 
-``python -m mi_svbrdf.init.evaluate [--res 128] [--objects 0-20] [--init learned,image]``
+``python -m mi_svbrdf.initializers.learned.evaluate [--res 128] [--objects 0-20] [--init learned,image]``
 renders each benchmark object's collocated image exactly as ``generate_set("benchmark", seed=0)``
 does (same seeds, same exposure, LDR clip), runs each initializer with the object's mask and
 flash intensity (what a benchmark scan gives), and prints per-object rows and the means as JSON
@@ -21,7 +21,7 @@ def benchmark_case(index: int, res: int = 128):
     Needs an active Mitsuba variant.
     """
     from dataclasses import replace
-    from mi_svbrdf.fit.init import InitInputs
+    from mi_svbrdf.initializers.builtin import InitInputs
     from mi_svbrdf.synth import protocol as P
     from mi_svbrdf.synth.generate import GenerateConfig, ldr, make_object, render, set_objects
     items = dict(set_objects("benchmark"))
@@ -38,7 +38,7 @@ def benchmark_case(index: int, res: int = 128):
 
 def init_metrics(result, gt: dict, mask) -> dict:
     """diff / rou / spe RMSE and the normal error (deg) of an InitResult against ground truth."""
-    from mi_svbrdf.metrics import svbrdf_metrics
+    from mi_svbrdf.evaluation.metrics import svbrdf_metrics
     m = svbrdf_metrics(result.maps(), gt, mask)
     return {"diff": m["diffuse_rmse"], "rou": m["roughness_rmse"], "spe": m["specular_rmse"],
             "nrm": m["normal_deg"]}
@@ -47,7 +47,7 @@ def init_metrics(result, gt: dict, mask) -> dict:
 def evaluate(indices, res: int = 128, inits=("learned", "image"), configs: dict | None = None,
              progress: bool = True) -> dict:
     """Per-object and mean Init rows ``{"objects": [...], "mean": {init: row}}``."""
-    from mi_svbrdf.fit.init import initialize
+    from mi_svbrdf.initializers.builtin import initialize
     configs = configs or {}
     rows = []
     for i in indices:
@@ -71,15 +71,15 @@ def evaluate(indices, res: int = 128, inits=("learned", "image"), configs: dict 
 def heldout_rows(cache, configs: dict, count: int = 20, seed: int = 0) -> dict:
     """Mean Init figures of ``learned`` configurations on cached held-out samples.
 
-    ``configs`` maps a label to a :class:`~mi_svbrdf.init.initializer.LearnedInitConfig`. Each
+    ``configs`` maps a label to a :class:`~mi_svbrdf.initializers.learned.initializer.LearnedInitConfig`. Each
     sample of the validation pool (``VAL_POOL_SEED``, never trained on) is exposed once (fixed
     seed) and given with its mask and its true flash intensity, like a benchmark scan; used to
     choose inference options without looking at the benchmark.
     """
-    from mi_svbrdf.fit.init import InitInputs
-    from mi_svbrdf.init.data import (VAL_POOL_SEED, AugmentConfig, camera_frame, expose,
+    from mi_svbrdf.initializers.builtin import InitInputs
+    from mi_svbrdf.initializers.learned.data import (VAL_POOL_SEED, AugmentConfig, camera_frame, expose,
                                      load_pool)
-    from mi_svbrdf.init.initializer import init_learned
+    from mi_svbrdf.initializers.learned.initializer import init_learned
     from mi_svbrdf.render.camera import Camera
     pool = load_pool(cache, VAL_POOL_SEED, count)
     rng = np.random.default_rng(seed)
@@ -124,8 +124,8 @@ def real_photos(folder=None) -> list:
 def run_real(fov_deg: float = 60.0, config=None, folder=None) -> list:
     """``[(name, image, InitResult, camera)]``: the ``learned`` initializer on every real photo
     (mask given, intensity unknown, an assumed horizontal fov)."""
-    from mi_svbrdf.fit.init import InitInputs
-    from mi_svbrdf.init.initializer import init_learned
+    from mi_svbrdf.initializers.builtin import InitInputs
+    from mi_svbrdf.initializers.learned.initializer import init_learned
     from mi_svbrdf.render.camera import Camera
     out = []
     for name, img, mask in real_photos(folder):
@@ -140,7 +140,7 @@ def real_sheet(path, results=None, config=None) -> Path:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from mi_svbrdf.init.data import camera_frame
+    from mi_svbrdf.initializers.learned.data import camera_frame
     from mi_svbrdf.io.exr import linear_to_srgb
     results = results or run_real(config=config)
     cols = ["photo", "normal (camera)", "depth", "k_d", "α", "k_s"]
@@ -200,7 +200,7 @@ def main(argv=None) -> int:
     import mi_svbrdf
     mi_svbrdf.register()
     import mi_svbrdf.fit  # noqa: F401  (registers "learned")
-    from mi_svbrdf.init.initializer import LearnedInitConfig
+    from mi_svbrdf.initializers.learned.initializer import LearnedInitConfig
     lc = LearnedInitConfig(weights=a.weights)
     if a.work_res is not None:
         lc.work_res = a.work_res

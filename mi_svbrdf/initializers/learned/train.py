@@ -1,9 +1,9 @@
-"""Training of the learned initializer (:class:`~mi_svbrdf.init.model.InitNet`).
+"""Training of the learned initializer (:class:`~mi_svbrdf.initializers.learned.model.InitNet`).
 
-The data is the cached pool of :mod:`mi_svbrdf.init.data` (``pool_seed`` 1000 for the shipped
+The data is the cached pool of :mod:`mi_svbrdf.initializers.learned.data` (``pool_seed`` 1000 for the shipped
 weights, disjoint from the benchmark's seeds), held in memory as float16. Each step draws a batch,
 exposes every linear render anew (random exposure, clipping, noise, 8-bit sRGB round trip on half
-of them, :func:`~mi_svbrdf.init.data.expose`) and flips it left-right / up-down at random (the
+of them, :func:`~mi_svbrdf.initializers.learned.data.expose`) and flips it left-right / up-down at random (the
 camera-frame normals' x / y flip with it). Early steps run at half resolution (every second pixel
 of the maps, 2×2 means of the image), which is 4× cheaper; the last ``full_res_fraction`` of the
 time budget runs at the cache's resolution.
@@ -27,9 +27,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mi_svbrdf.init.data import (TRAIN_POOL_SEED, VAL_POOL_SEED, AugmentConfig, SampleConfig,
+from mi_svbrdf.initializers.learned.data import (TRAIN_POOL_SEED, VAL_POOL_SEED, AugmentConfig, SampleConfig,
                                  expose, load_pool, write_shard)
-from mi_svbrdf.init.model import (DEFAULT_WEIGHTS, InitNet, InitNetConfig, normalise_image,
+from mi_svbrdf.initializers.learned.model import (DEFAULT_WEIGHTS, InitNet, InitNetConfig, normalise_image,
                                   ray_slopes, save_weights)
 
 

@@ -50,9 +50,9 @@ def parse_vec3(text: str, name: str) -> np.ndarray:
 
 
 def build_fit_config(args):
-    from .fit.pipeline import FitConfig
-    from .fit.latent import LatentConfig
-    from .fit.refine import RefineConfig
+    from ..fit.pipeline import FitConfig
+    from ..fit.latent import LatentConfig
+    from ..fit.refine import RefineConfig
     latent, refine = parse_iters(args.iters)
     return FitConfig(init=args.init, frames=args.frames, known_lights=args.known_lights,
                      resolution=args.res, distance=args.distance, prior=args.prior,
@@ -60,7 +60,7 @@ def build_fit_config(args):
 
 
 def add_fit_args(p):
-    from .cli import number_arg, threads_arg
+    from .main import number_arg, threads_arg
     number_arg(p, "--frames", lo=1, hi=100000, default=None, metavar="K",
                help="pick K key frames by k-means (default: use every frame)")
     p.add_argument("--known-lights", action="store_true", help="use the scan's light positions (fixed)")
@@ -79,7 +79,7 @@ def add_fit_args(p):
 
 
 def _setup(args):
-    from .cli import set_variant
+    from .main import set_variant
     mi = set_variant(args.variant)
     if getattr(args, "threads", 0):
         import drjit as dr
@@ -119,7 +119,7 @@ def prepare_state(scan, out, config, resume=False, restart=False, overwrite=Fals
     with ``resume`` and when their fingerprint (scan files, settings) matches; ``restart`` or
     ``overwrite`` start over; without any of the three, checkpoints are kept and the run refused.
     """
-    from .io import fingerprint, guard
+    from ..io import fingerprint, guard
     state = guard.partial_dir(out)
     fp = fingerprint.of_scan(scan, settings=config.to_dict())
     has_ckpt = state.is_dir() and any(state.iterdir())
@@ -146,11 +146,11 @@ def run_fit(scan_path, out, config, overwrite=False, resume=False, progress=True
     Once the fit is done, its result is written whatever happens to the optional extras (the
     errors against ground truth are skipped with a warning if they fail).
     """
-    from . import interrupts
-    from .fit.pipeline import fit_scan
-    from .io import guard
-    from .io.result import write_result
-    from .io.scan import load_scan
+    from .. import interrupts
+    from ..fit.pipeline import fit_scan
+    from ..io import guard
+    from ..io.result import write_result
+    from ..io.scan import load_scan
     out = Path(out)
     scan = load_scan(scan_path)
     guard.check_output(out, inputs=scan_inputs(scan), overwrite=overwrite, resume=resume, command=command)
@@ -207,8 +207,8 @@ def result_errors(res, scan, renders_est=None, test=None) -> dict:
 
     Works on whatever ground truth the scan has: a metric whose map is absent is None (a scan
     with only ``gt.normal``, as photometric-stereo data sets give, gets ``nrm`` alone)."""
-    from . import metrics
-    from .fit.lights import area_downsample
+    from ..evaluation import metrics
+    from ..fit.lights import area_downsample
     gt = scan.load_gt()
     f = scan.camera.width // res.camera.width
     g = {}
@@ -246,10 +246,10 @@ def result_errors(res, scan, renders_est=None, test=None) -> dict:
 
 def test_render_error(res, scan, mask, factor, maps=None) -> float:
     """Render RMSE of the fitted model under the scan's test lights (images clipped to [0, 1])."""
-    from . import metrics
-    from .fit.lights import area_downsample
-    from .fit.pipeline import _Arrays
-    from .render import SVBRDFMaps, load_geometry, render_images, trace_gbuffer
+    from ..evaluation import metrics
+    from ..fit.lights import area_downsample
+    from ..fit.pipeline import _Arrays
+    from ..render import SVBRDFMaps, load_geometry, render_images, trace_gbuffer
     imgs, lights = scan.load_test()
     if factor > 1:
         imgs = area_downsample(imgs, factor)
@@ -278,8 +278,8 @@ def cmd_fit(sub):
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
     def run(a):
-        from .io import guard
-        from .io.scan import load_scan
+        from ..io import guard
+        from ..io.scan import load_scan
         cfg = build_fit_config(a)
         scan = load_scan(a.scan)           # every check before the variant and any long work
         guard.check_output(a.out, inputs=scan_inputs(scan), overwrite=a.overwrite, resume=a.resume,
@@ -294,7 +294,7 @@ def cmd_fit(sub):
 def cmd_render(sub):
     p = sub.add_parser("render", help="relight a fit result with a point light or an environment map")
     p.add_argument("result", help="result folder written by 'fit'")
-    from .cli import number_arg, vec3_type
+    from .main import number_arg, vec3_type
     p.add_argument("--light", default=None, metavar="X,Y,Z", type=vec3_type, help="point light position")
     number_arg(p, "--intensity", kind=float, lo=0, lo_open=True, default=None,
                help="light intensity (default: the fitted one)")
@@ -304,8 +304,8 @@ def cmd_render(sub):
     p.add_argument("--variant", default="llvm_ad_rgb")
 
     def run(a):
-        from .cli import check_image_out
-        from .io.exr import write_exr, write_png
+        from .main import check_image_out
+        from ..io.exr import write_exr, write_png
         res = Path(a.result)
         if not (res / "scene.xml").is_file():
             raise FileNotFoundError(f"{res}: not a fit result (no scene.xml)")
@@ -334,7 +334,7 @@ def check_envmap(path):
     if p.suffix.lower() not in (".exr", ".hdr", ".rgbe", ".pfm", ".png", ".jpg", ".jpeg"):
         raise ValueError(f"--envmap {p}: expected an .exr or .hdr image")
     if p.suffix.lower() == ".exr":
-        from .io.exr import read_exr
+        from ..io.exr import read_exr
         read_exr(p)
     else:
         import cv2
@@ -344,8 +344,8 @@ def check_envmap(path):
 
 def check_result_files(result_dir):
     """Refuse a result folder with a missing or unreadable map, mesh or lights.json (naming it)."""
-    from .io.exr import read_exr
-    from .io.result import MAP_FILES
+    from ..io.exr import read_exr
+    from ..io.result import MAP_FILES
     d = Path(result_dir)
     for k in MAP_FILES:
         read_exr(d / f"{k}.exr")                       # ImageError names the file
@@ -362,7 +362,7 @@ def check_result_files(result_dir):
 def relight(result_dir, light=None, envmap=None, intensity=None, spp=64):
     """Render a result folder with Mitsuba (``direct`` + point light, or ``path`` + envmap)."""
     import mitsuba as mi
-    from .cli import load_scene_file
+    from .main import load_scene_file
     result_dir = Path(result_dir)
     lj = json.loads((result_dir / "lights.json").read_text())
     I = float(intensity if intensity is not None else lj["intensity"])
@@ -385,21 +385,21 @@ def relight(result_dir, light=None, envmap=None, intensity=None, spp=64):
 def cmd_demo(sub):
     p = sub.add_parser("demo", help="the bundled default: generate a small scan and fit it")
     p.add_argument("--out", default="out", help="output folder (scan/ and result/ inside)")
-    from .cli import number_arg, threads_arg
+    from .main import number_arg, threads_arg
     number_arg(p, "--res", lo=16, hi=8192, default=128, help="resolution of the demo scan")
     p.add_argument("--iters", default="1500,300", type=iters_type, help="latent,refine iterations")
     p.add_argument("--variant", default="llvm_ad_rgb")
     threads_arg(p)
 
     def run(a):
-        from .fit.pipeline import FitConfig
-        from .fit.latent import LatentConfig
-        from .fit.refine import RefineConfig
-        from .io import guard
+        from ..fit.pipeline import FitConfig
+        from ..fit.latent import LatentConfig
+        from ..fit.refine import RefineConfig
+        from ..io import guard
         latent, refine = parse_iters(a.iters)
         out = guard.check_output(a.out, command="demo", into=True, recognise=_is_demo_folder)
         _setup(a)
-        from .synth.generate import generate_scan
+        from ..synth.generate import generate_scan
         guard.make_dir(out)
         if not (out / guard.MARKER).is_file():
             guard.write_marker(out, "demo")
@@ -423,7 +423,7 @@ def _is_demo_folder(folder) -> bool:
 
 
 def cmd_evaluate(sub):
-    from .evaluate import cmd_evaluate as add
+    from ..evaluation.table1 import cmd_evaluate as add
     add(sub)
 
 

@@ -24,13 +24,13 @@ def add_train_init(sub):
     def run(a):
         import os
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-        from mi_svbrdf.init.model import DEFAULT_WEIGHTS
-        from mi_svbrdf.init.train import InitTrainConfig, ensure_cache, train_init
+        from mi_svbrdf.initializers.learned.model import DEFAULT_WEIGHTS
+        from mi_svbrdf.initializers.learned.train import InitTrainConfig, ensure_cache, train_init
         cfg = InitTrainConfig(minutes=a.minutes, seed=a.seed, samples=a.samples, cache=a.cache,
                               out=a.out or str(DEFAULT_WEIGHTS), log_dir=a.log_dir,
                               threads=a.threads, progress=not a.no_progress)
         if not a.no_generate:
-            from mi_svbrdf.cli import set_variant
+            from mi_svbrdf.cli.main import set_variant
             set_variant(a.variant)
             ensure_cache(cfg, progress=not a.no_progress)
         s = train_init(cfg)

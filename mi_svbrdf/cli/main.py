@@ -249,7 +249,7 @@ def _cmd_generate(sub):
     p.add_argument("--family", default=None, help="material family for every object (default: random)")
     _variant_arg(p)
     threads_arg(p, help="Dr.Jit threads of each object (0: Dr.Jit's default in-process, 1 per Ray task)")
-    from .cluster.cli import add_cluster_args
+    from ..cluster.cli import add_cluster_args
     add_cluster_args(p)
 
     def run(a):
@@ -257,7 +257,7 @@ def _cmd_generate(sub):
         from mi_svbrdf.synth.generate import GenerateConfig, generate_set, is_set_folder
         from mi_svbrdf.synth.materials import check_family
         from mi_svbrdf.synth.protocol import ProtocolConfig
-        from .cluster.cli import executor_from_args, unit_threads
+        from ..cluster.cli import executor_from_args, unit_threads
         check_family(a.family, "--family")
         guard.check_output(a.out, command="generate", into=True, recognise=is_set_folder)
         cfg = GenerateConfig(protocol=ProtocolConfig(res=a.res), material_family=a.family,
@@ -309,22 +309,22 @@ def _cmd_scan_from_video(sub):
 
 
 def _cmd_train_init(sub):
-    from .init.cli import add_train_init
+    from .train_init import add_train_init
     add_train_init(sub)
 
 
 def _cmd_fit_batch(sub):
-    from .cluster.cli import add_fit_batch
+    from ..cluster.cli import add_fit_batch
     add_fit_batch(sub)
 
 
 def _pipeline_commands():
-    from .cli_fit import COMMANDS as fit_commands
+    from .fit import COMMANDS as fit_commands
     return fit_commands
 
 
 def _export_commands():
-    from .cli_export import COMMANDS as export_commands
+    from .export import COMMANDS as export_commands
     return export_commands
 
 
@@ -366,7 +366,7 @@ def describe_error(e: BaseException) -> str:
 def main(argv=None) -> int:
     """Run the CLI; returns the exit code (0 done, 2 bad input, 130 interrupted, 1 a bug)."""
     import traceback
-    from . import interrupts
+    from .. import interrupts
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
     argv = [x for x in argv if x != "--debug"]

@@ -31,7 +31,7 @@ key           shape     meaning
 ============  ========  ===========================================================================
 
 k_d and k_s are predicted up to the unknown exposure (the network learns the materials' typical
-level); :mod:`mi_svbrdf.init.initializer` calibrates their scale against I_col when the flash
+level); :mod:`mi_svbrdf.initializers.learned.initializer` calibrates their scale against I_col when the flash
 intensity is known.
 """
 from __future__ import annotations

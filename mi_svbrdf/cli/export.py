@@ -21,8 +21,8 @@ def cmd_export(sub):
     p.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant (default llvm_ad_rgb)")
 
     def run(a):
-        from .io import guard
-        from .io.export import ExportConfig, check_glb_output, export
+        from ..io import guard
+        from ..io.export import ExportConfig, check_glb_output, export
         res, out = Path(a.result), Path(a.out)
         if not (res / "lights.json").is_file():
             raise FileNotFoundError(f"{res}: not a fit result (no lights.json)")
@@ -35,7 +35,7 @@ def cmd_export(sub):
             guard.check_output(out, inputs=[res], overwrite=a.overwrite, command="export")
         cfg = ExportConfig(ior=a.ior, camera=not a.no_camera)
         if a.format != "mitsuba":
-            from .cli import set_variant
+            from .main import set_variant
             set_variant(a.variant)
         info = export(res, out, a.format, cfg, overwrite=a.overwrite)
         extra = "" if a.format == "mitsuba" else f": {info['faces']} faces, {info['vertices']} vertices"

@@ -1,4 +1,4 @@
-"""The ``learned`` initializer: the trained :class:`~mi_svbrdf.init.model.InitNet` on I_col.
+"""The ``learned`` initializer: the trained :class:`~mi_svbrdf.initializers.learned.model.InitNet` on I_col.
 
 Steps (all in the capture camera's image space):
 
@@ -8,7 +8,7 @@ Steps (all in the capture camera's image space):
    network's stride) and its outputs are resized back bilinearly.
 3. Base normals go from the camera frame to world space (unit, facing the camera by
    construction); depth is the relative depth times the camera distance (or
-   :attr:`~mi_svbrdf.fit.init.InitInputs.distance`); positions follow through the camera.
+   :attr:`~mi_svbrdf.initializers.builtin.InitInputs.distance`); positions follow through the camera.
 4. k_d takes its colour from I_col (:attr:`LearnedInitConfig.diffuse_source`): the network's
    k_d luminance times the image's smoothed chromaticity. Optionally
    (:attr:`LearnedInitConfig.detail_transfer`, off by default) k_d gets the image's
@@ -24,7 +24,7 @@ Steps (all in the capture camera's image space):
    collocated render match I_col (median over those pixels, k_s kept; by default), or k_d and
    k_s by ``s = median(lum I_col / (I · lum R₁))``, or keeps the maps as predicted.
 
-Registered as ``learned`` in :data:`mi_svbrdf.fit.init.INITIALIZERS` when :mod:`mi_svbrdf.fit`
+Registered as ``learned`` in :data:`mi_svbrdf.initializers.builtin.INITIALIZERS` when :mod:`mi_svbrdf.fit`
 is imported (no torch import until it runs). The weights load from the package with no network.
 """
 from __future__ import annotations
@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mi_svbrdf.fit.init import (InitInputs, InitResult, _check_image, depth_to_positions, luminance,
+from mi_svbrdf.initializers.builtin import (InitInputs, InitResult, _check_image, depth_to_positions, luminance,
                                 object_mask, register_initializer)
 
 
@@ -101,7 +101,7 @@ _MODELS: dict = {}
 
 def get_model(weights=None):
     """The network of ``weights`` (default: shipped), loaded once per path."""
-    from mi_svbrdf.init.model import DEFAULT_WEIGHTS, load_model
+    from mi_svbrdf.initializers.learned.model import DEFAULT_WEIGHTS, load_model
     key = str(weights or DEFAULT_WEIGHTS)
     if key not in _MODELS:
         _MODELS[key] = load_model(key)
@@ -140,7 +140,7 @@ def run_network(model, image: np.ndarray, mask: np.ndarray, fov_deg: float,
     input's ray slopes are the mirrored grid's, and normals are flipped back).
     """
     import torch
-    from mi_svbrdf.init.model import prepare_input
+    from mi_svbrdf.initializers.learned.model import prepare_input
     H, W = mask.shape
     s = model.stride
     if work_res is None:
@@ -226,7 +226,7 @@ def _chroma_diffuse(c, kd, mask, sat, sigma) -> np.ndarray:
 def init_learned(inputs: InitInputs, config: LearnedInitConfig | None = None) -> InitResult:
     """The ``learned`` initializer (see the module docstring)."""
     import cv2
-    from mi_svbrdf.init.data import camera_frame
+    from mi_svbrdf.initializers.learned.data import camera_frame
     cfg = config or LearnedInitConfig()
     cam = inputs.camera
     c = _check_image(inputs.collocated, cam)
@@ -325,7 +325,7 @@ def init_learned(inputs: InitInputs, config: LearnedInitConfig | None = None) ->
 
 
 def register() -> None:
-    """Register ``learned`` in :data:`mi_svbrdf.fit.init.INITIALIZERS` (idempotent)."""
+    """Register ``learned`` in :data:`mi_svbrdf.initializers.builtin.INITIALIZERS` (idempotent)."""
     register_initializer("learned", init_learned, LearnedInitConfig, False,
                          "U-Net trained on synthetic collocated scans: depth, base normal, "
                          "k_d, alpha, k_s from the collocated image")

@@ -98,7 +98,7 @@ def _key(d: dict) -> str:
 def ensure_objects(cfg: EvalConfig, executor=None, variant: str | None = None, threads: int = 0) -> list:
     """Folders of the chosen objects, generating the missing ones (resumable, atomic); with an
     ``executor`` (:mod:`mi_svbrdf.cluster.executor`) each missing object is a unit of work."""
-    from .synth.generate import GenerateConfig, generate_object, generate_objects, make_object, set_objects
+    from ..synth.generate import GenerateConfig, generate_object, generate_objects, make_object, set_objects
     items = set_objects(cfg.set)
     chosen = items if cfg.objects is None else [items[i] for i in cfg.objects]
     out = Path(cfg.data)
@@ -118,9 +118,9 @@ def ensure_objects(cfg: EvalConfig, executor=None, variant: str | None = None, t
 
 
 def _fit_config(cfg: EvalConfig, known: bool, frames, iters):
-    from .fit.latent import LatentConfig
-    from .fit.pipeline import FitConfig
-    from .fit.refine import ClassicConfig, RefineConfig
+    from ..fit.latent import LatentConfig
+    from ..fit.pipeline import FitConfig
+    from ..fit.refine import ClassicConfig, RefineConfig
     return FitConfig(init=cfg.init, frames=frames, known_lights=known, resolution=cfg.res,
                      latent=LatentConfig(iterations=iters[0]), refine=RefineConfig(iterations=iters[1]),
                      classic=ClassicConfig(iterations=cfg.classic_iters))
@@ -187,7 +187,7 @@ def compute_cell(scan, spec: dict, fc, mode: str, method: str = "latent", progre
     """The unit of work of a benchmark cell: fit ``scan`` (a folder, or a packed scan from
     :func:`mi_svbrdf.cluster.folders.pack_scan`) with ``fc`` and return the cell's cache
     content; with ``keep_maps`` also its fitted maps under ``"maps"`` (arrays)."""
-    from .cluster.folders import local_scan
+    from ..cluster.folders import local_scan
     with local_scan(scan) as scan_dir:
         return _compute_cell(scan_dir, spec, fc, mode, method, progress, keep_maps)
 
@@ -205,9 +205,9 @@ def _store_cell(cache: Path, out: dict):
 
 
 def _compute_cell(scan_dir, spec, fc, mode, method, progress, keep_maps) -> dict:
-    from .cli_fit import result_errors
-    from .fit.pipeline import fit_scan
-    from .io.scan import load_scan
+    from ..cli.fit import result_errors
+    from ..fit.pipeline import fit_scan
+    from ..io.scan import load_scan
     known = mode == "Opt_1"
     scan = load_scan(scan_dir)
     t = time.time()
@@ -217,7 +217,7 @@ def _compute_cell(scan_dir, spec, fc, mode, method, progress, keep_maps) -> dict
         row["light"] = None
     init_row = None
     if mode in ("Opt_1", "Opt_2"):
-        from .cli_fit import result_errors as _re
+        from ..cli.fit import result_errors as _re
         saved = res.maps
         res.maps = res.init_maps
         init_row = _re(res, scan)
@@ -272,11 +272,11 @@ def run_cells(cfg: EvalConfig, cells, executor=None, variant: str | None = None,
     (:func:`mi_svbrdf.io.fingerprint.of_scan`, the check of ``fit --resume``), and a cache whose
     scan files changed since is computed again."""
     from tqdm import tqdm
-    from .cluster.executor import InProcessExecutor, Shared, Task
-    from .cluster.folders import pack_scan
-    from .cluster.worker import run_unit
-    from .io import fingerprint
-    from .io.scan import load_scan
+    from ..cluster.executor import InProcessExecutor, Shared, Task
+    from ..cluster.folders import pack_scan
+    from ..cluster.worker import run_unit
+    from ..io import fingerprint
+    from ..io.scan import load_scan
     executor = executor or InProcessExecutor()
     gpu = 1 if (variant or "").startswith("cuda") else 0
     shared, caches, tasks, inputs = {}, {}, [], {}
@@ -379,11 +379,11 @@ def init_rows(cfg: EvalConfig, folders=None, names=None) -> dict:
     Returns ``{initializer: row}`` with the Table 1 columns (Render under the test lights with
     the initial maps; Light is None). Cheap: one initialisation per object and initializer.
     """
-    from .cli_fit import result_errors
-    from .fit.init import INITIALIZERS
-    from .fit.pipeline import FitResult, _init_maps, initialise, prepare_inputs
-    from .io.scan import load_scan
-    from .render import trace_gbuffer
+    from ..cli.fit import result_errors
+    from ..initializers.builtin import INITIALIZERS
+    from ..fit.pipeline import FitResult, _init_maps, initialise, prepare_inputs
+    from ..io.scan import load_scan
+    from ..render import trace_gbuffer
     folders = folders if folders is not None else ensure_objects(cfg)
     names = list(names or INITIALIZERS)
     out = {}
@@ -516,7 +516,7 @@ def _is_eval_folder(folder) -> bool:
 
 
 def cmd_evaluate(sub):
-    from .cli import threads_arg
+    from ..cli.main import threads_arg
     p = sub.add_parser("evaluate", help="run the synthetic benchmark: Table 1, Fig. 6 and Fig. 8")
     p.add_argument("--set", default="benchmark", choices=("benchmark", "mini"))
     p.add_argument("--quick", action="store_true", help="the 2-core protocol (about 30 minutes)")
@@ -532,14 +532,14 @@ def cmd_evaluate(sub):
                    help="also keep each cell's fitted maps as runs/<object>/<cell>.npz")
     p.add_argument("--variant", default="llvm_ad_rgb")
     threads_arg(p, help="Dr.Jit/torch threads of each fit (0: all cores in-process, 1 per Ray task)")
-    from .cluster.cli import add_cluster_args
+    from ..cluster.cli import add_cluster_args
     add_cluster_args(p)
 
     def run(a):
-        from .cli_fit import _setup
-        from .cluster.cli import executor_from_args, unit_threads
-        from .io import guard
-        from .synth.generate import is_set_folder, set_objects
+        from ..cli.fit import _setup
+        from ..cluster.cli import executor_from_args, unit_threads
+        from ..io import guard
+        from ..synth.generate import is_set_folder, set_objects
         kw = dict(set=a.set, data=a.data, out=a.out, init=a.init, fig8=not a.no_fig8,
                   progress=not a.json, keep_maps=a.keep_maps)
         n = len(set_objects(a.set))
