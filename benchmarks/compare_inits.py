@@ -29,7 +29,7 @@ def main(argv=None):
     ap.add_argument("--out", default="eval/quick_inits")
     a = ap.parse_args(argv)
     common.setup(2, torch_threads=False)
-    from mi_svbrdf.evaluation.table1 import EvalConfig, _mean_rows, ensure_objects, run_one
+    from mi_svbrdf.evaluation.table1 import EvalConfig, mean_rows, ensure_objects, run_one
     objs = tuple(int(x) for x in a.objects.split(","))
     out = {}
     for init in a.inits.split(","):
@@ -40,7 +40,7 @@ def main(argv=None):
             rows.append(r["row"])
             print(init, folder.name, {k: (round(v, 4) if v is not None else None) for k, v in r["row"].items()},
                   flush=True)
-        out[init] = _mean_rows(rows)
+        out[init] = mean_rows(rows)
     Path(a.out).mkdir(parents=True, exist_ok=True)
     Path(a.out, "opt3_by_init.json").write_text(json.dumps(out, indent=1))
     print(json.dumps(out))

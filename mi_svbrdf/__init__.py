@@ -11,7 +11,7 @@ The library never calls ``mi.set_variant``.
 """
 from __future__ import annotations
 
-__version__ = "0.1.0"
+from .version import __version__
 
 from . import moved as _moved
 

@@ -27,6 +27,8 @@ from typing import Sequence
 
 import numpy as np
 
+from .imaging import luminance
+
 NORMALIZATIONS = ("none", "l2", "log", "log_mean", "log_l2")
 """Feature normalisations of :class:`KeyframeConfig` (see its ``normalization`` field)."""
 
@@ -135,7 +137,7 @@ def frame_feature(frame: np.ndarray, config: KeyframeConfig, mask: np.ndarray | 
     if f.shape[:2] != (s, s):
         f = cv2.resize(f, (s, s), interpolation=cv2.INTER_AREA)
     f = np.clip(f, 0.0, None)
-    x = f if config.color else (f @ np.array([0.2126, 0.7152, 0.0722], dtype=np.float32))[..., None]
+    x = f if config.color else luminance(f, np.float32)[..., None]
     if mask is not None:
         x = x[mask]
     x = x.reshape(-1).astype(np.float64)

@@ -16,6 +16,7 @@ import warnings
 MOVED = {
     "mi_svbrdf.cli_export": "mi_svbrdf.cli.export",
     "mi_svbrdf.cli_fit": "mi_svbrdf.cli.fit",
+    "mi_svbrdf.cluster.cli": "mi_svbrdf.cli.cluster",
     "mi_svbrdf.evaluate": "mi_svbrdf.evaluation.table1",
     "mi_svbrdf.metrics": "mi_svbrdf.evaluation.metrics",
     "mi_svbrdf.fit.init": "mi_svbrdf.initializers.builtin",

@@ -35,7 +35,7 @@ def cmd_export(sub):
             guard.check_output(out, inputs=[res], overwrite=a.overwrite, command="export")
         cfg = ExportConfig(ior=a.ior, camera=not a.no_camera)
         if a.format != "mitsuba":
-            from .main import set_variant
+            from .common import set_variant
             set_variant(a.variant)
         info = export(res, out, a.format, cfg, overwrite=a.overwrite)
         extra = "" if a.format == "mitsuba" else f": {info['faces']} faces, {info['vertices']} vertices"

@@ -12,6 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..evaluation.errors import result_errors  # noqa: F401  (also the old mi_svbrdf.cli_fit name)
+from ..io.scan import check_resolution, scan_inputs  # noqa: F401  (re-exported)
+from .common import setup
+
 
 #: Upper bound of each --iters count (a typo guard: 10^6 iterations are days of fitting).
 MAX_ITERS = 1_000_000
@@ -60,7 +64,7 @@ def build_fit_config(args):
 
 
 def add_fit_args(p):
-    from .main import number_arg, threads_arg
+    from .common import number_arg, threads_arg
     number_arg(p, "--frames", lo=1, hi=100000, default=None, metavar="K",
                help="pick K key frames by k-means (default: use every frame)")
     p.add_argument("--known-lights", action="store_true", help="use the scan's light positions (fixed)")
@@ -78,38 +82,10 @@ def add_fit_args(p):
     threads_arg(p)
 
 
-def _setup(args):
-    from .main import set_variant
-    mi = set_variant(args.variant)
-    if getattr(args, "threads", 0):
-        import drjit as dr
-        import torch
-        dr.set_thread_count(args.threads)
-        torch.set_num_threads(args.threads)
-    return mi
-
-
 #: Settings of a fit named by their flag in ``--resume`` messages.
 RESUME_FLAGS = {"frames": "--frames", "resolution": "--res", "init": "--init",
                 "known_lights": "--known-lights", "prior": "--prior", "distance": "--distance",
                 "latent.iterations": "--iters (latent)", "refine.iterations": "--iters (refine)"}
-
-
-def scan_inputs(scan) -> list:
-    """Every path a fit reads: the scan folder, ``scan.json`` and each file it names."""
-    return [scan.root, scan.root / "scan.json"] + [scan.path(rel) for _, rel in scan.files()]
-
-
-def check_resolution(scan, res) -> None:
-    """Refuse ``--res`` unless it divides the scan's width (and the factor divides its height)."""
-    if res is None:
-        return
-    W, H = scan.camera.width, scan.camera.height
-    res = int(res)
-    if res > W or W % res or H % (W // res):
-        divs = [d for d in range(8, W + 1) if W % d == 0 and H % (W // d) == 0]
-        raise ValueError(f"--res {res}: must divide the scan's width {W} (scan {W}x{H}: "
-                         f"--res one of {', '.join(map(str, divs)) or 'none'}); it is never rounded")
 
 
 def prepare_state(scan, out, config, resume=False, restart=False, overwrite=False) -> Path:
@@ -202,66 +178,6 @@ def _drop_if_empty(state: Path):
         pass
 
 
-def result_errors(res, scan, renders_est=None, test=None) -> dict:
-    """Table 1 metrics of a fit against the scan's ground truth (at the fit resolution).
-
-    Works on whatever ground truth the scan has: a metric whose map is absent is None (a scan
-    with only ``gt.normal``, as photometric-stereo data sets give, gets ``nrm`` alone)."""
-    from ..evaluation import metrics
-    from ..fit.lights import area_downsample
-    gt = scan.load_gt()
-    f = scan.camera.width // res.camera.width
-    g = {}
-    for k, v in gt.items():
-        v = np.asarray(v, np.float32)
-        v = v if v.ndim == 3 else v[..., None]
-        v = area_downsample(v[None], f)[0] if f > 1 else v
-        if "normal" in k:
-            v = v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-8)
-        g[k] = v
-    mask = res.mask.copy()
-    if "normal" in g:
-        mask &= np.linalg.norm(g["normal"], axis=-1) > 0.5
-    if scan.mask is not None:
-        m = scan.load_mask()
-        if f > 1:
-            m = area_downsample(m[None, ..., None].astype(np.float32), f)[0, ..., 0] > 0.99
-        mask &= m
-    out = {"diff": None, "rou": None, "spe": None, "nrm": None, "render": None, "light": None}
-    if "diffuse" in g:
-        out["diff"] = metrics.map_rmse(res.maps["diffuse"], g["diffuse"], mask)
-    if "roughness" in g:
-        out["rou"] = metrics.map_rmse(res.maps["roughness"][..., 0], g["roughness"][..., 0], mask)
-    if "specular" in g:
-        out["spe"] = metrics.map_rmse(res.maps["specular"], g["specular"], mask)
-    if "normal" in g:
-        out["nrm"] = metrics.normal_error_deg(res.maps["normal"], g["normal"], mask)
-    gl = scan.lights()
-    if gl is not None:
-        out["light"] = metrics.light_error(res.lights, gl[res.frame_indices])
-    if scan.test:
-        out["render"] = test_render_error(res, scan, mask, f)
-    return out
-
-
-def test_render_error(res, scan, mask, factor, maps=None) -> float:
-    """Render RMSE of the fitted model under the scan's test lights (images clipped to [0, 1])."""
-    from ..evaluation import metrics
-    from ..fit.lights import area_downsample
-    from ..fit.pipeline import _Arrays
-    from ..render import SVBRDFMaps, load_geometry, render_images, trace_gbuffer
-    imgs, lights = scan.load_test()
-    if factor > 1:
-        imgs = area_downsample(imgs, factor)
-    m = maps if maps is not None else res.maps
-    scene = load_geometry(mesh=_Arrays(*res.geometry))
-    gb = trace_gbuffer(scene, res.camera)
-    sv = SVBRDFMaps.from_images(gb, m["diffuse"], m["specular"], m["roughness"][..., 0],
-                                m["detail_normal"], np.where(gb.mask[..., None], m["base_normal"], [0, 0, 1.0]))
-    est = np.clip(render_images(scene, gb, sv, lights, res.intensity, True), 0, 1)
-    return metrics.render_rmse(est, np.clip(imgs, 0, 1), mask)
-
-
 # ------------------------------------------------------------------------------ commands
 def cmd_fit(sub):
     p = sub.add_parser("fit", help="fit SVBRDF maps, normals and lights to a scan folder")
@@ -285,7 +201,7 @@ def cmd_fit(sub):
         guard.check_output(a.out, inputs=scan_inputs(scan), overwrite=a.overwrite, resume=a.resume,
                            command="fit")
         check_resolution(scan, cfg.resolution)
-        _setup(a)
+        setup(a)
         run_fit(a.scan, a.out, cfg, overwrite=a.overwrite, resume=a.resume, restart=a.restart,
                 progress=not a.quiet)
     p.set_defaults(func=run)
@@ -294,7 +210,7 @@ def cmd_fit(sub):
 def cmd_render(sub):
     p = sub.add_parser("render", help="relight a fit result with a point light or an environment map")
     p.add_argument("result", help="result folder written by 'fit'")
-    from .main import number_arg, vec3_type
+    from .common import number_arg, vec3_type
     p.add_argument("--light", default=None, metavar="X,Y,Z", type=vec3_type, help="point light position")
     number_arg(p, "--intensity", kind=float, lo=0, lo_open=True, default=None,
                help="light intensity (default: the fitted one)")
@@ -304,7 +220,7 @@ def cmd_render(sub):
     p.add_argument("--variant", default="llvm_ad_rgb")
 
     def run(a):
-        from .main import check_image_out
+        from .common import check_image_out
         from ..io.exr import write_exr, write_png
         res = Path(a.result)
         if not (res / "scene.xml").is_file():
@@ -319,7 +235,7 @@ def cmd_render(sub):
                                                                 "normal", "base_normal", "detail_normal")]
                         + [a.envmap])
         check_result_files(res)
-        _setup(a)
+        setup(a)
         img = relight(res, light=light, envmap=a.envmap, intensity=a.intensity, spp=a.spp)
         (write_exr if out.suffix.lower() == ".exr" else write_png)(out, img)
         print(f"wrote {out}")
@@ -362,7 +278,7 @@ def check_result_files(result_dir):
 def relight(result_dir, light=None, envmap=None, intensity=None, spp=64):
     """Render a result folder with Mitsuba (``direct`` + point light, or ``path`` + envmap)."""
     import mitsuba as mi
-    from .main import load_scene_file
+    from .common import load_scene_file
     result_dir = Path(result_dir)
     lj = json.loads((result_dir / "lights.json").read_text())
     I = float(intensity if intensity is not None else lj["intensity"])
@@ -385,7 +301,7 @@ def relight(result_dir, light=None, envmap=None, intensity=None, spp=64):
 def cmd_demo(sub):
     p = sub.add_parser("demo", help="the bundled default: generate a small scan and fit it")
     p.add_argument("--out", default="out", help="output folder (scan/ and result/ inside)")
-    from .main import number_arg, threads_arg
+    from .common import number_arg, threads_arg
     number_arg(p, "--res", lo=16, hi=8192, default=128, help="resolution of the demo scan")
     p.add_argument("--iters", default="1500,300", type=iters_type, help="latent,refine iterations")
     p.add_argument("--variant", default="llvm_ad_rgb")
@@ -398,7 +314,7 @@ def cmd_demo(sub):
         from ..io import guard
         latent, refine = parse_iters(a.iters)
         out = guard.check_output(a.out, command="demo", into=True, recognise=_is_demo_folder)
-        _setup(a)
+        setup(a)
         from ..synth.generate import generate_scan
         guard.make_dir(out)
         if not (out / guard.MARKER).is_file():
@@ -422,9 +338,4 @@ def _is_demo_folder(folder) -> bool:
     return bool(names) and names <= {"scan", "result"}
 
 
-def cmd_evaluate(sub):
-    from ..evaluation.table1 import cmd_evaluate as add
-    add(sub)
-
-
-COMMANDS = [cmd_fit, cmd_render, cmd_demo, cmd_evaluate]
+COMMANDS = [cmd_fit, cmd_render, cmd_demo]

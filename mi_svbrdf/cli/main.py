@@ -8,88 +8,11 @@ variant (``--variant``, default ``llvm_ad_rgb``).
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 
-# torch's OpenMP threads busy-wait after each parallel region by default; in a fit they then
-# steal the cores from the Dr.Jit kernels that run right after every decoder call (measured: the
-# decoder's forward+backward at 128² went from 62 ms to 1.25 s with a second process running).
-# Must be set before torch is first imported.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
-
-# ------------------------------------------------------------------------------ numeric flags
-def _number(kind, lo=None, hi=None, lo_open=False, name=None):
-    """An argparse ``type`` for a finite ``kind`` (int or float) in [lo, hi] (or (lo, hi] with
-    ``lo_open``): the flag is refused at parse time with its range."""
-    def parse(text):
-        try:
-            v = kind(text)
-        except (TypeError, ValueError):
-            raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'} "
-                                             f"{describe_range(lo, hi, lo_open)}, got {text!r}") from None
-        if (not math.isfinite(v) or (lo is not None and (v <= lo if lo_open else v < lo))
-                or (hi is not None and v > hi)):
-            raise argparse.ArgumentTypeError(f"must be {describe_range(lo, hi, lo_open)}, got {text!r}")
-        return v
-    parse.__name__ = name or kind.__name__
-    return parse
-
-
-def describe_range(lo=None, hi=None, lo_open=False) -> str:
-    """``">= 1"``, ``"in [1, 64]"``, ``"> 0"`` ... for help texts and messages."""
-    if lo is not None and hi is not None:
-        return f"in {'(' if lo_open else '['}{lo:g}, {hi:g}]"
-    if lo is not None:
-        return f"{'>' if lo_open else '>='} {lo:g}"
-    if hi is not None:
-        return f"<= {hi:g}"
-    return "finite"
-
-
-def number_arg(p, *flags, kind=int, lo=None, hi=None, lo_open=False, help="", **kw):
-    """``p.add_argument`` for a numeric flag validated at parse time; its range joins ``help``."""
-    rng = describe_range(lo, hi, lo_open)
-    return p.add_argument(*flags, type=_number(kind, lo, hi, lo_open), help=f"{help} (allowed: {rng})".strip(), **kw)
-
-
-def vec3_type(text):
-    """argparse ``type`` for ``X,Y,Z`` (three finite numbers)."""
-    try:
-        v = [float(x) for x in str(text).split(",")]
-    except ValueError:
-        v = []
-    if len(v) != 3 or not all(math.isfinite(x) for x in v):
-        raise argparse.ArgumentTypeError(f"expected three finite numbers 'X,Y,Z', got {text!r}")
-    return tuple(v)
-
-
-def param_type(text):
-    """argparse ``type`` for ``NAME=VALUE`` (an XML ``<default>`` override)."""
-    name, eq, value = str(text).partition("=")
-    if not eq or not name.strip() or not name.strip().replace("_", "").isalnum() or value == "":
-        raise argparse.ArgumentTypeError(f"expected NAME=VALUE (e.g. lx=1.5), got {text!r}")
-    return name.strip(), value
-
-
-#: Upper bound of --threads (a typo guard; Dr.Jit and torch would accept more).
-MAX_THREADS = 1024
-
-
-def threads_arg(p, default=0, help="Dr.Jit/torch threads (0: all cores)"):
-    number_arg(p, "--threads", lo=0, hi=MAX_THREADS, default=default, help=help)
-
-
-def set_variant(name: str = "llvm_ad_rgb"):
-    """Select the Mitsuba variant for a CLI run and register the plugins."""
-    import mitsuba as mi
-    if name not in mi.variants():
-        raise SystemExit(f"error: --variant {name!r} is not available (have: {', '.join(mi.variants())})")
-    mi.set_variant(name)
-    import mi_svbrdf
-    mi_svbrdf.register()
-    return mi
+from .common import (MAX_THREADS, SceneError, check_image_out, describe_range,  # noqa: F401  (re-exported)
+                     load_scene_file, number_arg, param_type, set_variant, threads_arg, vec3_type)
 
 
 def _variant_arg(p):
@@ -119,32 +42,6 @@ def _cmd_render_scene(sub):
         (write_exr if out.suffix.lower() == ".exr" else write_png)(out, img)
         print(f"wrote {out}")
     p.set_defaults(func=run)
-
-
-def check_image_out(out, inputs=()):
-    """Refuse an output image that is an input, a folder, or has an unknown suffix."""
-    from pathlib import Path
-    out = Path(out)
-    if out.suffix.lower() not in (".exr", ".png"):
-        raise ValueError(f"--out {out}: the image must end in .exr or .png")
-    if out.is_dir():
-        raise ValueError(f"--out {out}: is a folder; name an image file")
-    for i in inputs:
-        if i is not None and Path(os.path.realpath(i)) == Path(os.path.realpath(out)):
-            raise ValueError(f"--out {out}: is the input {i}; name another file")
-
-
-def load_scene_file(mi, path, **params):
-    """``mi.load_file`` whose errors name the file (Mitsuba's parser message, first lines)."""
-    try:
-        return mi.load_file(str(path), **params)
-    except Exception as e:
-        msg = " ".join(str(e).split())
-        raise SceneError(f"{path}: cannot load the scene: {msg}") from None
-
-
-class SceneError(ValueError):
-    """A scene XML Mitsuba's parser refused; the message names the file."""
 
 
 def _cmd_materials(sub):
@@ -190,10 +87,6 @@ def _cmd_train_prior(sub):
     p.add_argument("--no-progress", action="store_true")
 
     def run(a):
-        import os
-        # Idle OpenMP threads sleep instead of spinning: on a shared, oversubscribed machine
-        # spinning made 2-thread training ~4x slower than 1 thread (measured).
-        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
         from mi_svbrdf.prior.train import TrainConfig, train_prior
         from mi_svbrdf.synth.materials import FAMILIES
         fams = ()
@@ -249,7 +142,7 @@ def _cmd_generate(sub):
     p.add_argument("--family", default=None, help="material family for every object (default: random)")
     _variant_arg(p)
     threads_arg(p, help="Dr.Jit threads of each object (0: Dr.Jit's default in-process, 1 per Ray task)")
-    from ..cluster.cli import add_cluster_args
+    from .cluster import add_cluster_args
     add_cluster_args(p)
 
     def run(a):
@@ -257,7 +150,7 @@ def _cmd_generate(sub):
         from mi_svbrdf.synth.generate import GenerateConfig, generate_set, is_set_folder
         from mi_svbrdf.synth.materials import check_family
         from mi_svbrdf.synth.protocol import ProtocolConfig
-        from ..cluster.cli import executor_from_args, unit_threads
+        from .cluster import executor_from_args, unit_threads
         check_family(a.family, "--family")
         guard.check_output(a.out, command="generate", into=True, recognise=is_set_folder)
         cfg = GenerateConfig(protocol=ProtocolConfig(res=a.res), material_family=a.family,
@@ -314,13 +207,18 @@ def _cmd_train_init(sub):
 
 
 def _cmd_fit_batch(sub):
-    from ..cluster.cli import add_fit_batch
+    from .cluster import add_fit_batch
     add_fit_batch(sub)
 
 
 def _pipeline_commands():
     from .fit import COMMANDS as fit_commands
     return fit_commands
+
+
+def _cmd_evaluate(sub):
+    from .evaluate import cmd_evaluate
+    cmd_evaluate(sub)
 
 
 def _export_commands():
@@ -331,7 +229,7 @@ def _export_commands():
 COMMANDS = [_cmd_render_scene, _cmd_materials, _cmd_train_prior, _cmd_prior_eval, _cmd_generate,
             _cmd_train_init,
             _cmd_scan_from_video,
-            *_pipeline_commands(), *_export_commands(), _cmd_fit_batch]
+            *_pipeline_commands(), _cmd_evaluate, *_export_commands(), _cmd_fit_batch]
 
 
 EPILOG = """exit codes: 0 done, 2 bad input (one line naming the file or flag), 130 interrupted

@@ -22,15 +22,13 @@ def add_train_init(sub):
     p.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant for the cache")
 
     def run(a):
-        import os
-        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
         from mi_svbrdf.initializers.learned.model import DEFAULT_WEIGHTS
         from mi_svbrdf.initializers.learned.train import InitTrainConfig, ensure_cache, train_init
         cfg = InitTrainConfig(minutes=a.minutes, seed=a.seed, samples=a.samples, cache=a.cache,
                               out=a.out or str(DEFAULT_WEIGHTS), log_dir=a.log_dir,
                               threads=a.threads, progress=not a.no_progress)
         if not a.no_generate:
-            from mi_svbrdf.cli.main import set_variant
+            from .common import set_variant
             set_variant(a.variant)
             ensure_cache(cfg, progress=not a.no_progress)
         s = train_init(cfg)

@@ -52,7 +52,7 @@ def fit_unit(scan, config) -> dict:
     """Fit one scan (a folder path, or a :func:`~mi_svbrdf.cluster.folders.pack_scan` value) and
     return its result folder as ``{relative path: bytes}``. Needs an active variant (see
     :func:`~mi_svbrdf.cluster.worker.run_unit`)."""
-    from ..cli.fit import result_errors
+    from ..evaluation.errors import result_errors
     from ..fit.pipeline import fit_scan
     from ..io.result import write_result
     from ..io.scan import load_scan
@@ -118,7 +118,7 @@ def fit_batch(scans, out, config, executor: Executor | None = None, variant: str
         overwrite: replace results written with other settings.
         unit: the unit function (tests wrap it to inject faults).
     """
-    from ..cli.fit import check_resolution, scan_inputs
+    from ..io.scan import check_resolution, scan_inputs
     from ..io import fingerprint, guard
     from ..io.scan import load_scan
     t0 = time.time()

@@ -32,6 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..io.atomic import write_text
+
 #: The paper's Table 1 (25 images).
 PAPER_TABLE1 = {
     "Init": {"diff": 0.0811, "rou": 0.1652, "spe": 0.1096, "nrm": 19.47, "render": 0.0976, "light": None},
@@ -205,7 +207,7 @@ def _store_cell(cache: Path, out: dict):
 
 
 def _compute_cell(scan_dir, spec, fc, mode, method, progress, keep_maps) -> dict:
-    from ..cli.fit import result_errors
+    from .errors import result_errors
     from ..fit.pipeline import fit_scan
     from ..io.scan import load_scan
     known = mode == "Opt_1"
@@ -217,10 +219,9 @@ def _compute_cell(scan_dir, spec, fc, mode, method, progress, keep_maps) -> dict
         row["light"] = None
     init_row = None
     if mode in ("Opt_1", "Opt_2"):
-        from ..cli.fit import result_errors as _re
         saved = res.maps
         res.maps = res.init_maps
-        init_row = _re(res, scan)
+        init_row = result_errors(res, scan)
         init_row["light"] = None
         res.maps = saved
     out = {"row": row, "init": init_row, "seconds": time.time() - t, "fit_seconds": res.seconds,
@@ -232,7 +233,8 @@ def _compute_cell(scan_dir, spec, fc, mode, method, progress, keep_maps) -> dict
     return out
 
 
-def _mean_rows(rows: list) -> dict:
+def mean_rows(rows: list) -> dict:
+    """Column means of metric rows, skipping missing rows and None entries."""
     out = {}
     for c in COLUMNS:
         vals = [r[c] for r in rows if r is not None and r.get(c) is not None]
@@ -355,7 +357,7 @@ def run_evaluation(cfg: EvalConfig, executor=None, variant: str | None = None, t
         per["Classic"].append(oc and oc["row"])
         if o2 and o2["lights_curve"]:
             curves.append(o2["lights_curve"])
-    rows = {r: _mean_rows(per[r]) for r in ROWS}
+    rows = {r: mean_rows(per[r]) for r in ROWS}
     fig8 = None
     if cfg.fig8:
         fig8 = run_fig8(cfg, folders, cell=_cached)
@@ -364,8 +366,8 @@ def run_evaluation(cfg: EvalConfig, executor=None, variant: str | None = None, t
     result = {"rows": rows, "paper": PAPER_TABLE1, "objects": [f.name for f in folders],
               "per_object": {r: per[r] for r in ROWS}, "fig8": fig8, "config": asdict(cfg),
               "failed": failed, "seconds": time.time() - t0}
-    _write_atomic(out / "table1.json", json.dumps(result, indent=1, default=float))
-    _write_atomic(out / "table1.md", table_markdown(rows) + failed_markdown(failed))
+    write_text(out / "table1.json", json.dumps(result, indent=1, default=float))
+    write_text(out / "table1.md", table_markdown(rows) + failed_markdown(failed))
     if curves:
         plot_fig6(curves, out / "fig6.png")
     if fig8:
@@ -379,9 +381,9 @@ def init_rows(cfg: EvalConfig, folders=None, names=None) -> dict:
     Returns ``{initializer: row}`` with the Table 1 columns (Render under the test lights with
     the initial maps; Light is None). Cheap: one initialisation per object and initializer.
     """
-    from ..cli.fit import result_errors
+    from .errors import result_errors
     from ..initializers.builtin import INITIALIZERS
-    from ..fit.pipeline import FitResult, _init_maps, initialise, prepare_inputs
+    from ..fit.pipeline import FitResult, initial_maps, initialise, prepare_inputs
     from ..io.scan import load_scan
     from ..render import trace_gbuffer
     folders = folders if folders is not None else ensure_objects(cfg)
@@ -396,7 +398,7 @@ def init_rows(cfg: EvalConfig, folders=None, names=None) -> dict:
             inputs = prepare_inputs(scan, fc)
             scene, init, geometry = initialise(inputs, fc)
             gb = trace_gbuffer(scene, inputs.camera)
-            maps = _init_maps(gb, init)
+            maps = initial_maps(gb, init)
             res = FitResult(camera=inputs.camera, mask=gb.mask, maps=maps, init_maps=maps,
                             lights=np.zeros((len(inputs.frame_indices), 3)), lights_init=np.zeros((0, 3)),
                             intensity=init.intensity, frame_files=inputs.frame_files,
@@ -405,7 +407,7 @@ def init_rows(cfg: EvalConfig, folders=None, names=None) -> dict:
             row = result_errors(res, scan)
             row["light"] = None
             rows.append(row)
-        out[name] = _mean_rows(rows)
+        out[name] = mean_rows(rows)
     return out
 
 
@@ -432,14 +434,8 @@ def run_fig8(cfg: EvalConfig, folders, cell=None) -> dict:
     for method in ("latent", "classic"):
         for k in cfg.fig8_k:
             rows = [cell(f / "dense400", cfg, "Fig8", k=k, method=method, iters=iters) for f in chosen]
-            out[method][str(k)] = _mean_rows([r and r["row"] for r in rows])
+            out[method][str(k)] = mean_rows([r and r["row"] for r in rows])
     return out
-
-
-def _write_atomic(path: Path, text: str):
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _fmt(v, nd=4):
@@ -506,75 +502,3 @@ def plot_fig8(fig8: dict, path):
     fig.suptitle("Fig. 8: errors against the number of key frames k")
     fig.tight_layout()
     fig.savefig(path)
-
-
-def _is_eval_folder(folder) -> bool:
-    """An evaluation folder written before markers existed (its tables, figures and runs/)."""
-    known = {"runs", "table1.md", "table1.json", "fig6.png", "fig8.png", "init_rows.md", "init_rows.json"}
-    names = {p.name for p in Path(folder).iterdir() if not p.name.startswith(".")}
-    return bool(names) and names <= known
-
-
-def cmd_evaluate(sub):
-    from ..cli.main import threads_arg
-    p = sub.add_parser("evaluate", help="run the synthetic benchmark: Table 1, Fig. 6 and Fig. 8")
-    p.add_argument("--set", default="benchmark", choices=("benchmark", "mini"))
-    p.add_argument("--quick", action="store_true", help="the 2-core protocol (about 30 minutes)")
-    p.add_argument("--data", default="data/synth", help="scan folder (missing scans are generated)")
-    p.add_argument("--out", default="eval", help="output folder")
-    p.add_argument("--init", default="image", help="initializer: image | geometry | learned")
-    p.add_argument("--no-fig8", action="store_true", help="skip the Fig. 8 sweep over k")
-    p.add_argument("--init-rows", action="store_true",
-                   help="only the Init row of every initializer (no optimisation; fast)")
-    p.add_argument("--objects", default=None, help="comma-separated object indices")
-    p.add_argument("--json", action="store_true", help="print the table as JSON on the last line")
-    p.add_argument("--keep-maps", action="store_true",
-                   help="also keep each cell's fitted maps as runs/<object>/<cell>.npz")
-    p.add_argument("--variant", default="llvm_ad_rgb")
-    threads_arg(p, help="Dr.Jit/torch threads of each fit (0: all cores in-process, 1 per Ray task)")
-    from ..cluster.cli import add_cluster_args
-    add_cluster_args(p)
-
-    def run(a):
-        from ..cli.fit import _setup
-        from ..cluster.cli import executor_from_args, unit_threads
-        from ..io import guard
-        from ..synth.generate import is_set_folder, set_objects
-        kw = dict(set=a.set, data=a.data, out=a.out, init=a.init, fig8=not a.no_fig8,
-                  progress=not a.json, keep_maps=a.keep_maps)
-        n = len(set_objects(a.set))
-        if a.objects:
-            try:
-                kw["objects"] = tuple(int(x) for x in a.objects.split(","))
-            except ValueError:
-                raise ValueError(f"--objects {a.objects!r}: expected comma-separated integers") from None
-            bad = [i for i in kw["objects"] if not 0 <= i < n]
-            if bad:
-                raise ValueError(f"--objects {a.objects!r}: the set {a.set!r} has objects 0..{n - 1}, got {bad[0]}")
-        cfg = EvalConfig.quick(**kw) if a.quick else EvalConfig(**kw)
-        guard.check_output(cfg.data, command="evaluate", into=True, recognise=is_set_folder, flag="--data")
-        guard.check_output(cfg.out, inputs=[cfg.data], command="evaluate", into=True,
-                           recognise=_is_eval_folder)
-        guard.make_dir(cfg.out)
-        if not (Path(cfg.out) / guard.MARKER).is_file():
-            guard.write_marker(cfg.out, "evaluate")
-        _setup(a)
-        if a.init_rows:
-            rows = init_rows(cfg)
-            out = Path(cfg.out)
-            out.mkdir(parents=True, exist_ok=True)
-            _write_atomic(out / "init_rows.json", json.dumps(rows, indent=1, default=float))
-            _write_atomic(out / "init_rows.md", init_rows_markdown(rows))
-            print(init_rows_markdown(rows))
-            print(f"wrote {cfg.out}/init_rows.md, init_rows.json")
-            if a.json:
-                print(json.dumps({"init_rows": rows}))
-            return
-        with executor_from_args(a) as ex:
-            res = run_evaluation(cfg, ex, variant=a.variant, threads=unit_threads(a))
-        print(table_markdown(res["rows"]) + failed_markdown(res["failed"]))
-        print(f"wrote {cfg.out}/table1.md, table1.json, fig6.png" + (", fig8.png" if res["fig8"] else ""))
-        if a.json:
-            print(json.dumps({"rows": res["rows"], "failed": res["failed"]}))
-        return 1 if res["failed"] else 0
-    p.set_defaults(func=run)

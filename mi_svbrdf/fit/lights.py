@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..imaging import area_downsample
 from ..render import Camera, DeferredRenderer, SVBRDFMaps, trace_gbuffer
 
 
@@ -66,16 +67,6 @@ class LightSearchResult:
     """Rounds run."""
     history: list = field(default_factory=list)
     """``(N, 3)`` best positions after each round."""
-
-
-def area_downsample(images: np.ndarray, factor: int) -> np.ndarray:
-    """Average-pool ``(..., H, W, C)`` images by an integer factor."""
-    if factor == 1:
-        return images
-    *lead, H, W, C = images.shape
-    h, w = H // factor, W // factor
-    x = images[..., :h * factor, :w * factor, :].reshape(*lead, h, factor, w, factor, C)
-    return x.mean(axis=(-4, -2))
 
 
 def _grid_offsets(steps, size):

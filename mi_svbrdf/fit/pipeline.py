@@ -13,12 +13,13 @@ from pathlib import Path
 
 import numpy as np
 
+from ..imaging import area_downsample
 from ..io.scan import Scan, ScanError
 from ..keyframes import KeyframeConfig
 from ..render import Camera, SVBRDFMaps, load_geometry, trace_gbuffer
 from .common import Checkpoint, StageRecord
 from .latent import LatentConfig
-from .lights import LightSearchConfig, area_downsample
+from .lights import LightSearchConfig
 from .refine import ClassicConfig, RefineConfig
 
 
@@ -146,15 +147,15 @@ def prepare_inputs(scan: Scan, config: FitConfig) -> FitInputs:
     """
     from ..keyframes import select_keyframes
     if scan.collocated is None:
-        raise ScanError(f"{scan._json()}: the scan has no 'collocated' image (needed to initialise)")
+        raise ScanError(f"{scan.json_path}: the scan has no 'collocated' image (needed to initialise)")
     n = scan.num_frames
     if n == 0:
-        raise ScanError(f"{scan._json()}: the scan has no frames")
+        raise ScanError(f"{scan.json_path}: the scan has no frames")
     labels = None
     if config.frames is not None and config.frames != n:
         k = int(config.frames)
         if n < k:
-            raise ScanError(f"{scan._json()}: {n} frames, fewer than the k = {k} key frames asked for")
+            raise ScanError(f"{scan.json_path}: {n} frames, fewer than the k = {k} key frames asked for")
         all_frames = scan.load_frames()
         sel = select_keyframes(all_frames, k=k, config=config.keyframes, mask=scan.load_mask())
         idx = [int(i) for i in sel.indices]
@@ -169,7 +170,7 @@ def prepare_inputs(scan: Scan, config: FitConfig) -> FitInputs:
     lights = scan.lights()
     lights = lights[idx] if lights is not None else None
     if config.known_lights and lights is None:
-        raise ScanError(f"{scan._json()}: --known-lights needs a 'light' for every frame")
+        raise ScanError(f"{scan.json_path}: --known-lights needs a 'light' for every frame")
     col = scan.load_collocated()
     mask = scan.load_mask()
     factor = 1
@@ -204,9 +205,9 @@ def initialise(inputs: FitInputs, config: FitConfig):
                     intensity=scan.intensity, distance=config.distance)
     if name == "geometry":
         if not has_geo:
-            raise ScanError(f"{scan._json()}: --init geometry needs a 'mesh' or 'depth' in the scan")
+            raise ScanError(f"{scan.json_path}: --init geometry needs a 'mesh' or 'depth' in the scan")
         v, f = _scan_geometry(inputs)
-        scene = load_geometry(mesh=_Arrays(v, f))
+        scene = load_geometry(vertices=v, faces=f)
         gb = trace_gbuffer(scene, cam)
         ii.positions = gb.scatter(gb.positions_np())
         ii.normals = gb.scatter(gb.normals_np())
@@ -218,7 +219,7 @@ def initialise(inputs: FitInputs, config: FitConfig):
             v, f = _scan_geometry(inputs)
         else:
             v, f = depth_to_mesh_arrays(res.depth, cam, res.mask)
-        scene = load_geometry(mesh=_Arrays(v, f))
+        scene = load_geometry(vertices=v, faces=f)
     return scene, res, (v, f)
 
 
@@ -234,13 +235,6 @@ def _scan_geometry(inputs: FitInputs):
     return depth_to_mesh_arrays(depth, inputs.camera, inputs.mask)
 
 
-class _Arrays:
-    """Minimal mesh-like holder of numpy vertices/faces for :func:`load_geometry`."""
-
-    def __init__(self, v, f):
-        self.vertices, self.faces = v, f
-
-
 def _maps_dict(gb, m: SVBRDFMaps) -> dict:
     from ..model import compose_normal
     import mitsuba as mi
@@ -251,7 +245,8 @@ def _maps_dict(gb, m: SVBRDFMaps) -> dict:
     return out
 
 
-def _init_maps(gb, init) -> dict:
+def initial_maps(gb, init) -> dict:
+    """The image-space maps (plus the composed ``normal``) of an InitResult on the G-buffer."""
     m = SVBRDFMaps.from_images(gb, init.diffuse, init.specular, init.roughness, init.detail_normal,
                                np.where(gb.mask[..., None], init.base_normal, [0, 0, 1.0]))
     return _maps_dict(gb, m)
@@ -317,7 +312,7 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
     problem = build_problem(scene, inputs.camera, images, init.intensity,
                             intensity_known=scan.intensity is not None, fixed_lights=fixed)
     gb = problem.gbuffer
-    init_maps = _init_maps(gb, init)
+    init_maps = initial_maps(gb, init)
     maps0 = problem.maps_from_images(init_maps)
     # ---- lights
     t = time.time()

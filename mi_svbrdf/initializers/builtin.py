@@ -45,10 +45,10 @@ from typing import Callable
 
 import numpy as np
 
+from ..imaging import luminance
 from ..render.camera import Camera
+from ..segment import fill_holes, largest_component, mask_from_collocated  # noqa: F401  (re-exported)
 
-LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
-"""Rec. 709 luminance weights of linear RGB."""
 
 
 # ======================================================================================= configs
@@ -198,12 +198,8 @@ class InitResult:
 
 
 # ======================================================================================= helpers
-def luminance(img: np.ndarray) -> np.ndarray:
-    """Rec. 709 luminance of linear RGB ``(..., 3)``."""
-    return np.asarray(img, dtype=np.float64) @ LUMINANCE
-
-
-def _check_image(collocated, camera: Camera) -> np.ndarray:
+def check_collocated(collocated, camera: Camera) -> np.ndarray:
+    """I_col as float64 ``(H, W, 3)``; ValueError unless it matches the camera and is finite."""
     c = np.asarray(collocated)
     if c.ndim != 3 or c.shape[-1] != 3:
         raise ValueError(f"collocated image must be (H, W, 3), got shape {c.shape}")
@@ -226,63 +222,6 @@ def _check_mask(mask, shape, what="mask") -> np.ndarray:
     m = m > 0 if m.dtype != bool else m
     if not m.any():
         raise ValueError(f"{what} is empty")
-    return m
-
-
-def largest_component(mask: np.ndarray) -> np.ndarray:
-    """The largest 8-connected component of a bool mask."""
-    import cv2
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
-    if n <= 1:
-        return np.zeros_like(mask, dtype=bool)
-    return lab == (1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA])))
-
-
-def fill_holes(mask: np.ndarray) -> np.ndarray:
-    """Fill the holes of a bool mask: background regions that do not touch the image frame."""
-    import cv2
-    bg = (~mask).astype(np.uint8)
-    n, lab = cv2.connectedComponents(bg, connectivity=4)
-    border = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
-    holes = bg.astype(bool) & ~np.isin(lab, border)
-    return mask | holes
-
-
-def mask_from_collocated(collocated: np.ndarray, threshold: float | None = None,
-                         holes: bool = True, method: str = "otsu_log") -> np.ndarray:
-    """Object mask from I_col: threshold, largest connected component, holes filled.
-
-    ``threshold`` is on linear luminance; None picks Otsu's threshold on the log luminance
-    (``method="otsu_log"``: in a dark room the background sits near the black level while the
-    flash-lit object spans a decade or two, dark rim included) or on the sRGB-encoded luminance
-    (``"otsu_srgb"``). Raises ``ValueError`` when nothing is left (an all-black image).
-    """
-    import cv2
-    from ..io.exr import linear_to_srgb
-    lum = luminance(collocated)
-    if threshold is None:
-        if method == "otsu_srgb":
-            enc = linear_to_srgb(lum.astype(np.float32))
-        elif method == "otsu_log":
-            lo = 1.0 / (255.0 * 12.92)       # the first non-zero 8-bit sRGB level, linear
-            enc = np.log(np.maximum(lum, lo))
-            enc = (enc - np.log(lo)) / (np.log(max(lum.max(), lo * 2)) - np.log(lo))
-        else:
-            raise ValueError(f"mask method must be 'otsu_log' or 'otsu_srgb', got {method!r}")
-        enc = np.round(np.clip(enc, 0, 1) * 255).astype(np.uint8)
-        if enc.max() == enc.min():
-            raise ValueError("collocated image is uniform (all black or all saturated): "
-                             "no object to mask")
-        t, _ = cv2.threshold(enc, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-        m = enc > t
-    else:
-        m = lum > float(threshold)
-    m = largest_component(m)
-    if holes:
-        m = fill_holes(m)
-    if not m.any():
-        raise ValueError("no object found in the collocated image (mask is empty); "
-                         "give a mask or a lower mask_threshold")
     return m
 
 
@@ -513,7 +452,7 @@ def estimate_diffuse(collocated: np.ndarray, positions: np.ndarray, normals: np.
     """
     import cv2
     cfg = config or MaterialInitConfig()
-    c = _check_image(collocated, camera)
+    c = check_collocated(collocated, camera)
     mask = _check_mask(mask, c.shape[:2])
     o = np.asarray(camera.origin)
     to_cam = o - np.asarray(positions, dtype=np.float64)
@@ -587,7 +526,7 @@ def init_image(inputs: InitInputs, config: ImageInitConfig | None = None) -> Ini
     """The ``image`` initializer: mask, inflated depth, normals and k_d from I_col alone."""
     cfg = config or ImageInitConfig()
     cam = inputs.camera
-    c = _check_image(inputs.collocated, cam)
+    c = check_collocated(inputs.collocated, cam)
     mask, info = object_mask(inputs, c, cfg)
     depth, dinfo = depth_from_silhouette(mask, cam, inputs.distance, cfg)
     info.update(dinfo)
@@ -603,7 +542,7 @@ def init_geometry(inputs: InitInputs, config: GeometryInitConfig | None = None) 
     """The ``geometry`` initializer: positions/normals from a G-buffer, or from a depth map."""
     cfg = config or GeometryInitConfig()
     cam = inputs.camera
-    c = _check_image(inputs.collocated, cam)
+    c = check_collocated(inputs.collocated, cam)
     shape = c.shape[:2]
     if inputs.mask is None:
         raise ValueError("the geometry initializer needs a mask (the G-buffer's hit pixels or "

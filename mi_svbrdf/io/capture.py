@@ -15,7 +15,7 @@ hand-held flashlight moves; one extra shot is lit by a flash at the camera (``co
 * **exposure lock**: :func:`mi_svbrdf.io.video.check_exposure_locked` runs on small copies of the
   frames; its warnings (auto-exposure, auto white balance) are returned, printed by the CLI and
   kept in ``scan.json`` under ``capture.warnings``;
-* **mask**: from the collocated image (:func:`mi_svbrdf.initializers.builtin.mask_from_collocated`: Otsu
+* **mask**: from the collocated image (:func:`mi_svbrdf.segment.mask_from_collocated`: Otsu
   threshold on log luminance, largest component, holes filled) unless one is given;
 * **camera**: the horizontal field of view is required (``--fov``); the camera sits at
   ``(0, 0, distance)`` looking at the origin, up +y. The scale of the scene is arbitrary (the
@@ -283,7 +283,7 @@ def scan_from_capture(source, collocated, out, config: CaptureConfig | None = No
             left behind when a later one fails.
     """
     from tqdm import tqdm
-    from ..initializers.builtin import mask_from_collocated
+    from ..segment import mask_from_collocated
     from ..render.camera import Camera
     from .exr import read_mask, write_mask
     from .scan import Frame, Scan, save_scan

@@ -335,7 +335,7 @@ def _camera_matrix(camera) -> list:
 def gltf_document(mesh: ExportMesh, em: ExportMaps, config: ExportConfig | None = None):
     """A ``pygltflib.GLTF2`` with its binary blob set (write it with ``save_binary``)."""
     import pygltflib as g
-    from .. import __version__
+    from ..version import __version__
     cfg = config or ExportConfig()
     tex = texture_images(em, cfg)
     blob = bytearray()

@@ -5,54 +5,16 @@ Errors name the file.
 """
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from .guard import honour_umask
+from ..imaging import linear_to_srgb, srgb_to_linear  # noqa: F401  (re-exported: the old home)
+from .atomic import atomic_write, swap_in_dir  # noqa: F401  (re-exported: the old home)
 
 
 class ImageError(ValueError):
     """A missing, unreadable or malformed image; the message names the file."""
-
-
-def atomic_write(path, write) -> Path:
-    """Call ``write(tmp_path)`` on a temporary file beside ``path``, then rename it into place:
-    the file appears complete or not at all."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + path.stem + ".", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp)
-    try:
-        write(tmp)
-        honour_umask(tmp, folder=False)          # mkstemp made it 0600
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
-
-
-def swap_in_dir(tmp, out) -> Path:
-    """Move the finished folder ``tmp`` to ``out`` (same parent), replacing an existing ``out``
-    only after the new one is complete: readers see the old folder or the new one, never a mix.
-
-    ``tmp`` gets the umask's permissions first (``tempfile.mkdtemp`` made it 0700). Replacing
-    is for outputs the guard (:func:`mi_svbrdf.io.guard.check_output`) has let through."""
-    import shutil
-    tmp, out = Path(tmp), Path(out)
-    honour_umask(tmp, folder=True)
-    if out.exists():
-        trash = out.with_name(f".{out.name}.old-{os.getpid()}")
-        os.replace(out, trash)
-        os.replace(tmp, out)
-        shutil.rmtree(trash, ignore_errors=True)
-    else:
-        os.replace(tmp, out)
-    return out
 
 
 def read_exr(path, channels: int | None = 3) -> np.ndarray:
@@ -102,18 +64,6 @@ def write_exr(path, arr) -> Path:
         with OpenEXR.File(hdr, {"RGB": np.ascontiguousarray(a)}) as f:
             f.write(str(tmp))
     return atomic_write(path, write)
-
-
-def srgb_to_linear(x: np.ndarray) -> np.ndarray:
-    """The sRGB transfer function's inverse, for values in [0, 1]."""
-    x = np.asarray(x, dtype=np.float32)
-    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
-
-
-def linear_to_srgb(x: np.ndarray) -> np.ndarray:
-    """The sRGB transfer function, clipping to [0, 1] first."""
-    x = np.clip(np.asarray(x, dtype=np.float32), 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055).astype(np.float32)
 
 
 def read_ldr(path, linearize: bool = True) -> np.ndarray:

@@ -157,7 +157,7 @@ def clean_leftovers(out, keep_partial: bool = False) -> list:
 def write_marker(folder, command: str, info: dict | None = None) -> Path:
     """Write :data:`MARKER` into ``folder``: which command (and version) wrote it, and when.
     ``info`` (JSON-serialisable) is kept beside, e.g. the inputs."""
-    from .. import __version__
+    from ..version import __version__
     folder = Path(folder)
     d = {"tool": TOOL, "command": str(command), "version": __version__,
          "written": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}

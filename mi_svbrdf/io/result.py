@@ -204,8 +204,8 @@ def write_result(result, out, overwrite: bool = False, renders=None, relit=None,
 def render_result(result, relit_lights=None, shadows: bool = True):
     """(renders under the fitted lights, relit under novel lights, the novel lights)."""
     from ..render import SVBRDFMaps, load_geometry, render_images, trace_gbuffer
-    from ..fit.pipeline import _Arrays
-    scene = load_geometry(mesh=_Arrays(*result.geometry))
+    v, f = result.geometry
+    scene = load_geometry(vertices=v, faces=f)
     gb = trace_gbuffer(scene, result.camera)
     m = result.maps
     maps = SVBRDFMaps.from_images(gb, m["diffuse"], m["specular"], m["roughness"][..., 0],

@@ -184,8 +184,13 @@ class Scan:
             raise ScanError(f"{self._json()}: {what}: {p} is {img.shape[1]}x{img.shape[0]}, "
                             f"the camera is {self.camera.width}x{self.camera.height}")
 
-    def _json(self) -> str:
+    @property
+    def json_path(self) -> str:
+        """The scan's ``scan.json`` (``"scan"`` when it has no folder): what error messages name."""
         return str(Path(self.root) / "scan.json") if self.root is not None else "scan"
+
+    def _json(self) -> str:
+        return self.json_path
 
     def load_frames(self, indices=None) -> np.ndarray:
         """The input images ``(N, H, W, 3)`` float32, linear (sRGB frames are linearised).
@@ -506,3 +511,20 @@ def _read_video_frames(path, indices, what) -> list:
         raise ScanError(f"{what}: {path} has {len(frames) if want is None else 'fewer'} frames, "
                         f"asked for frame {missing[0]}")
     return [frames[j] for j in order]
+
+
+def scan_inputs(scan) -> list:
+    """Every path a fit reads: the scan folder, ``scan.json`` and each file it names."""
+    return [scan.root, scan.root / "scan.json"] + [scan.path(rel) for _, rel in scan.files()]
+
+
+def check_resolution(scan, res) -> None:
+    """Refuse ``--res`` unless it divides the scan's width (and the factor divides its height)."""
+    if res is None:
+        return
+    W, H = scan.camera.width, scan.camera.height
+    res = int(res)
+    if res > W or W % res or H % (W // res):
+        divs = [d for d in range(8, W + 1) if W % d == 0 and H % (W // d) == 0]
+        raise ValueError(f"--res {res}: must divide the scan's width {W} (scan {W}x{H}: "
+                         f"--res one of {', '.join(map(str, divs)) or 'none'}); it is never rounded")

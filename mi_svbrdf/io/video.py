@@ -28,14 +28,13 @@ from typing import Iterable, Iterator, Sequence
 
 import numpy as np
 
-from .exr import ImageError, linear_to_srgb, read_image, srgb_to_linear
+from ..imaging import linear_to_srgb, luminance, srgb_to_linear
+from .exr import ImageError, read_image
 
 VIDEO_EXTENSIONS = (".mp4", ".mov", ".m4v", ".avi", ".mkv", ".webm")
 """File suffixes treated as videos (case-insensitive)."""
 PHOTO_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".exr")
 """File suffixes read from a photo folder (case-insensitive)."""
-LUMINANCE = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
-"""Rec. 709 luminance weights of linear RGB."""
 
 
 class VideoError(ImageError):
@@ -300,7 +299,7 @@ def exposure_statistics(frames, config: ExposureCheckConfig | None = None) -> di
     f = _frame_stats_input(frames, cfg.stat_size)
     n = f.shape[0]
     sat = saturation_mask(f, cfg.saturation_level, linear=True)
-    lum = f @ LUMINANCE
+    lum = luminance(f, np.float32)
     ok = (~sat) & (f.min(axis=-1) > cfg.dark_floor * 0.25) & (lum > cfg.dark_floor)
     eps = 1e-6
     loglum = np.log(np.maximum(lum, eps))

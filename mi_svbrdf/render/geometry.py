@@ -33,8 +33,13 @@ def mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
     if isinstance(mesh, (str, Path)):
         name = str(mesh)
         mesh = _read_mesh(Path(mesh))
-    v = np.asarray(mesh.vertices, dtype=np.float32)
-    f = np.asarray(mesh.faces, dtype=np.int64)
+    return checked_arrays(mesh.vertices, mesh.faces, name)
+
+
+def checked_arrays(vertices, faces, name: str = "mesh") -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (V,3) float32, faces (F,3) uint32) from array-likes; GeometryError when malformed."""
+    v = np.asarray(vertices, dtype=np.float32)
+    f = np.asarray(faces, dtype=np.int64)
     if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
         raise GeometryError(f"{name}: expected a triangle mesh, got vertices {v.shape}, faces {f.shape}")
     if not np.isfinite(v).all():
@@ -102,11 +107,14 @@ def depth_to_mesh_arrays(depth: np.ndarray, camera: Camera, mask: np.ndarray | N
     return corners[used].astype(np.float32), faces.astype(np.uint32)
 
 
-def load_geometry(mesh=None, depth=None, camera: Camera | None = None, mask=None, bsdf=None):
+def load_geometry(mesh=None, depth=None, camera: Camera | None = None, mask=None, bsdf=None,
+                  vertices=None, faces=None):
     """An ``mi.Scene`` with the object as shape ``object``.
 
     Args:
         mesh: path to an OBJ/PLY file, or a ``trimesh.Trimesh``.
+        vertices, faces: ``(V, 3)`` / ``(F, 3)`` arrays of a triangle mesh, used when ``mesh`` is
+            None (e.g. a result's ``geometry``).
         depth: (H, W) depth map along the view axis (or a path to an EXR), used when ``mesh`` is
             None; needs ``camera``.
         camera: the capture camera (for ``depth``).
@@ -116,6 +124,10 @@ def load_geometry(mesh=None, depth=None, camera: Camera | None = None, mask=None
     import mitsuba as mi
     if mesh is not None:
         v, f = mesh_arrays(mesh)
+    elif vertices is not None or faces is not None:
+        if vertices is None or faces is None:
+            raise GeometryError("load_geometry: give both vertices and faces")
+        v, f = checked_arrays(vertices, faces)
     elif depth is not None:
         if camera is None:
             raise GeometryError("depth: a camera (fov) is needed to triangulate a depth map")
@@ -124,7 +136,7 @@ def load_geometry(mesh=None, depth=None, camera: Camera | None = None, mask=None
             depth = read_exr(depth)[..., 0]
         v, f = depth_to_mesh_arrays(depth, camera, mask)
     else:
-        raise GeometryError("load_geometry: give a mesh or a depth map")
+        raise GeometryError("load_geometry: give a mesh, vertices and faces, or a depth map")
     if isinstance(bsdf, dict):
         bsdf = mi.load_dict(bsdf)
     shape = mitsuba_mesh(v, f, "object", bsdf)

@@ -112,7 +112,7 @@ class SynthObject:
     """Flashlight intensity that exposes the collocated image."""
 
 
-def _seeds(seed: int, index: int = 0) -> tuple:
+def object_seeds(seed: int, index: int = 0) -> tuple:
     """(shape seed, material seed) for object ``index`` of a set with ``seed``."""
     s = np.random.SeedSequence([int(seed), int(index), 0x5CA7]).generate_state(2)
     return int(s[0]), int(s[1])
@@ -125,7 +125,7 @@ def make_object(seed: int, kind: str = "composed", config: GenerateConfig | None
     from mi_svbrdf.render.geometry import mesh_arrays
     from mi_svbrdf.synth.materials import generate_material
     config = config or GenerateConfig()
-    shape_seed, mat_seed = _seeds(seed, index)
+    shape_seed, mat_seed = object_seeds(seed, index)
     if kind == "composed":
         mesh = random_shape(shape_seed, config.shapes)
     elif kind in MESHES:

@@ -148,7 +148,7 @@ def vertex_normals(v: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return n / np.where(length > 0, length, 1.0)
 
 
-def _rotation(rng) -> np.ndarray:
+def random_rotation(rng) -> np.ndarray:
     """A uniformly random 3x3 rotation matrix."""
     q, r = np.linalg.qr(rng.normal(size=(3, 3)))
     q = q * np.sign(np.diag(r))
@@ -177,7 +177,7 @@ def random_shape(seed: int, config: ShapeConfig | None = None) -> trimesh.Trimes
         if i:  # attach near a random earlier primitive, so that the parts overlap
             offset = rng.normal(size=3)
             centre = centres[rng.integers(0, i)] + offset * (rng.uniform(0.25, 0.5) / np.linalg.norm(offset))
-        v = (prim.vertices * scale) @ _rotation(rng).T + centre
+        v = (prim.vertices * scale) @ random_rotation(rng).T + centre
         parts.append(trimesh.Trimesh(v, prim.faces, process=False))
         centres.append(centre)
     mesh = trimesh.util.concatenate(parts)

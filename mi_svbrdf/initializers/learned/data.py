@@ -15,8 +15,8 @@ Ground truth is stored in the form the network predicts:
   ``normal_full`` (n_b ∘ n_d, camera frame) for the normal metric.
 
 Seeds. Sample ``i`` of a pool with ``pool_seed`` uses the generator's own
-``_seeds(pool_seed, i)`` for (shape, material), so pools with ``pool_seed >= 1000`` never meet
-the ``benchmark`` set (``generate_set("benchmark", seed=0)`` uses ``_seeds(0, 0..20)``); see
+``object_seeds(pool_seed, i)`` for (shape, material), so pools with ``pool_seed >= 1000`` never meet
+the ``benchmark`` set (``generate_set("benchmark", seed=0)`` uses ``object_seeds(0, 0..20)``); see
 :func:`benchmark_seed_pairs`. Library code: the caller selects the Mitsuba variant.
 """
 from __future__ import annotations
@@ -61,14 +61,14 @@ class SampleConfig:
 
 def benchmark_seed_pairs(n: int = 21, seed: int = 0) -> set:
     """The (shape, material) seed pairs of the ``benchmark`` set's ``n`` objects."""
-    from mi_svbrdf.synth.generate import _seeds
-    return {_seeds(seed, i) for i in range(n)}
+    from mi_svbrdf.synth.generate import object_seeds
+    return {object_seeds(seed, i) for i in range(n)}
 
 
 def pool_seed_pairs(pool_seed: int, count: int) -> set:
     """The (shape, material) seed pairs of the first ``count`` samples of a pool."""
-    from mi_svbrdf.synth.generate import _seeds
-    return {_seeds(pool_seed, i) for i in range(count)}
+    from mi_svbrdf.synth.generate import object_seeds
+    return {object_seeds(pool_seed, i) for i in range(count)}
 
 
 def camera_frame(camera: Camera) -> np.ndarray:
@@ -87,17 +87,17 @@ def make_sample(pool_seed: int, index: int, config: SampleConfig | None = None) 
     from mi_svbrdf.render import SVBRDFMaps, load_geometry, trace_gbuffer
     from mi_svbrdf.render.geometry import mesh_arrays
     from mi_svbrdf.synth import protocol as P
-    from mi_svbrdf.synth.generate import _seeds
+    from mi_svbrdf.synth.generate import object_seeds
     from mi_svbrdf.synth.materials import generate_material
-    from mi_svbrdf.synth.shapes import MESHES, ShapeConfig, _rotation, load_mesh, random_shape
+    from mi_svbrdf.synth.shapes import MESHES, ShapeConfig, random_rotation, load_mesh, random_shape
     import trimesh
     cfg = config or SampleConfig()
-    shape_seed, mat_seed = _seeds(pool_seed, index)
+    shape_seed, mat_seed = object_seeds(pool_seed, index)
     rng = np.random.default_rng([shape_seed, mat_seed, 0x1A17])
     if rng.random() < cfg.mesh_prob:
         kind = MESHES[int(rng.integers(len(MESHES)))]
         m = load_mesh(kind)
-        mesh = trimesh.Trimesh(np.asarray(m.vertices) @ _rotation(rng).T, m.faces, process=False)
+        mesh = trimesh.Trimesh(np.asarray(m.vertices) @ random_rotation(rng).T, m.faces, process=False)
     else:
         kind = "composed"
         mesh = random_shape(shape_seed, ShapeConfig(subdivisions=cfg.subdivisions))

@@ -199,7 +199,7 @@ def main(argv=None) -> int:
     mi.set_variant(a.variant)
     import mi_svbrdf
     mi_svbrdf.register()
-    import mi_svbrdf.fit  # noqa: F401  (registers "learned")
+    import mi_svbrdf.initializers  # noqa: F401  (registers "learned")
     from mi_svbrdf.initializers.learned.initializer import LearnedInitConfig
     lc = LearnedInitConfig(weights=a.weights)
     if a.work_res is not None:

@@ -33,8 +33,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mi_svbrdf.initializers.builtin import (InitInputs, InitResult, _check_image, depth_to_positions, luminance,
-                                object_mask, register_initializer)
+from mi_svbrdf.imaging import luminance
+from mi_svbrdf.initializers.builtin import (InitInputs, InitResult, check_collocated, depth_to_positions,
+                                            object_mask, register_initializer)
 
 
 @dataclass
@@ -229,7 +230,7 @@ def init_learned(inputs: InitInputs, config: LearnedInitConfig | None = None) ->
     from mi_svbrdf.initializers.learned.data import camera_frame
     cfg = config or LearnedInitConfig()
     cam = inputs.camera
-    c = _check_image(inputs.collocated, cam)
+    c = check_collocated(inputs.collocated, cam)
     mask, info = object_mask(inputs, c, cfg)
     model = get_model(cfg.weights)
     out = run_network(model, c, mask, cam.fov_deg, cfg.work_res, cfg.tta)

@@ -16,7 +16,7 @@ def add_cluster_args(p):
                    help="run every unit as a Ray task: no ADDRESS starts a local Ray with this "
                         "machine's cores; 'auto' or 'ray://host:port' joins a running cluster "
                         "(needs pip install 'mi_svbrdf[cluster]')")
-    from ..cli.main import number_arg
+    from .common import number_arg
     number_arg(g, "--max-retries", lo=0, hi=100, default=2, metavar="N",
                help="with --ray: retries of a unit whose worker died (default 2)")
     number_arg(g, "--timeout", kind=float, lo=0, lo_open=True, default=None, metavar="S",
@@ -37,7 +37,7 @@ def unit_threads(a) -> int:
 def executor_from_args(a):
     """The executor the command line asks for; ``--ray`` without Ray exits with status 2 and
     the install command."""
-    from .executor import RayMissing, make_executor
+    from ..cluster.executor import RayMissing, make_executor
     if a.ray is None:
         return make_executor(False, timeout=a.timeout)
     if not _ADDRESS.match(a.ray):
@@ -56,7 +56,7 @@ def add_fit_batch(sub):
     p.add_argument("scans", nargs="+", metavar="SCAN", help="scan folders (or scan.json files)")
     p.add_argument("--out", required=True, metavar="DIR",
                    help="output folder: one result folder per scan, and batch.json")
-    from ..cli.fit import add_fit_args
+    from .fit import add_fit_args
     add_fit_args(p)
     p.add_argument("--overwrite", action="store_true",
                    help="replace results of other fits (a result of the same scan files and "
@@ -65,13 +65,13 @@ def add_fit_batch(sub):
     add_cluster_args(p)
 
     def run(a):
-        from ..cli.fit import build_fit_config
-        from .batch import fit_batch
+        from .fit import build_fit_config
+        from ..cluster.batch import fit_batch
         cfg = build_fit_config(a)                 # validates --iters before any work
         threads = unit_threads(a)
         if a.ray is None:
-            from ..cli.fit import _setup
-            _setup(a)
+            from .common import setup
+            setup(a)
         with executor_from_args(a) as ex:
             rep = fit_batch(a.scans, a.out, cfg, ex, variant=a.variant, threads=threads,
                             overwrite=a.overwrite, progress=not a.quiet)

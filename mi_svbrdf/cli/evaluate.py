@@ -1,0 +1,79 @@
+"""``mi-svbrdf evaluate``: the synthetic benchmark (:mod:`mi_svbrdf.evaluation.table1`)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from ..evaluation.table1 import EvalConfig, failed_markdown, init_rows, init_rows_markdown, run_evaluation, table_markdown
+from ..io.atomic import write_text
+from .common import setup, threads_arg
+
+
+def _is_eval_folder(folder) -> bool:
+    """An evaluation folder written before markers existed (its tables, figures and runs/)."""
+    known = {"runs", "table1.md", "table1.json", "fig6.png", "fig8.png", "init_rows.md", "init_rows.json"}
+    names = {p.name for p in Path(folder).iterdir() if not p.name.startswith(".")}
+    return bool(names) and names <= known
+
+
+def cmd_evaluate(sub):
+    p = sub.add_parser("evaluate", help="run the synthetic benchmark: Table 1, Fig. 6 and Fig. 8")
+    p.add_argument("--set", default="benchmark", choices=("benchmark", "mini"))
+    p.add_argument("--quick", action="store_true", help="the 2-core protocol (about 30 minutes)")
+    p.add_argument("--data", default="data/synth", help="scan folder (missing scans are generated)")
+    p.add_argument("--out", default="eval", help="output folder")
+    p.add_argument("--init", default="image", help="initializer: image | geometry | learned")
+    p.add_argument("--no-fig8", action="store_true", help="skip the Fig. 8 sweep over k")
+    p.add_argument("--init-rows", action="store_true",
+                   help="only the Init row of every initializer (no optimisation; fast)")
+    p.add_argument("--objects", default=None, help="comma-separated object indices")
+    p.add_argument("--json", action="store_true", help="print the table as JSON on the last line")
+    p.add_argument("--keep-maps", action="store_true",
+                   help="also keep each cell's fitted maps as runs/<object>/<cell>.npz")
+    p.add_argument("--variant", default="llvm_ad_rgb")
+    threads_arg(p, help="Dr.Jit/torch threads of each fit (0: all cores in-process, 1 per Ray task)")
+    from .cluster import add_cluster_args
+    add_cluster_args(p)
+
+    def run(a):
+        from .cluster import executor_from_args, unit_threads
+        from ..io import guard
+        from ..synth.generate import is_set_folder, set_objects
+        kw = dict(set=a.set, data=a.data, out=a.out, init=a.init, fig8=not a.no_fig8,
+                  progress=not a.json, keep_maps=a.keep_maps)
+        n = len(set_objects(a.set))
+        if a.objects:
+            try:
+                kw["objects"] = tuple(int(x) for x in a.objects.split(","))
+            except ValueError:
+                raise ValueError(f"--objects {a.objects!r}: expected comma-separated integers") from None
+            bad = [i for i in kw["objects"] if not 0 <= i < n]
+            if bad:
+                raise ValueError(f"--objects {a.objects!r}: the set {a.set!r} has objects 0..{n - 1}, got {bad[0]}")
+        cfg = EvalConfig.quick(**kw) if a.quick else EvalConfig(**kw)
+        guard.check_output(cfg.data, command="evaluate", into=True, recognise=is_set_folder, flag="--data")
+        guard.check_output(cfg.out, inputs=[cfg.data], command="evaluate", into=True,
+                           recognise=_is_eval_folder)
+        guard.make_dir(cfg.out)
+        if not (Path(cfg.out) / guard.MARKER).is_file():
+            guard.write_marker(cfg.out, "evaluate")
+        setup(a)
+        if a.init_rows:
+            rows = init_rows(cfg)
+            out = Path(cfg.out)
+            out.mkdir(parents=True, exist_ok=True)
+            write_text(out / "init_rows.json", json.dumps(rows, indent=1, default=float))
+            write_text(out / "init_rows.md", init_rows_markdown(rows))
+            print(init_rows_markdown(rows))
+            print(f"wrote {cfg.out}/init_rows.md, init_rows.json")
+            if a.json:
+                print(json.dumps({"init_rows": rows}))
+            return
+        with executor_from_args(a) as ex:
+            res = run_evaluation(cfg, ex, variant=a.variant, threads=unit_threads(a))
+        print(table_markdown(res["rows"]) + failed_markdown(res["failed"]))
+        print(f"wrote {cfg.out}/table1.md, table1.json, fig6.png" + (", fig8.png" if res["fig8"] else ""))
+        if a.json:
+            print(json.dumps({"rows": res["rows"], "failed": res["failed"]}))
+        return 1 if res["failed"] else 0
+    p.set_defaults(func=run)

@@ -1,0 +1,54 @@
+"""Atomic writes: a file or a folder appears complete or not at all.
+
+Every writer in the package goes through :func:`atomic_write` (files) or :func:`swap_in_dir`
+(folders built in a temporary sibling).
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+from .guard import honour_umask
+
+
+def atomic_write(path, write) -> Path:
+    """Call ``write(tmp_path)`` on a temporary file beside ``path``, then rename it into place:
+    the file appears complete or not at all."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix="." + path.stem + ".", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp)
+    try:
+        write(tmp)
+        honour_umask(tmp, folder=False)          # mkstemp made it 0600
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def write_text(path, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically."""
+    return atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
+
+
+def swap_in_dir(tmp, out) -> Path:
+    """Move the finished folder ``tmp`` to ``out`` (same parent), replacing an existing ``out``
+    only after the new one is complete: readers see the old folder or the new one, never a mix.
+
+    ``tmp`` gets the umask's permissions first (``tempfile.mkdtemp`` made it 0700). Replacing
+    is for outputs the guard (:func:`mi_svbrdf.io.guard.check_output`) has let through."""
+    tmp, out = Path(tmp), Path(out)
+    honour_umask(tmp, folder=True)
+    if out.exists():
+        trash = out.with_name(f".{out.name}.old-{os.getpid()}")
+        os.replace(out, trash)
+        os.replace(tmp, out)
+        shutil.rmtree(trash, ignore_errors=True)
+    else:
+        os.replace(tmp, out)
+    return out
