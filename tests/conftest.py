@@ -6,7 +6,7 @@ never depend on the order they run in; random inputs come from the seeded ``rng`
 """
 import os
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")   # see mi_svbrdf/cli.py
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")   # see mi_svbrdf/cli/common.py
 
 import numpy as np
 import pytest
