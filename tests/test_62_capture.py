@@ -216,7 +216,7 @@ def test09_video_path_fits_within_1p5x_of_the_exr_path(tmp_path):
     into a scan by scan-from-video, and fitted with k-means key frames (k = 25, as Opt_3). Its
     linear-EXR original is fitted the same way: same frame order and k, image initializer, no mesh,
     no mask, unknown intensity and lights. Both are scored against the ground truth."""
-    from mi_svbrdf.cli.fit import result_errors
+    from mi_svbrdf.evaluation.errors import result_errors
     from mi_svbrdf.fit.latent import LatentConfig
     from mi_svbrdf.fit.pipeline import FitConfig, fit_scan
     from mi_svbrdf.fit.refine import RefineConfig
