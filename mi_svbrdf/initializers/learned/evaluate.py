@@ -107,7 +107,7 @@ def heldout_rows(cache, configs: dict, count: int = 20, seed: int = 0) -> dict:
 
 # ----------------------------------------------------------------------------------- real photos
 #: The shipped real collocated photos (``Ninput.png`` + ``Nmask.png``, see their SOURCES.md).
-REAL_DIR = Path(__file__).resolve().parents[2] / "data" / "real_flash"
+REAL_DIR = Path(__file__).resolve().parents[3] / "data" / "real_flash"
 
 
 def real_photos(folder=None) -> list:
