@@ -4,6 +4,6 @@
 - :mod:`.fit`: ``fit``, ``render``, ``demo`` and ``evaluate``;
 - :mod:`.train_init`: ``train-init``.
 """
-from .main import build_parser, main, set_variant
+from .main import build_parser, entry, main, set_variant
 
-__all__ = ["build_parser", "main", "set_variant"]
+__all__ = ["build_parser", "entry", "main", "set_variant"]
