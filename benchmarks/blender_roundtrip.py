@@ -1,31 +1,35 @@
 """Round trip of the glTF export through an independent renderer (issue 16): Blender/Cycles.
 
 For a dielectric and a metal result (synthetic scans of the ``paint`` and ``metal`` material
-families, fitted with the known lights), the script
+families, fitted with the known lights) and for the dielectric's mesh with constant maps, the
+script
 
 1. exports the result with ``mi_svbrdf.io.export`` (``--format glb``);
 2. imports the .glb headless in Blender (``blender -b -P this_file -- job.json``, the glTF
    importer Blender ships) and renders it with Cycles on the CPU, direct light only, from the
    capture camera, with a point light (radius 0) at the capture camera, then at two off-axis
-   positions of the capture grid;
+   positions of the capture grid: as imported, with the importer's specular corrected (see
+   below), and corrected with texel (Closest) texture lookups;
 3. renders the result with mi_svbrdf's own deferred renderer under the same lights (shadows on);
 4. compares them on the object pixels (the result's mask, eroded by one pixel, where Blender's
-   alpha is 1): relative L1 ``Σ|B − M| / ΣM`` over pixels and channels, and the bias ``ΣB / ΣM``.
+   alpha is 1): relative L1 ``Σ|B − M| / ΣM`` over pixels and channels, and the bias ``ΣB / ΣM``;
+   and, as a diagnostic, against our model fed what Blender's BSDF got (its normal and UV
+   passes, k_s as its luminance) with Lambert's or Burley's diffuse.
 
 Light units: our pixel value is ``I · f · cos / d²`` for a point light of intensity ``I``. A
 Cycles point light of power ``P`` watts has radiant intensity ``P / (4π)`` per steradian, so the
-script sets ``P = 4π · I`` (checked by ``--calibrate``: a white Lambertian plane 1 unit under a
-4π W light renders at 1/π).
+script sets ``P = 4π · I`` (checked by ``--calibrate``). ``--bsdf-check`` compares Cycles'
+Principled BSDF with our model on a sphere.
 
-Blender is Debian's (3.4), installed with apt-get when missing. Blender's glTF importer maps
-``KHR_materials_specular`` to the Principled BSDF's scalar "Specular" (F0 = 0.08 · Specular) and
-"Specular Tint" (towards the base colour), so a coloured k_s is not representable there; it also
-reads the sRGB specular-colour texture without linearising it (see BENCHMARKS.md). ``--fix-specular``
-additionally renders with the Principled "Specular" input rebuilt from the linear k_s texture
-(F0 = luminance of k_s), which is what a corrected importer would do.
+Blender is Debian's (3.4), installed with apt-get when missing, with python3-numpy (its glTF
+importer needs numpy; the script gives numpy 1.24 back the ``np.bool`` alias that importer uses).
+Blender 3.4's importer maps ``KHR_materials_specular`` to the Principled BSDF's scalar
+"Specular" from the sRGB-encoded texture values, clipped to 1 (see BENCHMARKS.md); the corrected
+renders drive Specular by the linear k_s's luminance / 0.08 instead.
 
     nice -n 10 .venv/bin/python benchmarks/blender_roundtrip.py [--res 128] [--samples 8]
-        [--out /tmp/blender_rt] [--json] [--write] [--sheet docs/blender_roundtrip.png]
+        [--iters 150] [--out /tmp/blender_roundtrip] [--json] [--write]
+        [--sheet docs/blender_roundtrip.png] [--calibrate] [--bsdf-check] [--no-fix-specular]
 """
 from __future__ import annotations
 

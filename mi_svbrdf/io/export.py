@@ -53,6 +53,10 @@ from .tangents import (barycentric_2d, interpolated_frame, vertex_normals, verte
 
 FORMATS = ("glb", "textures", "mitsuba")
 
+#: ``asset.generator`` of the .glb files this module writes (an existing .glb is replaced only
+#: when its generator starts with it: the file's equivalent of the output guard's marker)
+GENERATOR = "mi_svbrdf"
+
 #: files of a result that a ``mitsuba`` export copies (those ``scene.xml`` names, and the rest
 #: of the maps, the mask and the fitted lights)
 MITSUBA_FILES = ("scene.xml", "object.ply", "diffuse.exr", "specular.exr", "roughness.exr",
@@ -417,11 +421,6 @@ def gltf_document(mesh: ExportMesh, em: ExportMaps, config: ExportConfig | None 
 
 
 # ------------------------------------------------------------------------------ writers
-#: ``asset.generator`` of the .glb files this module writes (an existing .glb is replaced only
-#: when its generator starts with it: the file's equivalent of the output guard's marker)
-GENERATOR = "mi_svbrdf"
-
-
 def glb_generator(path) -> str | None:
     """``asset.generator`` of a .glb file (read from its JSON chunk), or None if unreadable."""
     try:
