@@ -70,8 +70,10 @@ def blender_main(job_path: str):
     cy.use_adaptive_sampling = False
     cy.max_bounces = 0                      # direct light only, like our renderer
     cy.transparent_max_bounces = 16         # alpha-masked texels let rays through
-    cy.pixel_filter_type = "BOX"
-    cy.filter_width = 0.01                  # ~ one ray through the pixel centre, as ours
+    # one ray through the pixel centre, as ours: a 0.01-pixel Gaussian (Cycles' BOX filter
+    # ignores filter_width and jitters over the whole pixel: measured on a random texture)
+    cy.pixel_filter_type = "GAUSSIAN"
+    cy.filter_width = 0.01
     cy.light_sampling_threshold = 0.0       # the default 0.01 drops dim light samples at random
     cy.seed = 0
     sc.render.threads_mode = "FIXED"
@@ -181,6 +183,16 @@ def blender_main(job_path: str):
                         "specular_tint_linked": n.inputs["Specular Tint"].is_linked,
                         "specular_tint": float(n.inputs["Specular Tint"].default_value),
                         "metallic": float(n.inputs["Metallic"].default_value)})
+    # what the importer made of KHR_materials_specular, on the object texels
+    import numpy as np
+    imgs = bpy.data.images
+    if "base_color" in imgs and "Specular" in imgs:
+        a = np.array(imgs["base_color"].pixels[:]).reshape(-1, 4)[:, 3] > 0.5
+        spec = np.array(imgs["Specular"].pixels[:]).reshape(-1, 4)[:, 0]
+        info["importer_specular_clipped_fraction"] = round(float(np.mean(spec[a] >= 0.999)), 4)
+        if "Specular Tint" in imgs:
+            tint = np.array(imgs["Specular Tint"].pixels[:]).reshape(-1, 4)[:, 0]
+            info["importer_specular_tint_median"] = round(float(np.median(tint[a])), 3)
     info["blender"] = bpy.app.version_string
     (Path(job["out_dir"]) / "blender_info.json").write_text(json.dumps(info, indent=1))
 
@@ -481,43 +493,43 @@ def calibrate_figures(exr) -> dict:
 
 EXPLANATION = """What the figures say (measured with this script's diagnostics):
 
-* **The export itself is faithful.** With constant maps the corrected import matches our model
-  fed Blender's shading normals and Burley's diffuse to 0.5–0.7 %. With the textures sampled at
-  the texels (Closest), Blender's shading normals are within 0.2° (median) of the fitted ones,
-  so Blender's own MikkTSpace tangents agree with the `TANGENT` attribute written.
+* **The export itself is faithful.** Blender's shading normals (its own MikkTSpace tangents
+  from the exported UVs and normals, the normal texture filtered) are within 0.18–0.20°
+  (median) of the fitted normals. Fed the inputs Blender's BSDF got (its normal and UV passes,
+  k_s as its luminance) and Burley's diffuse, our model matches the corrected renders to
+  0.5–1.2 % on all three results; texel (Closest) lookups change the figures by at most 0.2
+  points.
 * **Blender 3.4's importer mishandles KHR_materials_specular** (its
   `gltf2_blender_KHR_materials_specular.py`): it computes the Principled "Specular" from the
   *sRGB-encoded* specular-colour texture values (Blender's `Image.pixels` of an 8-bit image)
   times `specularColorFactor`, keeps only their luminance, and stores the result in an 8-bit
-  image, so Specular is clipped to 1 (F0 ≤ 0.08; every object texel of all three .glb files
-  here reads 1.0 in Blender). It also derives a Specular Tint (towards the base colour) from
-  those values: 1 on the grey constant result, median 0.54 on the fitted dielectric.
-  A dielectric with k_s = 0.04 comes out too bright (bias 1.05–1.06, constant row), a fitted
-  k_s of 0.1–0.2 too dark (bias 0.79–0.94). "Corrected" (`--no-fix-specular` skips it) drives
-  Specular by the luminance of the linearised texture / 0.08, with no tint: bias 0.99–1.05.
+  image, so Specular is clipped to 1 (F0 ≤ 0.08; see the importer table). It also derives a
+  Specular Tint (towards the base colour) from those values.
+  A k_s of 0.04 comes out too bright (bias 1.05–1.06, constant row), a fitted k_s of 0.1–0.2
+  too dark (bias 0.80–0.96). "Corrected" (`--no-fix-specular` skips it) drives Specular by the
+  luminance of the linearised texture / 0.08, with no tint.
 * **Principled BSDF v1 has no coloured F0**: Specular is a scalar, Specular Tint only tints
-  towards the base colour. Coloured k_s (both fitted results here) becomes its luminance.
+  towards the base colour. Coloured k_s (both fitted results here: the fit's k_s is not grey)
+  becomes its luminance; this is most of what separates the corrected renders of the fitted
+  results from ours (corrected vs ours 6.7–10.9 % on the dielectric; vs our model with grey
+  k_s and Lambert's diffuse 2.2–3.2 %).
 * **Principled v1's diffuse is Burley's, not Lambert**: brighter towards grazing, 2–3 % over
-  these objects (constant row: corrected vs ours 2.7–3.4 %, vs our model with Burley's diffuse
-  0.5–0.7 %). On the sphere (`--bsdf-check` table) Cycles matches our model with Burley's
-  diffuse within 0.5 % and is 22 % above Lambert at n·v 0.25–0.35, 81 % at 0.05–0.15; its
-  specular alone matches our GGX/Smith/Schlick within 1 %.
+  these objects (constant row: corrected vs ours 2.1–2.8 %, vs our model with Burley's diffuse
+  0.5–0.8 %). On the sphere (`--bsdf-check` table) Cycles matches our model with Burley's
+  diffuse to 0.03 % and is 24 % above Lambert at n·v 0.25–0.35, 84 % at 0.05–0.15; its
+  specular alone matches our GGX/Smith/Schlick to 0.03 %.
   The sum matches too: Cycles 3.4's Principled v1 adds diffuse and specular without the
   (1 − F) layering glTF specifies, so that difference of the glTF model from ours does not
   show here; a viewer that follows the spec darkens the diffuse by about k_s at normal
   incidence (not measured).
-* **Texture filtering** of per-pixel fitted maps: Cycles looks the maps up bilinearly at the
-  hit point's UV, ours uses each pixel's own values. On the fitted results this is the largest
-  remaining per-pixel term (corrected → Closest: 0.109 → 0.068 on the dielectric, camera light);
-  about 5–6 % per pixel remains against our model fed Blender's normals, UVs and bilinear maps,
-  with the bias within 3 %, which this script does not explain further.
 * **The metal** is a fitted `metal`-family result whose k_s (0.12–0.19) the fit kept
-  dielectric-like (metallic = 0 always): its figures have the same causes, the importer's
-  specular clipping weighing more (bias 0.79–0.86 as imported).
+  dielectric-like (metallic = 0 always): the same causes, the importer's clipping weighing
+  more (bias 0.80–0.88 as imported, 1.04–1.06 corrected, 7.7–10.1 % corrected vs ours).
 
-The 5 % target on the dielectric holds for constant maps with the importer's specular corrected
-(2.7–3.4 %), not as imported (5.6–6.3 %) and not for the fitted dielectric (12.5–19.7 % as
-imported, 10.9–14.9 % corrected), for the reasons above.
+The 5 % target on the dielectric holds for grey k_s with the importer's specular corrected
+(constant row, 2.1–2.8 %); it does not hold as imported (5.3–6.0 % constant, 10.1–17.1 %
+fitted) nor for the fitted dielectric's coloured k_s in Principled v1 (6.7–10.9 % corrected),
+for the reasons above.
 """
 
 
@@ -571,7 +583,7 @@ def benchmarks_md(report: dict, calibration: dict, bsdf: dict) -> str:
     lines = [
         f"Command: `{COMMAND}` — {report['date']}, {report['machine']}, Blender "
         f"{next(iter(report['results'].values()))['blender'].get('blender', '?')} (Debian), Cycles CPU, "
-        f"{report['res']}², {report['samples']} spp, direct light only, pixel filter 0.01 px, "
+        f"{report['res']}², {report['samples']} spp, direct light only, Gaussian pixel filter 0.01 px, "
         "light threshold 0.",
         "",
         "Each result (a synthetic scan of the `paint` or `metal` family, fitted with the known "
@@ -600,6 +612,13 @@ def benchmarks_md(report: dict, calibration: dict, bsdf: dict) -> str:
         nd = e.get("normal_deg", {})
         g = lambda d: f"{d['mean']:.2f} / {d['median']:.2f} / {d['p95']:.2f}" if d else "-"
         lines.append(f"| {kind} | {g(nd.get('import'))} | {g(nd.get('fixed_closest'))} |")
+    lines += ["", "What Blender's importer made of `KHR_materials_specular` (object texels): the fraction "
+              "whose Principled Specular is clipped at 1, and the median Specular Tint:", "",
+              "| result | Specular clipped at 1 | Specular Tint median |", "| --- | --- | --- |"]
+    for kind, e in report["results"].items():
+        b = e["blender"]
+        lines.append(f"| {kind} | {b.get('importer_specular_clipped_fraction', float('nan')):.3f} | "
+                     f"{b.get('importer_specular_tint_median', float('nan')):.3f} |")
     lines += ["", "Cycles' Principled BSDF alone (`--bsdf-check`: a smooth unit sphere, camera and point light "
               "3 units away, Base Color k_d, Specular 0.5 = F0 0.04, Roughness 0.6) against our model "
               "with Lambert's or with Burley's diffuse: relative L1, and the median ratio Cycles / ours "
@@ -632,12 +651,19 @@ def main(argv=None):
                     help="only compare Cycles' Principled BSDF with our model on a sphere")
     ap.add_argument("--sheet", default=None, help="also write the comparison sheet here (e.g. docs/blender_roundtrip.png)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--from-report", default=None, metavar="REPORT_JSON",
+                    help="only rewrite the BENCHMARKS.md section from a saved report.json of --write")
     ap.add_argument("--write", action="store_true", help="update BENCHMARKS.md")
     a = ap.parse_args(argv)
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     sys.path.insert(0, os.path.dirname(__file__))
     import numpy as np
     import common
+    if a.from_report:
+        rep = json.loads(Path(a.from_report).read_text())
+        common.update_benchmarks_md("glTF export round trip in Blender (`benchmarks/blender_roundtrip.py`)",
+                                    benchmarks_md(rep, rep["calibration"], rep["bsdf_check"]) + "\n" + EXPLANATION)
+        return rep
     exe = ensure_blender()
     work = Path(a.out)
     work.mkdir(parents=True, exist_ok=True)
