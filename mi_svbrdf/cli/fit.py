@@ -88,6 +88,23 @@ RESUME_FLAGS = {"frames": "--frames", "resolution": "--res", "init": "--init",
                 "latent.iterations": "--iters (latent)", "refine.iterations": "--iters (refine)"}
 
 
+def check_checkpoints(scan, config, out, resume=False, restart=False, overwrite=False) -> dict:
+    """Refuse to reuse or silently drop the checkpoints ``.OUT.partial`` of an interrupted fit:
+    ``resume`` needs their fingerprint to match (the message names what differs), and without
+    ``resume``, ``restart`` or ``overwrite`` they are kept and the run refused. Returns the
+    current fingerprint."""
+    from ..io import fingerprint, guard
+    state = guard.partial_dir(out)
+    fp = fingerprint.of_scan(scan, settings=config.to_dict())
+    has_ckpt = state.is_dir() and any(p.name != fingerprint.FILENAME for p in state.iterdir())
+    if has_ckpt and resume and not restart:
+        fingerprint.check(state, fp, flags=RESUME_FLAGS)
+    elif has_ckpt and not (restart or overwrite):
+        raise FileExistsError(f"{state}: checkpoints of an interrupted fit into {out}; pass --resume to "
+                              "continue it or --restart to start over")
+    return fp
+
+
 def prepare_state(scan, out, config, resume=False, restart=False, overwrite=False) -> Path:
     """The checkpoint folder ``.OUT.partial`` of a fit into ``out``, checked for ``--resume``.
 
@@ -97,17 +114,33 @@ def prepare_state(scan, out, config, resume=False, restart=False, overwrite=Fals
     """
     from ..io import fingerprint, guard
     state = guard.partial_dir(out)
-    fp = fingerprint.of_scan(scan, settings=config.to_dict())
-    has_ckpt = state.is_dir() and any(state.iterdir())
-    if has_ckpt and resume and not restart:
-        fingerprint.check(state, fp, flags=RESUME_FLAGS)
-    elif has_ckpt and not (restart or overwrite):
-        raise FileExistsError(f"{state}: checkpoints of an interrupted fit into {out}; pass --resume to "
-                              "continue it or --restart to start over")
+    fp = check_checkpoints(scan, config, out, resume, restart, overwrite)
     guard.clean_leftovers(out, keep_partial=resume and not restart)
     state.mkdir(parents=True, exist_ok=True)
     fingerprint.save(state, fp)
     return state
+
+
+def check_fit_inputs(scan, config, out, resume=False, restart=False, overwrite=False):
+    """Every check a fit makes before its long work, without fitting or writing anything:
+    the frames (NaN, negative, black, saturated; sizes), the collocated image, mask, depth and
+    mesh, ``--known-lights``, ``--init``, and the checkpoints ``--resume`` would use. Returns the
+    prepared :class:`~mi_svbrdf.fit.pipeline.FitInputs`."""
+    from ..fit.pipeline import prepare_inputs
+    from ..io.scan import ScanError
+    inputs = prepare_inputs(scan, config)
+    if inputs.collocated.shape != inputs.frames.shape[1:]:
+        raise ScanError(f"collocated image: size {inputs.collocated.shape[:2]} does not match the "
+                        f"frames' {inputs.frames.shape[1:3]}")
+    scan.load_depth()
+    if scan.mesh is not None:
+        scan.load_mesh()
+    if config.init not in ("auto", "geometry", "learned", "image"):
+        raise ValueError(f"--init {config.init!r}: unknown initializer (auto, geometry, learned, image)")
+    if config.init == "geometry" and scan.mesh is None and scan.depth is None:
+        raise ScanError(f"{scan.json_path}: --init geometry needs a 'mesh' or 'depth' in the scan")
+    check_checkpoints(scan, config, out, resume, restart, overwrite)
+    return inputs
 
 
 class FitInterrupted(KeyboardInterrupt):
@@ -135,8 +168,10 @@ def run_fit(scan_path, out, config, overwrite=False, resume=False, progress=True
     try:
         res = fit_scan(scan, config, progress=progress, state_dir=state)
     except BaseException as e:
-        _drop_if_empty(state)
+        kept = not _drop_if_empty(state)
         if isinstance(e, KeyboardInterrupt) or (isinstance(e, Exception) and interrupts.seen()):
+            if not kept:
+                raise FitInterrupted("interrupted before the first checkpoint; nothing was kept") from None
             raise FitInterrupted(f"interrupted: checkpoints kept in {state}; rerun the same command "
                                  "with --resume to continue") from None
         raise
@@ -169,13 +204,15 @@ def run_fit(scan_path, out, config, overwrite=False, resume=False, progress=True
     return res, out
 
 
-def _drop_if_empty(state: Path):
-    """Remove a checkpoint folder that holds nothing but its fingerprint."""
+def _drop_if_empty(state: Path) -> bool:
+    """Remove a checkpoint folder that holds nothing but its fingerprint; True if removed."""
     try:
         if state.is_dir() and all(p.name == "fingerprint.json" for p in state.iterdir()):
             shutil.rmtree(state, ignore_errors=True)
+            return True
     except OSError:
         pass
+    return not state.exists()
 
 
 # ------------------------------------------------------------------------------ commands
@@ -192,6 +229,9 @@ def cmd_fit(sub):
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing result folder (only one that mi-svbrdf wrote)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--check", action="store_true",
+                   help="only check the scan (every file it names, every frame), the flags and --out, "
+                        "then exit (0: the fit would start)")
 
     def run(a):
         from ..io import guard
@@ -201,6 +241,13 @@ def cmd_fit(sub):
         guard.check_output(a.out, inputs=scan_inputs(scan), overwrite=a.overwrite, resume=a.resume,
                            command="fit")
         check_resolution(scan, cfg.resolution)
+        check_checkpoints(scan, cfg, a.out, a.resume, a.restart, a.overwrite)
+        if a.check:
+            inputs = check_fit_inputs(scan, cfg, a.out, resume=a.resume, restart=a.restart,
+                                      overwrite=a.overwrite)
+            print(f"ok: {scan.root} can be fitted into {a.out} ({len(inputs.frames)} frames at "
+                  f"{inputs.camera.width}x{inputs.camera.height})")
+            return
         setup(a)
         run_fit(a.scan, a.out, cfg, overwrite=a.overwrite, resume=a.resume, restart=a.restart,
                 progress=not a.quiet)

@@ -66,6 +66,8 @@ GT_MAPS = ("diffuse", "specular", "roughness", "normal", "base_normal", "detail_
 _KNOWN_KEYS = {"version", "camera", "colorspace", "intensity", "frames", "video", "collocated",
                "mask", "depth", "mesh", "test", "gt"}
 _CAMERA_KEYS = ("fov_deg", "width", "height", "origin", "target", "up")
+#: Positions (camera, lights) beyond this many scene units are refused (float32 renders them).
+MAX_COORDINATE = 1e6
 #: Image values below this are refused; values in [NEGATIVE_FLOOR, 0) are clipped to 0 (noise).
 NEGATIVE_FLOOR = -1e-3
 
@@ -339,8 +341,8 @@ def _vec3(v, source, key) -> tuple:
     if (not isinstance(v, (list, tuple)) or len(v) != 3
             or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
         _fail(source, key, f"must be a list of 3 numbers, got {v!r}")
-    if not all(math.isfinite(x) for x in v):
-        _fail(source, key, f"must be finite, got {v!r}")
+    if not all(math.isfinite(x) and abs(x) <= MAX_COORDINATE for x in v):
+        _fail(source, key, f"must be finite and within ±{MAX_COORDINATE:g} scene units, got {v!r}")
     return tuple(float(x) for x in v)
 
 

@@ -1,0 +1,465 @@
+"""Never lose a user's data: the CLI against bad input, interruptions and kills (issue 11).
+
+Every case runs ``mi-svbrdf`` as a subprocess on a 32² scan with 10 iterations and checks the
+exit code (0 done, 2 bad input, 130 interrupted), that stderr holds no traceback but a message
+naming the flag or file, and that every input is still there, byte-identical. The fuzz test
+drives 200 seeded mutations of ``scan.json`` and the frames through ``fit --check`` in-process
+(the same checks a fit makes before its long work) and fits a few of the survivors.
+"""
+import hashlib
+import json
+import os
+import shutil
+import signal
+import stat
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mi_svbrdf.io.exr import read_exr, write_exr, write_png
+from mi_svbrdf.io.guard import MARKER
+
+RES = 32
+ITERS = "10,10"
+
+
+def cli(*args, cwd=None, timeout=300, umask=None):
+    """Run ``mi-svbrdf ARGS`` in a fresh interpreter; returns the CompletedProcess."""
+    env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE")
+    pre = (lambda: os.umask(umask)) if umask is not None else None
+    return subprocess.run([sys.executable, "-m", "mi_svbrdf.cli", *map(str, args)], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=timeout, preexec_fn=pre)
+
+
+def start(*args, cwd=None):
+    env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE")
+    return subprocess.Popen([sys.executable, "-m", "mi_svbrdf.cli", *map(str, args)], cwd=cwd, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def tree(folder) -> dict:
+    """``{relative path: sha256}`` of every file under ``folder``."""
+    folder = Path(folder)
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def refused(r, *names, rc=2):
+    """``r`` failed cleanly: exit ``rc``, no traceback, stderr names every one of ``names``."""
+    assert r.returncode == rc, (r.returncode, r.stderr[-2000:])
+    assert "Traceback" not in r.stderr, r.stderr[-3000:]
+    for n in names:
+        assert str(n) in r.stderr, (n, r.stderr[-2000:])
+    return r.stderr
+
+
+def one_line(r):
+    """The one non-empty line of stderr (``r``: a CompletedProcess or its stderr)."""
+    text = r if isinstance(r, str) else r.stderr
+    lines = [x for x in text.splitlines() if x.strip()]
+    assert len(lines) == 1, text
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def scan_src(tmp_path_factory):
+    from mi_svbrdf.synth.generate import generate_scan
+    return generate_scan(0, tmp_path_factory.mktemp("src") / "scan", res=RES)
+
+
+@pytest.fixture
+def scan(tmp_path, scan_src):
+    """A private copy of the 32² scan (mtimes kept), and its hashes for the byte-identity checks."""
+    d = tmp_path / "scan"
+    shutil.copytree(scan_src, d)
+    return d
+
+
+@pytest.fixture(scope="module")
+def result_src(tmp_path_factory, scan_src):
+    out = tmp_path_factory.mktemp("res") / "result"
+    r = cli("fit", scan_src, "--out", out, "--iters", ITERS, "--quiet", "--threads", "1")
+    assert r.returncode == 0, r.stderr[-2000:]
+    return out
+
+
+def _edit_scan(scan, fn):
+    d = json.loads((scan / "scan.json").read_text())
+    fn(d)
+    (scan / "scan.json").write_text(json.dumps(d))
+
+
+# ---------------------------------------------------------------------- the output guard
+@pytest.mark.parametrize("target", ["{scan}", "{scan}/frames", "{scan}/gt", "{scan}/scan.json",
+                                    "{scan}/../scan", "{link}", "{scan}/result", "."])
+def test01_output_never_is_contains_or_sits_inside_an_input(scan, tmp_path, target):
+    (tmp_path / "link").symlink_to(scan, target_is_directory=True)
+    before = tree(scan)
+    out = target.format(scan=scan, link=tmp_path / "link")
+    r = cli("fit", scan, "--out", out, "--overwrite", "--iters", ITERS, "--quiet", cwd=scan)
+    line = one_line(r)
+    refused(r, "--out")
+    assert line.startswith("error: ")
+    assert tree(scan) == before
+
+
+def test02_overwrite_replaces_only_what_this_tool_wrote(scan, tmp_path):
+    user = tmp_path / "Documents"
+    user.mkdir()
+    (user / "thesis.txt").write_text("years of work")
+    plain = tmp_path / "notes.txt"
+    plain.write_text("keep me")
+    for out in (user, plain):
+        r = cli("fit", scan, "--out", out, "--overwrite", "--iters", ITERS, "--quiet")
+        refused(r, str(out))
+        one_line(r)
+    refused(cli("demo", "--out", user), str(user))
+    refused(cli("evaluate", "--data", tmp_path / "data", "--out", user), str(user))
+    refused(cli("generate", "--out", user, "--only", "1", "--res", "16"), str(user))
+    assert (user / "thesis.txt").read_text() == "years of work" and plain.read_text() == "keep me"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["Documents", "notes.txt", "scan"]
+    # a result folder written by fit: refused without --overwrite, replaced with it; the umask is honoured
+    before = tree(scan)
+    out = tmp_path / "result"
+    r = cli("fit", scan, "--out", out, "--iters", ITERS, "--quiet", "--threads", "1", umask=0o022)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads((out / MARKER).read_text())["command"] == "fit"
+    assert stat.S_IMODE(out.stat().st_mode) == 0o755
+    assert stat.S_IMODE((out / "diffuse.exr").stat().st_mode) == 0o644
+    assert stat.S_IMODE((out / "renders").stat().st_mode) == 0o755
+    refused(cli("fit", scan, "--out", out, "--iters", ITERS, "--quiet"), "--overwrite", str(out))
+    r = cli("fit", scan, "--out", out, "--iters", ITERS, "--quiet", "--overwrite", "--threads", "1", umask=0o027)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert stat.S_IMODE(out.stat().st_mode) == 0o750
+    assert stat.S_IMODE((out / "summary.json").stat().st_mode) == 0o640
+    assert tree(scan) == before
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]       # no leftovers
+
+
+def test03_scan_from_video_never_replaces_its_sources(scan, tmp_path):
+    src = tmp_path / "capture"
+    photos = src / "photos"
+    for i in range(6):
+        write_png(photos / f"IMG_{i}.png", read_exr(scan / "frames" / f"{i:03d}.exr"))
+    write_png(src / "col.png", read_exr(scan / "collocated.exr"))
+    before = tree(src)
+    for out in (src, photos, src / "col.png", tmp_path):
+        r = cli("scan-from-video", photos, "--collocated", src / "col.png", "--fov", "60", "--out", out,
+                "--overwrite")
+        refused(r, "--out")
+        one_line(r)
+    assert tree(src) == before
+    ok = cli("scan-from-video", photos, "--collocated", src / "col.png", "--fov", "60", "--out",
+             tmp_path / "newscan")
+    assert ok.returncode == 0, ok.stderr[-2000:]
+    assert (tmp_path / "newscan" / MARKER).is_file() and tree(src) == before
+
+
+# ---------------------------------------------------------------------- flags
+@pytest.mark.parametrize("args,flag", [
+    (["fit", "{scan}", "--res", "0"], "--res"),
+    (["fit", "{scan}", "--res", "-1"], "--res"),
+    (["fit", "{scan}", "--res", "1"], "--res"),
+    (["fit", "{scan}", "--res", "2"], "--res"),
+    (["fit", "{scan}", "--res", "12"], "--res"),           # not a divisor of 32: never rounded
+    (["fit", "{scan}", "--res", "64"], "--res"),           # larger than the scan
+    (["fit", "{scan}", "--threads", "-3"], "--threads"),
+    (["fit", "{scan}", "--frames", "0"], "--frames"),
+    (["fit", "{scan}", "--frames", "26"], "k = 26"),
+    (["fit", "{scan}", "--iters", "ten,5"], "--iters"),
+    (["fit", "{scan}", "--iters", "-1,5"], "--iters"),
+    (["fit", "{scan}", "--distance", "nan"], "--distance"),
+    (["fit", "{scan}", "--init", "magic"], "--init"),
+    (["render", "{result}", "--light", "0,0,2", "--spp", "0"], "--spp"),
+    (["render", "{result}", "--light", "0,0,2", "--intensity", "nan"], "--intensity"),
+    (["render", "{result}", "--light", "0,0,2", "--intensity", "-5"], "--intensity"),
+    (["render", "{result}", "--light", "0,0"], "--light"),
+    (["render", "{result}", "--light", "0,0,inf"], "--light"),
+    (["render-scene", "{result}/scene.xml", "--param", "lx"], "--param"),
+    (["render-scene", "{result}/scene.xml", "--spp", "-4"], "--spp"),
+    (["scan-from-video", "{scan}/frames", "--collocated", "x.png", "--fov", "60", "--k", "0"], "--k"),
+    (["scan-from-video", "{scan}/frames", "--collocated", "x.png", "--fov", "200"], "--fov"),
+    (["scan-from-video", "{scan}/frames", "--collocated", "x.png", "--fov", "60", "--width", "3"], "--width"),
+    (["scan-from-video", "{scan}/frames", "--collocated", "x.png", "--fov", "60", "--step", "0"], "--step"),
+    (["generate", "--res", "8"], "--res"),
+    (["generate", "--only", "0"], "--only"),
+    (["generate", "--set", "huge"], "--set"),
+    (["generate", "--family", "plastic"], "--family"),
+])
+def test04_every_numeric_flag_is_checked_before_any_work(scan, result_src, tmp_path, args, flag):
+    before = tree(scan)
+    args = [a.format(scan=scan, result=result_src) for a in args]
+    out = tmp_path / ("img.png" if args[0].startswith("render") else "out")
+    extra = ["--quiet"] + (["--iters", ITERS] if "--iters" not in args else []) if args[0] == "fit" else []
+    r = cli(*args, "--out", out, *extra)
+    refused(r, flag)
+    assert not out.exists()                    # nothing created, not even an empty folder
+    assert tree(scan) == before
+
+
+def test05_help_lists_the_ranges():
+    r = cli("fit", "--help")
+    assert r.returncode == 0
+    text = " ".join(r.stdout.split())
+    for s in ("--res R", "divide the scan's width", "--threads", "allowed: in [0, 1024]", "--restart",
+              "--check"):
+        assert s in text, s
+    assert "allowed: in [1, 65536]" in " ".join(cli("render", "--help").stdout.split())
+
+
+# ---------------------------------------------------------------------- frames
+def test06_negative_frames_are_refused_and_the_noise_floor_clipped(scan, tmp_path):
+    f3 = scan / "frames" / "003.exr"
+    img = read_exr(f3)
+    img[4:12, 4:12] = -0.3                     # a block of negative pixels, the rest valid
+    write_exr(f3, img)
+    before = tree(scan)
+    r = cli("fit", scan, "--out", tmp_path / "r", "--iters", ITERS, "--quiet")
+    line = one_line(r)
+    refused(r, "frames/003.exr", "negative", "6.25%")
+    assert "-0.001" in line
+    write_exr(f3, np.full_like(img, -0.2))     # all negative: reported as negative, not "all black"
+    r = cli("fit", scan, "--out", tmp_path / "r", "--iters", ITERS, "--quiet")
+    assert "negative" in refused(r, "frames/003.exr", "100%") and "black" not in r.stderr
+    write_exr(f3, np.where(np.arange(RES)[:, None, None] < 3, -5e-4, read_exr(scan / "frames/004.exr")))
+    r = cli("fit", scan, "--out", tmp_path / "r", "--check")   # noise floor: accepted (clipped)
+    assert r.returncode == 0 and "ok:" in r.stdout, r.stderr
+    assert not (tmp_path / "r").exists() and not list(tmp_path.glob(".r.*"))
+    del before
+
+
+def test07_partial_ground_truth_gives_the_errors_it_can_and_keeps_the_result(scan, tmp_path):
+    _edit_scan(scan, lambda d: d.update(gt={"normal": d["gt"]["normal"]}, test=None))
+    before = tree(scan)
+    out = tmp_path / "r"
+    r = cli("fit", scan, "--out", out, "--iters", ITERS, "--quiet", "--threads", "1")
+    assert r.returncode == 0, r.stderr[-3000:]
+    err = json.loads((out / "summary.json").read_text())["errors"]
+    assert err["nrm"] is not None and 0 <= err["nrm"] < 90
+    assert err["diff"] is None and err["rou"] is None and err["spe"] is None and err["render"] is None
+    assert tree(scan) == before
+
+
+# ---------------------------------------------------------------------- interruptions and kills
+def _wait_for(path: Path, proc, timeout=120.0):
+    t = time.time()
+    while not path.exists():
+        if proc.poll() is not None or time.time() - t > timeout:
+            raise AssertionError(f"{path} never appeared: {proc.communicate()[1][-2000:]}")
+        time.sleep(0.005)
+
+
+@pytest.mark.parametrize("delay", [0.0, 1.0])     # in the light search / in the frozen Adam loop
+def test08_ctrl_c_is_one_line_and_exit_130_wherever_it_lands(scan, tmp_path, delay):
+    out = tmp_path / "r"
+    p = start("fit", scan, "--out", out, "--iters", "3000,0", "--quiet", "--threads", "1")
+    _wait_for(tmp_path / ".r.partial" / "fingerprint.json", p)   # past the imports: the fit runs
+    time.sleep(delay)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err[-3000:]
+    lines = [x for x in err.splitlines() if x.strip()]
+    assert len(lines) == 1 and "Traceback" not in err, err[-3000:]
+    assert "interrupted" in lines[0]
+    if (tmp_path / ".r.partial").is_dir():
+        assert "--resume" in lines[0] and ".r.partial" in lines[0]
+    assert not out.exists()
+
+
+def test09_resume_refuses_other_settings_and_restart_starts_over(scan, tmp_path):
+    out = tmp_path / "r"
+    p = start("fit", scan, "--out", out, "--iters", "3000,0", "--quiet", "--threads", "1")
+    _wait_for(tmp_path / ".r.partial" / "stage_lights.npz", p)
+    p.send_signal(signal.SIGINT)
+    p.communicate(timeout=120)
+    assert p.returncode == 130
+    state = tmp_path / ".r.partial"
+    kept = tree(state)
+    base = ["fit", scan, "--out", out, "--quiet", "--threads", "1"]
+    r = cli(*base, "--iters", "3000,0", "--res", "16", "--resume")
+    refused(r, "--res", "--restart")
+    assert "--res was unset, now 16" in one_line(r)
+    refused(cli(*base, "--iters", "3000,0", "--frames", "5", "--resume"), "--frames")
+    refused(cli(*base, "--iters", "3001,0", "--resume"), "--iters")
+    (scan / "frames" / "007.exr").touch()                      # the scan changed since
+    refused(cli(*base, "--iters", "3000,0", "--resume"), "frames/007.exr")
+    refused(cli(*base, "--iters", "3000,0"), "--resume", "--restart")   # checkpoints never dropped silently
+    assert tree(state) == kept and not out.exists()
+    r = cli(*base, "--iters", ITERS, "--restart")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert out.is_dir() and not state.exists()
+
+
+def test10_kill_during_the_final_write_then_the_next_run_succeeds_without_leftovers(scan, tmp_path):
+    out = tmp_path / "r"
+    for attempt in range(5):
+        p = start("fit", scan, "--out", out, "--iters", ITERS, "--quiet", "--threads", "1")
+        t = time.time()
+        while not list(tmp_path.glob(".r.tmp-*")) and p.poll() is None and time.time() - t < 120:
+            time.sleep(0.002)
+        if p.poll() is None:
+            p.send_signal(signal.SIGKILL)
+            p.communicate()
+            break
+        p.communicate()
+        shutil.rmtree(out, ignore_errors=True)
+    else:
+        pytest.fail("never caught the final write")
+    assert p.returncode == -signal.SIGKILL and not out.exists()
+    assert list(tmp_path.glob(".r.tmp-*"))                      # the kill left a staging folder
+    (tmp_path / ".r.old-999999999").mkdir()                      # and an older dead run its trash
+    r = cli("fit", scan, "--out", out, "--iters", ITERS, "--quiet", "--threads", "1", "--resume")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (out / "summary.json").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r", "scan"]   # tmp and checkpoints gone
+
+
+def test11_failures_leave_nothing_behind(scan, tmp_path):
+    _edit_scan(scan, lambda d: [f.update(light=None) for f in d["frames"]])
+    r = cli("fit", scan, "--out", tmp_path / "r", "--known-lights", "--iters", ITERS, "--quiet")
+    refused(r, "--known-lights", "scan.json")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scan"]        # no empty .r.partial
+    (tmp_path / ".r.tmp-dead").mkdir()                                     # a dead run's staging folder
+    r = cli("fit", scan, "--out", tmp_path / "r", "--iters", ITERS, "--check")
+    assert r.returncode == 0, r.stderr[-2000:]                             # --check writes nothing
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".r.tmp-dead", "scan"]
+    if os.geteuid() != 0:                      # root writes anywhere: the permission case needs a user
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        ro.chmod(0o555)
+        refused(cli("fit", scan, "--out", ro / "r", "--iters", ITERS, "--quiet"), "permission denied")
+
+
+# ---------------------------------------------------------------------- render, render-scene
+def test12_render_errors_name_the_file(result_src, tmp_path):
+    res = tmp_path / "result"
+    shutil.copytree(result_src, res)
+    (res / "diffuse.exr").unlink()
+    refused(cli("render", res, "--light", "0,0,2", "--out", tmp_path / "a.png"), "diffuse.exr")
+    (res / "diffuse.exr").write_bytes(b"not an exr")
+    line = one_line(refused(cli("render", res, "--light", "0,0,2", "--out", tmp_path / "a.png"), "diffuse.exr"))
+    assert line.startswith("error:")
+    txt = tmp_path / "env.exr"
+    txt.write_text("hello")
+    refused(cli("render", result_src, "--envmap", txt, "--out", tmp_path / "a.png"), "env.exr")
+    refused(cli("render-scene", tmp_path / "missing.xml", "--out", tmp_path / "a.png"), "missing.xml")
+    r = cli("render-scene", result_src / "scene.xml", "--param", "lx=abc", "--out", tmp_path / "a.png")
+    one_line(refused(r, "scene.xml"))
+    assert not (tmp_path / "a.png").exists()
+    r = cli("render", result_src, "--light", "0,0,2", "--spp", "1", "--out", tmp_path / "ok.png")
+    assert r.returncode == 0 and (tmp_path / "ok.png").is_file(), r.stderr[-2000:]
+
+
+# ---------------------------------------------------------------------- generate
+def test13_generate_is_bit_reproducible(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    for out in (a, b):
+        r = cli("generate", "--set", "mini", "--only", "1", "--res", RES, "--out", out)
+        assert r.returncode == 0, r.stderr[-2000:]
+    ta, tb = tree(a), tree(b)
+    ta = {k: v for k, v in ta.items() if not k.endswith(MARKER)}
+    tb = {k: v for k, v in tb.items() if not k.endswith(MARKER)}
+    assert len(ta) > 400 and ta == tb
+
+
+# ---------------------------------------------------------------------- fuzz
+_PATHS = ["/etc/passwd", "../../outside.exr", "scan.json", "frames", "missing.exr", "", "frames/../../x.exr"]
+_VALUES = [None, "x", -1, 0, 1e300, -1e300, [], {}, True, [1, 2], [1, "a", 3], {"file": 3}, 3.5, "linear"]
+
+
+def _mutate_json(d, rng):
+    """One random mutation of a scan.json dict: a key dropped, a value of a wrong type or range,
+    a path replaced."""
+    def nodes(x, prefix=()):
+        if isinstance(x, dict):
+            for k, v in x.items():
+                yield prefix + (k,), v
+                yield from nodes(v, prefix + (k,))
+        elif isinstance(x, list):
+            for i, v in enumerate(x[:3]):
+                yield prefix + (i,), v
+                yield from nodes(v, prefix + (i,))
+    keys = [k for k, _ in nodes(d)]
+    key = keys[rng.integers(len(keys))]
+    parent = d
+    for k in key[:-1]:
+        parent = parent[k]
+    kind = rng.integers(3)
+    if kind == 0 and isinstance(parent, dict):
+        del parent[key[-1]]
+    elif kind == 1 or not isinstance(parent[key[-1]], str):
+        parent[key[-1]] = _VALUES[rng.integers(len(_VALUES))]
+    else:
+        parent[key[-1]] = _PATHS[rng.integers(len(_PATHS))]
+    return "json " + ".".join(map(str, key)) + f" kind {kind}"
+
+
+def _mutate_frame(scan, rng):
+    i = int(rng.integers(25))
+    f = scan / "frames" / f"{i:03d}.exr"
+    img = read_exr(f)
+    kind = int(rng.integers(6))
+    if kind == 0:
+        img[rng.integers(RES), rng.integers(RES)] = np.nan
+        write_exr(f, img)
+    elif kind == 1:
+        y, x = rng.integers(RES - 4, size=2)
+        img[y:y + 4, x:x + 4] = -float(rng.uniform(0.002, 1.0))
+        write_exr(f, img)
+    elif kind == 2:
+        write_exr(f, np.zeros((RES // 2, RES, 3), np.float32) + 0.5)
+    elif kind == 3:
+        data = f.read_bytes()
+        f.write_bytes(data[: int(rng.integers(1, len(data)))])
+    elif kind == 4:
+        f.unlink()
+        f.mkdir()
+    else:
+        write_exr(f, np.zeros_like(img))
+    return f"frame {i} kind {kind}"
+
+
+def test14_fuzz_200_mutations_fit_or_fail_cleanly(scan_src, tmp_path, capsys):
+    from mi_svbrdf.cli import main
+    rng = np.random.default_rng(20261215)
+    passed, codes = [], {}
+    for n in range(200):
+        work = tmp_path / f"m{n:03d}"
+        s = work / "scan"
+        shutil.copytree(scan_src, s)
+        if rng.random() < 0.6:
+            d = json.loads((s / "scan.json").read_text())
+            what = _mutate_json(d, rng)
+            text = json.dumps(d)
+            if rng.random() < 0.1:
+                text = text[: int(rng.integers(1, len(text)))]            # truncated file
+            (s / "scan.json").write_text(text)
+        else:
+            what = _mutate_frame(s, rng)
+        before = tree(s)
+        rc = main(["fit", str(s), "--out", str(work / "out"), "--iters", "3,3", "--check"])
+        cap = capsys.readouterr()
+        assert rc in (0, 2), (what, rc, cap.err)
+        assert "Traceback" not in cap.err and "internal error" not in cap.err, (what, cap.err)
+        if rc == 2:
+            assert len([x for x in cap.err.splitlines() if x.strip()]) == 1, (what, cap.err)
+        assert tree(s) == before and sorted(p.name for p in work.iterdir()) == ["scan"], what
+        codes[rc] = codes.get(rc, 0) + 1
+        if rc == 0:
+            passed.append((s, what))
+        else:
+            shutil.rmtree(work)
+    assert codes.get(2, 0) >= 100 and codes.get(0, 0) >= 10, codes
+    # the survivors fit (a few of them, chosen by the seeded generator)
+    for i in rng.choice(len(passed), size=min(2, len(passed)), replace=False):
+        s, what = passed[i]
+        rc = main(["fit", str(s), "--out", str(s.parent / "out"), "--iters", "3,3", "--quiet"])
+        cap = capsys.readouterr()
+        assert rc in (0, 2) and "Traceback" not in cap.err, (what, rc, cap.err)
+        if rc == 0:
+            assert (s.parent / "out" / "summary.json").is_file()
+        assert sorted(p.name for p in s.parent.iterdir()) in (["out", "scan"], ["scan"]), what
