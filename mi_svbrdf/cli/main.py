@@ -87,8 +87,16 @@ def _cmd_train_prior(sub):
     p.add_argument("--no-progress", action="store_true")
 
     def run(a):
+        from pathlib import Path
+        from mi_svbrdf.io import guard
         from mi_svbrdf.prior.train import TrainConfig, train_prior
         from mi_svbrdf.synth.materials import FAMILIES
+        guard.check_output_file(a.out, suffixes=(".pt",))
+        guard.check_output(a.log_dir, command="train-prior", into=True, recognise=guard.is_log_folder,
+                           flag="--log-dir")
+        guard.make_dir(a.log_dir)
+        if not (Path(a.log_dir) / guard.MARKER).is_file():
+            guard.write_marker(a.log_dir, "train-prior")
         fams = ()
         if a.exclude_family:
             if a.exclude_family not in FAMILIES:

@@ -9,21 +9,30 @@ def add_train_init(sub):
     """Add the ``train-init`` sub-command to an argparse sub-parsers object."""
     p = sub.add_parser("train-init", help="train the learned single-image initializer on synthetic "
                                           "collocated scans")
-    p.add_argument("--minutes", type=float, default=55.0, help="training budget (default 55)")
-    p.add_argument("--seed", type=int, default=0, help="torch / batch seed (default 0)")
-    p.add_argument("--samples", type=int, default=2000, help="training samples (default 2000)")
+    from .common import number_arg, threads_arg
+    number_arg(p, "--minutes", kind=float, lo=0, lo_open=True, default=55.0, help="training budget (default 55)")
+    number_arg(p, "--seed", lo=0, default=0, help="torch / batch seed (default 0)")
+    number_arg(p, "--samples", lo=1, default=2000, help="training samples (default 2000)")
     p.add_argument("--cache", default="logs/init_cache", help="sample cache folder")
     p.add_argument("--out", default=None, help="checkpoint (default: the shipped weights' path)")
     p.add_argument("--log-dir", default="logs/train_init", help="loss curve, sheet, history.json")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    threads_arg(p, default=1, help="torch threads (default 1)")
     p.add_argument("--no-generate", action="store_true",
                    help="train on the cached samples only (error if there are none)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant for the cache")
 
     def run(a):
+        from pathlib import Path
         from mi_svbrdf.initializers.learned.model import DEFAULT_WEIGHTS
         from mi_svbrdf.initializers.learned.train import InitTrainConfig, ensure_cache, train_init
+        from mi_svbrdf.io import guard
+        guard.check_output_file(a.out or str(DEFAULT_WEIGHTS), suffixes=(".pt",))
+        guard.check_output(a.log_dir, command="train-init", into=True, recognise=guard.is_log_folder,
+                           flag="--log-dir")
+        guard.make_dir(a.log_dir)
+        if not (Path(a.log_dir) / guard.MARKER).is_file():
+            guard.write_marker(a.log_dir, "train-init")
         cfg = InitTrainConfig(minutes=a.minutes, seed=a.seed, samples=a.samples, cache=a.cache,
                               out=a.out or str(DEFAULT_WEIGHTS), log_dir=a.log_dir,
                               threads=a.threads, progress=not a.no_progress)

@@ -185,6 +185,36 @@ def is_tool_output(folder) -> bool:
 
 
 # ---------------------------------------------------------------------- the check
+def check_output_file(out, inputs=(), flag: str = "--out", suffixes=None) -> Path:
+    """Check a single output *file* (weights, an image) before any long work: not a folder,
+    not an input, an allowed suffix, a writable folder. Replacing an existing file is the
+    command's documented job (training writes its weights), so it is allowed."""
+    out = Path(out)
+    if not str(out).strip():
+        raise OutputError(f"{flag} is empty: name a file")
+    if suffixes and out.suffix.lower() not in suffixes:
+        raise OutputError(f"{flag} {out}: must end in {' or '.join(suffixes)}")
+    if out.is_dir():
+        raise OutputError(f"{flag} {out}: is a folder; name a file")
+    real = _real(out)
+    for inp in inputs:
+        if inp is not None and _overlaps(real, _real(inp)):
+            raise OutputError(f"{flag} {out}: is the input {inp}; name another file")
+    parent = real.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputError(f"{flag} {out}: cannot write into {parent} (permission denied or not a folder)")
+    return out
+
+
+def is_log_folder(folder, names=("history.json", "summary.json", "loss.png", "loss_curve.png",
+                                 "sheet.png", "heldout_sheet.png")) -> bool:
+    """A training log folder written before markers existed: only the files training writes."""
+    entries = {p.name for p in Path(folder).iterdir() if not p.name.startswith(".")}
+    return bool(entries) and entries <= set(names)
+
+
 def _real(p) -> Path:
     return Path(os.path.realpath(os.path.expanduser(str(p))))
 
