@@ -7,7 +7,8 @@ half-updated. Entry points (the CLI) call :func:`install`; from then on SIGINT
 * inside a :func:`deferred` block (the optimisation loops) only sets a flag, and
   :func:`check` raises ``KeyboardInterrupt`` at the next safe point between iterations (a
   second Ctrl-C raises at once);
-* elsewhere raises ``KeyboardInterrupt`` as usual.
+* elsewhere raises ``KeyboardInterrupt`` as usual, and stays pending, so that an interrupt that
+  native code swallowed is raised again by the next :func:`check`.
 
 :func:`seen` tells an error handler that a SIGINT arrived, so that an error Dr.Jit raised
 while unwinding from it is reported as the interruption it is. Library code only calls
@@ -26,14 +27,17 @@ def _handler(signum, frame):
     if _state["depth"] > 0 and not _state["pending"]:
         _state["pending"] = True
         return
-    _state["pending"] = False
+    # Raise now, and stay pending: should native code swallow this KeyboardInterrupt (a Python
+    # callback inside a Dr.Jit, torch or trimesh call), the next check() raises it again.
+    _state["pending"] = True
     raise KeyboardInterrupt
 
 
 def install():
-    """Route SIGINT through this module (call once, from the main thread of an entry point)."""
+    """Route SIGINT through this module, forgetting earlier interrupts (call from the main thread
+    of an entry point, at the start of each run)."""
     signal.signal(signal.SIGINT, _handler)
-    _state["installed"] = True
+    _state.update(installed=True, pending=False, seen=False)
 
 
 def seen() -> bool:

@@ -463,3 +463,32 @@ def test14_fuzz_200_mutations_fit_or_fail_cleanly(scan_src, tmp_path, capsys):
         if rc == 0:
             assert (s.parent / "out" / "summary.json").is_file()
         assert sorted(p.name for p in s.parent.iterdir()) in (["out", "scan"], ["scan"]), what
+
+
+def test15_a_swallowed_or_deferred_ctrl_c_is_raised_at_the_next_check():
+    from mi_svbrdf import interrupts
+    old = signal.getsignal(signal.SIGINT)
+    try:
+        interrupts.install()
+        try:                                       # native code or an import that eats it
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.1)
+        except KeyboardInterrupt:
+            pass
+        assert interrupts.seen()
+        with pytest.raises(KeyboardInterrupt):
+            interrupts.check()
+        interrupts.check()                         # raised once
+        interrupts.install()                       # a new run forgets it
+        assert not interrupts.seen()
+        with pytest.raises(KeyboardInterrupt):
+            with interrupts.deferred():            # inside a loop: waits for the next check
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.1)
+                reached = True
+                interrupts.check()
+        assert reached
+    finally:
+        signal.signal(signal.SIGINT, old)
+        interrupts.install()
+        signal.signal(signal.SIGINT, old)

@@ -93,6 +93,7 @@ def progress_bar(total: int, desc: str, enabled: bool = True, initial: int = 0):
 
     class _LoopBar(tqdm):
         def __init__(self, *args, **kw):
+            interrupts.check()               # one that arrived (or was swallowed) before the loop
             super().__init__(*args, **kw)
             interrupts.defer_begin()
             self._deferring = True

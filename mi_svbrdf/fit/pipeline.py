@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import interrupts
 from ..imaging import area_downsample
 from ..io.scan import Scan, ScanError
 from ..keyframes import KeyframeConfig
@@ -301,6 +302,7 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
     t = time.time()
     scene, init, geometry = initialise(inputs, cfg)
     seconds["init"] = time.time() - t
+    interrupts.check()                  # a Ctrl-C that an import swallowed (between stages)
     n_frames = len(inputs.frames)
     images, fixed = inputs.frames, None
     if cfg.collocated_frame:
@@ -327,6 +329,7 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
                                     cfg.lights).lights
             _save_stage(state_dir, "lights", gb, maps0, lights0, init.intensity, None)
     seconds["light_search"] = time.time() - t
+    interrupts.check()
     records = []
     maps, lights, intensity = maps0, lights0, init.intensity
     if cfg.collocated_frame:
