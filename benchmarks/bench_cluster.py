@@ -39,7 +39,7 @@ OBJECT_STORE = 512 * 1024 ** 2
 
 def empty_unit(scan, nbytes):
     """An empty unit: touches its (shipped) input, returns ``nbytes`` of output."""
-    size = sum(len(v) for v in scan["files"].values()) if isinstance(scan, dict) else 0
+    size = int(scan["files"]["blob"].nbytes) if isinstance(scan, dict) else 0
     return {"result.bin": bytes(int(nbytes)), "input_bytes": size}
 
 
@@ -64,7 +64,7 @@ def child(a) -> dict:
     from mi_svbrdf.cli.fit import parse_iters
     from mi_svbrdf.cluster.executor import InProcessExecutor, RayExecutor
     from mi_svbrdf.evaluation.table1 import EvalConfig, run_evaluation
-    common.setup(2)
+    common.setup(2, torch_threads=a.child == "in_process")   # a Ray driver needs no torch
     iters = parse_iters(a.iters)
     objects = tuple(int(x) for x in a.objects.split(","))
     cfg = EvalConfig(data=a.data, out=a.child_out, objects=objects, res=a.res, iters=iters,

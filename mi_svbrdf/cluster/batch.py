@@ -174,7 +174,7 @@ def fit_batch(scans, out, config, executor: Executor | None = None, variant: str
 
     report = BatchReport(rows)
     try:
-        executor.run(tasks, on_done=store, progress=progress, desc="fit-batch")
+        executor.run(tasks, on_done=store, progress=progress, desc="fit-batch", keep_values=False)
     finally:
         for r in rows:
             if r["status"] == "pending":

@@ -95,6 +95,29 @@ class Shared:
             self._ref = put(self._make())
         return self._ref
 
+    def release(self):
+        """Drop the stored value (made again if needed); called once no pending task uses it,
+        so that Ray can free it from the object store."""
+        self._ref = None
+
+
+def _release_unused(pending_counts: dict, task):
+    """Count down the :class:`Shared` inputs of a finished ``task``; release those now unused."""
+    for a in task.args:
+        if isinstance(a, Shared):
+            pending_counts[id(a)] -= 1
+            if pending_counts[id(a)] == 0:
+                a.release()
+
+
+def _shared_counts(tasks) -> dict:
+    counts: dict = {}
+    for t in tasks:
+        for a in t.args:
+            if isinstance(a, Shared):
+                counts[id(a)] = counts.get(id(a), 0) + 1
+    return counts
+
 
 def _one_line(e: BaseException) -> str:
     text = str(e).strip().splitlines()
@@ -129,7 +152,10 @@ class Executor:
     ships_files = False
 
     def run(self, tasks: list, on_done: Callable[[Task, Outcome], None] | None = None,
-            progress: bool = True, desc: str = "units") -> list:
+            progress: bool = True, desc: str = "units", keep_values: bool = True) -> list:
+        """Run ``tasks``; ``on_done(task, outcome)`` in this process as each one ends. Returns
+        the outcomes in task order, their values dropped after ``on_done`` unless
+        ``keep_values`` (a driver that stored each result need not hold them all)."""
         raise NotImplementedError
 
     def close(self):
@@ -190,8 +216,9 @@ class InProcessExecutor(Executor):
             signal.setitimer(signal.ITIMER_REAL, 0)
             signal.signal(signal.SIGALRM, old)
 
-    def run(self, tasks, on_done=None, progress=True, desc="units"):
+    def run(self, tasks, on_done=None, progress=True, desc="units", keep_values=True):
         bar = _Bar(len(tasks), desc, progress)
+        counts = _shared_counts(tasks)
         outs = []
         try:
             for task in tasks:
@@ -207,6 +234,9 @@ class InProcessExecutor(Executor):
                 out.seconds = time.perf_counter() - t
                 bar.running = 0
                 _report(bar, task, out, on_done)
+                _release_unused(counts, task)
+                if not keep_values:
+                    out.value = None
                 outs.append(out)
                 bar.update(1)
         finally:
@@ -282,9 +312,10 @@ class RayExecutor(Executor):
                     retry_exceptions=False)
         return self._remote.options(**opts).remote(task.fn, task.kwargs, *args)
 
-    def run(self, tasks, on_done=None, progress=True, desc="units"):
+    def run(self, tasks, on_done=None, progress=True, desc="units", keep_values=True):
         ray = self.ray
         bar = _Bar(len(tasks), desc, progress)
+        counts = _shared_counts(tasks)
         outs: dict = {}
         pending = list(range(len(tasks)))[::-1]
         slots = self.capacity(tasks[0]) if tasks else 1
@@ -325,10 +356,13 @@ class RayExecutor(Executor):
                                                         seconds=now - t0)))
                 for i, out in finished:
                     _report(bar, tasks[i], out, on_done)
+                    _release_unused(counts, tasks[i])
+                    if not keep_values:
+                        out.value = None
                     outs[i] = out
-                    del out
                     bar.running = len(running)
                     bar.update(1)
+                del finished, ready
         except BaseException:
             for ref in running:
                 ray.cancel(ref, force=True)

@@ -49,11 +49,21 @@ def _safe(rel: str) -> Path:
     return p
 
 
+def _entries(files: dict):
+    if "blob" in files and "index" in files and not isinstance(files["blob"], bytes):
+        blob = memoryview(files["blob"])
+        for rel, (off, n) in files["index"].items():
+            yield rel, blob[off:off + n]
+    else:
+        yield from files.items()
+
+
 def unpack_folder(files: dict, folder) -> Path:
-    """Write ``files`` (from :func:`pack_folder`) under ``folder`` (created); returns it."""
+    """Write ``files`` (from :func:`pack_folder` or :func:`pack_blob`) under ``folder``
+    (created); returns it."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    for rel, data in files.items():
+    for rel, data in _entries(files):
         p = folder / _safe(rel)
         p.parent.mkdir(parents=True, exist_ok=True)
         p.write_bytes(data)
@@ -105,18 +115,36 @@ def scratch_folder():
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+def pack_blob(paths, root) -> dict:
+    """Files as one array: ``{"blob": uint8 array, "index": {rel: (offset, size)}}``, read
+    straight into the array (Ray stores a numpy array without a pickled copy, and workers read
+    it in place). :func:`unpack_folder` writes it out again."""
+    import numpy as np
+    sizes = [p.stat().st_size for p in paths]
+    blob = np.empty(sum(sizes), np.uint8)
+    index, off = {}, 0
+    for p, n in zip(paths, sizes):
+        with open(p, "rb") as f:
+            got = f.readinto(memoryview(blob)[off:off + n])
+        if got != n:
+            raise OSError(f"{p}: changed while being read")
+        index[Path(p).relative_to(root).as_posix()] = (off, n)
+        off += n
+    return {"blob": blob, "index": index}
+
+
 def pack_scan(scan_dir) -> dict:
     """A scan folder with every file its ``scan.json`` names (also those outside it, such as a
-    benchmark object's ``../gt/``), as ``{"files": {rel: bytes}, "scan": rel of the scan folder}``
-    relative to the files' common folder. :func:`local_scan` turns it back into a path."""
+    benchmark object's ``../gt/``), relative to the files' common folder, as
+    ``{"files": <pack_blob>, "scan": rel of the scan folder}``. :func:`local_scan` turns it back
+    into a path."""
     import os
     from ..io.scan import load_scan
     scan = load_scan(scan_dir)
     root_scan = Path(scan.root).resolve()
     paths = [root_scan / "scan.json"] + sorted({scan.path(rel) for _, rel in scan.files()})
     common = Path(os.path.commonpath([str(p.parent) for p in paths]))
-    files = {p.relative_to(common).as_posix(): p.read_bytes() for p in paths}
-    return {"files": files, "scan": root_scan.relative_to(common).as_posix()}
+    return {"files": pack_blob(paths, common), "scan": root_scan.relative_to(common).as_posix()}
 
 
 @contextlib.contextmanager

@@ -314,7 +314,7 @@ def run_cells(cfg: EvalConfig, cells, executor=None, variant: str | None = None,
             r = outcome.value["row"]
             tqdm.write(f"{task.key:28s} " + " ".join(f"{c} {_fmt(r.get(c), 2 if c == 'nrm' else 4)}"
                                                    for c in COLUMNS) + f"  ({outcome.seconds:.0f} s)")
-    outs = executor.run(tasks, on_done=store, progress=cfg.progress, desc="evaluate")
+    outs = executor.run(tasks, on_done=store, progress=cfg.progress, desc="evaluate", keep_values=False)
     return {o.key: o.error for o in outs if not o.ok}
 
 

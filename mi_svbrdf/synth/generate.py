@@ -397,7 +397,7 @@ def generate_objects(items, seed: int, out, config: GenerateConfig | None, execu
     def store(task, outcome):
         if outcome.ok and WRITTEN not in outcome.value:
             write_folder(outcome.value, out / task.key)
-    outs = executor.run(tasks, on_done=store, progress=progress, desc="generate")
+    outs = executor.run(tasks, on_done=store, progress=progress, desc="generate", keep_values=False)
     failed = {o.key: o.error for o in outs if not o.ok}
     if failed:
         raise UnitsFailed("objects", failed, len(items))
