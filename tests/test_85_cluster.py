@@ -68,8 +68,15 @@ def ship_this_module():
 def local_ray():
     import ray
     ship_this_module()
-    ray.init(num_cpus=2, object_store_memory=OBJECT_STORE, include_dashboard=False,
-             runtime_env={"env_vars": WORKER_ENV}, configure_logging=False)
+    for attempt in (1, 2):      # a saturated machine can miss Ray's start-up deadline once
+        try:
+            ray.init(address="local", num_cpus=2, object_store_memory=OBJECT_STORE, include_dashboard=False,
+                     runtime_env={"env_vars": WORKER_ENV}, configure_logging=False)
+            break
+        except Exception:
+            ray.shutdown()
+            if attempt == 2:
+                raise
     try:
         yield ray
     finally:

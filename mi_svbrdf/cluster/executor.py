@@ -287,8 +287,9 @@ class RayExecutor(Executor):
         if not ray.is_initialized():
             kw = dict(include_dashboard=False, log_to_driver=True, configure_logging=False,
                       runtime_env={"env_vars": dict(env or {})})
-            if address is None:
-                kw.update(num_cpus=num_cpus or os.cpu_count(), object_store_memory=object_store_memory)
+            if address is None:         # "local": a new instance, even if another runs here
+                kw.update(address="local", num_cpus=num_cpus or os.cpu_count(),
+                          object_store_memory=object_store_memory)
             else:
                 kw["address"] = address
             ray.init(**kw)
