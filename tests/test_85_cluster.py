@@ -161,10 +161,11 @@ def test02_without_ray_the_in_process_path_works_and_ray_says_how_to_install(sca
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert "pip install 'mi_svbrdf[cluster]'" in err and not (tmp_path / "c").exists()
-    for cmd in (["evaluate", "--ray"], ["generate", "--ray", "--out", str(tmp_path / "g")]):
+    for cmd in (["evaluate", "--ray", "--out", str(tmp_path / "e")],
+                ["generate", "--ray", "--out", str(tmp_path / "g")]):
         with pytest.raises(SystemExit) as e:
             main(cmd)
-        assert e.value.code == 2
+        assert e.value.code == 2 and not (tmp_path / cmd[-1]).exists()
 
 
 def test03_interrupted_batch_resumes_with_only_the_missing_units(scans, in_process, tmp_path):

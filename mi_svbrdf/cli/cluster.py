@@ -34,15 +34,28 @@ def unit_threads(a) -> int:
     return 1 if a.ray is not None else (os.cpu_count() or 1)
 
 
-def executor_from_args(a):
-    """The executor the command line asks for; ``--ray`` without Ray exits with status 2 and
-    the install command."""
-    from ..cluster.executor import RayMissing, make_executor
+def check_cluster_args(a):
+    """Refuse a bad ``--ray`` address, and ``--ray`` without Ray installed (exit status 2 with
+    the install command), before anything is written."""
+    from ..cluster.executor import RayMissing, import_ray
     if a.ray is None:
-        return make_executor(False, timeout=a.timeout)
+        return
     if not _ADDRESS.match(a.ray):
         raise ValueError(f"--ray {a.ray!r}: expected no value, 'auto', 'ray://host:port' or "
                          "'host:port' (put --ray after the positional arguments)")
+    try:
+        import_ray()
+    except RayMissing as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+def executor_from_args(a):
+    """The executor the command line asks for (see :func:`check_cluster_args`)."""
+    from ..cluster.executor import RayMissing, make_executor
+    if a.ray is None:
+        return make_executor(False, timeout=a.timeout)
+    check_cluster_args(a)
     try:
         return make_executor(a.ray, max_retries=a.max_retries, timeout=a.timeout,
                              ships_files=not a.shared_fs, env={"OMP_WAIT_POLICY": "PASSIVE"})

@@ -36,8 +36,9 @@ def cmd_evaluate(sub):
     add_cluster_args(p)
 
     def run(a):
-        from .cluster import executor_from_args, unit_threads
+        from .cluster import check_cluster_args, executor_from_args, unit_threads
         from ..io import guard
+        check_cluster_args(a)
         from ..synth.generate import is_set_folder, set_objects
         kw = dict(set=a.set, data=a.data, out=a.out, init=a.init, fig8=not a.no_fig8,
                   progress=not a.json, keep_maps=a.keep_maps)
