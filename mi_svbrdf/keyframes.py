@@ -20,7 +20,6 @@ Example::
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -28,6 +27,7 @@ from typing import Sequence
 import numpy as np
 
 from .imaging import luminance
+from .io.atomic import atomic_write
 
 NORMALIZATIONS = ("none", "l2", "log", "log_mean", "log_l2")
 """Feature normalisations of :class:`KeyframeConfig` (see its ``normalization`` field)."""
@@ -320,15 +320,4 @@ def plot_keyframes(result: KeyframeResult, lights, path, title: str | None = Non
     ax.set_title(title or f"{n} frames clustered into {k} groups")
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + path.stem + ".", suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, format="png")
-        from .io.guard import honour_umask
-        honour_umask(tmp, folder=False)              # mkstemp made it 0600
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))

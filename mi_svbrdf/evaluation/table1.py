@@ -25,14 +25,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ..io.atomic import write_text
+from ..io.atomic import atomic_write, write_text
 
 #: The paper's Table 1 (25 images).
 PAPER_TABLE1 = {
@@ -196,14 +195,9 @@ def compute_cell(scan, spec: dict, fc, mode: str, method: str = "latent", progre
 
 def _store_cell(cache: Path, out: dict):
     maps = out.pop("maps", None)
-    cache.parent.mkdir(parents=True, exist_ok=True)
     if maps is not None:
-        tmp = cache.with_name(cache.stem + ".maps.tmp.npz")
-        np.savez_compressed(tmp, **maps)
-        os.replace(tmp, cache.with_suffix(".npz"))
-    tmp = cache.with_suffix(".tmp")
-    tmp.write_text(json.dumps(out, indent=1, default=float))
-    os.replace(tmp, cache)
+        atomic_write(cache.with_suffix(".npz"), lambda tmp: np.savez_compressed(tmp, **maps))
+    write_text(cache, json.dumps(out, indent=1, default=float))
 
 
 def _compute_cell(scan_dir, spec, fc, mode, method, progress, keep_maps) -> dict:

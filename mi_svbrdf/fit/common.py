@@ -2,8 +2,6 @@
 checkpoints and the per-stage record."""
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -122,18 +120,10 @@ class Checkpoint:
     def save(self, iteration: int, arrays: dict, losses: list):
         if self.path is None:
             return
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".ckpt.", suffix=".npz", dir=self.path.parent)
-        os.close(fd)
-        try:
-            np.savez(tmp, __iteration__=np.int64(iteration), __losses__=np.asarray(losses, np.float64),
-                     **{k: np.asarray(v) for k, v in arrays.items()})
-            from ..io.guard import honour_umask
-            honour_umask(tmp, folder=False)          # mkstemp made it 0600
-            os.replace(tmp, self.path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        from ..io.atomic import atomic_write
+        atomic_write(self.path, lambda tmp: np.savez(
+            tmp, __iteration__=np.int64(iteration), __losses__=np.asarray(losses, np.float64),
+            **{k: np.asarray(v) for k, v in arrays.items()}))
 
     def load(self):
         """(iteration, arrays, losses) or None when there is no checkpoint."""

@@ -257,16 +257,12 @@ def material_to_tensor(m) -> torch.Tensor:
 
 def save_prior(model: SVBRDFAutoencoder, path, extra: dict | None = None) -> Path:
     """Save ``model`` (config + float32 weights + ``extra`` metadata) atomically to ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    from mi_svbrdf.io.atomic import atomic_write
     cfg = asdict(model.config)
     cfg["widths"] = list(cfg["widths"])
     state = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in model.state_dict().items()}
     payload = {"format": "mi_svbrdf.prior/1", "config": cfg, "state_dict": state, "extra": extra or {}}
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    tmp.replace(path)
-    return path
+    return atomic_write(path, lambda tmp: torch.save(payload, tmp))
 
 
 def load_checkpoint(path=None) -> dict:

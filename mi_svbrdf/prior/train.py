@@ -22,6 +22,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from mi_svbrdf.io.atomic import atomic_write
 from mi_svbrdf.prior.autoencoder import (AEConfig, SVBRDFAutoencoder, inverse_activate,
                                          material_to_tensor, save_prior, tensor_to_maps)
 from mi_svbrdf.prior.evaluate import PCABaseline, aggregate, reconstruction_metrics
@@ -208,14 +209,15 @@ def prior_loss(pred: torch.Tensor, target: torch.Tensor, cfg: TrainConfig) -> tu
 # --------------------------------------------------------------------------------------------
 
 def _loss_curve(history: dict, path: Path):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    from matplotlib.figure import Figure      # no pyplot: no global backend or figure state
+    fig = Figure(figsize=(11, 4))
+    axes = fig.subplots(1, 2)
     if history["train"]:
         s, l = zip(*history["train"])
         axes[0].plot(s, l, lw=0.8)
-    axes[0].set_xlabel("step"); axes[0].set_ylabel("training loss (EMA)"); axes[0].set_yscale("log")
+    axes[0].set_xlabel("step")
+    axes[0].set_ylabel("training loss (EMA)")
+    axes[0].set_yscale("log")
     if history["val"]:
         steps = [v["step"] for v in history["val"]]
         for k in ("diffuse_rmse", "specular_rmse", "roughness_rmse"):
@@ -224,12 +226,10 @@ def _loss_curve(history: dict, path: Path):
         ax2.plot(steps, [v["normal_deg"] for v in history["val"]], "k--", label="normal_deg")
         ax2.set_ylabel("n_d error (deg)")
         axes[1].legend(loc="upper right", fontsize=8)
-    axes[1].set_xlabel("step"); axes[1].set_ylabel("held-out RMSE")
+    axes[1].set_xlabel("step")
+    axes[1].set_ylabel("held-out RMSE")
     fig.tight_layout()
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    tmp.replace(path)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=100))
 
 
 def _recon_sheet(model, val: torch.Tensor, families: list[str], path: Path, count: int = 8):

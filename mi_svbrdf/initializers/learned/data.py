@@ -22,12 +22,12 @@ the ``benchmark`` set (``generate_set("benchmark", seed=0)`` uses ``object_seeds
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from mi_svbrdf.io.atomic import atomic_write
 from mi_svbrdf.render.camera import Camera
 
 TRAIN_POOL_SEED = 1000
@@ -162,10 +162,7 @@ def write_shard(cache_dir, pool_seed: int, shard: int, shard_size: int = 50,
     arrays["fov"] = np.array([s["fov"] for s in samples], np.float32)
     arrays["distance"] = np.array([s["distance"] for s in samples], np.float32)
     arrays["index"] = np.arange(shard * shard_size, (shard + 1) * shard_size)
-    tmp = out.with_suffix(".tmp.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, out)
-    return out
+    return atomic_write(out, lambda tmp: np.savez(tmp, **arrays))
 
 
 def load_pool(cache_dir, pool_seed: int, max_samples: int | None = None) -> dict:

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mi_svbrdf.io.atomic import atomic_write
+
 
 def benchmark_case(index: int, res: int = 128):
     """``(InitInputs, gt maps, name)`` of benchmark object ``index`` at ``res``.
@@ -137,14 +139,13 @@ def run_real(fov_deg: float = 60.0, config=None, folder=None) -> list:
 
 def real_sheet(path, results=None, config=None) -> Path:
     """Contact sheet PNG: per real photo, photo | base normal | depth | k_d | α | k_s."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure      # no pyplot: no global backend or figure state
     from mi_svbrdf.initializers.learned.data import camera_frame
     from mi_svbrdf.io.exr import linear_to_srgb
     results = results or run_real(config=config)
     cols = ["photo", "normal (camera)", "depth", "k_d", "α", "k_s"]
-    fig, axes = plt.subplots(len(results), len(cols), figsize=(1.5 * len(cols), 1.5 * len(results)))
+    fig = Figure(figsize=(1.5 * len(cols), 1.5 * len(results)))
+    axes = fig.subplots(len(results), len(cols))
     srgb = lambda a: np.clip(linear_to_srgb(np.clip(a, 0, 1).astype(np.float32)), 0, 1)
     for j, (name, img, r, cam) in enumerate(results):
         m = r.mask
@@ -166,8 +167,7 @@ def real_sheet(path, results=None, config=None) -> Path:
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=80))
     return path
 
 

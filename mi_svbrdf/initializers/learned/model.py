@@ -186,17 +186,13 @@ def prepare_input(image: np.ndarray, mask: np.ndarray, fov_deg: float) -> np.nda
 # ----------------------------------------------------------------------------------- weights
 def save_weights(model: InitNet, path, extra: dict | None = None, half: bool = True) -> Path:
     """Write a checkpoint (state dict in float16 with ``half``, config, extra info) atomically."""
-    import os
+    from mi_svbrdf.io.atomic import atomic_write
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     sd = {k: (v.half() if half and v.is_floating_point() else v).cpu()
           for k, v in model.state_dict().items()}
     ck = {"format": "mi_svbrdf.init_net/1", "config": asdict(model.config), "state_dict": sd,
           "extra": extra or {}}
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(ck, tmp)
-    os.replace(tmp, path)
-    return path
+    return atomic_write(path, lambda tmp: torch.save(ck, tmp))
 
 
 def load_checkpoint(path=None) -> dict:

@@ -31,6 +31,7 @@ from mi_svbrdf.initializers.learned.data import (TRAIN_POOL_SEED, VAL_POOL_SEED,
                                  expose, load_pool, write_shard)
 from mi_svbrdf.initializers.learned.model import (DEFAULT_WEIGHTS, InitNet, InitNetConfig, normalise_image,
                                   ray_slopes, save_weights)
+from mi_svbrdf.io.atomic import atomic_write
 
 
 @dataclass
@@ -196,9 +197,7 @@ def _to_rgb(a: np.ndarray) -> np.ndarray:
 
 def prediction_sheet(model: InitNet, pool: dict, path, count: int = 6, seed: int = 0) -> Path:
     """A PNG: per held-out sample, the input and ground truth against the predictions."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure      # no pyplot: no global backend or figure state
     rng = np.random.default_rng(seed)
     count = min(count, len(pool["image"]))
     x, tg = make_batch(pool, list(range(count)), rng, AugmentConfig(), flip=False)
@@ -207,7 +206,8 @@ def prediction_sheet(model: InitNet, pool: dict, path, count: int = 6, seed: int
         p = model(x)
     cols = ["input", "n_b gt", "n_b pred", "depth gt", "depth pred", "k_d gt", "k_d pred",
             "α gt", "α pred", "k_s gt", "k_s pred"]
-    fig, axes = plt.subplots(count, len(cols), figsize=(1.6 * len(cols), 1.6 * count))
+    fig = Figure(figsize=(1.6 * len(cols), 1.6 * count))
+    axes = fig.subplots(count, len(cols))
     axes = np.atleast_2d(axes)
     for j in range(count):
         m = tg["mask"][j, 0].numpy() > 0.5
@@ -232,17 +232,15 @@ def prediction_sheet(model: InitNet, pool: dict, path, count: int = 6, seed: int
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=90))
     return path
 
 
 def loss_curve(history: dict, path) -> Path:
     """A PNG of the training loss (and its terms) against steps, with validation points."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
+    from matplotlib.figure import Figure      # no pyplot: no global backend or figure state
+    fig = Figure(figsize=(10, 3.5))
+    ax = fig.subplots(1, 2)
     steps = np.asarray(history["step"])
     for k in ("total", "normal", "depth", "diffuse", "roughness", "specular"):
         v = np.asarray(history[k])
@@ -269,8 +267,7 @@ def loss_curve(history: dict, path) -> Path:
         ax[1].set_title("held-out")
     fig.tight_layout()
     path = Path(path)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=90))
     return path
 
 
