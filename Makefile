@@ -1,9 +1,11 @@
-.PHONY: setup demo test bench
+.PHONY: setup demo lint test bench
 setup:
 	./scripts/setup.sh
 # The main job on the bundled default.
 demo: setup
 	.venv/bin/mi-svbrdf demo --out out
+lint: setup
+	.venv/bin/ruff check .
 test: setup
 	.venv/bin/python -m pytest -q -rs tests
 bench: setup

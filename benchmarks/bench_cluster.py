@@ -78,7 +78,8 @@ def child(a) -> dict:
     else:
         import ray
         from ray.cluster_utils import Cluster
-        cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "object_store_memory": OBJECT_STORE // 2})
+        cluster = Cluster(initialize_head=True,
+                          head_node_args={"num_cpus": 1, "object_store_memory": OBJECT_STORE // 2})
         cluster.add_node(num_cpus=1, object_store_memory=OBJECT_STORE // 2)
         ray.init(address=cluster.address, runtime_env={"env_vars": env}, configure_logging=False)
         ex, threads = RayExecutor(cluster.address), 1
@@ -164,7 +165,8 @@ def main(argv=None):
 
 
 def write_md(s: dict, argv):
-    lines = ["| way | threads per unit | wall time | cells | mean cell time | Ray overhead per empty task | driver peak RSS |",
+    lines = ["| way | threads per unit | wall time | cells | mean cell time | Ray overhead per empty task "
+             "| driver peak RSS |",
              "|---|---|---|---|---|---|---|"]
     for w, r in s["ways"].items():
         e = r.get("empty_units")

@@ -60,7 +60,9 @@ def main(argv=None):
                          for k, v in stages.items())
         other = ", ".join(f"{k} {v:.1f} s" for k, v in res.seconds.items() if k not in stages)
         proj = out.get("projected_full_protocol_s")
-        body = f"""Command: `.venv/bin/python benchmarks/bench_fit.py --scan {a.scan} --iters {a.iters}{' --res ' + str(a.res) if a.res else ''} --write`
+        res_flag = f" --res {a.res}" if a.res else ""
+        cmd = f".venv/bin/python benchmarks/bench_fit.py --scan {a.scan} --iters {a.iters}{res_flag} --write"
+        body = f"""Command: `{cmd}`
 — {out['date']}, {out['machine']}, load average at the end {out['load_average']}.
 Scan `{a.scan}` ({out['frames']} frames, fitted at {out['res']}²), init `{a.init}`. Total {total:.1f} s ({other}).
 

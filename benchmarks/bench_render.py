@@ -10,8 +10,8 @@ Scene: 256², fov 60°, camera at distance 2, a sphere filling ~45% of the frame
 
 plus the first-iteration (JIT) time of (ii) — in this process, and in a fresh one with an empty
 Dr.Jit kernel cache — and the peak RSS. (i) and (ii) run the fitting loop's path:
-``DeferredRenderer.loss_grad`` (one frozen kernel, lights unrolled) and the fused Adam. ``--json`` prints one JSON object;
-``--write`` updates BENCHMARKS.md.
+``DeferredRenderer.loss_grad`` (one frozen kernel, lights unrolled) and the fused Adam.
+``--json`` prints one JSON object; ``--write`` updates BENCHMARKS.md.
 
     .venv/bin/python benchmarks/bench_render.py [--json] [--write] [--iters N]
 """
@@ -229,7 +229,8 @@ kernel over N·P lanes, reverse mode through scatter-adds) measured 49.7 / 67.7 
 | (i) this renderer, maps only | {res['maps_ms']:.1f} ms | ≤ 12 ms |
 | (ii) this renderer, maps + lights + intensity | {res['maps_lights_ms']:.1f} ms | ≤ 25 ms |
 | (iii) plain PyTorch, same model and loss | {res['torch_ms']:.1f} ms | (iii)/(ii) ≥ 4: {res['torch_over_ours']:.1f} |
-| (iv) mi.render per light (prb, 1 spp) | {res['mi_render_ms']:.0f} ms | (iv)/(ii) ≥ 15: {res['mi_render_over_ours']:.1f} |
+| (iv) mi.render per light (prb, 1 spp) | {res['mi_render_ms']:.0f} ms | \
+(iv)/(ii) ≥ 15: {res['mi_render_over_ours']:.1f} |
 | first iteration of (ii) (JIT), kernel cache warm | {res['first_iter_s']:.2f} s | ≤ 2 s |
 | first iteration of (ii), empty kernel cache (fresh process) | {res['first_iter_cold_s']:.2f} s | ≤ 2 s |
 | peak RSS after (i) + (ii) | {res['peak_rss_mb']:.0f} MB | ≤ 400 MB |

@@ -55,7 +55,8 @@ def today() -> str:
 def update_benchmarks_md(section: str, body: str):
     """Replace (or append) the section ``## {section}`` of BENCHMARKS.md with ``body``."""
     path = ROOT / "BENCHMARKS.md"
-    text = path.read_text() if path.exists() else "# Benchmarks\n\nMeasured numbers only, each with its command, date and machine.\n"
+    header = "# Benchmarks\n\nMeasured numbers only, each with its command, date and machine.\n"
+    text = path.read_text() if path.exists() else header
     block = f"## {section}\n\n{body.strip()}\n"
     pat = re.compile(rf"^## {re.escape(section)}\n.*?(?=^## |\Z)", re.S | re.M)
     if pat.search(text):

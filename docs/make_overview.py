@@ -14,7 +14,10 @@ from mi_svbrdf.io.result import load_result
 from mi_svbrdf.io.scan import load_scan
 
 
-def main(out_dir="out", dest=Path(__file__).resolve().parent / "overview.png"):
+DEST = Path(__file__).resolve().parent / "overview.png"
+
+
+def main(out_dir="out", dest=DEST):
     out_dir = Path(out_dir)
     scan = load_scan(out_dir / "scan")
     res = load_result(out_dir / "result")

@@ -114,7 +114,8 @@ def test04_eval_pdf_agrees_and_reciprocity(rng):
 
 #: The model as specified has no (1 − F) weighting of the diffuse lobe, so it is energy-conserving
 #: only away from grazing: with k_d + k_s = 1 the measured directional albedo stays ≤ 1 up to a
-#: view angle of 40° (1.002 at 45° for k_s = 0.04, α = 0.05) and exceeds it further towards grazing (e.g. 1.31 at 80° for k_s = 0.04, α = 0.05).
+#: view angle of 40° (1.002 at 45° for k_s = 0.04, α = 0.05) and exceeds it further towards grazing
+#: (e.g. 1.31 at 80° for k_s = 0.04, α = 0.05).
 ALBEDO_MAX_ANGLE_DEG = 40
 
 

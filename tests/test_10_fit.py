@@ -73,7 +73,8 @@ def test03_fit_writes_a_complete_result_atomically(scan48, tmp_path):
     res, _ = run_fit(scan48, out, no_latent(), progress=False, quiet=True)
     for k in MAP_FILES:
         assert (out / f"{k}.exr").is_file()
-    for f in ("lights.json", "lights.xml", "loss.png", "scene.xml", "summary.json", "sheet.png", "mask.png", "object.ply"):
+    for f in ("lights.json", "lights.xml", "loss.png", "scene.xml", "summary.json", "sheet.png", "mask.png",
+              "object.ply"):
         assert (out / f).is_file(), f
     assert len(list((out / "renders").glob("*.png"))) == 25 and list((out / "relit").glob("*.png"))
     lj = json.loads((out / "lights.json").read_text())
@@ -119,7 +120,10 @@ def test05_interrupted_fit_resumes_from_its_checkpoint(scan48, tmp_path, monkeyp
         assert int(f["__iteration__"]) == 40
     monkeypatch.setattr(optim.Adam, "step", real_step)
     calls["n"] = 0
-    monkeypatch.setattr(optim.Adam, "step", lambda self, keys=None, grads=None: (calls.__setitem__("n", calls["n"] + 1), real_step(self, keys, grads))[1])
+    def counted_step(self, keys=None, grads=None):
+        calls["n"] += 1
+        return real_step(self, keys, grads)
+    monkeypatch.setattr(optim.Adam, "step", counted_step)
     res, _ = run_fit(scan48, out, no_latent(), resume=True, progress=False, quiet=True)
     assert calls["n"] == 20, "resume must run only the remaining 20 iterations"
     assert res.records[0].iterations == 60 and out.is_dir() and not state.exists()
@@ -131,7 +135,8 @@ def test06_classic_baseline_stops_when_the_loss_stalls(scan48):
     res = fit_scan(scan, cfg, progress=False, method="classic")
     rec = res.records[0]
     assert rec.name == "classic" and 100 <= rec.iterations < 3000
-    np.testing.assert_allclose(res.maps["detail_normal"][res.mask], np.tile([0, 0, 1.0], (res.mask.sum(), 1)), atol=1e-6)
+    np.testing.assert_allclose(res.maps["detail_normal"][res.mask], np.tile([0, 0, 1.0], (res.mask.sum(), 1)),
+                               atol=1e-6)
 
 
 def test07_key_frames_pick_k_of_the_dense_frames(dense48):

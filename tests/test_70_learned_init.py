@@ -187,7 +187,7 @@ def test07_real_photos():
     from mi_svbrdf.initializers.learned.evaluate import run_real
     results = run_real()
     assert len(results) == 12
-    for name, img, r, cam in results:
+    for name, _img, r, cam in results:
         m = r.mask
         for k in ("depth", "positions", "base_normal", "diffuse", "specular", "roughness"):
             assert np.isfinite(getattr(r, k)).all(), (name, k)

@@ -248,7 +248,7 @@ def test06_texture_set_files_and_conventions(result, glb, tmp_path):
     out = tmp_path / "tex"
     export(result, out, "textures")
     meta = json.loads((out / "material.json").read_text())
-    for name, spec in meta["files"].items():
+    for name in meta["files"]:
         assert (out / name).is_file(), name
     assert meta["files"]["base_color.png"]["colorspace"] == "sRGB"
     assert meta["files"]["roughness.png"]["colorspace"] == "linear"

@@ -101,7 +101,7 @@ def _load_file(name: str, filename: str) -> np.ndarray:
 def _map_from_props(props, name: str):
     """Read map ``name`` from the plugin properties as an (H, W, C) numpy array (or None)."""
     C = _CHANNELS[name]
-    if not name in props:
+    if name not in props:
         return None if name == "base_normal" else np.float32(_DEFAULTS[name]).reshape(1, 1, C)
     t = props.type(name)
     T = mi.Properties.Type

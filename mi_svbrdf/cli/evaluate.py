@@ -4,7 +4,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from ..evaluation.table1 import EvalConfig, failed_markdown, init_rows, init_rows_markdown, run_evaluation, table_markdown
+from ..evaluation.table1 import (EvalConfig, failed_markdown, init_rows, init_rows_markdown, run_evaluation,
+                                 table_markdown)
 from ..io.atomic import write_text
 from .common import setup, threads_arg
 

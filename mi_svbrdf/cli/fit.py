@@ -69,7 +69,8 @@ def add_fit_args(p):
                help="pick K key frames by k-means (default: use every frame)")
     p.add_argument("--known-lights", action="store_true", help="use the scan's light positions (fixed)")
     p.add_argument("--iters", default="6000,1000", metavar="LATENT,REFINE", type=iters_type,
-                   help=f"iterations of the latent and refinement stages (default 6000,1000; allowed: each in [0, {MAX_ITERS}])")
+                   help="iterations of the latent and refinement stages "
+                        f"(default 6000,1000; allowed: each in [0, {MAX_ITERS}])")
     number_arg(p, "--res", lo=8, hi=16384, default=None, metavar="R",
                help="fit at width R; must divide the scan's width (never rounded)")
     p.add_argument("--init", default="auto",

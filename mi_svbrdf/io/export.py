@@ -197,8 +197,10 @@ def build_export(result_dir, config: ExportConfig | None = None):
     row = np.floor(uv_c[:, 1] * H).astype(np.int64)
     inside = (col >= 0) & (col < W) & (row >= 0) & (row < H)
     grown = mask.copy()
-    grown[1:] |= mask[:-1]; grown[:-1] |= mask[1:]
-    grown[:, 1:] |= grown[:, :-1].copy(); grown[:, :-1] |= grown[:, 1:].copy()
+    grown[1:] |= mask[:-1]
+    grown[:-1] |= mask[1:]
+    grown[:, 1:] |= grown[:, :-1].copy()
+    grown[:, :-1] |= grown[:, 1:].copy()
     vis &= inside
     vis[inside] &= grown[row[inside], col[inside]]
     keep = seen | vis

@@ -73,7 +73,7 @@ def honour_umask_tree(root) -> Path:
     """:func:`honour_umask` on ``root`` and everything below it (links are left alone)."""
     root = Path(root)
     mask = umask()
-    for dirpath, dirnames, filenames in os.walk(root):
+    for dirpath, _dirnames, filenames in os.walk(root):
         os.chmod(dirpath, 0o777 & ~mask)
         for f in filenames:
             p = os.path.join(dirpath, f)
