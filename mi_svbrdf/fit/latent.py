@@ -29,7 +29,7 @@ class LatentConfig(StageConfig):
     as in the paper; with the plain lr of 1e-3, z moves by less than one std in 1500
     iterations."""
     threads: int = 0
-    """torch intra-op threads (0: leave torch's setting)."""
+    """torch intra-op threads during the stage (0: leave torch's setting); restored afterwards."""
     decode_crop: bool = True
     """Optimise and decode only the cells of z within the decoder's reach
     (:meth:`SVBRDFAutoencoder.decoder_reach`) of the object's bounding box. Object pixels decode
@@ -81,11 +81,15 @@ def latent_stage(problem: FitProblem, model, maps_img: dict, lights: np.ndarray,
 
     Returns (SVBRDFMaps of the object pixels, lights (N, 3), intensity, StageRecord, z).
     """
+    from ..threads import torch_threads
+    cfg = config or LatentConfig()
+    with torch_threads(cfg.threads):
+        return _latent_stage(problem, model, maps_img, lights, cfg, progress, checkpoint)
+
+
+def _latent_stage(problem, model, maps_img, lights, cfg: LatentConfig, progress, checkpoint):
     import torch
     from ..prior.bridge import VisibilityHolder, make_render_loss
-    cfg = config or LatentConfig()
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
     gb = problem.gbuffer
     H, W = gb.mask.shape
     z0, (ph, pw) = encode_maps(model, maps_img, gb.mask)

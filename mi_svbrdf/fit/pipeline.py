@@ -54,7 +54,7 @@ class FitConfig:
     refine: RefineConfig = field(default_factory=RefineConfig)
     """Refinement settings (``iterations=0`` skips it)."""
     classic: ClassicConfig = field(default_factory=ClassicConfig)
-    """Classic baseline settings (used by :func:`fit_classic`)."""
+    """Classic baseline settings (used by ``fit_scan(..., method="classic")``)."""
     collocated_frame: bool = True
     """Also fit the collocated image I_col, as one more frame whose light is known and fixed at
     the camera centre. The paper uses I_col for the initialisation only; in the loss it pins the
@@ -194,12 +194,12 @@ def prepare_inputs(scan: Scan, config: FitConfig) -> FitInputs:
 def initialise(inputs: FitInputs, config: FitConfig):
     """(scene, InitResult, geometry arrays) for the chosen initializer."""
     from ..render.geometry import depth_to_mesh_arrays
-    from ..initializers.builtin import INITIALIZERS, InitInputs
+    from ..initializers import INITIALIZERS, InitInputs
     scan, cam = inputs.scan, inputs.camera
     name = config.init
     has_geo = scan.mesh is not None or scan.depth is not None
     if name == "auto":
-        name = "geometry" if has_geo else ("learned" if "learned" in INITIALIZERS else "image")
+        name = "geometry" if has_geo else "learned"
     if name not in INITIALIZERS:
         raise ValueError(f"--init {name!r}: unknown initializer; known: {sorted(INITIALIZERS)}")
     ii = InitInputs(collocated=inputs.collocated, camera=cam, mask=inputs.mask,
@@ -338,49 +338,34 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
     opt_lights = not cfg.known_lights
     opt_I = scan.intensity is None
     ck = lambda name: Checkpoint(Path(state_dir) / f"ckpt_{name}.npz") if state_dir is not None else None
-    if method == "latent":
-        # ---- latent stage
-        if cfg.latent.iterations > 0:
-            t = time.time()
-            st = _load_stage(state_dir, "latent")
-            if st is None:
-                from ..prior.autoencoder import load_prior
-                model = load_prior(cfg.prior)
-                lc = LatentConfig(**{**asdict(cfg.latent), "optimize_lights": opt_lights and cfg.latent.optimize_lights,
-                                     "optimize_intensity": opt_I})
-                maps, lights, intensity, rec, _ = _latent(problem, model, init_maps, lights, lc,
-                                                          progress, ck("latent"))
-                _save_stage(state_dir, "latent", gb, maps, lights, intensity, rec)
-            else:
-                maps, lights, intensity, rec = st
-            records.append(rec)
-            seconds["latent"] = time.time() - t
-        # ---- refinement
-        if cfg.refine.iterations > 0:
-            t = time.time()
-            st = _load_stage(state_dir, "refine")
-            if st is None:
-                rc = RefineConfig(**{**asdict(cfg.refine), "optimize_lights": opt_lights and cfg.refine.optimize_lights,
-                                     "optimize_intensity": opt_I})
-                maps, lights, intensity, rec = refine(problem, maps, lights, rc, progress,
-                                                      ck("refine"), intensity=intensity)
-                _save_stage(state_dir, "refine", gb, maps, lights, intensity, rec)
-            else:
-                maps, lights, intensity, rec = st
-            records.append(rec)
-            seconds["refine"] = time.time() - t
-    else:
+    def stage(name, run, settings):
+        """Run one stage, or reuse its result from ``state_dir``; ``settings`` is its config."""
+        nonlocal maps, lights, intensity
         t = time.time()
-        st = _load_stage(state_dir, "classic")
+        st = _load_stage(state_dir, name)
         if st is None:
-            cc = ClassicConfig(**{**asdict(cfg.classic), "optimize_lights": opt_lights and cfg.classic.optimize_lights,
+            c = type(settings)(**{**asdict(settings), "optimize_lights": opt_lights and settings.optimize_lights,
                                   "optimize_intensity": opt_I})
-            maps, lights, intensity, rec = classic(problem, maps, lights, cc, progress, ck("classic"))
-            _save_stage(state_dir, "classic", gb, maps, lights, intensity, rec)
-        else:
-            maps, lights, intensity, rec = st
+            st = run(c, ck(name))
+            _save_stage(state_dir, name, gb, *st)
+        maps, lights, intensity, rec = st
         records.append(rec)
-        seconds["classic"] = time.time() - t
+        seconds[name] = time.time() - t
+
+    if method == "latent":
+        if cfg.latent.iterations > 0:
+            from .latent import latent_stage
+
+            def run_latent(c, checkpoint):
+                from ..prior.autoencoder import load_prior
+                return latent_stage(problem, load_prior(cfg.prior), init_maps, lights, c, progress, checkpoint)[:4]
+            stage("latent", run_latent, cfg.latent)
+        if cfg.refine.iterations > 0:
+            stage("refine", lambda c, checkpoint: refine(problem, maps, lights, c, progress, checkpoint,
+                                                         intensity=intensity), cfg.refine)
+    else:
+        stage("classic", lambda c, checkpoint: classic(problem, maps, lights, c, progress, checkpoint),
+              cfg.classic)
     lights = np.asarray(lights, np.float64)[:n_frames]          # without the collocated flash
     for rec in records:
         rec.lights = [np.asarray(x)[:n_frames] for x in rec.lights]
@@ -390,10 +375,3 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
                      frame_files=inputs.frame_files, frame_indices=inputs.frame_indices,
                      records=records, seconds=seconds, geometry=geometry, frames=inputs.frames,
                      config=cfg.to_dict())
-
-
-def _latent(problem, model, init_maps, lights, lc, progress, checkpoint):
-    from .latent import latent_stage
-    maps, lights, intensity, rec, _ = latent_stage(problem, model, init_maps, lights, lc, progress,
-                                                   checkpoint)
-    return maps, lights, intensity, rec, None

@@ -45,9 +45,10 @@ class ClassicConfig(RefineConfig):
 
 def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_maps, cfg,
          name: str, lights_key_known, progress: bool, checkpoint: Checkpoint | None,
-         stop=None, renames: dict | None = None) -> tuple:
+         stop=None, renames: dict | None = None, intensity: float | None = None) -> tuple:
     """The Adam loop both stages share. ``renames`` maps a parameter name to the renderer
-    parameter (:data:`mi_svbrdf.render.deferred.GRAD_KEYS`) that carries its gradient."""
+    parameter (:data:`mi_svbrdf.render.deferred.GRAD_KEYS`) that carries its gradient;
+    ``intensity`` is the flash intensity when it is not optimised (default the problem's)."""
     import drjit as dr
     import mitsuba as mi
     r, target = problem.renderer, problem.target
@@ -61,7 +62,7 @@ def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_
                              "m": {k[2:]: v for k, v in arrays.items() if k.startswith("m_")},
                              "v": {k[2:]: v for k, v in arrays.items() if k.startswith("v_")}})
     lights_of = lambda: opt["lights"] if "lights" in opt.params else lights_key_known
-    known_intensity = dr.opaque(mi.Float, problem.intensity)
+    known_intensity = dr.opaque(mi.Float, problem.intensity if intensity is None else intensity)
     intensity_of = lambda: opt["intensity"] if "intensity" in opt.params else known_intensity
     vis = problem.visibility(np.asarray(lights_of()).T)
     renames = dict(renames or {})
@@ -109,22 +110,22 @@ def refine(problem: FitProblem, maps: SVBRDFMaps, lights: np.ndarray, config: Re
            progress: bool = True, checkpoint: Checkpoint | None = None, intensity: float | None = None):
     """Per-pixel refinement. Returns (maps, lights (N, 3), intensity, StageRecord)."""
     cfg = config or RefineConfig()
-    if intensity is not None:
-        problem.intensity = float(intensity)
+    I0 = problem.intensity if intensity is None else float(intensity)     # the problem is not changed
     params = dict(maps.items())
     L = as_points(lights)
     if cfg.optimize_lights:
         params["lights"] = L
     if cfg.optimize_intensity:
         import mitsuba as mi
-        params["intensity"] = mi.Float(problem.intensity)
+        params["intensity"] = mi.Float(I0)
     project = {"diffuse": clamp01, "specular": clamp01, "roughness": clamp_alpha,
                "detail_normal": unit_up, "base_normal": unit, "intensity": clamp_positive}
     lr_scale = {"lights": cfg.light_lr_scale}
     make = lambda o: SVBRDFMaps(o["diffuse"], o["specular"], o["roughness"], o["detail_normal"], o["base_normal"])
-    opt, rec = _run(problem, params, project, lr_scale, make, cfg, "refine", L, progress, checkpoint)
+    opt, rec = _run(problem, params, project, lr_scale, make, cfg, "refine", L, progress, checkpoint,
+                    intensity=I0)
     out_lights = np.asarray(opt["lights"]).T.copy() if cfg.optimize_lights else np.asarray(lights)
-    I = float(opt["intensity"][0]) if cfg.optimize_intensity else problem.intensity
+    I = float(opt["intensity"][0]) if cfg.optimize_intensity else I0
     return make(opt), out_lights, I, rec
 
 

@@ -78,7 +78,7 @@ class TrainConfig:
     w_mse: float = 4.0
     """Weight of an MSE term over all albedo/alpha channels (the metrics are RMSEs)."""
     threads: int = 2
-    """torch.set_num_threads."""
+    """torch intra-op threads while training (the caller's count is restored afterwards)."""
     checkpoint_every_s: float = 120.0
     """Seconds between checkpoints."""
     val_count: int = 24
@@ -256,11 +256,18 @@ def _validate(model, val: torch.Tensor) -> dict:
 
 
 def train_prior(cfg: TrainConfig) -> dict:
-    """Train an auto-encoder per ``cfg``; returns a summary dict (also written as JSON)."""
+    """Train an auto-encoder per ``cfg``; returns a summary dict (also written as JSON).
+
+    Runs with ``cfg.threads`` torch threads; the caller's count is restored afterwards."""
+    from mi_svbrdf.threads import torch_threads
+    with torch_threads(cfg.threads):
+        return _train_prior(cfg)
+
+
+def _train_prior(cfg: TrainConfig) -> dict:
     from tqdm import tqdm
     from mi_svbrdf.synth.materials import FAMILIES, generate_material
 
-    torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     out, log_dir = Path(cfg.out), Path(cfg.log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)

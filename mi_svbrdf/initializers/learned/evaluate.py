@@ -70,43 +70,6 @@ def evaluate(indices, res: int = 128, inits=("learned", "image"), configs: dict 
     return {"res": res, "objects": rows, "mean": mean}
 
 
-def heldout_rows(cache, configs: dict, count: int = 20, seed: int = 0) -> dict:
-    """Mean Init figures of ``learned`` configurations on cached held-out samples.
-
-    ``configs`` maps a label to a :class:`~mi_svbrdf.initializers.learned.initializer.LearnedInitConfig`. Each
-    sample of the validation pool (``VAL_POOL_SEED``, never trained on) is exposed once (fixed
-    seed) and given with its mask and its true flash intensity, like a benchmark scan; used to
-    choose inference options without looking at the benchmark.
-    """
-    from mi_svbrdf.initializers.builtin import InitInputs
-    from mi_svbrdf.initializers.learned.data import (VAL_POOL_SEED, AugmentConfig, camera_frame, expose,
-                                     load_pool)
-    from mi_svbrdf.initializers.learned.initializer import init_learned
-    from mi_svbrdf.render.camera import Camera
-    pool = load_pool(cache, VAL_POOL_SEED, count)
-    rng = np.random.default_rng(seed)
-    cases = []
-    for i in range(len(pool["image"])):
-        img = pool["image"][i].astype(np.float32) * float(pool["scale"][i])
-        m = pool["mask"][i] > 0
-        x, inten = expose(img, m.astype(np.float32), rng, AugmentConfig(), return_intensity=True)
-        res = img.shape[0]
-        cam = Camera(float(pool["fov"][i]), res, res, (0.0, 0.0, float(pool["distance"][i])),
-                     (0.0, 0.0, 0.0), (0.0, 1.0, 0.0))
-        R = camera_frame(cam)
-        gt = {"diffuse": pool["diffuse"][i].astype(np.float32),
-              "specular": pool["specular"][i].astype(np.float32),
-              "roughness": pool["roughness"][i].astype(np.float32),
-              "normal": pool["normal_full"][i].astype(np.float32) @ R}
-        cases.append((InitInputs(x, cam, mask=m, intensity=inten), gt, m))
-    out = {}
-    for label, cfg in configs.items():
-        rows = [init_metrics(init_learned(ii, cfg), gt, m) for ii, gt, m in cases]
-        out[label] = {c: float(np.mean([r[c] for r in rows]))
-                      for c in ("diff", "rou", "spe", "nrm")}
-    return out
-
-
 # ----------------------------------------------------------------------------------- real photos
 #: The shipped real collocated photos (``Ninput.png`` + ``Nmask.png``, see their SOURCES.md).
 REAL_DIR = Path(__file__).resolve().parents[3] / "data" / "real_flash"

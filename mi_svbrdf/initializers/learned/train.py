@@ -85,7 +85,7 @@ class InitTrainConfig:
     val_every_s: float = 300.0
     """Seconds between validation passes (and checkpoints)."""
     threads: int = 1
-    """``torch.set_num_threads``."""
+    """torch intra-op threads while training (the caller's count is restored afterwards)."""
     progress: bool = True
     """Show a tqdm progress bar."""
 
@@ -285,9 +285,16 @@ def ensure_cache(cfg: InitTrainConfig, progress: bool = True):
 
 
 def train_init(cfg: InitTrainConfig) -> dict:
-    """Train the network on the cached pool; returns a summary (also in ``history.json``)."""
+    """Train the network on the cached pool; returns a summary (also in ``history.json``).
+
+    Runs with ``cfg.threads`` torch threads; the caller's count is restored afterwards."""
+    from mi_svbrdf.threads import torch_threads
+    with torch_threads(int(cfg.threads)):
+        return _train_init(cfg)
+
+
+def _train_init(cfg: InitTrainConfig) -> dict:
     from tqdm import tqdm
-    torch.set_num_threads(int(cfg.threads))
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     pool = load_pool(cfg.cache, TRAIN_POOL_SEED, cfg.samples)
