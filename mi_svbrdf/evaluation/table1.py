@@ -26,7 +26,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -213,11 +213,8 @@ def _compute_cell(scan_dir, spec, fc, mode, method, progress, keep_maps) -> dict
         row["light"] = None
     init_row = None
     if mode in ("Opt_1", "Opt_2"):
-        saved = res.maps
-        res.maps = res.init_maps
-        init_row = result_errors(res, scan)
+        init_row = result_errors(replace(res, maps=res.init_maps), scan)   # the Init row: same fit, initial maps
         init_row["light"] = None
-        res.maps = saved
     out = {"row": row, "init": init_row, "seconds": time.time() - t, "fit_seconds": res.seconds,
            "lights_curve": _light_curve(res, scan.lights()), "spec": spec,
            "frame_indices": list(map(int, res.frame_indices))}
