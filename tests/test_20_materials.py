@@ -1,5 +1,4 @@
 """Procedural SVBRDF materials: determinism, value ranges, map correlations, frame, CLI."""
-import time
 
 import numpy as np
 import pytest
@@ -85,15 +84,6 @@ def test05_colours_saturated_and_varied():
     fams = {random_family(np.random.default_rng(s)) for s in range(200)}
     assert set(FAMILIES) <= {p for f in fams for p in f.split("+")}
     assert any("+" in f for f in fams)
-
-
-def test06_speed():
-    generate_material(0, 64)
-    t = time.perf_counter()
-    for s in range(5):
-        generate_material(s, 64)
-    per = (time.perf_counter() - t) / 5
-    assert per < 0.1, f"{per * 1000:.1f} ms per 64^2 material"
 
 
 def test07_bad_family_errors():

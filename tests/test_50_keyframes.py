@@ -124,12 +124,31 @@ def test05_mask_restricts_the_features(frames):
         select_keyframes(frames, k=2, config=cfg, mask=np.zeros((48, 48), bool))
 
 
+def _hue_bins(path) -> int:
+    """6°-wide hue bins holding at least 20 saturated, not dark pixels of a PNG."""
+    import cv2
+    img = cv2.imread(str(path))
+    assert img is not None, path
+    hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)                        # H in 0..179 (2° steps)
+    h = hsv[..., 0][(hsv[..., 1] > 128) & (hsv[..., 2] > 64)].astype(int) // 3
+    return int((np.unique(h, return_counts=True)[1] >= 20).sum())
+
+
 def test06_plot_keyframes(frames, tmp_path):
+    import dataclasses
+    import warnings
+
     import cv2
     res = select_keyframes(frames, k=25)
     out = plot_keyframes(res, LIGHTS, tmp_path / "fig7.png")
     img = cv2.imread(str(out))
     assert img is not None and img.shape[0] > 300 and img.shape[1] > 300
-    assert len(np.unique(img.reshape(-1, 3), axis=0)) > 25            # coloured clusters drawn
+    # one colour per cluster: 25 clusters fill >= 20 hue bins (measured 28, 2026-12-15), while
+    # the same plot with every frame in one cluster fills <= 2 (measured 1)
+    assert _hue_bins(out) >= 20
+    one = dataclasses.replace(res, labels=np.zeros_like(res.labels))
+    with warnings.catch_warnings():                                  # empty clusters: NaN centres
+        warnings.simplefilter("ignore", RuntimeWarning)
+        assert _hue_bins(plot_keyframes(one, LIGHTS, tmp_path / "one.png")) <= 2
     with pytest.raises(ValueError, match=r"\(400, 3\)"):
         plot_keyframes(res, LIGHTS[:10], tmp_path / "bad.png")

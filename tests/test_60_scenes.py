@@ -91,7 +91,15 @@ def test05_result_relight_env_and_area_light_under_path(result_dir):
     # the area light alone (no environment) still lights the object
     _, img_area = _render("result_relight_env.xml", spp=8, result=str(result_dir), env_scale=0.0)
     _check(img_area)
-    assert img_area.mean() < img.mean()
+    # env_scale and area_radiance drive the only two lights, and light adds: with the same
+    # sampler seed the full image is the sum of the two one-light images (measured: mean
+    # relative difference 7.7e-9, largest 4.5e-8, 2026-12-15), and with both at 0 it is black
+    _, img_env = _render("result_relight_env.xml", spp=8, result=str(result_dir), area_radiance=0.0)
+    _, dark = _render("result_relight_env.xml", spp=8, result=str(result_dir), env_scale=0.0,
+                      area_radiance=0.0)
+    assert np.abs(img - img_env - img_area).mean() < 1e-5 * img.mean()
+    assert np.abs(img_area).mean() > 0.01 * img.mean()                # measured 0.030
+    assert dark.max() == 0.0
 
 
 def test06_result_relight_from_another_view(result_dir):
