@@ -7,6 +7,17 @@ from __future__ import annotations
 
 import numpy as np
 
+# ------------------------------------------------------------------------------ saturation
+#: A linear pixel value at or above this (any channel) is saturated for the fit: such pixels are
+#: left out of the loss and of the light search.
+SATURATION_LINEAR = 0.99
+#: A captured 8-bit (sRGB-encoded) value at or above this fraction of the scale (any channel) is
+#: clipped: 0.99 of 255 is levels 253-255.
+SATURATION_8BIT = 0.99
+#: :data:`SATURATION_8BIT` in linear units, for images already linearised:
+#: ``srgb_to_linear(0.99)`` = 0.97720, used as 0.977 by the initializers since they were written.
+SATURATION_8BIT_LINEAR = 0.977
+
 #: Rec. 709 luminance weights of linear RGB.
 LUMINANCE = (0.2126, 0.7152, 0.0722)
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..imaging import area_downsample
+from ..imaging import SATURATION_LINEAR, area_downsample
 from ..render import Camera, DeferredRenderer, SVBRDFMaps, trace_gbuffer
 
 
@@ -118,7 +118,7 @@ def search_lights(scene, camera: Camera, images: np.ndarray, maps_img: dict, int
     r = DeferredRenderer(scene, gb)
     N, P = imgs.shape[0], gb.count
     obs = imgs.reshape(N, -1, 3)[:, gb.index, :]                       # (N, P, 3)
-    weight = (obs.max(-1) < 0.99).astype(np.float32)                  # unsaturated
+    weight = (obs.max(-1) < SATURATION_LINEAR).astype(np.float32)     # unsaturated
     dbar = float(mean_depth if mean_depth is not None else gb.depth_np()[gb.mask].mean())
     left, up, fwd = camera.axes()
     basis = np.stack([left, up, fwd])                                 # rows

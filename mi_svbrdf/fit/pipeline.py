@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import interrupts
-from ..imaging import area_downsample
+from ..imaging import SATURATION_LINEAR, area_downsample
 from ..io.scan import Scan, ScanError
 from ..keyframes import KeyframeConfig
 from ..render import Camera, SVBRDFMaps, load_geometry, trace_gbuffer
@@ -60,7 +60,7 @@ class FitConfig:
     the camera centre. The paper uses I_col for the initialisation only; in the loss it pins the
     overall brightness of the maps, which otherwise trades off against the distance of the
     unknown lights (I/d²)."""
-    saturation: float = 0.99
+    saturation: float = SATURATION_LINEAR
     """A frame pixel with any channel at or above this is saturated (excluded from the loss)."""
 
     def to_dict(self) -> dict:

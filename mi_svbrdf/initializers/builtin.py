@@ -45,7 +45,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..imaging import luminance
+from ..imaging import SATURATION_8BIT_LINEAR, luminance
 from ..render.camera import Camera
 from ..segment import fill_holes, largest_component, mask_from_collocated  # noqa: F401  (re-exported)
 
@@ -72,7 +72,7 @@ class MaterialInitConfig:
     """Initial constant k_s (all three channels)."""
     roughness: float = 0.4
     """Initial constant GGX α."""
-    saturation_level: float = 0.977
+    saturation_level: float = SATURATION_8BIT_LINEAR
     """A linear I_col value at or above this in any channel counts as saturated (0.99 of the
     8-bit sRGB scale); used when the caller passes no saturation mask."""
     inpaint_saturated: bool = True

@@ -41,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..imaging import SATURATION_8BIT
 from . import guard
 from .exr import ImageError, linear_to_srgb, srgb_to_linear, swap_in_dir
 from .video import (VIDEO_EXTENSIONS, ExposureCheckConfig, VideoError, check_exposure_locked,
@@ -74,7 +75,7 @@ class CaptureConfig:
     """Keep every ``step``-th frame of the video or folder."""
     max_frames: int | None = None
     """Keep at most this many frames (after ``step``). None: all."""
-    saturation_level: float = 0.99
+    saturation_level: float = SATURATION_8BIT
     """A pixel with any channel at or above this fraction of the 8-bit scale is saturated; it is
     written as white so that the fit excludes it (see the module docstring)."""
     mask_threshold: float | None = None
@@ -166,12 +167,12 @@ def read_ldr8(path, what: str = "image") -> np.ndarray:
     return np.ascontiguousarray(img[..., :3][..., ::-1])
 
 
-def saturated_8bit(img: np.ndarray, level: float = 0.99) -> np.ndarray:
+def saturated_8bit(img: np.ndarray, level: float = SATURATION_8BIT) -> np.ndarray:
     """``(H, W)`` bool: any channel of the uint8 image at or above ``level`` of 255."""
     return (np.asarray(img) >= level * 255.0 - 1e-6).any(axis=-1)
 
 
-def prepare_8bit(img: np.ndarray, level: float = 0.99, size: tuple | None = None) -> tuple:
+def prepare_8bit(img: np.ndarray, level: float = SATURATION_8BIT, size: tuple | None = None) -> tuple:
     """``(encoded uint8 (H', W', 3), saturated (H', W') bool)`` of one uint8 sRGB image.
 
     With ``size=(width, height)`` the image is resized in linear space (area filter); a resized
@@ -204,6 +205,15 @@ def _write_png8(path: Path, rgb: np.ndarray) -> None:
 
 
 # ------------------------------------------------------------------------------ frame sources
+def _check_video(source: Path):
+    """CaptureError unless ``source`` is an existing file with a video suffix."""
+    if not source.exists():
+        raise CaptureError(f"video {source}: file not found")
+    if not is_video_path(source):
+        raise CaptureError(f"{source}: neither a folder of photos nor a video "
+                           f"({', '.join(VIDEO_EXTENSIONS)})")
+
+
 def _iter_source(source: Path, step: int, max_frames: int | None):
     """``(name, uint8 (H, W, 3))`` of the kept frames of a video or photo folder."""
     if source.is_dir():
@@ -217,11 +227,7 @@ def _iter_source(source: Path, step: int, max_frames: int | None):
         for f in files:
             yield f.name, read_ldr8(f, "frame")
         return
-    if not source.exists():
-        raise CaptureError(f"video {source}: file not found")
-    if not is_video_path(source):
-        raise CaptureError(f"{source}: neither a folder of photos nor a video "
-                           f"({', '.join(VIDEO_EXTENSIONS)})")
+    _check_video(source)
     try:
         for number, enc in iter_video_frames(source, step=step, max_frames=max_frames,
                                              linearize=False):
@@ -241,11 +247,7 @@ def count_frames(source, step: int = 1, max_frames: int | None = None) -> int:
         except ImageError as e:
             raise CaptureError(f"frames: {e}") from None
     else:
-        if not source.exists():
-            raise CaptureError(f"video {source}: file not found")
-        if not is_video_path(source):
-            raise CaptureError(f"{source}: neither a folder of photos nor a video "
-                               f"({', '.join(VIDEO_EXTENSIONS)})")
+        _check_video(source)
         try:
             n = video_frame_count(source, exact=True)
         except VideoError as e:

@@ -48,15 +48,21 @@ def read_exr(path, channels: int | None = 3) -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
-def write_exr(path, arr) -> Path:
-    """Write ``arr`` ((H, W), (H, W, 1) or (H, W, 3)) as a float32 RGB EXR, atomically."""
-    import OpenEXR
-    path = Path(path)
+def _as_rgb(arr) -> np.ndarray:
+    """float32 ``(H, W, C)`` from ``(H, W)``, one channel replicated to three."""
     a = np.asarray(arr, dtype=np.float32)
     if a.ndim == 2:
         a = a[..., None]
     if a.shape[-1] == 1:
         a = np.repeat(a, 3, axis=-1)
+    return a
+
+
+def write_exr(path, arr) -> Path:
+    """Write ``arr`` ((H, W), (H, W, 1) or (H, W, 3)) as a float32 RGB EXR, atomically."""
+    import OpenEXR
+    path = Path(path)
+    a = _as_rgb(arr)
     if a.ndim != 3 or a.shape[-1] != 3:
         raise ImageError(f"{path}: cannot write array of shape {a.shape} as RGB EXR")
     def write(tmp):
@@ -66,15 +72,21 @@ def write_exr(path, arr) -> Path:
     return atomic_write(path, write)
 
 
-def read_ldr(path, linearize: bool = True) -> np.ndarray:
-    """Read an 8/16-bit PNG/JPG as float32 RGB in [0, 1] (linearised from sRGB by default)."""
+def _imread(path, what: str = "image"):
+    """(path, the array OpenCV reads unchanged); ImageError naming the file when it cannot."""
     import cv2
     path = Path(path)
     if not path.is_file():
         raise ImageError(f"{path}: file not found")
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise ImageError(f"{path}: not a readable image")
+        raise ImageError(f"{path}: not a readable {what}")
+    return path, img
+
+
+def read_ldr(path, linearize: bool = True) -> np.ndarray:
+    """Read an 8/16-bit PNG/JPG as float32 RGB in [0, 1] (linearised from sRGB by default)."""
+    path, img = _imread(path)
     scale = 65535.0 if img.dtype == np.uint16 else 255.0
     if img.ndim == 2:
         img = np.repeat(img[..., None], 3, axis=-1)
@@ -93,11 +105,7 @@ def read_image(path, linearize_ldr: bool = True) -> np.ndarray:
 def write_png(path, arr, srgb: bool = True) -> Path:
     """Write a float image in [0, 1] as an 8-bit PNG (sRGB-encoded by default), atomically."""
     path = Path(path)
-    a = np.asarray(arr, dtype=np.float32)
-    if a.ndim == 2:
-        a = a[..., None]
-    if a.shape[-1] == 1:
-        a = np.repeat(a, 3, axis=-1)
+    a = _as_rgb(arr)
     a = linear_to_srgb(a) if srgb else np.clip(a, 0, 1)
     u8 = np.round(a[..., :3] * 255.0).astype(np.uint8)[..., ::-1]
     return atomic_write(path, lambda tmp: _imwrite(tmp, u8, path))
@@ -105,13 +113,7 @@ def write_png(path, arr, srgb: bool = True) -> Path:
 
 def read_mask(path) -> np.ndarray:
     """Read an 8-bit mask; returns a bool ``(H, W)`` array, nonzero meaning object."""
-    import cv2
-    path = Path(path)
-    if not path.is_file():
-        raise ImageError(f"{path}: file not found")
-    m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if m is None:
-        raise ImageError(f"{path}: not a readable mask image")
+    path, m = _imread(path, "mask image")
     if m.ndim == 3:
         m = m[..., :3].max(axis=-1)
     return m > 0

@@ -28,7 +28,7 @@ from typing import Iterable, Iterator, Sequence
 
 import numpy as np
 
-from ..imaging import linear_to_srgb, luminance, srgb_to_linear
+from ..imaging import SATURATION_8BIT, linear_to_srgb, luminance, srgb_to_linear
 from .exr import ImageError, read_image
 
 VIDEO_EXTENSIONS = (".mp4", ".mov", ".m4v", ".avi", ".mkv", ".webm")
@@ -202,7 +202,7 @@ def read_photo_folder(folder, linearize: bool = True) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------ saturation
-def saturation_mask(frames, level: float = 0.99, linear: bool = True) -> np.ndarray:
+def saturation_mask(frames, level: float = SATURATION_8BIT, linear: bool = True) -> np.ndarray:
     """Pixels where any channel reached ``level`` of the 8-bit scale, bool ``(..., H, W)``.
 
     ``frames`` is ``(..., H, W, 3)``: uint8/uint16 values are compared on their own scale; float
@@ -248,7 +248,7 @@ class ExposureCheckConfig:
     """Frames are downsampled (area filter) so their longer side has this many pixels."""
     dark_floor: float = 0.02
     """Linear luminance below which a pixel is too dark to use (8-bit noise dominates its log)."""
-    saturation_level: float = 0.99
+    saturation_level: float = SATURATION_8BIT
     """Pixels with a channel at this fraction of the 8-bit scale (in sRGB) are excluded."""
     min_pixels: int = 50
     """A frame with fewer usable pixels is skipped by the statistics."""

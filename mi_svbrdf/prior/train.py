@@ -13,7 +13,6 @@ the validation materials shown in the sheet use ``VAL_SEED_BASE + i``. Evaluate 
 from __future__ import annotations
 
 import json
-import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -23,6 +22,7 @@ import torch
 import torch.nn.functional as F
 
 from mi_svbrdf.io.atomic import atomic_write
+from mi_svbrdf.training import LRSchedule
 from mi_svbrdf.prior.autoencoder import (AEConfig, SVBRDFAutoencoder, inverse_activate,
                                          material_to_tensor, save_prior, tensor_to_maps)
 from mi_svbrdf.prior.evaluate import PCABaseline, aggregate, reconstruction_metrics
@@ -32,7 +32,7 @@ VAL_SEED_BASE = 900_000_000
 
 
 @dataclass
-class TrainConfig:
+class TrainConfig(LRSchedule):
     """Hyper-parameters of :func:`train_prior`."""
 
     minutes: float = 40.0
@@ -59,10 +59,6 @@ class TrainConfig:
     """Pool entries replaced by new materials each step."""
     downscale_prob: float = 0.25
     """Probability that a crop is taken at twice the size and average-pooled 2x."""
-    lr: float = 2e-3
-    """Peak Adam learning rate."""
-    lr_min_frac: float = 0.03
-    """Final learning rate as a fraction of ``lr`` (cosine over the time budget)."""
     warmup_steps: int = 150
     """Linear warm-up steps."""
     w_diffuse: float = 1.0
@@ -315,8 +311,7 @@ def _train_prior(cfg: TrainConfig) -> dict:
         if elapsed >= budget:
             break
         frac = elapsed / budget
-        lr = cfg.lr * (cfg.lr_min_frac + (1 - cfg.lr_min_frac) * 0.5 * (1 + math.cos(math.pi * frac)))
-        lr *= min(1.0, (step + 1) / cfg.warmup_steps)
+        lr = cfg.lr_at(step, frac)
         for g in opt.param_groups:
             g["lr"] = lr
         x = pool.batch(cfg.batch, cfg.crop)

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..imaging import SATURATION_LINEAR
 from ..model import compose_normal, shade_point_light
 from .gbuffer import GBuffer
 from .maps import SVBRDFMaps
@@ -29,7 +30,7 @@ from .maps import SVBRDFMaps
 #: Offset of shadow-ray origins along the geometric normal, relative to the scene's extent.
 SHADOW_EPS = 1e-4
 #: Target pixels with any channel at or above this value are treated as saturated.
-SATURATION = 0.99
+SATURATION = SATURATION_LINEAR
 #: The ε of the log-L1 loss |log(x + ε) − log(y + ε)|.
 LOG_EPS = 0.01
 

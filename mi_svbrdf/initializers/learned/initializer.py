@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mi_svbrdf.imaging import luminance
+from mi_svbrdf.imaging import SATURATION_8BIT_LINEAR, luminance
 from mi_svbrdf.initializers.builtin import (InitInputs, InitResult, check_collocated, depth_to_positions,
                                             object_mask, register_initializer)
 
@@ -72,7 +72,7 @@ class LearnedInitConfig:
     """Floor of ``n·v`` in the ``shading`` division; below it the network's k_d is kept."""
     calib_min_cos: float = 0.4
     """Only mask pixels with ``n·v`` at least this take part in the calibration."""
-    saturation_level: float = 0.977
+    saturation_level: float = SATURATION_8BIT_LINEAR
     """A linear I_col value at or above this in any channel counts as saturated."""
     mask_threshold: float | None = None
     """Mask from I_col (no mask given): linear luminance threshold, None for Otsu."""

@@ -32,10 +32,11 @@ from mi_svbrdf.initializers.learned.data import (TRAIN_POOL_SEED, VAL_POOL_SEED,
 from mi_svbrdf.initializers.learned.model import (DEFAULT_WEIGHTS, InitNet, InitNetConfig, normalise_image,
                                   ray_slopes, save_weights)
 from mi_svbrdf.io.atomic import atomic_write
+from mi_svbrdf.training import LRSchedule
 
 
 @dataclass
-class InitTrainConfig:
+class InitTrainConfig(LRSchedule):
     """Hyper-parameters of :func:`train_init`."""
 
     minutes: float = 55.0
@@ -66,12 +67,6 @@ class InitTrainConfig:
     """Samples per step at half resolution."""
     full_res_fraction: float = 0.35
     """Final fraction of the time budget trained at full resolution."""
-    lr: float = 2e-3
-    """Peak Adam learning rate."""
-    lr_min_frac: float = 0.03
-    """Final learning rate as a fraction of ``lr``."""
-    warmup_steps: int = 100
-    """Linear warm-up steps."""
     w_normal: float = 2.0
     """Weight of the normal loss."""
     w_depth: float = 2.0
@@ -337,9 +332,7 @@ def _train_init(cfg: InitTrainConfig) -> dict:
         if el >= budget:
             break
         frac = el / budget
-        cosine = 0.5 * (1 + math.cos(math.pi * frac))
-        lr = cfg.lr * (cfg.lr_min_frac + (1 - cfg.lr_min_frac) * cosine)
-        lr *= min(1.0, (step + 1) / cfg.warmup_steps)
+        lr = cfg.lr_at(step, frac)
         for g in opt.param_groups:
             g["lr"] = lr
         half = frac < 1.0 - cfg.full_res_fraction
