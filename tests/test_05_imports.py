@@ -164,7 +164,16 @@ def test03_no_private_names_across_modules():
         f"{m}:{line}: {text}" for m, line, text in private)
 
 
-def test04_checker_sees_lazy_cycles_and_private_names(tmp_path):
+def test04_nothing_imports_the_cli():
+    """The CLI is the top layer: no library module imports it."""
+    edges, _ = import_graph(ROOT)
+    cli = ROOT.name + ".cli"
+    up = [f"{m} -> {t} (line {line})" for m, ts in edges.items() if not (m == cli or m.startswith(cli + "."))
+          for t, line in ts.items() if t == cli or t.startswith(cli + ".")]
+    assert not up, "library modules importing the CLI:\n  " + "\n  ".join(up)
+
+
+def test05_checker_sees_lazy_cycles_and_private_names(tmp_path):
     """The checker itself: a cycle through a lazy import and a private import are both found."""
     pkg = tmp_path / "pkg"
     (pkg / "sub").mkdir(parents=True)
