@@ -1,5 +1,5 @@
 """Stage-1 initializers (initializers/builtin.py): silhouette inflation, k_d from I_col, the geometry path,
-depth_to_mesh, and the 12 real collocated photos."""
+the depth triangulation, and the 12 real collocated photos."""
 from pathlib import Path
 
 import cv2
@@ -9,6 +9,7 @@ import pytest
 from mi_svbrdf.initializers import builtin as fi
 from mi_svbrdf.io.exr import linear_to_srgb, read_ldr, read_mask, srgb_to_linear
 from mi_svbrdf.render.camera import Camera
+from mi_svbrdf.render.geometry import depth_to_mesh_arrays
 
 REAL = Path(__file__).resolve().parents[1] / "data" / "real_flash"
 LUM = np.array([0.2126, 0.7152, 0.0722])
@@ -118,7 +119,7 @@ def test04_geometry_init_is_exact_with_a_true_gbuffer():
     assert _angle(via_depth.base_normal, n)[inner].mean() < 1.0
 
 
-def test05_depth_to_mesh_reproduces_a_plane():
+def test05_depth_triangulation_reproduces_a_plane():
     cam = Camera(50.0, 40, 30, (0.3, -0.2, 2.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0))
     p0 = np.array([0.0, 0.0, -0.1])
     nrm = np.array([0.3, -0.2, 1.0])
@@ -131,17 +132,17 @@ def test05_depth_to_mesh_reproduces_a_plane():
     mask = np.zeros((30, 40), bool)
     mask[3:27, 5:36] = True
     mask[10:14, 20:25] = False                       # a hole: border triangles of 3 vertices
-    mesh = fi.depth_to_mesh(depth, mask, cam)
-    assert len(mesh.vertices) == mask.sum()
-    assert np.abs((mesh.vertices - p0) @ nrm).max() < 1e-9
-    fn = mesh.face_normals
-    assert np.allclose(np.abs(fn @ nrm), 1.0, atol=1e-9)
-    to_cam = o - mesh.triangles_center
-    assert ((fn * to_cam).sum(-1) > 0).all(), "faces must face the camera"
-    full = (mask[:-1, :-1] & mask[1:, :-1] & mask[:-1, 1:] & mask[1:, 1:]).sum()
-    assert len(mesh.faces) > 2 * full                # the 3-of-4 blocks add triangles
-    rc = mesh.metadata["pixels"]
-    assert mask[rc[:, 0], rc[:, 1]].all()
+    # the one depth triangulation (the fit's): two triangles per mask pixel, facing the camera;
+    # corners sit at the mean depth of their pixels, so they leave a plane by up to 0.008 here
+    # and tilt its faces by up to 4.9° (measured 2026-12-15)
+    v, f = depth_to_mesh_arrays(depth, cam, mask)
+    assert len(f) == 2 * mask.sum()
+    tri = v[f].astype(np.float64)
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    fn /= np.linalg.norm(fn, axis=1, keepdims=True)
+    assert np.abs((v - p0) @ nrm).max() < 0.02
+    assert np.abs(fn @ nrm).min() > np.cos(np.radians(8.0))
+    assert ((fn * (o - tri.mean(1))).sum(-1) > 0).all(), "faces must face the camera"
     # normals_from_depth agrees with the plane too
     nd = fi.normals_from_depth(depth, cam, mask)
     assert _angle(nd, nrm)[mask].max() < 1e-4          # degrees (arccos rounding)

@@ -36,7 +36,8 @@ Example::
 
     res = initialize("image", InitInputs(collocated, camera, mask=mask))
     res.base_normal, res.diffuse, res.intensity
-    mesh = depth_to_mesh(res.depth, res.mask, camera)   # geometry the renderer can trace
+    v, f = depth_to_mesh_arrays(res.depth, camera, res.mask)   # geometry the renderer can trace
+    # (mi_svbrdf.render.geometry.depth_to_mesh_arrays)
 """
 from __future__ import annotations
 
@@ -406,39 +407,6 @@ def depth_from_silhouette(mask: np.ndarray, camera: Camera, distance: float | No
     depth = np.where(mask, D * unit, 0.0)
     info.update({"relief": relief, "distance": D, "base_depth": D * rf * rf})
     return depth, info
-
-
-def depth_to_mesh(depth: np.ndarray, mask: np.ndarray, camera: Camera):
-    """Triangulate a depth map (along the view axis) in the capture view: ``trimesh.Trimesh``.
-
-    One vertex per mask pixel at its pixel centre's surface point; every 2×2 block of pixels with
-    all four in the mask gives two triangles, one with three gives one. Faces are wound to face
-    the camera. ``mesh.metadata["pixels"]`` holds the ``(row, col)`` of every vertex.
-    """
-    import trimesh
-    depth = np.asarray(depth, dtype=np.float64)
-    mask = _check_mask(mask, (camera.height, camera.width))
-    if depth.shape != mask.shape:
-        raise ValueError(f"depth {depth.shape} and mask {mask.shape} differ in size")
-    if not np.isfinite(depth[mask]).all() or (depth[mask] <= 0).any():
-        raise ValueError("depth must be finite and positive inside the mask")
-    pos = depth_to_positions(np.where(mask, depth, 0.0), camera)
-    vid = np.full(mask.shape, -1, dtype=np.int64)
-    rows, cols = np.nonzero(mask)
-    vid[rows, cols] = np.arange(rows.size)
-    a, b = vid[:-1, :-1], vid[1:, :-1]      # (r, c), (r+1, c)
-    c, d = vid[:-1, 1:], vid[1:, 1:]        # (r, c+1), (r+1, c+1)
-    # In image space "down" × "right" points at the camera, so (a, b, c) faces it.
-    full = (a >= 0) & (b >= 0) & (c >= 0) & (d >= 0)
-    faces = [np.stack([a[full], b[full], c[full]], -1), np.stack([c[full], b[full], d[full]], -1)]
-    three = ~full & ((a >= 0).astype(int) + (b >= 0) + (c >= 0) + (d >= 0) == 3)
-    for tri, sel in (((a, b, c), three & (d < 0)), ((c, b, d), three & (a < 0)),
-                     ((a, b, d), three & (c < 0)), ((a, d, c), three & (b < 0))):
-        faces.append(np.stack([t[sel] for t in tri], -1))
-    faces = np.concatenate(faces, axis=0)
-    mesh = trimesh.Trimesh(vertices=pos[rows, cols], faces=faces, process=False)
-    mesh.metadata["pixels"] = np.stack([rows, cols], -1)
-    return mesh
 
 
 # --------------------------------------------------------------------------------- material
