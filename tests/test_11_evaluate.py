@@ -16,6 +16,7 @@ def tiny_eval(tmp_path_factory):
     return cfg, run_evaluation(cfg)
 
 
+@pytest.mark.slow
 def test01_rows_and_columns(tiny_eval):
     cfg, res = tiny_eval
     assert set(res["rows"]) == set(ROWS)
@@ -30,6 +31,7 @@ def test01_rows_and_columns(tiny_eval):
     assert res["rows"]["Opt_1"]["diff"] < res["rows"]["Init"]["diff"]
 
 
+@pytest.mark.slow
 def test02_outputs_and_cache(tiny_eval, capsys):
     from pathlib import Path
     cfg, res = tiny_eval

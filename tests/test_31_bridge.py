@@ -1,5 +1,6 @@
 """The torch ↔ Dr.Jit bridge and the latent stage (issue 4, items 6-7)."""
 import numpy as np
+import pytest
 import torch
 import trimesh
 
@@ -73,6 +74,7 @@ def test01_gradient_of_rendered_loss_wrt_a_latent_entry_matches_fd():
     assert abs(ad - fd) <= FD_RTOL * abs(fd), f"AD {ad:.5g} vs FD {fd:.5g}"
 
 
+@pytest.mark.slow
 def test02_latent_only_fit_beats_the_best_constant_material():
     model = load_prior()
     cam, scene, gb = sphere_setup(64)

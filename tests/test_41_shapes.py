@@ -98,6 +98,7 @@ def test06_shipped_meshes():
 
 @pytest.mark.skipif(not os.path.isdir(os.path.join(SHARED, "data", "meshes")),
                     reason="needs ../shared/data/meshes (the originals)")
+@pytest.mark.slow
 def test07_prepare_meshes_reproduces_the_shipped_copies(tmp_path):
     pytest.importorskip("fast_simplification")
     written = S.prepare_meshes(os.path.join(SHARED, "data", "meshes"), tmp_path)

@@ -154,6 +154,7 @@ def test07_failure_leaves_no_partial_scan(tmp_path, monkeypatch):
         G.generate_scan(1, tmp_path / "ok", res=RES)
 
 
+@pytest.mark.slow
 def test08_cli_set_is_resumable(tmp_path, variant):
     from mi_svbrdf.cli import main
     out = tmp_path / "synth"

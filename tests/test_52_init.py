@@ -148,6 +148,7 @@ def test05_depth_triangulation_reproduces_a_plane():
     assert _angle(nd, nrm)[mask].max() < 1e-4          # degrees (arccos rounding)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not REAL.is_dir(), reason="data/real_flash missing")
 def test06_image_init_on_the_real_photos():
     cam = Camera(60.0, 256, 256, (0.0, 0.0, 2.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0))

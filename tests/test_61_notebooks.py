@@ -47,6 +47,7 @@ def test03_first_cell_fails_clearly_without_the_package(path):
     assert "mi_svbrdf is not installed" in r.stderr and "make setup" in r.stderr, r.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
 def test04_runs_under_the_guard(path, tmp_path, monkeypatch, request):
     from nbclient import NotebookClient

@@ -210,6 +210,7 @@ def _serpentine(n):
     return [j * n + (i if j % 2 == 0 else n - 1 - i) for j in range(n) for i in range(n)]
 
 
+@pytest.mark.slow
 def test09_video_path_fits_within_1p5x_of_the_exr_path(tmp_path):
     """A 64² synthetic dense scan (400 lights) is exported as an 8-bit sRGB H.264 sweep (the
     lights in serpentine order, like a flashlight moved row by row) plus a collocated JPEG, turned

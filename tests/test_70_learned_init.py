@@ -108,6 +108,7 @@ def test03_gradcheck_float64(rng):
 
 
 # ------------------------------------------------------------------------------------ accuracy
+@pytest.mark.slow
 def test04_heldout_normals_beat_flat():
     """On 10 held-out synthetic samples the base normal error (against n_b ∘ n_d) is at least
     30% below that of a flat map facing the camera."""
@@ -181,6 +182,7 @@ def test06_registered_and_returns_init_result():
 
 
 # ------------------------------------------------------------------------------------ real photos
+@pytest.mark.slow
 def test07_real_photos():
     """All 12 real photos: nothing NaN, >= 95% of mask pixels face the camera, smooth depth."""
     import cv2
