@@ -1,7 +1,8 @@
 """Pieces the optimisation stages share: parameter constraints, shadow refresh, progress bars,
-checkpoints and the per-stage record."""
+checkpoints, the per-stage record and the iteration loop itself."""
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -132,3 +133,43 @@ class Checkpoint:
         with np.load(self.path) as f:
             arrays = {k: f[k] for k in f.files if not k.startswith("__")}
             return int(f["__iteration__"]), arrays, list(f["__losses__"])
+
+
+def run_loop(rec: StageRecord, cfg: StageConfig, start: int, step, lights, refresh_shadows=None,
+             checkpoint: "Checkpoint | None" = None, state=None, progress: bool = True, stop=None) -> StageRecord:
+    """The iteration loop every stage runs, from iteration ``start`` to ``cfg.iterations``.
+
+    ``step()`` does one optimiser step and returns the loss (a float); ``lights()`` gives the
+    current ``(N, 3)`` light positions (recorded :attr:`StageConfig.light_samples` times);
+    ``refresh_shadows()`` recomputes the visibility every :attr:`StageConfig.shadow_every`
+    iterations after the first (pass it only while the lights move); ``state()`` gives the arrays
+    a checkpoint saves every :attr:`StageConfig.checkpoint_every` iterations; ``stop(losses)``
+    ends the loop early. Fills and returns ``rec`` (losses, sampled lights, seconds, iterations).
+    """
+    t0 = time.time()
+    sample_every = max(1, cfg.iterations // max(cfg.light_samples, 1))
+    rec.lights.append(lights())
+    bar = progress_bar(cfg.iterations, rec.name, progress, initial=start)
+    try:
+        for it in range(start, cfg.iterations):
+            if refresh_shadows is not None and it % cfg.shadow_every == 0 and it > start:
+                refresh_shadows()
+            lv = step()
+            if not np.isfinite(lv):
+                raise FloatingPointError(f"{rec.name}: the loss became {lv} at iteration {it}")
+            rec.losses.append(lv)
+            if (it + 1) % sample_every == 0:
+                rec.lights.append(lights())
+            bar.update(1)
+            if it % 10 == 0:
+                bar.set_postfix(loss=f"{lv:.4f}")
+            if checkpoint is not None and (it + 1) % cfg.checkpoint_every == 0:
+                checkpoint.save(it + 1, state(), rec.losses)
+            if stop is not None and stop(rec.losses):
+                break
+    finally:
+        bar.close()
+    rec.iterations = len(rec.losses)
+    rec.seconds = time.time() - t0
+    rec.lights.append(lights())
+    return rec

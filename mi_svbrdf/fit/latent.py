@@ -7,13 +7,12 @@ loss. torch's Adam (lr 1e-3, β1 0.5, as in the paper) updates every parameter.
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..render import SVBRDFMaps
-from .common import Checkpoint, StageConfig, StageRecord, progress_bar
+from .common import Checkpoint, StageConfig, StageRecord, run_loop
 from .problem import FitProblem
 
 
@@ -132,42 +131,28 @@ def _latent_stage(problem, model, maps_img, lights, cfg: LatentConfig, progress,
         # (not F.normalize: its reduction over dim 0 costs 6 ms here, this 0.2 ms)
         return m, nb * torch.rsqrt((nb * nb).sum(0, keepdim=True).clamp_min(1e-12))
 
-    t0 = time.time()
-    sample_every = max(1, cfg.iterations // max(cfg.light_samples, 1))
-    rec.lights.append(L.detach().numpy().copy())
-    bar = progress_bar(cfg.iterations, "latent", progress, initial=start)
-    try:
-        for it in range(start, cfg.iterations):
-            if cfg.optimize_lights and it % cfg.shadow_every == 0 and it > start:
-                vis.vis = problem.visibility(L.detach().numpy())
-            opt.zero_grad(set_to_none=True)
-            m, n = decode()
-            loss = render_loss(m, n, L, I)
-            loss.backward()
-            if fixed is not None and L.grad is not None:
-                L.grad[fixed] = 0.0                          # fixed lights get no step
-            opt.step()
-            lv = float(loss.detach()[0])
-            if not np.isfinite(lv):
-                raise FloatingPointError(f"latent: the loss became {lv} at iteration {it}")
-            rec.losses.append(lv)
-            if (it + 1) % sample_every == 0:
-                rec.lights.append(L.detach().numpy().copy())
-            bar.update(1)
-            if it % 10 == 0:
-                bar.set_postfix(loss=f"{lv:.4f}")
-            if checkpoint is not None and (it + 1) % cfg.checkpoint_every == 0:
-                import io
-                buf = io.BytesIO()
-                torch.save(opt.state_dict(), buf)
-                checkpoint.save(it + 1, {"z": z.detach().numpy(), "nb": nb.detach().numpy(),
-                                         "lights": L.detach().numpy(), "intensity": I.detach().numpy(),
-                                         "opt": np.frombuffer(buf.getvalue(), np.uint8)}, rec.losses)
-    finally:
-        bar.close()
-    rec.iterations = len(rec.losses)
-    rec.seconds = time.time() - t0
-    rec.lights.append(L.detach().numpy().copy())
+    def step():
+        opt.zero_grad(set_to_none=True)
+        m, n = decode()
+        loss = render_loss(m, n, L, I)
+        loss.backward()
+        if fixed is not None and L.grad is not None:
+            L.grad[fixed] = 0.0                          # fixed lights get no step
+        opt.step()
+        return float(loss.detach()[0])
+
+    def refresh_shadows():
+        vis.vis = problem.visibility(L.detach().numpy())
+
+    def state():
+        import io
+        buf = io.BytesIO()
+        torch.save(opt.state_dict(), buf)
+        return {"z": z.detach().numpy(), "nb": nb.detach().numpy(), "lights": L.detach().numpy(),
+                "intensity": I.detach().numpy(), "opt": np.frombuffer(buf.getvalue(), np.uint8)}
+
+    run_loop(rec, cfg, start, step, lambda: L.detach().numpy().copy(),
+             refresh_shadows if cfg.optimize_lights else None, checkpoint, state, progress)
     import mitsuba as mi
     with torch.no_grad():
         m, n = decode()

@@ -8,13 +8,12 @@ Both optimise per-pixel parameters directly in Dr.Jit with the fused Adam of :mo
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..render import SVBRDFMaps, as_points
-from .common import (Checkpoint, StageConfig, StageRecord, clamp01, clamp_alpha, clamp_positive, progress_bar,
+from .common import (Checkpoint, StageConfig, StageRecord, clamp01, clamp_alpha, clamp_positive, run_loop,
                      unit, unit_up)
 from .optim import Adam
 from .problem import FitProblem
@@ -68,41 +67,27 @@ def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_
     renames = dict(renames or {})
     wrt = {renames.get(k, k): k for k in opt.params}
     light_mask = problem.light_grad_mask()
-    t0 = time.time()
-    sample_every = max(1, cfg.iterations // max(cfg.light_samples, 1))
-    rec.lights.append(np.asarray(lights_of()).T.copy())
-    bar = progress_bar(cfg.iterations, name, progress, initial=start)
-    it = start
-    try:
-        for it in range(start, cfg.iterations):
-            if "lights" in opt.params and it % cfg.shadow_every == 0 and it > start:
-                vis = problem.visibility(np.asarray(opt["lights"]).T)
-            loss, g = r.loss_grad(make_maps(opt), lights_of(), intensity_of(), target, vis, wrt=tuple(wrt))
-            if light_mask is not None and "lights" in g:
-                g["lights"] = g["lights"] * light_mask     # fixed lights get no step
-            opt.step(grads={wrt[k]: v for k, v in g.items()})
-            lv = float(loss[0])
-            if not np.isfinite(lv):
-                raise FloatingPointError(f"{name}: the loss became {lv} at iteration {it}")
-            rec.losses.append(lv)
-            if (it + 1) % sample_every == 0:
-                rec.lights.append(np.asarray(lights_of()).T.copy())
-            bar.update(1)
-            if it % 10 == 0:
-                bar.set_postfix(loss=f"{lv:.4f}")
-            if checkpoint is not None and (it + 1) % cfg.checkpoint_every == 0:
-                st = opt.state_dict()
-                arrays = {"t": np.int64(st["t"])}
-                for kind in ("params", "m", "v"):
-                    arrays.update({f"{kind[0]}_{k}": v for k, v in st[kind].items()})
-                checkpoint.save(it + 1, arrays, rec.losses)
-            if stop is not None and stop(rec.losses):
-                break
-    finally:
-        bar.close()
-    rec.iterations = len(rec.losses)
-    rec.seconds = time.time() - t0
-    rec.lights.append(np.asarray(lights_of()).T.copy())
+
+    def step():
+        loss, g = r.loss_grad(make_maps(opt), lights_of(), intensity_of(), target, vis, wrt=tuple(wrt))
+        if light_mask is not None and "lights" in g:
+            g["lights"] = g["lights"] * light_mask     # fixed lights get no step
+        opt.step(grads={wrt[k]: v for k, v in g.items()})
+        return float(loss[0])
+
+    def refresh_shadows():
+        nonlocal vis
+        vis = problem.visibility(np.asarray(opt["lights"]).T)
+
+    def state():
+        st = opt.state_dict()
+        arrays = {"t": np.int64(st["t"])}
+        for kind in ("params", "m", "v"):
+            arrays.update({f"{kind[0]}_{k}": v for k, v in st[kind].items()})
+        return arrays
+
+    run_loop(rec, cfg, start, step, lambda: np.asarray(lights_of()).T.copy(),
+             refresh_shadows if "lights" in opt.params else None, checkpoint, state, progress, stop)
     return opt, rec
 
 
