@@ -80,7 +80,12 @@ def test03_fit_writes_a_complete_result_atomically(scan48, tmp_path):
     lj = json.loads((out / "lights.json").read_text())
     assert len(lj["positions"]) == 25 and lj["frames"][0] == "frames/000.exr"
     summary = json.loads((out / "summary.json").read_text())
-    assert {"init", "light_search", "refine"} <= set(summary["seconds"]) and summary["final_loss"] > 0
+    assert {"init", "light_search", "refine"} <= set(summary["seconds"])
+    # the summary's loss is the last iteration's, and the 60 refinement iterations lower the loss
+    # (measured: 0.203 -> 0.100, a ratio of 0.49, 2026-12-15)
+    losses = res.records[-1].losses
+    assert summary["final_loss"] == pytest.approx(losses[-1], rel=1e-12)
+    assert summary["final_loss"] < 0.7 * losses[0]
     assert "errors" in summary and summary["errors"]["light"] is not None
     r = load_result(out)
     assert r["diffuse"].shape == (48, 48, 3)

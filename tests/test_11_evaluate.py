@@ -7,6 +7,14 @@ import pytest
 from mi_svbrdf.evaluation.table1 import COLUMNS, PAPER_TABLE1, ROWS, EvalConfig, run_evaluation, table_markdown
 
 
+#: (lower, upper) bound of every row's error at these tiny settings: half the smallest and 1.5x the
+#: largest value over the five rows, measured 2026-12-15 (diff 0.053-0.075, rou 0.273-0.284,
+#: spe 0.064-0.073, nrm 11.0-13.0°, render 0.064-0.080); Opt_2 / Opt_3 light 0.29 / 0.22.
+TINY_BOUNDS = {"diff": (0.026, 0.112), "rou": (0.137, 0.427), "spe": (0.032, 0.110), "nrm": (5.5, 19.5),
+               "render": (0.032, 0.120)}
+TINY_LIGHT_MAX = 0.43
+
+
 @pytest.fixture(scope="module")
 def tiny_eval(tmp_path_factory):
     root = tmp_path_factory.mktemp("eval")
@@ -22,11 +30,12 @@ def test01_rows_and_columns(tiny_eval):
     assert set(res["rows"]) == set(ROWS)
     for r in ROWS:
         assert set(res["rows"][r]) == set(COLUMNS)
-        for c in ("diff", "rou", "spe", "nrm"):
+        for c, (lo, hi) in TINY_BOUNDS.items():
             v = res["rows"][r][c]
-            assert v is not None and np.isfinite(v) and v >= 0
+            assert v is not None and np.isfinite(v) and lo < v < hi, (r, c, v)
     assert res["rows"]["Opt_1"]["light"] is None and res["rows"]["Init"]["light"] is None
     assert res["rows"]["Opt_2"]["light"] is not None and res["rows"]["Opt_3"]["render"] is not None
+    assert res["rows"]["Opt_2"]["light"] < TINY_LIGHT_MAX and res["rows"]["Opt_3"]["light"] < TINY_LIGHT_MAX
     # even at these tiny settings (32², 10 + 20 iterations) known lights improve k_d
     assert res["rows"]["Opt_1"]["diff"] < res["rows"]["Init"]["diff"]
 
