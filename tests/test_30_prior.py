@@ -161,7 +161,8 @@ def test09_prior_eval_cli(tmp_path, capsys):
 
 def test10_train_smoke(tmp_path):
     from mi_svbrdf.prior.train import TrainConfig, train_prior
-    cfg = TrainConfig(minutes=0.05, out=str(tmp_path / "p.pt"), log_dir=str(tmp_path / "log"),
+    # 6 s of training: more than 5 steps even on a loaded 2-core machine (3 s gave exactly 5 at load 20)
+    cfg = TrainConfig(minutes=0.1, out=str(tmp_path / "p.pt"), log_dir=str(tmp_path / "log"),
                       ae=AEConfig(latent_channels=4, widths=(8, 8, 8)), batch=2, crop=16,
                       pool_size=3, pool_res=(32,), val_count=2, pca_materials=2, progress=False)
     s = train_prior(cfg)
