@@ -296,7 +296,7 @@ def test09_resume_refuses_other_settings_and_restart_starts_over(scan, tmp_path)
 
 def test10_kill_during_the_final_write_then_the_next_run_succeeds_without_leftovers(scan, tmp_path):
     out = tmp_path / "r"
-    for attempt in range(5):
+    for _attempt in range(5):
         p = start("fit", scan, "--out", out, "--iters", ITERS, "--quiet", "--threads", "1")
         t = time.time()
         while not list(tmp_path.glob(".r.tmp-*")) and p.poll() is None and time.time() - t < 120:
