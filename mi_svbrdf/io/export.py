@@ -544,14 +544,19 @@ def export_textures(result_dir, out, config: ExportConfig | None = None,
             "counts": {"vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces)), **em.extras},
         }
         (tmp / "material.json").write_text(json.dumps(meta, indent=1))
-        guard.write_marker(tmp, "export", {"result": str(result_dir), "format": "textures"})
-        guard.honour_umask_tree(tmp)
-        swap_in_dir(tmp, out)
+        _publish(tmp, out, result_dir, "textures")
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return {"out": str(out), "vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces)),
             **em.extras}
+
+
+def _publish(tmp: Path, out: Path, result_dir, fmt: str):
+    """Mark the finished staging folder ``tmp`` as an export of ``result_dir`` and move it to ``out``."""
+    guard.write_marker(tmp, "export", {"result": str(result_dir), "format": fmt})
+    guard.honour_umask_tree(tmp)
+    swap_in_dir(tmp, out)
 
 
 def export_mitsuba(result_dir, out, overwrite: bool = False) -> dict:
@@ -572,9 +577,7 @@ def export_mitsuba(result_dir, out, overwrite: bool = False) -> dict:
     try:
         for f in MITSUBA_FILES:
             shutil.copy2(result_dir / f, tmp / f)
-        guard.write_marker(tmp, "export", {"result": str(result_dir), "format": "mitsuba"})
-        guard.honour_umask_tree(tmp)
-        swap_in_dir(tmp, out)
+        _publish(tmp, out, result_dir, "mitsuba")
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
