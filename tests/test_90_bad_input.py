@@ -138,6 +138,13 @@ def test02_overwrite_replaces_only_what_this_tool_wrote(scan, tmp_path):
     assert stat.S_IMODE((out / "summary.json").stat().st_mode) == 0o640
     assert tree(scan) == before
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]       # no leftovers
+    # a result of a version that wrote no marker: recognised by its files alone, and only then
+    (out / MARKER).unlink()
+    (out / "my_notes.txt").write_text("mine")
+    refused(cli("fit", scan, "--out", out, "--overwrite", "--check"), "not written by mi-svbrdf")
+    (out / "my_notes.txt").unlink()
+    r = cli("fit", scan, "--out", out, "--overwrite", "--check")
+    assert r.returncode == 0 and "ok:" in r.stdout, r.stderr
 
 
 def test03_scan_from_video_never_replaces_its_sources(scan, tmp_path):

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..evaluation.errors import result_errors  # noqa: F401  (also the old mi_svbrdf.cli_fit name)
+from ..io.result import is_legacy_result
 from ..io.scan import check_resolution, scan_inputs  # noqa: F401  (re-exported)
 from .common import setup
 
@@ -163,7 +164,8 @@ def run_fit(scan_path, out, config, overwrite=False, resume=False, progress=True
     from ..io.scan import load_scan
     out = Path(out)
     scan = load_scan(scan_path)
-    guard.check_output(out, inputs=scan_inputs(scan), overwrite=overwrite, resume=resume, command=command)
+    guard.check_output(out, inputs=scan_inputs(scan), overwrite=overwrite, resume=resume, command=command,
+                       recognise=is_legacy_result)
     check_resolution(scan, config.resolution)
     state = prepare_state(scan, out, config, resume=resume, restart=restart, overwrite=overwrite)
     try:
@@ -240,7 +242,7 @@ def cmd_fit(sub):
         cfg = build_fit_config(a)
         scan = load_scan(a.scan)           # every check before the variant and any long work
         guard.check_output(a.out, inputs=scan_inputs(scan), overwrite=a.overwrite, resume=a.resume,
-                           command="fit")
+                           command="fit", recognise=is_legacy_result)
         check_resolution(scan, cfg.resolution)
         check_checkpoints(scan, cfg, a.out, a.resume, a.restart, a.overwrite)
         if a.check:

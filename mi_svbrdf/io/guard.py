@@ -247,9 +247,11 @@ def check_output(out, inputs=(), overwrite: bool = False, resume: bool = False,
         into: the command adds to the folder (``generate``, ``evaluate``): an existing folder
             is fine when it is empty or this tool wrote it.
         flag: the option that named ``out``, for messages.
-        recognise: optional ``folder -> bool`` for ``into`` commands: True accepts an existing
-            folder without a marker that the command knows as its own (e.g. a set folder written
-            before markers existed).
+        recognise: optional ``folder -> bool``: True accepts an existing folder without a
+            marker that the command knows as its own, written before markers existed (a set
+            folder for ``generate``; for ``fit``, a folder holding nothing but a result's files:
+            :func:`mi_svbrdf.io.result.is_legacy_result`). Keep it strict: one unknown file
+            must make it False.
 
     Raises:
         OutputError: the output may not be written; the message says why and what to do.
@@ -280,17 +282,18 @@ def check_output(out, inputs=(), overwrite: bool = False, resume: bool = False,
         if not out.is_dir():
             raise OutputError(f"{flag} {raw}: is a file, not a folder; name a folder "
                               "(an existing file is never replaced)")
-        mine = is_tool_output(out)
+        known = recognise is not None and recognise(out)
+        mine = is_tool_output(out) or (known and not into)
         empty = not any(out.iterdir())
         if into:
-            if not (mine or empty or (recognise is not None and recognise(out))):
+            if not (mine or empty or known):
                 raise OutputError(f"{flag} {raw}: exists and was not written by mi-svbrdf (no {MARKER}); "
                                   "name a new or empty folder")
         elif not mine:
             raise OutputError(f"{flag} {raw}: exists and was not written by mi-svbrdf (no {MARKER}); "
                               "it is never replaced, even with --overwrite: name a new folder")
         elif not overwrite:
-            what = read_marker(out).get("command") or "mi-svbrdf"
+            what = (read_marker(out) or {}).get("command") or "mi-svbrdf"
             raise OutputError(f"{flag} {raw}: already exists (written by '{what}'); pass --overwrite to replace it"
                               + (" or" if resume else ", or") + " name a new folder")
     parent = real.parent

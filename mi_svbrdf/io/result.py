@@ -139,6 +139,21 @@ def contact_sheet(path, inputs, maps: dict, renders, relit, mask=None, max_cols:
     fig.savefig(path)
 
 
+#: Every name a result folder holds (what :func:`write_result` writes, and the files of versions
+#: that wrote no marker yet).
+RESULT_NAMES = frozenset({f"{k}.exr" for k in MAP_FILES} | {
+    "confidence.exr", "mask.png", "object.ply", "lights.json", "lights.xml", "renders", "relit",
+    "previews", "sheet.png", "loss.png", "scene.xml", "summary.json", "fingerprint.json"})
+
+
+def is_legacy_result(folder) -> bool:
+    """A result folder written before markers existed: ``lights.json`` and ``summary.json``,
+    and nothing but the names of :data:`RESULT_NAMES` (one file of the user's makes it False,
+    so that ``--overwrite`` never replaces a folder holding anything else)."""
+    names = {p.name for p in Path(folder).iterdir()}
+    return {"lights.json", "summary.json"} <= names and names <= RESULT_NAMES
+
+
 def write_result(result, out, overwrite: bool = False, renders=None, relit=None,
                  relit_lights=None, extra_summary: dict | None = None, command: str = "fit",
                  marker_info: dict | None = None) -> Path:
@@ -152,7 +167,8 @@ def write_result(result, out, overwrite: bool = False, renders=None, relit=None,
     (computed here when None; needs an active Mitsuba variant).
     """
     import trimesh
-    out = guard.check_output(out, overwrite=overwrite, command=command, flag="result folder")
+    out = guard.check_output(out, overwrite=overwrite, command=command, flag="result folder",
+                             recognise=is_legacy_result)
     if renders is None or relit is None:
         renders, relit, relit_lights = render_result(result, relit_lights)
     tmp = guard.staging_dir(out)
