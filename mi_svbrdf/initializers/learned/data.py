@@ -171,7 +171,7 @@ def load_pool(cache_dir, pool_seed: int, max_samples: int | None = None) -> dict
     files = [f for f in files if not f.name.endswith(".tmp.npz")]
     if not files:
         raise FileNotFoundError(f"{cache_dir}: no cached samples of pool {pool_seed} "
-                                f"(run `python -m mi_svbrdf.initializers.learned.data`)")
+                                f"(run `python -m mi_svbrdf.cli.init_cache` or `mi-svbrdf train-init`)")
     parts = [dict(np.load(f)) for f in files]
     out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     if max_samples is not None:
@@ -216,32 +216,3 @@ def expose(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator,
         x = srgb_quantise(x)
     x = x.astype(np.float32)
     return (x, float(gain)) if return_intensity else x
-
-
-def main(argv=None):
-    """Fill the cache: ``python -m mi_svbrdf.initializers.learned.data CACHE POOL_SEED FIRST_SHARD LAST_SHARD``."""
-    import argparse
-    p = argparse.ArgumentParser(description=main.__doc__)
-    p.add_argument("cache")
-    p.add_argument("pool_seed", type=int)
-    p.add_argument("first", type=int)
-    p.add_argument("last", type=int)
-    p.add_argument("--shard-size", type=int, default=50)
-    p.add_argument("--res", type=int, default=128)
-    p.add_argument("--variant", default="llvm_ad_rgb")
-    a = p.parse_args(argv)
-    import time
-    import mitsuba as mi
-    mi.set_variant(a.variant)
-    import mi_svbrdf
-    mi_svbrdf.register()
-    cfg = SampleConfig(res=a.res)
-    for s in range(a.first, a.last + 1):
-        t = time.time()
-        write_shard(a.cache, a.pool_seed, s, a.shard_size, cfg)
-        print(f"shard {s} of pool {a.pool_seed}: {time.time() - t:.1f}s", flush=True)
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

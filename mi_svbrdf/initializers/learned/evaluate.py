@@ -1,14 +1,13 @@
 """Init-row figures (Table 1's columns diff, rou, spe, nrm) of initializers on benchmark objects.
 
-``python -m mi_svbrdf.initializers.learned.evaluate [--res 128] [--objects 0-20] [--init learned,image]``
-renders each benchmark object's collocated image exactly as ``generate_set("benchmark", seed=0)``
-does (same seeds, same exposure, LDR clip), runs each initializer with the object's mask and
-flash intensity (what a benchmark scan gives), and prints per-object rows and the means as JSON
-on the last line. Library code apart from ``main`` (which sets the variant).
+:func:`evaluate` (the command ``python -m mi_svbrdf.cli.init_eval [--res 128] [--objects 0-20]
+[--init learned,image]``) renders each benchmark object's collocated image exactly as
+``generate_set("benchmark", seed=0)`` does (same seeds, same exposure, LDR clip), runs each
+initializer with the object's mask and flash intensity (what a benchmark scan gives), and returns
+per-object rows and the means.
 """
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -132,54 +131,3 @@ def real_sheet(path, results=None, config=None) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=80))
     return path
-
-
-def _parse_indices(s: str) -> list:
-    out = []
-    for part in s.split(","):
-        if "-" in part:
-            a, b = part.split("-")
-            out += list(range(int(a), int(b) + 1))
-        else:
-            out.append(int(part))
-    return out
-
-
-def main(argv=None) -> int:
-    import argparse
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--res", type=int, default=128)
-    p.add_argument("--objects", default="0-20", help="benchmark indices, e.g. 0-20 or 0,3,15-20")
-    p.add_argument("--init", default="learned,image", help="comma-separated initializers")
-    p.add_argument("--weights", default=None, help="learned-initializer checkpoint")
-    p.add_argument("--work-res", type=int, default=None, help="learned: working resolution")
-    p.add_argument("--out", default=None, help="also write the JSON here")
-    p.add_argument("--real-sheet", default=None, help="write the real-photo contact sheet here "
-                                                      "and skip the benchmark")
-    p.add_argument("--variant", default="llvm_ad_rgb")
-    a = p.parse_args(argv)
-    import mitsuba as mi
-    mi.set_variant(a.variant)
-    import mi_svbrdf
-    mi_svbrdf.register()
-    import mi_svbrdf.initializers  # noqa: F401  (registers "learned")
-    from mi_svbrdf.initializers.learned.initializer import LearnedInitConfig
-    lc = LearnedInitConfig(weights=a.weights)
-    if a.work_res is not None:
-        lc.work_res = a.work_res
-    if a.real_sheet:
-        print(f"wrote {real_sheet(a.real_sheet, config=lc)}")
-        return 0
-    res = evaluate(_parse_indices(a.objects), a.res, tuple(a.init.split(",")), {"learned": lc})
-    for k, m in res["mean"].items():
-        print(f"mean {k:8s} diff {m['diff']:.4f} rou {m['rou']:.4f} spe {m['spe']:.4f} "
-              f"nrm {m['nrm']:.2f}  ({m['seconds']:.2f} s/object)")
-    if a.out:
-        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(json.dumps(res, indent=1) + "\n")
-    print(json.dumps(res["mean"]))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
