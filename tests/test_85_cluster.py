@@ -269,3 +269,19 @@ def test06_simulated_two_node_cluster_runs_fit_batch_with_the_same_bytes(scans, 
     finally:
         ray.shutdown()
         cluster.shutdown()
+
+
+def test07_generate_on_local_ray_writes_the_same_objects(tmp_path, local_ray):
+    cfg = GenerateConfig(protocol=ProtocolConfig(res=RES))
+    a = generate_set("mini", 0, tmp_path / "a", cfg, only=2, progress=False,
+                     executor=InProcessExecutor(), variant="llvm_ad_rgb", threads=1)
+    with RayExecutor() as ex:                         # objects come back as bytes
+        b = generate_set("mini", 0, tmp_path / "b", cfg, only=2, progress=False,
+                         executor=ex, variant="llvm_ad_rgb", threads=1)
+    assert [p.name for p in a] == [p.name for p in b] == ["00_composed", "01_composed"]
+    fa = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
+    fb = sorted(p.relative_to(tmp_path / "b") for p in (tmp_path / "b").rglob("*") if p.is_file())
+    assert fa == fb and len(fa) > 2 * 400
+    differ = [str(f) for f in fa if f.name != ".mi_svbrdf.json"
+              and (tmp_path / "a" / f).read_bytes() != (tmp_path / "b" / f).read_bytes()]
+    assert differ == []
