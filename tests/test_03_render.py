@@ -173,21 +173,40 @@ def test04_ad_matches_central_differences_for_lights_and_intensity(rng):
     assert abs(gI - fdI) <= AD_RTOL * abs(fdI)
 
 
-def test05_loss_is_log_l1_and_skips_saturated_pixels(rng):
+def test05_loss_is_log_l1_and_censors_or_skips_saturated_pixels(rng):
     cam = Camera(width=16, height=16)
     _, scene = sphere_scene(subdiv=3)
     gb = trace_gbuffer(scene, cam)
     r = DeferredRenderer(scene, gb)
     target = rng.uniform(0.0, 0.9, (2, 16, 16, 3)).astype(np.float32)
-    target[0, 8, 8] = [0.995, 0.2, 0.2]           # saturated in one channel: excluded
+    target[0, 8, 8] = [0.995, 0.2, 0.2]           # saturated in one channel
+    target[1, 8, 8] = [1.0, 1.0, 1.0]             # saturated in all three
     pred = rng.uniform(0.0, 1.0, (2, 16, 16, 3)).astype(np.float32)
-    t = r.make_target(target)
+    pred[0, 8, 8, 0] = 0.5                        # below its threshold: penalised
+    pred[1, 8, 8] = [1.5, 0.2, 0.995]             # above, below, above
     flat = lambda im: mi.Color3f(np.ascontiguousarray(im.reshape(2, -1, 3)[:, gb.index].reshape(-1, 3).T))
-    got = float(r.loss(flat(pred), t)[0])
+    log_l1 = np.abs(np.log(pred + 0.01) - np.log(target + 0.01))
+    # drop: lanes with a saturated channel leave the loss
+    got = float(r.loss(flat(pred), r.make_target(target, saturated="drop"))[0])
     obj = np.broadcast_to(gb.mask, (2, 16, 16)) & (target.max(-1) < 0.99)
-    exp = np.abs(np.log(pred + 0.01) - np.log(target + 0.01))[obj].mean()
+    exp = log_l1[obj].mean()
     assert abs(got - exp) < 1e-5 * exp
     assert gb.mask[8, 8] and not obj[0, 8, 8]
+    # censor (default): every lane stays; a saturated channel counts max(0, log(t+ε) − log(x+ε))
+    t = r.make_target(target)
+    assert t.saturated_fraction == pytest.approx(2 / (2 * gb.count))
+    got = float(r.loss(flat(pred), t)[0])
+    terms = log_l1.copy()
+    thr = np.float32(0.99)
+    sat = target >= thr
+    terms[sat] = np.maximum(0.0, np.log(thr + 0.01) - np.log(pred[sat] + 0.01))
+    assert terms[1, 8, 8, 0] == 0 and terms[1, 8, 8, 2] == 0 and terms[1, 8, 8, 1] > 0
+    assert terms[0, 8, 8, 0] > 0
+    allobj = np.broadcast_to(gb.mask, (2, 16, 16))
+    exp = terms[allobj].mean()
+    assert abs(got - exp) < 1e-5 * exp
+    with pytest.raises(ValueError, match="saturated"):
+        r.make_target(target, saturated="keep")
 
 
 def test06_smoke_recovery_with_known_lights(rng):
@@ -260,14 +279,17 @@ def test08_bad_input_gets_named_errors(tmp_path, rng):
 FUSED_RTOL = 1e-4
 
 
-def test09_fused_loss_grad_matches_reverse_mode_of_shade_and_loss(rng):
+@pytest.mark.parametrize("saturated", ["censor", "drop"])
+def test09_fused_loss_grad_matches_reverse_mode_of_shade_and_loss(rng, saturated):
     gb, scene, maps, lights, _ = _ad_setup(rng, H=32, W=32)
     r = DeferredRenderer(scene, gb)
     kd, ks, a, nd = random_maps(rng, 32, 32)
     gt = SVBRDFMaps.from_images(gb, kd, ks, a, nd)
     imgs = r.render_images(gt, lights, 5.0)
-    imgs[0, 16, 16] = 1.0                     # a saturated pixel is excluded in both paths
-    target = r.make_target(np.clip(imgs, 0, 1))
+    imgs[0, 16, 16] = 1.0                     # a saturated pixel: censored (or dropped) in both paths
+    imgs[1, 10:14, 10:14, 0] = 1.0            # saturated in one channel only
+    target = r.make_target(np.clip(imgs, 0, 1), saturated=saturated)
+    assert (target.censored is not None) == (saturated == "censor")
     L, I = as_points(lights + 0.03), mi.Float(4.5)
     params = dict(maps.items(), lights=L, intensity=I)
     dr.enable_grad(*params.values())

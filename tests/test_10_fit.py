@@ -10,6 +10,7 @@ from mi_svbrdf.fit.latent import LatentConfig
 from mi_svbrdf.fit.lights import LightSearchConfig, search_lights
 from mi_svbrdf.fit.pipeline import FitConfig, fit_scan
 from mi_svbrdf.fit.refine import ClassicConfig, RefineConfig
+from mi_svbrdf.fit.specular_search import SpecularSearchConfig
 from mi_svbrdf.io.result import MAP_FILES, load_result
 from mi_svbrdf.io.scan import ScanError, load_scan
 from mi_svbrdf.render import load_geometry
@@ -36,7 +37,9 @@ def dense48(tmp_path_factory):
 
 
 def no_latent(**kw):
-    base = dict(latent=LatentConfig(iterations=0), refine=RefineConfig(iterations=60, checkpoint_every=20))
+    """Short fits: no latent stage and no specular start search (its probes are Adam steps too)."""
+    base = dict(latent=LatentConfig(iterations=0), refine=RefineConfig(iterations=60, checkpoint_every=20),
+                specular_search=SpecularSearchConfig(iterations=0))
     base.update(kw)
     return FitConfig(**base)
 

@@ -34,7 +34,9 @@ def cmd_evaluate(sub):
     p.add_argument("--variant", default="llvm_ad_rgb")
     threads_arg(p, help="Dr.Jit/torch threads of each fit (0: all cores in-process, 1 per Ray task)")
     from .cluster import add_cluster_args
+    from .fit import add_accuracy_args
     add_cluster_args(p)
+    add_accuracy_args(p)
 
     def run(a):
         from .cluster import check_cluster_args, executor_from_args, unit_threads
@@ -42,7 +44,7 @@ def cmd_evaluate(sub):
         check_cluster_args(a)
         from ..synth.generate import is_set_folder, set_objects
         kw = dict(set=a.set, data=a.data, out=a.out, init=a.init, fig8=not a.no_fig8,
-                  progress=not a.json, keep_maps=a.keep_maps)
+                  progress=not a.json, keep_maps=a.keep_maps, share=a.share, saturated=a.saturated)
         n = len(set_objects(a.set))
         if a.objects:
             try:

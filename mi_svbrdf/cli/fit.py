@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..evaluation.errors import result_errors  # noqa: F401  (also the old mi_svbrdf.cli_fit name)
+from ..evaluation.errors import gt_at_fit_resolution, result_errors  # noqa: F401  (also the old mi_svbrdf.cli_fit name)
 from ..io.result import is_legacy_result
 from ..io.scan import check_resolution, scan_inputs  # noqa: F401  (re-exported)
 from .common import setup
@@ -58,10 +58,23 @@ def build_fit_config(args):
     from ..fit.pipeline import FitConfig
     from ..fit.latent import LatentConfig
     from ..fit.refine import RefineConfig
+    from ..fit.sharing import SharingConfig
     latent, refine = parse_iters(args.iters)
     return FitConfig(init=args.init, frames=args.frames, known_lights=args.known_lights,
                      resolution=args.res, distance=args.distance, prior=args.prior,
-                     latent=LatentConfig(iterations=latent), refine=RefineConfig(iterations=refine))
+                     saturated=args.saturated, latent=LatentConfig(iterations=latent),
+                     refine=RefineConfig(iterations=refine, sharing=SharingConfig(materials=args.share)))
+
+
+def add_accuracy_args(p):
+    """``--share K`` and ``--saturated``: how the refinement treats k_s and α and clipped pixels."""
+    from .common import number_arg
+    from ..fit.sharing import SharingConfig
+    number_arg(p, "--share", lo=0, hi=64, default=SharingConfig.materials, metavar="K",
+               help="share k_s and α between the pixels of K basis materials in the refinement "
+                    f"(default {SharingConfig.materials}; 0: per pixel)")
+    p.add_argument("--saturated", default="censor", choices=("censor", "drop"),
+                   help="saturated pixels: keep them as one-sided terms (censor, default) or drop them")
 
 
 def add_fit_args(p):
@@ -69,6 +82,7 @@ def add_fit_args(p):
     number_arg(p, "--frames", lo=1, hi=100000, default=None, metavar="K",
                help="pick K key frames by k-means (default: use every frame)")
     p.add_argument("--known-lights", action="store_true", help="use the scan's light positions (fixed)")
+    add_accuracy_args(p)
     p.add_argument("--iters", default="6000,1000", metavar="LATENT,REFINE", type=iters_type,
                    help="iterations of the latent and refinement stages "
                         f"(default 6000,1000; allowed: each in [0, {MAX_ITERS}])")
@@ -178,10 +192,11 @@ def run_fit(scan_path, out, config, overwrite=False, resume=False, progress=True
             raise FitInterrupted(f"interrupted: checkpoints kept in {state}; rerun the same command "
                                  "with --resume to continue") from None
         raise
-    extra = {}
+    extra, gt = {}, None
     if scan.gt:
         try:
             extra["errors"] = result_errors(res, scan)
+            gt = gt_at_fit_resolution(res, scan)
         except (KeyboardInterrupt, SystemExit):
             raise
         except Exception as e:
@@ -189,7 +204,7 @@ def run_fit(scan_path, out, config, overwrite=False, resume=False, progress=True
                   file=sys.stderr)
     try:
         write_result(res, out, overwrite=overwrite, extra_summary=extra, command=command,
-                     marker_info={"scan": str(Path(scan.root).resolve())})
+                     marker_info={"scan": str(Path(scan.root).resolve())}, gt=gt)
     except KeyboardInterrupt:
         raise FitInterrupted(f"interrupted while writing {out}: the fit is saved in {state}; rerun the "
                              "same command with --resume to write it") from None

@@ -11,11 +11,9 @@ from ..imaging import area_downsample
 from . import metrics
 
 
-def result_errors(res, scan) -> dict:
-    """Table 1 metrics of a fit against the scan's ground truth (at the fit resolution).
-
-    Works on whatever ground truth the scan has: a metric whose map is absent is None (a scan
-    with only ``gt.normal``, as photometric-stereo data sets give, gets ``nrm`` alone)."""
+def gt_at_fit_resolution(res, scan) -> dict:
+    """The scan's ground-truth maps area-downsampled to the fit's resolution (normals
+    renormalised; every map ``(H, W, C)``); only the maps the scan has."""
     gt = scan.load_gt()
     f = scan.camera.width // res.camera.width
     g = {}
@@ -26,6 +24,66 @@ def result_errors(res, scan) -> dict:
         if "normal" in k:
             v = v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-8)
         g[k] = v
+    return g
+
+
+#: The relight_wide light grid: 13 × 13 point lights over a 4 × 4 square in the camera plane,
+#: centred on the camera (twice the capture protocol's 2 × 2 extent, 8× finer than its 5 × 5 grid).
+RELIGHT_WIDE_GRID = (13, 4.0)
+
+
+def relight_wide_lights(camera, grid: tuple = RELIGHT_WIDE_GRID) -> np.ndarray:
+    """``(n², 3)`` light positions of :data:`RELIGHT_WIDE_GRID` for ``camera``."""
+    n, side = grid
+    left, up, _ = camera.axes()
+    v = np.linspace(-side / 2, side / 2, int(n))
+    a, b = np.meshgrid(v, v)
+    return (np.asarray(camera.origin, np.float64)[None] + a.reshape(-1, 1) * (-np.asarray(left)) +
+            b.reshape(-1, 1) * np.asarray(up))
+
+
+def relight_wide_error(res, g: dict, mask, intensity_gt: float | None = None, chunk: int = 32) -> float | None:
+    """``relight_wide``: RMSE (images clipped to [0, 1], mask pixels) between renders of the fit
+    and of the ground-truth maps ``g``, with the same renderer and geometry and shadows, under
+    :func:`relight_wide_lights`. The truth uses the scan's intensity when known, else the fit's.
+    None when the ground truth lacks k_d, k_s, α or the normals."""
+    from ..render import DeferredRenderer, SVBRDFMaps, load_geometry, trace_gbuffer
+    nb = g.get("base_normal", g.get("normal"))
+    if any(k not in g for k in ("diffuse", "specular", "roughness")) or nb is None:
+        return None
+    v, f = res.geometry
+    scene = load_geometry(vertices=v, faces=f)
+    gb = trace_gbuffer(scene, res.camera)
+    r = DeferredRenderer(scene, gb)
+    m = res.maps
+    flat = np.array([0, 0, 1.0])
+    fit = SVBRDFMaps.from_images(gb, m["diffuse"], m["specular"], m["roughness"][..., 0],
+                                 m["detail_normal"], np.where(gb.mask[..., None], m["base_normal"], flat))
+    nd = g.get("detail_normal") if "base_normal" in g else None
+    true = SVBRDFMaps.from_images(gb, g["diffuse"], g["specular"], g["roughness"][..., 0], nd,
+                                  np.where(gb.mask[..., None], nb, flat))
+    lights = relight_wide_lights(res.camera)
+    I_gt = res.intensity if intensity_gt is None else float(intensity_gt)
+    se, count = 0.0, 0
+    m2 = np.asarray(mask, bool) & gb.mask
+    for i in range(0, len(lights), chunk):
+        L = lights[i:i + chunk]
+        a = np.clip(r.render_images(fit, L, res.intensity, True), 0, 1)[:, m2]
+        b = np.clip(r.render_images(true, L, I_gt, True), 0, 1)[:, m2]
+        se += float(np.square(a.astype(np.float64) - b).sum())
+        count += a.size
+    return float(np.sqrt(se / max(count, 1)))
+
+
+def result_errors(res, scan) -> dict:
+    """Table 1 metrics of a fit against the scan's ground truth (at the fit resolution), plus
+    ``rou_corr`` (Pearson correlation of α with the truth, :func:`.metrics.pearson`) and
+    ``relight_wide`` (:func:`relight_wide_error`).
+
+    Works on whatever ground truth the scan has: a metric whose map is absent is None (a scan
+    with only ``gt.normal``, as photometric-stereo data sets give, gets ``nrm`` alone)."""
+    g = gt_at_fit_resolution(res, scan)
+    f = scan.camera.width // res.camera.width
     mask = res.mask.copy()
     if "normal" in g:
         mask &= np.linalg.norm(g["normal"], axis=-1) > 0.5
@@ -34,11 +92,14 @@ def result_errors(res, scan) -> dict:
         if f > 1:
             m = area_downsample(m[None, ..., None].astype(np.float32), f)[0, ..., 0] > 0.99
         mask &= m
-    out = {"diff": None, "rou": None, "spe": None, "nrm": None, "render": None, "light": None}
+    out = {"diff": None, "rou": None, "spe": None, "nrm": None, "render": None, "light": None,
+           "rou_corr": None, "relight_wide": None}
     if "diffuse" in g:
         out["diff"] = metrics.map_rmse(res.maps["diffuse"], g["diffuse"], mask)
     if "roughness" in g:
         out["rou"] = metrics.map_rmse(res.maps["roughness"][..., 0], g["roughness"][..., 0], mask)
+        out["rou_corr"] = metrics.pearson(res.maps["roughness"][..., 0], g["roughness"][..., 0], mask,
+                                          "roughness")
     if "specular" in g:
         out["spe"] = metrics.map_rmse(res.maps["specular"], g["specular"], mask)
     if "normal" in g:
@@ -48,6 +109,7 @@ def result_errors(res, scan) -> dict:
         out["light"] = metrics.light_error(res.lights, gl[res.frame_indices])
     if scan.test:
         out["render"] = test_render_error(res, scan, mask, f)
+    out["relight_wide"] = relight_wide_error(res, g, mask, scan.intensity)
     return out
 
 

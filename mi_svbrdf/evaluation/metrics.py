@@ -6,6 +6,7 @@ All functions take numpy arrays in image space, with a bool mask ``(H, W)``:
 - :func:`normal_error_deg`: mean angle between normal maps, in degrees;
 - :func:`render_rmse`: RMSE of images under the test lights, clipped to [0, 1];
 - :func:`light_error`: mean Euclidean distance between light positions (scene units);
+- :func:`pearson`: the correlation of a fitted map with the truth (``rou_corr`` for α);
 - :func:`svbrdf_metrics`: the table row for one object from dicts of maps.
 
 The RMSE pools every masked pixel and channel (and every image for :func:`render_rmse`).
@@ -71,6 +72,20 @@ def render_rmse(est, gt, mask, name: str = "render") -> float:
     m = _mask(mask, a.shape[1:3], name)
     d = np.clip(a[:, m], 0.0, 1.0) - np.clip(b[:, m], 0.0, 1.0)
     return float(np.sqrt(np.mean(d * d)))
+
+
+def pearson(est, gt, mask, name: str = "map") -> float | None:
+    """Pearson correlation over mask pixels of two single-channel maps ``(H, W)`` (or the first
+    channel of ``(H, W, C)``); None when either map is constant there (no correlation defined)."""
+    a, b = _pair(est, gt, name)
+    a = a[..., 0] if a.ndim == 3 else a
+    b = b[..., 0] if b.ndim == 3 else b
+    m = _mask(mask, a.shape[:2], name)
+    x, y = a[m] - a[m].mean(), b[m] - b[m].mean()
+    den = float(np.sqrt((x * x).sum() * (y * y).sum()))
+    if den <= 1e-12 * max(len(x), 1):
+        return None
+    return float((x * y).sum() / den)
 
 
 def light_error(est, gt, name: str = "lights") -> float:

@@ -41,13 +41,22 @@ PAPER_TABLE1 = {
     "Opt_3": {"diff": 0.0267, "rou": 0.1048, "spe": 0.0732, "nrm": 2.1573, "render": 0.0545, "light": 0.0448},
 }
 ROWS = ("Init", "Opt_1", "Opt_2", "Opt_3", "Classic")
-COLUMNS = ("diff", "rou", "spe", "nrm", "render", "light")
+COLUMNS = ("diff", "rou", "spe", "nrm", "render", "light", "rou_corr", "relight_wide")
+#: Column titles of :func:`table_markdown`.
+TITLES = {"diff": "diff", "rou": "rou", "spe": "spe", "nrm": "nrm [deg]", "render": "Render",
+          "light": "Light", "rou_corr": "rou_corr", "relight_wide": "relight_wide"}
 FIG8_K = (1, 2, 5, 10, 15, 25, 50)
 
 
 @dataclass
 class EvalConfig:
     """Settings of :func:`run_evaluation`."""
+
+    share: int = 6
+    """Basis materials sharing k_s and α in the refinement (0: per pixel; see
+    :class:`mi_svbrdf.fit.sharing.SharingConfig`)."""
+    saturated: str = "censor"
+    """Saturated pixels in the loss: ``censor`` or ``drop`` (:attr:`FitConfig.saturated`)."""
 
     set: str = "benchmark"
     """Named object set of :mod:`mi_svbrdf.synth.generate`."""
@@ -122,8 +131,10 @@ def _fit_config(cfg: EvalConfig, known: bool, frames, iters):
     from ..fit.latent import LatentConfig
     from ..fit.pipeline import FitConfig
     from ..fit.refine import ClassicConfig, RefineConfig
+    from ..fit.sharing import SharingConfig
     return FitConfig(init=cfg.init, frames=frames, known_lights=known, resolution=cfg.res,
-                     latent=LatentConfig(iterations=iters[0]), refine=RefineConfig(iterations=iters[1]),
+                     saturated=cfg.saturated, latent=LatentConfig(iterations=iters[0]),
+                     refine=RefineConfig(iterations=iters[1], sharing=SharingConfig(materials=cfg.share)),
                      classic=ClassicConfig(iterations=cfg.classic_iters))
 
 
@@ -406,10 +417,10 @@ def init_rows_markdown(rows: dict) -> str:
     lines = ["| Init | diff | rou | spe | nrm [deg] | Render |", "|---|---|---|---|---|---|"]
     for name, v in rows.items():
         lines.append(f"| {name} | " + " | ".join(_fmt(v[c], 2 if c == "nrm" else 4)
-                                                 for c in COLUMNS if c != "light") + " |")
+                                                 for c in ("diff", "rou", "spe", "nrm", "render")) + " |")
     p = PAPER_TABLE1["Init"]
     lines.append("| paper (Li et al.) | " + " | ".join(_fmt(p[c], 2 if c == "nrm" else 4)
-                                                    for c in COLUMNS if c != "light") + " |")
+                                                    for c in ("diff", "rou", "spe", "nrm", "render")) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -443,7 +454,7 @@ def failed_markdown(failed: dict) -> str:
 
 def table_markdown(rows: dict) -> str:
     """Table 1 as markdown, ours beside the paper's."""
-    lines = ["| Error | diff | rou | spe | nrm [deg] | Render | Light |", "|---|---|---|---|---|---|---|"]
+    lines = ["| Error | " + " | ".join(TITLES[c] for c in COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]
     for r in ROWS:
         if r not in rows:
             continue
@@ -451,7 +462,7 @@ def table_markdown(rows: dict) -> str:
         lines.append(f"| {r} (ours) | " + " | ".join(_fmt(v[c], 2 if c == "nrm" else 4) for c in COLUMNS) + " |")
         if r in PAPER_TABLE1:
             p = PAPER_TABLE1[r]
-            lines.append(f"| {r} (paper) | " + " | ".join(_fmt(p[c], 2 if c == "nrm" else 4) for c in COLUMNS) + " |")
+            lines.append(f"| {r} (paper) | " + " | ".join(_fmt(p.get(c), 2 if c == "nrm" else 4) for c in COLUMNS) + " |")
     return "\n".join(lines) + "\n"
 
 

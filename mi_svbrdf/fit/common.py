@@ -49,6 +49,10 @@ class StageRecord:
     """Wall time of the stage."""
     iterations: int = 0
     """Iterations run."""
+    sharing: dict | None = None
+    """The shared specular basis at the end of the stage (:meth:`SharedSpecular.summary`)."""
+    blend: np.ndarray | None = None
+    """``(K, P)`` blending weights of the shared basis at the end of the stage (or None)."""
 
 
 def unit(v):

@@ -8,7 +8,7 @@ so an interrupted fit resumes where it stopped.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +22,7 @@ from .common import Checkpoint, StageRecord
 from .latent import LatentConfig
 from .lights import LightSearchConfig
 from .refine import ClassicConfig, RefineConfig
+from .specular_search import SpecularSearchConfig
 
 
 @dataclass
@@ -60,8 +61,16 @@ class FitConfig:
     the camera centre. The paper uses I_col for the initialisation only; in the loss it pins the
     overall brightness of the maps, which otherwise trades off against the distance of the
     unknown lights (I/d²)."""
+    specular_search: SpecularSearchConfig = field(default_factory=SpecularSearchConfig)
+    """The search of the starting k_s and α after the light search
+    (:mod:`mi_svbrdf.fit.specular_search`; ``iterations=0`` keeps the initializer's). Its probes
+    run at most as many iterations as the longest stage of the fit."""
     saturation: float = SATURATION_LINEAR
-    """A frame pixel with any channel at or above this is saturated (excluded from the loss)."""
+    """A frame channel at or above this (linear) value is saturated: clipped by the camera, so
+    its true value is only known to be at least this (see ``saturated``)."""
+    saturated: str = "censor"
+    """What the loss does with saturated channels: ``censor`` keeps them as one-sided terms
+    (the prediction is penalised only below the threshold), ``drop`` removes their pixels."""
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -126,6 +135,10 @@ class FitResult:
     """``(N, H, W, 3)`` the fitted frames."""
     config: dict
     """The :class:`FitConfig` used."""
+    specular_search: dict | None = None
+    """The starting-specular search: chosen k_s and α and every candidate's score (or None)."""
+    confidence: np.ndarray | None = None
+    """``(H, W, 3)`` how well k_s and α were observed (:func:`mi_svbrdf.fit.confidence.confidence_map`)."""
 
 
 # ------------------------------------------------------------------------------ inputs
@@ -262,6 +275,9 @@ def _save_stage(state_dir, name, gb, maps: SVBRDFMaps, lights, intensity, rec: S
     if rec is not None:
         arrays.update(losses=np.asarray(rec.losses), rec_lights=np.asarray(rec.lights),
                       seconds=np.float64(rec.seconds))
+        if rec.blend is not None:
+            import json
+            arrays.update(blend=rec.blend, sharing=np.frombuffer(json.dumps(rec.sharing).encode(), np.uint8))
     Checkpoint(Path(state_dir) / f"stage_{name}.npz").save(0, arrays, [])
 
 
@@ -280,6 +296,9 @@ def _load_stage(state_dir, name):
     if "losses" in a:
         rec = StageRecord(name, list(a["losses"]), list(a["rec_lights"]), float(a["seconds"]),
                           len(a["losses"]))
+        if "blend" in a:
+            import json
+            rec.blend, rec.sharing = a["blend"], json.loads(a["sharing"].tobytes().decode())
     return maps, a["lights"], float(a["intensity"]), rec
 
 
@@ -312,7 +331,8 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
         images = np.concatenate([inputs.frames, inputs.collocated[None]], 0)
         fixed = np.arange(n_frames + 1) == n_frames
     problem = build_problem(scene, inputs.camera, images, init.intensity,
-                            intensity_known=scan.intensity is not None, fixed_lights=fixed)
+                            intensity_known=scan.intensity is not None, fixed_lights=fixed,
+                            saturation=cfg.saturation, saturated=cfg.saturated)
     gb = problem.gbuffer
     init_maps = initial_maps(gb, init)
     maps0 = problem.maps_from_images(init_maps)
@@ -335,6 +355,21 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
     if cfg.collocated_frame:
         lights = np.concatenate([np.asarray(lights0, np.float64),
                                  np.asarray(inputs.camera.origin, np.float64)[None]], 0)
+    # ---- the starting k_s and α (a try-and-compare search, like the lights')
+    start_maps, search = init_maps, None
+    # a probe never runs longer than the stages it prepares
+    stages = (cfg.latent.iterations, cfg.refine.iterations) if method == "latent" else (cfg.classic.iterations,)
+    probe = min(cfg.specular_search.iterations, max(stages))
+    if probe > 0:
+        from .specular_search import search_specular
+        t = time.time()
+        search = search_specular(problem, maps0, lights, init.intensity,
+                                 replace(cfg.specular_search, iterations=probe), known_lights=cfg.known_lights)
+        maps = search.maps
+        start_maps = dict(init_maps, **{k: v for k, v in maps.to_images(gb).items()
+                                        if k in ("diffuse", "specular", "roughness")})
+        seconds["specular_search"] = time.time() - t
+        interrupts.check()
     opt_lights = not cfg.known_lights
     opt_I = scan.intensity is None
     ck = lambda name: Checkpoint(Path(state_dir) / f"ckpt_{name}.npz") if state_dir is not None else None
@@ -344,8 +379,8 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
         t = time.time()
         st = _load_stage(state_dir, name)
         if st is None:
-            c = type(settings)(**{**asdict(settings), "optimize_lights": opt_lights and settings.optimize_lights,
-                                  "optimize_intensity": opt_I})
+            c = replace(settings, optimize_lights=opt_lights and settings.optimize_lights,
+                        optimize_intensity=opt_I)
             st = run(c, ck(name))
             _save_stage(state_dir, name, gb, *st)
         maps, lights, intensity, rec = st
@@ -358,7 +393,7 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
 
             def run_latent(c, checkpoint):
                 from ..prior.autoencoder import load_prior
-                return latent_stage(problem, load_prior(cfg.prior), init_maps, lights, c, progress, checkpoint)[:4]
+                return latent_stage(problem, load_prior(cfg.prior), start_maps, lights, c, progress, checkpoint)[:4]
             stage("latent", run_latent, cfg.latent)
         if cfg.refine.iterations > 0:
             stage("refine", lambda c, checkpoint: refine(problem, maps, lights, c, progress, checkpoint,
@@ -366,6 +401,9 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
     else:
         stage("classic", lambda c, checkpoint: classic(problem, maps, lights, c, progress, checkpoint),
               cfg.classic)
+    from .confidence import confidence_map
+    blend = next((r.blend for r in reversed(records) if r.blend is not None), None)
+    confidence = confidence_map(problem.renderer, maps, lights, blend)
     lights = np.asarray(lights, np.float64)[:n_frames]          # without the collocated flash
     for rec in records:
         rec.lights = [np.asarray(x)[:n_frames] for x in rec.lights]
@@ -374,4 +412,5 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
                      lights_init=np.asarray(lights0, np.float64), intensity=float(intensity),
                      frame_files=inputs.frame_files, frame_indices=inputs.frame_indices,
                      records=records, seconds=seconds, geometry=geometry, frames=inputs.frames,
-                     config=cfg.to_dict())
+                     config=cfg.to_dict(), confidence=confidence,
+                     specular_search=None if search is None else search.summary())

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..render import Camera, DeferredRenderer, GBuffer, SVBRDFMaps, as_points, trace_gbuffer
+from ..render import SATURATION, Camera, DeferredRenderer, GBuffer, SVBRDFMaps, as_points, trace_gbuffer
 
 
 @dataclass
@@ -58,9 +58,11 @@ class FitProblem:
 
 
 def build_problem(scene, camera: Camera, images: np.ndarray, intensity: float,
-                  intensity_known: bool, fixed_lights=None) -> FitProblem:
+                  intensity_known: bool, fixed_lights=None, saturation: float = SATURATION,
+                  saturated: str = "censor") -> FitProblem:
     """Trace the G-buffer of ``scene`` and compact ``images`` ((N, H, W, 3) linear);
-    ``fixed_lights`` is an optional (N,) bool mask (:attr:`FitProblem.fixed_lights`)."""
+    ``fixed_lights`` is an optional (N,) bool mask (:attr:`FitProblem.fixed_lights`);
+    ``saturation`` and ``saturated`` go to :meth:`DeferredRenderer.make_target`."""
     gb = trace_gbuffer(scene, camera)
     r = DeferredRenderer(scene, gb)
     if fixed_lights is not None:
@@ -68,6 +70,7 @@ def build_problem(scene, camera: Camera, images: np.ndarray, intensity: float,
         if fixed_lights.shape != (len(images),):
             raise ValueError(f"fixed_lights: expected ({len(images)},) bools, got shape {fixed_lights.shape}")
     return FitProblem(camera=camera, scene=scene, gbuffer=gb, renderer=r,
-                      images=np.asarray(images, np.float32), target=r.make_target(images),
+                      images=np.asarray(images, np.float32),
+                      target=r.make_target(images, saturation, saturated),
                       intensity=float(intensity), intensity_known=bool(intensity_known),
                       fixed_lights=fixed_lights)

@@ -8,7 +8,7 @@ Both optimise per-pixel parameters directly in Dr.Jit with the fused Adam of :mo
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -16,7 +16,12 @@ from ..render import SVBRDFMaps, as_points
 from .common import (Checkpoint, StageConfig, StageRecord, clamp01, clamp_alpha, clamp_positive, run_loop,
                      unit, unit_up)
 from .optim import Adam
+from .confidence import own_lobe_coverage
 from .problem import FitProblem
+from .sharing import SharedSpecular, SharingConfig
+
+#: Parameters the shared basis' warm-up holds (:attr:`SharingConfig.warmup`).
+HELD_IN_WARMUP = ("detail_normal", "base_normal", "normal", "lights", "intensity")
 
 
 @dataclass
@@ -25,6 +30,9 @@ class RefineConfig(StageConfig):
 
     iterations: int = 1000
     """Adam iterations (the paper: 1000)."""
+    sharing: SharingConfig = field(default_factory=SharingConfig)
+    """k_s and α shared between the pixels of a material through a basis
+    (:mod:`mi_svbrdf.fit.sharing`); ``sharing.materials = 0`` keeps them per pixel."""
 
 
 @dataclass
@@ -35,6 +43,8 @@ class ClassicConfig(RefineConfig):
     """Upper bound on Adam iterations."""
     lr: float = 1e-3
     """Learning rate."""
+    sharing: SharingConfig = field(default_factory=lambda: SharingConfig(materials=0))
+    """The baseline keeps per-pixel k_s and α (eq. 6)."""
     patience: int = 200
     """Stop when the mean loss of the last ``patience`` iterations improved by less than
     ``min_improvement`` (relative) over the window before."""
@@ -44,10 +54,12 @@ class ClassicConfig(RefineConfig):
 
 def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_maps, cfg,
          name: str, lights_key_known, progress: bool, checkpoint: Checkpoint | None,
-         stop=None, renames: dict | None = None, intensity: float | None = None) -> tuple:
+         stop=None, renames: dict | None = None, intensity: float | None = None,
+         shared: SharedSpecular | None = None) -> tuple:
     """The Adam loop both stages share. ``renames`` maps a parameter name to the renderer
     parameter (:data:`mi_svbrdf.render.deferred.GRAD_KEYS`) that carries its gradient;
-    ``intensity`` is the flash intensity when it is not optimised (default the problem's)."""
+    ``intensity`` is the flash intensity when it is not optimised (default the problem's). With
+    ``shared``, k_s and α come from its basis, which steps on their gradients."""
     import drjit as dr
     import mitsuba as mi
     r, target = problem.renderer, problem.target
@@ -60,19 +72,34 @@ def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_
                              "params": {k[2:]: v for k, v in arrays.items() if k.startswith("p_")},
                              "m": {k[2:]: v for k, v in arrays.items() if k.startswith("m_")},
                              "v": {k[2:]: v for k, v in arrays.items() if k.startswith("v_")}})
+        if shared is not None:
+            shared.load_state_dict(arrays)
     lights_of = lambda: opt["lights"] if "lights" in opt.params else lights_key_known
     known_intensity = dr.opaque(mi.Float, problem.intensity if intensity is None else intensity)
     intensity_of = lambda: opt["intensity"] if "intensity" in opt.params else known_intensity
     vis = problem.visibility(np.asarray(lights_of()).T)
     renames = dict(renames or {})
     wrt = {renames.get(k, k): k for k in opt.params}
+    if shared is not None:
+        wrt.update(specular="specular", roughness="roughness")
     light_mask = problem.light_grad_mask()
+    warm = int(round(shared.cfg.warmup * cfg.iterations)) if shared is not None else 0
+    it = [start]                                  # the iteration the next step() runs
 
     def step():
+        if shared is not None and (it[0] - start) % cfg.shadow_every == 0:
+            shared.set_gate(own_lobe_coverage(r, make_maps(opt), np.asarray(lights_of()).T, vis,
+                                              level=shared.cfg.gate_level))
         loss, g = r.loss_grad(make_maps(opt), lights_of(), intensity_of(), target, vis, wrt=tuple(wrt))
         if light_mask is not None and "lights" in g:
             g["lights"] = g["lights"] * light_mask     # fixed lights get no step
-        opt.step(grads={wrt[k]: v for k, v in g.items()})
+        if shared is not None:
+            shared.step(np.asarray(g.pop("specular"), np.float32).T, np.asarray(g.pop("roughness"), np.float32))
+        grads = {wrt[k]: v for k, v in g.items()}
+        if shared is not None and it[0] < warm:
+            grads = {k: v for k, v in grads.items() if k not in HELD_IN_WARMUP}
+        opt.step(grads=grads)
+        it[0] += 1
         return float(loss[0])
 
     def refresh_shadows():
@@ -84,6 +111,8 @@ def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_
         arrays = {"t": np.int64(st["t"])}
         for kind in ("params", "m", "v"):
             arrays.update({f"{kind[0]}_{k}": v for k, v in st[kind].items()})
+        if shared is not None:
+            arrays.update(shared.state_dict())
         return arrays
 
     run_loop(rec, cfg, start, step, lambda: np.asarray(lights_of()).T.copy(),
@@ -93,24 +122,42 @@ def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_
 
 def refine(problem: FitProblem, maps: SVBRDFMaps, lights: np.ndarray, config: RefineConfig | None = None,
            progress: bool = True, checkpoint: Checkpoint | None = None, intensity: float | None = None):
-    """Per-pixel refinement. Returns (maps, lights (N, 3), intensity, StageRecord)."""
+    """Per-pixel refinement. Returns (maps, lights (N, 3), intensity, StageRecord); the record's
+    ``sharing`` holds the basis materials when k_s and α are shared."""
+    import mitsuba as mi
+    from ..model import ALPHA_MAX, ALPHA_MIN
     cfg = config or RefineConfig()
     I0 = problem.intensity if intensity is None else float(intensity)     # the problem is not changed
     params = dict(maps.items())
+    shared = None
+    if cfg.sharing.materials > 0:
+        shared = SharedSpecular(np.asarray(maps.diffuse).T, np.asarray(maps.specular).T,
+                                np.asarray(maps.roughness), cfg.sharing, cfg.lr, cfg.beta1,
+                                (ALPHA_MIN, ALPHA_MAX))
+        del params["specular"], params["roughness"]
     L = as_points(lights)
     if cfg.optimize_lights:
         params["lights"] = L
     if cfg.optimize_intensity:
-        import mitsuba as mi
         params["intensity"] = mi.Float(I0)
     project = {"diffuse": clamp01, "specular": clamp01, "roughness": clamp_alpha,
                "detail_normal": unit_up, "base_normal": unit, "intensity": clamp_positive}
     lr_scale = {"lights": cfg.light_lr_scale}
-    make = lambda o: SVBRDFMaps(o["diffuse"], o["specular"], o["roughness"], o["detail_normal"], o["base_normal"])
+
+    def make(o):
+        if shared is None:
+            ks, al = o["specular"], o["roughness"]
+        else:
+            ks_np, al_np = shared.maps()
+            ks, al = mi.Color3f(np.ascontiguousarray(ks_np.T)), mi.Float(al_np)
+        return SVBRDFMaps(o["diffuse"], ks, al, o["detail_normal"], o["base_normal"])
     opt, rec = _run(problem, params, project, lr_scale, make, cfg, "refine", L, progress, checkpoint,
-                    intensity=I0)
+                    intensity=I0, shared=shared)
     out_lights = np.asarray(opt["lights"]).T.copy() if cfg.optimize_lights else np.asarray(lights)
     I = float(opt["intensity"][0]) if cfg.optimize_intensity else I0
+    if shared is not None:
+        rec.sharing = shared.summary()
+        rec.blend = shared.weights().astype(np.float32)
     return make(opt), out_lights, I, rec
 
 

@@ -3,6 +3,8 @@
 Layout (maps in the scan format's ``gt/`` conventions, image space, float32 RGB EXR)::
 
     diffuse.exr specular.exr roughness.exr normal.exr base_normal.exr detail_normal.exr
+    confidence.exr      how well k_s and α were observed: R frames covering the pixel's own
+                        lobe, G covered share of its material, B measured-or-inferred flag
     mask.png            object pixels
     object.ply          the geometry the renderer traced (world space)
     lights.json         {"positions": [[x,y,z], ...], "intensity": I, "frames": [...]}
@@ -112,19 +114,56 @@ def _loss_plot(records, path):
     fig.savefig(path)
 
 
-def contact_sheet(path, inputs, maps: dict, renders, relit, mask=None, max_cols: int = 6):
-    """One-page PNG: a row of inputs, a row of maps, a row of renders, a row of relit images."""
-    from matplotlib.figure import Figure
-    rows = [("input", [linear_to_srgb(x) for x in inputs[:max_cols]])]
+def _map_previews(maps: dict) -> list:
     prev = []
     for k in ("diffuse", "specular", "roughness", "normal", "detail_normal"):
         if k in maps:
             v = maps[k]
             prev.append((k, _normal_preview(v) if "normal" in k else (np.clip(v, 0, 1) if k == "roughness"
                                                                       else linear_to_srgb(v))))
-    rows.append(("maps", [p for _, p in prev]))
-    rows.append(("render", [linear_to_srgb(x) for x in renders[:max_cols]]))
-    rows.append(("relit", [linear_to_srgb(x) for x in relit[:max_cols]]))
+    return prev
+
+
+def _heat(x, vmax: float):
+    """A scalar map ``(H, W)`` as an RGB heat image in [0, vmax] (matplotlib's magma)."""
+    from matplotlib import colormaps
+    return colormaps["magma"](np.clip(np.asarray(x, np.float64) / max(vmax, 1e-12), 0, 1))[..., :3]
+
+
+def contact_sheet(path, inputs, maps: dict, renders, relit, mask=None, max_cols: int = 6,
+                  confidence=None, gt: dict | None = None):
+    """One-page PNG: a row of inputs, a row of maps, a row of renders, a row of relit images;
+    with ``confidence`` a row of the confidence channels, and with ground truth ``gt`` (maps of
+    the same keys and size) a row of the true maps and one of the per-pixel errors."""
+    from matplotlib.figure import Figure
+    rows = [("input", [(f"input {j}", linear_to_srgb(x)) for j, x in enumerate(inputs[:max_cols])])]
+    rows.append(("maps", _map_previews(maps)))
+    if gt:
+        rows.append(("truth", [(f"true {k}", v) for k, v in _map_previews(gt)]))
+        err = []
+        m = np.ones(next(iter(gt.values())).shape[:2], bool) if mask is None else np.asarray(mask, bool)
+        for k in ("diffuse", "specular", "roughness", "normal"):
+            if k in maps and k in gt:
+                a, b = np.asarray(maps[k], np.float64), np.asarray(gt[k], np.float64)
+                if k == "normal":
+                    na = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)
+                    nb = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), 1e-12)
+                    e, vmax, unit = np.degrees(np.arccos(np.clip((na * nb).sum(-1), -1, 1))), 20.0, "°"
+                else:
+                    a = a[..., 0] if a.ndim == 3 and k == "roughness" else a
+                    b = b[..., 0] if b.ndim == 3 and k == "roughness" else b
+                    e = np.abs(np.clip(a, 0, 1) - np.clip(b, 0, 1))
+                    e, vmax, unit = (e.mean(-1) if e.ndim == 3 else e), 0.3, ""
+                err.append((f"|err| {k} (0–{vmax:g}{unit})", _heat(np.where(m, e, 0), vmax)))
+        rows.append(("error", err))
+    if confidence is not None:
+        c = np.asarray(confidence)
+        rows.append(("confidence", [(f"own lobe coverage (0–{max(float(c[..., 0].max()), 1):.0f} frames)",
+                                     _heat(c[..., 0], max(float(c[..., 0].max()), 1.0))),
+                                    ("material coverage (0–1)", _heat(c[..., 1], 1.0)),
+                                    ("measured or inferred", _heat(c[..., 2], 1.0))]))
+    rows.append(("render", [(f"render {j}", linear_to_srgb(x)) for j, x in enumerate(renders[:max_cols])]))
+    rows.append(("relit", [(f"relit {j}", linear_to_srgb(x)) for j, x in enumerate(relit[:max_cols])]))
     ncol = max(len(r[1]) for r in rows)
     fig = Figure(figsize=(2 * ncol, 2.1 * len(rows)), dpi=90)
     for i, (label, imgs) in enumerate(rows):
@@ -132,9 +171,9 @@ def contact_sheet(path, inputs, maps: dict, renders, relit, mask=None, max_cols:
             ax = fig.add_subplot(len(rows), ncol, i * ncol + j + 1)
             ax.axis("off")
             if j < len(imgs):
-                ax.imshow(np.clip(imgs[j], 0, 1))
-                title = prev[j][0] if label == "maps" else f"{label} {j}"
-                ax.set_title(title, fontsize=8)
+                title, img = imgs[j]
+                ax.imshow(np.clip(img, 0, 1))
+                ax.set_title(title, fontsize=7)
     fig.tight_layout()
     fig.savefig(path)
 
@@ -156,7 +195,7 @@ def is_legacy_result(folder) -> bool:
 
 def write_result(result, out, overwrite: bool = False, renders=None, relit=None,
                  relit_lights=None, extra_summary: dict | None = None, command: str = "fit",
-                 marker_info: dict | None = None) -> Path:
+                 marker_info: dict | None = None, gt: dict | None = None) -> Path:
     """Write a :class:`mi_svbrdf.fit.pipeline.FitResult` to the folder ``out`` atomically.
 
     ``out`` passes :func:`mi_svbrdf.io.guard.check_output` (an existing folder is replaced only
@@ -164,7 +203,8 @@ def write_result(result, out, overwrite: bool = False, renders=None, relit=None,
     naming ``command`` (and ``marker_info``, e.g. the scan).
 
     ``renders``/``relit``: precomputed ``(N, H, W, 3)`` images under the input / novel lights
-    (computed here when None; needs an active Mitsuba variant).
+    (computed here when None; needs an active Mitsuba variant). ``gt``: ground-truth maps at
+    the fit's resolution, shown with the error maps in sheet.png.
     """
     import trimesh
     out = guard.check_output(out, overwrite=overwrite, command=command, flag="result folder",
@@ -176,6 +216,9 @@ def write_result(result, out, overwrite: bool = False, renders=None, relit=None,
         for k in MAP_FILES:
             write_exr(tmp / f"{k}.exr", result.maps[k])
         write_mask(tmp / "mask.png", result.mask)
+        confidence = getattr(result, "confidence", None)
+        if confidence is not None:
+            write_exr(tmp / "confidence.exr", confidence)
         v, f = result.geometry
         trimesh.Trimesh(np.asarray(v), np.asarray(f), process=False).export(tmp / "object.ply")
         lights = {"positions": np.asarray(result.lights).tolist(), "intensity": result.intensity,
@@ -194,7 +237,8 @@ def write_result(result, out, overwrite: bool = False, renders=None, relit=None,
             write_png(tmp / "previews" / f"{k}.png", _normal_preview(m) if "normal" in k else m,
                       srgb=k in ("diffuse", "specular"))
         _loss_plot(result.records, tmp / "loss.png")
-        contact_sheet(tmp / "sheet.png", result.frames, result.maps, renders, relit)
+        contact_sheet(tmp / "sheet.png", result.frames, result.maps, renders, relit, mask=result.mask,
+                      confidence=confidence, gt=gt)
         light0 = np.asarray(result.lights)[0] if len(result.lights) else np.asarray(result.camera.origin)
         (tmp / "scene.xml").write_text(scene_xml(result.camera, result.intensity, light0))
         summary = {
@@ -206,6 +250,8 @@ def write_result(result, out, overwrite: bool = False, renders=None, relit=None,
                            if result.records and result.records[-1].losses else None),
             "camera": result.camera.to_dict(),
             "relit_lights": np.asarray(relit_lights).tolist(),
+            "specular_search": getattr(result, "specular_search", None),
+            "sharing": next((r.sharing for r in reversed(result.records) if getattr(r, "sharing", None)), None),
             "config": result.config,
         }
         summary.update(extra_summary or {})

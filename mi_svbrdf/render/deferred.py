@@ -67,15 +67,22 @@ class Target:
     log_images: object
     """``mi.Color3f`` of width N·P: log(images + 0.01), precomputed for the loss."""
     weight: object
-    """``mi.Float`` of width N·P: 1 for unsaturated object pixels, 0 otherwise."""
+    """``mi.Float`` of width N·P: 1 for the lanes in the loss, 0 for the others (saturated
+    lanes with ``saturated="drop"``)."""
     norm: object
-    """``mi.Float`` (width 1, opaque): 1 / (3 · number of unsaturated lanes)."""
+    """``mi.Float`` (width 1, opaque): 1 / (3 · number of lanes in the loss)."""
     count: int
     """Number of lights N."""
     shifted_per_light: list = None
-    """N ``mi.Color3f`` of width P: images + 0.01 split per light (for :meth:`loss_grad`)."""
+    """N ``mi.Color3f`` of width P: images + 0.01 split per light (for :meth:`loss_grad`); a
+    censored channel holds −(threshold + 0.01), its sign being the censoring flag."""
     weight_per_light: list = None
     """N ``mi.Float`` of width P: :attr:`weight` split per light."""
+    censored: object = None
+    """``mi.Color3f`` of width N·P: 1 for censored (saturated) channels, whose observed value
+    stands for "at least the threshold", else 0; None when nothing is censored."""
+    saturated_fraction: float = 0.0
+    """Fraction of object lanes with a channel at or above the threshold."""
 
 
 class DeferredRenderer:
@@ -171,10 +178,22 @@ class DeferredRenderer:
         return self.split_lanes(vis, n) if per_light else vis
 
     # ------------------------------------------------------------------ targets and loss
-    def make_target(self, images, saturation: float = SATURATION) -> Target:
-        """Compact observed images ``(N, H, W, 3)`` to lanes, with the saturation weights."""
+    def make_target(self, images, saturation: float = SATURATION, saturated: str = "censor") -> Target:
+        """Compact observed images ``(N, H, W, 3)`` to lanes.
+
+        A channel at or above ``saturation`` is clipped by the camera: its true value is only
+        known to be at least the threshold. With ``saturated="censor"`` (the default) such a
+        channel stays in the loss as a one-sided term, ``max(0, log(t + ε) − log(x + ε))``: the
+        prediction ``x`` is penalised only where it falls below the threshold ``t``, so highlight
+        peaks keep informing k_s and α. ``"drop"`` removes every lane with a saturated channel
+        from the loss (the behaviour before censoring).
+        """
         import drjit as dr
         import mitsuba as mi
+        if saturated not in ("censor", "drop"):
+            raise ValueError(f"saturated: expected 'censor' or 'drop', got {saturated!r}")
+        if not (0.0 < float(saturation) and np.isfinite(saturation)):
+            raise ValueError(f"saturation: expected a positive threshold, got {saturation!r}")
         imgs = np.asarray(images, dtype=np.float32)
         if imgs.ndim != 4 or imgs.shape[1:3] != self.gb.mask.shape or imgs.shape[-1] != 3:
             raise ValueError(f"images: expected (N, {self.gb.mask.shape[0]}, {self.gb.mask.shape[1]}, 3), "
@@ -183,26 +202,42 @@ class DeferredRenderer:
             raise ValueError("images: contain NaN or inf")
         n = imgs.shape[0]
         flat = imgs.reshape(n, -1, 3)[:, self.gb.index, :].reshape(-1, 3)
-        w = (flat.max(axis=1) < saturation).astype(np.float32)
+        sat = flat >= saturation                       # (N·P, 3) clipped channels
+        sat_lane = sat.any(axis=1)
+        if saturated == "drop":
+            w = (~sat_lane).astype(np.float32)
+            cens = None
+        else:
+            w = np.ones(len(flat), np.float32)
+            cens = sat if sat.any() else None
         count = float(w.sum())
         if count == 0:
             raise ValueError("images: every object pixel is saturated (>= %.2f)" % saturation)
         norm = dr.opaque(mi.Float, 1.0 / (3.0 * count))
+        if cens is not None:
+            flat = np.where(cens, np.float32(saturation), flat)
         images = mi.Color3f(np.ascontiguousarray(flat.T))
         log_images = dr.log(images + LOG_EPS)
         P = self.P
         shifted = (flat + LOG_EPS).astype(np.float32)
+        if cens is not None:
+            shifted = np.where(cens, -shifted, shifted)
         shifted_per_light = [mi.Color3f(np.ascontiguousarray(shifted[i * P:(i + 1) * P].T)) for i in range(n)]
         weight_per_light = [mi.Float(w[i * P:(i + 1) * P]) for i in range(n)]
-        dr.eval(log_images, shifted_per_light, weight_per_light)
+        censored = None if cens is None else mi.Color3f(np.ascontiguousarray(cens.T.astype(np.float32)))
+        dr.eval(log_images, shifted_per_light, weight_per_light, censored)
         return Target(images=images, log_images=log_images, weight=mi.Float(w), norm=norm, count=n,
-                      shifted_per_light=shifted_per_light, weight_per_light=weight_per_light)
+                      shifted_per_light=shifted_per_light, weight_per_light=weight_per_light,
+                      censored=censored, saturated_fraction=float(sat_lane.mean()))
 
     def loss(self, value, target: Target):
-        """Masked log-L1: mean |log(x + 0.01) − log(y + 0.01)| over unsaturated lanes (a width-1
-        ``mi.Float``)."""
+        """Masked log-L1: mean |log(x + 0.01) − log(y + 0.01)| over the lanes in the loss (a
+        width-1 ``mi.Float``); a censored channel counts only where x falls below its threshold."""
         import drjit as dr
         diff = dr.abs(dr.log(value + LOG_EPS) - target.log_images)
+        if target.censored is not None:
+            over = (target.censored > 0.5) & (value >= target.images)
+            diff = dr.select(over, 0.0, diff)
         per_lane = (diff[0] + diff[1] + diff[2]) * target.weight
         return dr.sum(per_lane) * target.norm
 
@@ -368,13 +403,16 @@ def _loss_grad_kernel(wrt, params, visibility, positions, camera, zero_index, ch
             if visibility is not None:
                 value = value * visibility[i]
             x = dr.detach(value) + LOG_EPS
-            a = x / shifted_target[i]
-            r = dr.maximum(a, dr.rcp(a))
+            # a negative target flags a censored channel: |target| is its threshold + ε
+            cens = shifted_target[i] < 0.0
+            a = x / dr.abs(shifted_target[i])
+            free = cens & (a >= 1.0)                 # above a censored threshold: no penalty
+            r = dr.select(free, 1.0, dr.maximum(a, dr.rcp(a)))
             term = dr.log(r[0] * r[1] * r[2])
             if wrt:
                 # the exact derivative on a zero-valued AD term, instead of differentiating the
                 # product, the maximum and the logarithm
-                slope = dr.select(a > 1.0, 1.0, -1.0) * dr.rcp(x)
+                slope = dr.select(free, 0.0, dr.select(a > 1.0, 1.0, -1.0) * dr.rcp(x))
                 term = term + dr.sum(type(value)(value - dr.detach(value)) * slope)
             acc = acc + term * weight[i]
         grads = {}

@@ -1,0 +1,103 @@
+"""How well each pixel's specular lobe was observed: GGX lobe coverage.
+
+A frame *covers* a pixel's lobe when its half vector h (between the directions to the light
+and to the camera) falls inside the GGX distribution's half maximum, ``D(h) ≥ ½ D_max``, with
+the surface facing both the light and the camera. With ``θ`` the angle between h and the
+normal, ``D(θ)/D_max = (α² / (α² cos²θ + sin²θ))²``. A pixel no frame covers saw only the tail of
+its lobe, where k_s and α trade off against each other (the tail scales with k_s·α², the peak
+with k_s/α²), so its own k_s and α are not measured: they are inferred from other pixels.
+
+:func:`lobe_coverage` counts covering frames per pixel; the fit writes it for its own solution
+as ``confidence.exr`` (see the README, "Reading confidence.exr"), and docs/accuracy.md uses it on
+the ground truth to explain where roughness can be recovered.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def lobe_ratio(positions, normals, alpha, light, camera_origin) -> np.ndarray:
+    """``D(h)/D_max`` of every pixel for one light, 0 where the surface faces away from the
+    light or the camera. ``positions``/``normals`` ``(P, 3)``, ``alpha`` ``(P,)``, ``light``
+    and ``camera_origin`` ``(3,)``."""
+    p = np.asarray(positions, np.float64)
+    n = np.asarray(normals, np.float64)
+    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    a2 = np.square(np.asarray(alpha, np.float64).reshape(-1))
+    wl = np.asarray(light, np.float64)[None] - p
+    wl /= np.maximum(np.linalg.norm(wl, axis=1, keepdims=True), 1e-12)
+    wv = np.asarray(camera_origin, np.float64)[None] - p
+    wv /= np.maximum(np.linalg.norm(wv, axis=1, keepdims=True), 1e-12)
+    h = wl + wv
+    h /= np.maximum(np.linalg.norm(h, axis=1, keepdims=True), 1e-12)
+    c2 = np.clip(np.sum(h * n, 1), 0.0, 1.0) ** 2
+    ratio = np.square(a2 / np.maximum(a2 * c2 + (1.0 - c2), 1e-12))
+    facing = (np.sum(wl * n, 1) > 0) & (np.sum(wv * n, 1) > 0) & (np.sum(h * n, 1) > 0)
+    return np.where(facing, ratio, 0.0)
+
+
+def lobe_coverage(positions, normals, alpha, lights, camera_origin, visibility=None,
+                  level: float = 0.5) -> np.ndarray:
+    """Number of lights (frames) whose half vector falls within ``D ≥ level·D_max`` of each
+    pixel's lobe: ``(P,)`` float32.
+
+    Args:
+        positions, normals: ``(P, 3)`` surface points and (composed) normals.
+        alpha: ``(P,)`` GGX roughness.
+        lights: ``(N, 3)`` light positions.
+        camera_origin: ``(3,)``.
+        visibility: optional ``(N, P)`` 0/1 shadow visibility (a shadowed frame covers nothing).
+        level: the fraction of the lobe's maximum (½: the half maximum).
+    """
+    lights = np.asarray(lights, np.float64).reshape(-1, 3)
+    count = np.zeros(len(np.asarray(positions)), np.float32)
+    for i, l in enumerate(lights):
+        hit = lobe_ratio(positions, normals, alpha, l, camera_origin) >= level
+        if visibility is not None:
+            hit &= np.asarray(visibility[i]).reshape(-1) > 0.5
+        count += hit
+    return count
+
+
+def material_coverage(own: np.ndarray, weights: np.ndarray | None) -> np.ndarray:
+    """Per pixel, the fraction of its material's pixels whose own lobe was covered: with basis
+    weights ``w`` ``(K, P)``, ``Σ_k w_k(p) c_k`` where ``c_k`` is the covered share of basis k's
+    weight. Without a basis (per-pixel maps) a pixel only has its own coverage: 1 or 0."""
+    covered = (np.asarray(own).reshape(-1) > 0).astype(np.float64)
+    if weights is None:
+        return covered.astype(np.float32)
+    w = np.asarray(weights, np.float64)
+    c = np.einsum("kp,p->k", w, covered) / np.maximum(w.sum(1), 1e-12)
+    return np.einsum("kp,k->p", w, c).astype(np.float32)
+
+
+def own_lobe_coverage(renderer, maps, lights, visibility=None, level: float = 0.5) -> np.ndarray:
+    """:func:`lobe_coverage` of a fit's current solution: ``maps`` (``SVBRDFMaps`` on the
+    renderer's pixels) under ``lights`` ``(N, 3)``, with the renderer's per-light ``visibility``
+    (computed when None), at the lobe ``level``."""
+    import mitsuba as mi
+    from ..model import compose_normal
+    from ..render import as_points
+    gb = renderer.gb
+    n = np.asarray(compose_normal(mi.Vector3f(maps.base_normal), mi.Vector3f(maps.detail_normal)), np.float64).T
+    lights = np.asarray(lights, np.float64).reshape(-1, 3)
+    if visibility is None:
+        visibility = renderer.visibility(as_points(lights), per_light=True)
+    vis = np.stack([np.asarray(v) for v in visibility])
+    return lobe_coverage(gb.positions_np(), n, np.asarray(maps.roughness), lights,
+                         np.asarray(gb.camera.origin, np.float64), vis, level)
+
+
+def confidence_map(renderer, maps, lights, weights=None) -> np.ndarray:
+    """``(H, W, 3)`` float32 confidence of a fit, zero off the object:
+
+    - R: frames covering the pixel's own fitted lobe (:func:`lobe_coverage`, with shadows);
+    - G: the covered share of its material (:func:`material_coverage`): where R is 0 but G is
+      high, k_s and α were inferred from other pixels of the same material;
+    - B: 1 where the pixel is measured (R ≥ 1) or inferred from a material of which at least 10%
+      was measured (G ≥ 0.1), else 0: there k_s and α come from the prior alone.
+    """
+    own = own_lobe_coverage(renderer, maps, lights)
+    mat = material_coverage(own, weights)
+    flag = ((own >= 1) | (mat >= 0.1)).astype(np.float32)
+    return renderer.gb.scatter(np.stack([own, mat, flag], 1))

@@ -1,0 +1,106 @@
+"""A try-and-compare search of the starting k_s and α (after the light search).
+
+The initializers start every pixel at one constant k_s and α. docs/accuracy.md shows that the
+fit then stays in the basin of that start: on the bundled demo object (copper, k_s ≈ 0.41 on
+average, α 0.19) the default start (0.1, 0.4) ends at k_s 0.22 / α 0.26 with a loss of 0.039,
+while the truth scores 0.000, and the loss rises in every direction of k_s and α alone around
+the fit, because the normals, k_d and lights have adapted to the wrong specular. Started at
+(0.4, 0.2), the same fit ends at spe 0.067 and rou 0.052.
+
+Like the paper's light search, this stage tries a small grid of constant (k_s, α) starts. Each
+candidate runs a short refinement (the shared basis, so that the highlights of all pixels of a
+material vote together; the unknown lights move as in the fit) and is scored by its mean loss
+over the last iterations. Probes with the lights held scored every start within 20% of each
+other on the demo object and picked a wrong one; with the lights free they reach the losses of
+whole fits. The best probe's k_d, k_s and α (the normals stay the initializer's) are what the
+latent stage (or the baseline) starts from.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class SpecularSearchConfig:
+    """Settings of :func:`search_specular`."""
+
+    specular: tuple = (0.04, 0.15, 0.4)
+    """Candidate constant k_s (all three channels): a dielectric's, a middle and a metal's."""
+    roughness: tuple = (0.1, 0.25, 0.5)
+    """Candidate constant α."""
+    iterations: int = 150
+    """Refinement iterations per candidate (0: no search, the initializer's constants stay)."""
+    optimize_lights: bool = True
+    """Let the probes move the (unknown) lights, as the fit will."""
+    lr: float = 5e-3
+    """Adam learning rate of the probes (higher than the refinement's, so that k_d and the
+    basis can move in few iterations)."""
+    score_last: int = 10
+    """A candidate's score is its mean loss over this many last iterations."""
+    materials: int = 6
+    """Basis materials of the probes' shared k_s and α (0: per pixel)."""
+
+
+@dataclass
+class SpecularSearchResult:
+    """Outcome of :func:`search_specular`."""
+
+    specular: float
+    """The chosen constant k_s."""
+    roughness: float
+    """The chosen constant α."""
+    scores: list = field(default_factory=list)
+    """``(k_s, α, score)`` of every candidate, in the order tried."""
+    maps: object = None
+    """The best probe's ``SVBRDFMaps``: its k_d, k_s and α, the initial normals."""
+    mean_specular: float = 0.0
+    """Mean k_s of :attr:`maps` over the object."""
+    mean_roughness: float = 0.0
+    """Mean α of :attr:`maps` over the object."""
+
+    def summary(self) -> dict:
+        """For summary.json."""
+        return {"start_specular": self.specular, "start_roughness": self.roughness,
+                "mean_specular": round(self.mean_specular, 5), "mean_roughness": round(self.mean_roughness, 5),
+                "scores": [[k, a, round(s, 6)] for k, a, s in self.scores]}
+
+
+def search_specular(problem, maps, lights, intensity: float,
+                    config: SpecularSearchConfig | None = None, known_lights: bool = False) -> SpecularSearchResult:
+    """Pick the constant (k_s, α) start whose short refinement reaches the lowest loss.
+
+    Args:
+        problem: the :class:`~mi_svbrdf.fit.problem.FitProblem`.
+        maps: the initial ``SVBRDFMaps`` (their k_d and normals are kept for every candidate).
+        lights: ``(N, 3)`` light positions of every frame of the problem.
+        intensity: the flash intensity.
+        config: :class:`SpecularSearchConfig`.
+        known_lights: the lights are known: the probes never move them.
+    """
+    import mitsuba as mi
+    from ..render import SVBRDFMaps
+    from .refine import RefineConfig, refine
+    from .sharing import SharingConfig
+    cfg = config or SpecularSearchConfig()
+    if not cfg.specular or not cfg.roughness:
+        raise ValueError("SpecularSearchConfig: specular and roughness need at least one candidate each")
+    P = problem.renderer.P
+    rc = RefineConfig(iterations=cfg.iterations, lr=cfg.lr, optimize_lights=cfg.optimize_lights and not known_lights,
+                      sharing=SharingConfig(materials=cfg.materials))
+    scores, best = [], None
+    for ks in cfg.specular:
+        for a in cfg.roughness:
+            cand = SVBRDFMaps(maps.diffuse, mi.Color3f(np.full((3, P), ks, np.float32)),
+                              mi.Float(np.full(P, a, np.float32)), maps.detail_normal, maps.base_normal)
+            out, _, _, rec = refine(problem, cand, lights, rc, progress=False, intensity=intensity)
+            tail = rec.losses[-max(1, min(cfg.score_last, len(rec.losses))):]
+            scores.append((float(ks), float(a), float(np.mean(tail))))
+            if best is None or scores[-1][2] < best[0][2]:
+                best = (scores[-1], SVBRDFMaps(out.diffuse, out.specular, out.roughness,
+                                               maps.detail_normal, maps.base_normal))
+    (ks, a, _), m = best
+    return SpecularSearchResult(specular=ks, roughness=a, scores=scores, maps=m,
+                                mean_specular=float(np.mean(np.asarray(m.specular))),
+                                mean_roughness=float(np.mean(np.asarray(m.roughness))))

@@ -1,0 +1,241 @@
+"""Roughness and specular that are really recovered (issue 13): the shared specular basis, the
+censored loss, lobe coverage / confidence, and the rou_corr and relight_wide metrics."""
+import numpy as np
+import pytest
+import trimesh
+
+from mi_svbrdf.evaluation import metrics
+from mi_svbrdf.evaluation.errors import relight_wide_lights
+from mi_svbrdf.fit.confidence import lobe_coverage, lobe_ratio, material_coverage
+from mi_svbrdf.fit.problem import build_problem
+from mi_svbrdf.fit.refine import RefineConfig, refine
+from mi_svbrdf.fit.sharing import SharedSpecular, SharingConfig, kmeans, material_features
+from mi_svbrdf.render import Camera, SVBRDFMaps, load_geometry, trace_gbuffer
+
+#: two-material sphere, 3×3 lights, wrong start: α RMSE with sharing / without must be below this
+#: (measured 2026-12-15: 0.020 / 0.258 = 0.08)
+SHARING_ALPHA_GAIN = 0.25
+#: the same for k_s (measured: 0.080 / 0.166 = 0.48)
+SHARING_SPECULAR_GAIN = 0.7
+#: specular search on a metal sphere (k_s 0.4, α 0.15): relative k_s and absolute α tolerance of
+#: the best probe's means (measured 2026-12-15, lights known: k_s 0.374, α 0.161)
+SEARCH_KS_TOL = 0.15
+SEARCH_ALPHA_TOL = 0.04
+
+
+def two_material_sphere(res=48, intensity=5.0, lights_n=3, ks=(0.35, 0.12), alpha=(0.08, 0.3)):
+    """A sphere whose left half is material 0 and right half material 1, under a sparse grid."""
+    cam = Camera(width=res, height=res)
+    scene = load_geometry(mesh=trimesh.creation.icosphere(subdivisions=4, radius=0.8))
+    gb = trace_gbuffer(scene, cam)
+    H = W = res
+    left = (np.arange(W) < W // 2)[None, :].repeat(H, 0)
+    kd = np.where(left[..., None], [0.6, 0.15, 0.1], [0.1, 0.2, 0.5])
+    ks_img = np.where(left[..., None], ks[0], ks[1]) * np.ones((H, W, 3))
+    a_img = np.where(left, alpha[0], alpha[1])
+    gt = SVBRDFMaps.from_images(gb, kd, ks_img, a_img)
+    g = np.linspace(-1.0, 1.0, lights_n)
+    lights = np.array([[x, y, 2.0] for y in g for x in g])
+    return cam, scene, gb, gt, lights, (kd, ks_img, a_img)
+
+
+def fit_specular(cam, scene, gb, gt, lights, truth, intensity, materials, saturated="censor", iters=600):
+    from mi_svbrdf.render import DeferredRenderer
+    kd, ks_img, a_img = truth
+    imgs = np.clip(DeferredRenderer(scene, gb).render_images(gt, lights, intensity), 0, 1)
+    problem = build_problem(scene, cam, imgs, intensity, True, saturated=saturated)
+    start = SVBRDFMaps.from_images(gb, kd, np.full_like(ks_img, 0.2), np.full_like(a_img, 0.5))
+    cfg = RefineConfig(iterations=iters, optimize_lights=False, sharing=SharingConfig(materials=materials))
+    maps, _, _, rec = refine(problem, start, lights, cfg, progress=False)
+    out = maps.to_images(gb)
+    a = out["roughness"][..., 0] if out["roughness"].ndim == 3 else out["roughness"]
+    return (metrics.map_rmse(a, a_img, gb.mask), metrics.map_rmse(out["specular"], ks_img, gb.mask),
+            problem.target.saturated_fraction, rec)
+
+
+def test01_kmeans_is_deterministic_and_separates_materials(rng):
+    x = np.concatenate([rng.normal(0, 0.1, (200, 3)), rng.normal(3, 0.1, (100, 3))])
+    c1, l1 = kmeans(x, 2, seed=0)
+    c2, l2 = kmeans(x, 2, seed=0)
+    assert np.array_equal(l1, l2) and np.array_equal(c1, c2)
+    assert len(set(l1[:200])) == 1 and len(set(l1[200:])) == 1 and l1[0] != l1[-1]
+    # fewer distinct rows than k: the empty clusters are dropped
+    c, lab = kmeans(np.zeros((10, 3)), 4)
+    assert len(c) == 1 and (lab == 0).all()
+    f = material_features(rng.uniform(0, 1, (50, 3)), rng.uniform(0, 1, (50, 3)), rng.uniform(0.05, 1, 50))
+    assert f.shape == (50, 5) and np.isfinite(f).all()
+
+
+@pytest.mark.parametrize("mode", ["correct", "replace"])
+def test02_shared_basis_chain_rule_matches_finite_differences(rng, mode):
+    P = 40
+    kd = np.concatenate([np.full((20, 3), 0.1), np.full((20, 3), 0.8)])
+    sh = SharedSpecular(kd, rng.uniform(0.05, 0.5, (P, 3)), rng.uniform(0.1, 0.6, P),
+                        SharingConfig(materials=2, mode=mode), lr=1e-3, beta1=0.5, alpha_range=(0.01, 1.0))
+    assert sh.K == 2
+    if mode == "correct":                     # starts exactly at the given maps
+        assert np.allclose(sh.maps(np.float64)[1], np.clip(sh.base[1], 0.01, 1.0))
+        sh.params["log_specular"] = rng.normal(0, 0.1, (2, 3))
+        sh.params["log_roughness"] = rng.normal(0, 0.1, 2)
+    sh.params["res_specular"] = rng.normal(0, 0.1, (P, 3))
+    sh.params["res_roughness"] = rng.normal(0, 0.1, P)
+    ts, ta = rng.uniform(0, 1, (P, 3)), rng.uniform(0, 1, P)
+    loss = lambda: 0.5 * (np.square(sh.maps(np.float64)[0] - ts).sum() + np.square(sh.maps(np.float64)[1] - ta).sum())
+    ks, al = sh.maps(np.float64)
+    assert ks.max() < 1 and al.min() > 0.01          # no clipping inside this test
+    gks, gal = ks - ts, al - ta
+    w = sh.weights()
+    s_, a_ = sh.basis()
+    qs, qa = gks * ks, gal * al
+    analytic = {"log_specular": w @ qs, "log_roughness": w @ qa, "res_specular": qs, "res_roughness": qa}
+    c = qs @ s_.T + qa[:, None] * a_[None]
+    analytic["blend"] = (w.T * (c - (c * w.T).sum(1, keepdims=True))).T
+    for k, g in analytic.items():
+        p = sh.params[k]
+        for idx in [(0,) * p.ndim, tuple(s - 1 for s in p.shape)]:
+            h = 1e-5
+            p[idx] += h
+            up = loss()
+            p[idx] -= 2 * h
+            down = loss()
+            p[idx] += h
+            fd = (up - down) / (2 * h)
+            assert abs(fd - g[idx]) <= 1e-6 * max(1.0, abs(fd)), (k, idx, fd, g[idx])
+    state = {k: np.copy(v) for k, v in sh.state_dict().items()}
+    # the gate: pixels that saw no highlight of their own keep their logits and residuals
+    gate = np.zeros(P)
+    gate[:5] = 2.0
+    sh.set_gate(gate)
+    sh.step(gks.astype(np.float32), gal.astype(np.float32))
+    assert not np.allclose(sh.params["log_specular"], state["s_p_log_specular"])
+    for k in ("blend", "res_roughness"):
+        moved = np.abs(sh.params[k] - state[f"s_p_{k}"]).reshape(-1, P if k == "blend" else 1)
+        moved = moved.max(0) if k == "blend" else moved[:, 0]
+        assert (moved[:5] > 0).all() and (moved[5:] == 0).all(), k
+    sh.load_state_dict(state)
+    assert np.array_equal(sh.params["log_specular"], state["s_p_log_specular"]) and sh.t == 0
+
+
+def test03_lobe_ratio_and_coverage():
+    p = np.zeros((3, 3))
+    n = np.array([[0, 0, 1.0], [0, 0, 1.0], [0, 0, -1.0]])
+    alpha = np.array([0.2, 0.2, 0.2])
+    cam = np.array([0, 0, 2.0])
+    # mirror configuration: the light at the camera puts h on n → D = D_max
+    r = lobe_ratio(p, n, alpha, cam, cam)
+    assert r[0] == pytest.approx(1.0) and r[2] == 0.0          # facing away: nothing
+    # the half maximum: (α²/(α²cos²θ + sin²θ))² = ½  ⇔  tan²θ = α²(√2 − 1)/(1 − α²(√2 − 1))·…
+    a2 = 0.04
+    c2 = (a2 / np.sqrt(0.5) - 1) / (a2 - 1)                    # cos²θ at the half maximum
+    theta = np.arccos(np.sqrt(c2))
+    # h tilted by θ from n: the light is mirrored about h from the camera direction (0, 0, 1)
+    h = np.array([np.sin(theta), 0, np.cos(theta)])
+    for eps, expect in ((-1e-3, 1), (1e-3, 0)):
+        t = theta + eps
+        h = np.array([np.sin(t), 0, np.cos(t)])
+        l = 2 * h * h[2] - np.array([0, 0, 1.0])
+        cov = lobe_coverage(p[:1], n[:1], alpha[:1], [100 * l], 100 * np.array([0, 0, 1.0]))
+        assert cov[0] == expect, (eps, lobe_ratio(p[:1], n[:1], alpha[:1], 100 * l, [0, 0, 100.0]))
+    vis = np.zeros((1, 1))
+    assert lobe_coverage(p[:1], n[:1], alpha[:1], [cam], cam, visibility=vis)[0] == 0
+    # material coverage: a pixel with no highlight of its own inherits its material's share
+    own = np.array([2, 0, 0, 0], np.float32)
+    w = np.array([[1, 1, 0, 0], [0, 0, 1, 1]], np.float64)
+    assert material_coverage(own, w).tolist() == [0.5, 0.5, 0.0, 0.0]
+    assert material_coverage(own, None).tolist() == [1, 0, 0, 0]
+
+
+def test04_pearson_and_the_relight_wide_grid():
+    m = np.ones((4, 4), bool)
+    x = np.arange(16, dtype=float).reshape(4, 4)
+    assert metrics.pearson(x, 2 * x + 1, m) == pytest.approx(1.0)
+    assert metrics.pearson(x, -x, m) == pytest.approx(-1.0)
+    assert metrics.pearson(np.ones((4, 4)), x, m) is None
+    cam = Camera(width=16, height=16)
+    L = relight_wide_lights(cam)
+    assert L.shape == (169, 3)
+    d = L - np.asarray(cam.origin)
+    assert np.allclose(d @ np.asarray(cam.axes()[2]), 0, atol=1e-9)      # in the camera plane
+    assert np.abs(d).max() == pytest.approx(2.0)                          # a 4 × 4 square
+    assert len(np.unique(np.round(d[:, 0], 6))) == 13
+
+
+def test05_shared_basis_recovers_alpha_and_ks_where_per_pixel_cannot():
+    """Measured (48², 3×3 lights, 600 iterations, start k_s 0.2 / α 0.5, 2026-12-15): α RMSE
+    0.258 per pixel → 0.020 shared; k_s RMSE 0.166 → 0.080."""
+    setup = two_material_sphere()
+    a0, s0, _, _ = fit_specular(*setup, 5.0, materials=0)
+    a2, s2, _, rec = fit_specular(*setup, 5.0, materials=2)
+    assert rec.sharing is not None and len(rec.sharing["roughness"]) == 2
+    assert a2 <= SHARING_ALPHA_GAIN * a0, (a0, a2)
+    assert s2 <= SHARING_SPECULAR_GAIN * s0, (s0, s2)
+
+
+def test06_censored_saturation_beats_dropping_it():
+    """Highlights clipped (intensity 10, 4.8% of the lanes saturated): with the saturated
+    channels kept as one-sided terms, α and k_s come out closer to the truth than with their
+    pixels dropped. Measured 2026-12-15: α RMSE 0.028 censored, 0.058 dropped; k_s 0.108, 0.164."""
+    setup = two_material_sphere()
+    a_c, s_c, frac, _ = fit_specular(*setup, 10.0, materials=2, saturated="censor")
+    a_d, s_d, _, _ = fit_specular(*setup, 10.0, materials=2, saturated="drop")
+    assert frac > 0.01
+    assert a_c < a_d and s_c < s_d, (a_c, a_d, s_c, s_d)
+
+
+def test07_result_has_confidence_and_the_new_metrics(tmp_path):
+    """A tiny real fit: confidence.exr is in the result with its documented channels, and the
+    summary's errors carry rou_corr and relight_wide; the truth scores relight_wide 0 and
+    rou_corr 1 against itself."""
+    import dataclasses
+    import json
+    from mi_svbrdf.cli.fit import run_fit
+    from mi_svbrdf.evaluation.errors import gt_at_fit_resolution, result_errors
+    from mi_svbrdf.fit.latent import LatentConfig
+    from mi_svbrdf.fit.pipeline import FitConfig
+    from mi_svbrdf.io.exr import read_exr
+    from mi_svbrdf.io.scan import load_scan
+    from mi_svbrdf.synth.generate import generate_scan
+    scan_dir = generate_scan(1, tmp_path / "scan", res=32)
+    cfg = FitConfig(init="geometry", known_lights=True, latent=LatentConfig(iterations=0),
+                    refine=RefineConfig(iterations=20))
+    res, out = run_fit(scan_dir, tmp_path / "result", cfg, progress=False, quiet=True)
+    c = read_exr(out / "confidence.exr")
+    m = res.mask
+    assert c.shape == m.shape + (3,)
+    assert (c[~m] == 0).all()
+    n_lights = len(res.lights) + 1                    # + the collocated frame
+    assert (c[..., 0] >= 0).all() and (c[..., 0] <= n_lights).all() and c[..., 0].max() >= 1
+    assert (c[..., 1] >= 0).all() and (c[..., 1] <= 1 + 1e-6).all()
+    assert set(np.unique(c[..., 2])) <= {0.0, 1.0}
+    assert np.array_equal(c[..., 2] > 0, m & ((c[..., 0] >= 1) | (c[..., 1] >= 0.1)))
+    errors = json.loads((out / "summary.json").read_text())["errors"]
+    assert -1 <= errors["rou_corr"] <= 1 and errors["relight_wide"] > 0
+    # the truth against itself
+    scan = load_scan(scan_dir)
+    g = gt_at_fit_resolution(res, scan)
+    truth = dict(res.maps, diffuse=g["diffuse"], specular=g["specular"],
+                 roughness=np.repeat(g["roughness"], 3, -1), base_normal=g["base_normal"],
+                 detail_normal=g["detail_normal"], normal=g["normal"])
+    e = result_errors(dataclasses.replace(res, maps=truth), scan)
+    assert e["relight_wide"] < 1e-4 and e["rou_corr"] == pytest.approx(1.0, abs=1e-6)
+
+
+def test08_specular_search_finds_the_basin_of_a_metal():
+    """A one-material metal sphere (k_s 0.4, α 0.15) started at the initializer's constants
+    (k_s 0.1, α 0.4), lights known: the best probe lands near the truth, and it scores clearly
+    below a rough dielectric start."""
+    from mi_svbrdf.fit.specular_search import SpecularSearchConfig, search_specular
+    from mi_svbrdf.render import DeferredRenderer
+    cam, scene, gb, _, lights, (kd, _, _) = two_material_sphere()
+    kd = np.full_like(kd, 0.05)
+    H, W = kd.shape[:2]
+    gt = SVBRDFMaps.from_images(gb, kd, np.full((H, W, 3), 0.4), np.full((H, W), 0.15))
+    imgs = np.clip(DeferredRenderer(scene, gb).render_images(gt, lights, 5.0), 0, 1)
+    problem = build_problem(scene, cam, imgs, 5.0, True)
+    start = SVBRDFMaps.from_images(gb, kd, np.full((H, W, 3), 0.1), np.full((H, W), 0.4))
+    res = search_specular(problem, start, lights, 5.0, SpecularSearchConfig(), known_lights=True)
+    assert len(res.scores) == 9
+    score = {(k, a): s for k, a, s in res.scores}
+    assert min(score.values()) < 0.95 * score[(0.04, 0.5)]           # measured: 0.0160 vs 0.0180
+    assert abs(res.mean_specular - 0.4) <= SEARCH_KS_TOL * 0.4, res.summary()
+    assert abs(res.mean_roughness - 0.15) <= SEARCH_ALPHA_TOL, res.summary()
