@@ -82,7 +82,8 @@ loss_grad + Adam + the shared basis' numpy step), lights optimised, warm-up excl
 | measure | value | target |
 |---|---|---|
 | per-pixel k_s and α, 25 lights | {res['per_pixel_ms']:.1f} ms | |
-| shared basis (K = 6, gated residuals), 25 lights | {res['shared_ms']:.1f} ms | ≤ 1.2× per-pixel: {res['shared_over_per_pixel']:.2f}× |
+| shared basis (K = 6, gated residuals), 25 lights | {res['shared_ms']:.1f} ms | \
+≤ 1.2× per-pixel: {res['shared_over_per_pixel']:.2f}× |
 | per-pixel, 100 lights | {res['lights_100_ms']:.1f} ms | |
 | per-pixel, 400 lights | {res['lights_400_ms']:.1f} ms | |
 """

@@ -138,7 +138,8 @@ def exp_gtstart(out, objs):
             for k in ("normal", "base_normal", "detail_normal"):
                 gt[k] /= np.maximum(np.linalg.norm(gt[k], axis=-1, keepdims=True), 1e-8)
             m0 = SVBRDFMaps.from_images(gb, gt["diffuse"], gt["specular"], gt["roughness"][..., 0],
-                                        gt["detail_normal"], np.where(gb.mask[..., None], gt["base_normal"], [0, 0, 1.0]))
+                                        gt["detail_normal"],
+                                        np.where(gb.mask[..., None], gt["base_normal"], [0, 0, 1.0]))
             L = np.concatenate([inp.lights_gt, np.asarray(inp.camera.origin)[None]], 0)
             maps, _, _, rec = refine(prob, m0, L, RefineConfig(iterations=1000, optimize_lights=False,
                                                               sharing=SharingConfig(materials=K)), progress=False)
@@ -205,7 +206,8 @@ def report(out: Path, objs) -> dict:
     from mi_svbrdf.io.scan import load_scan
     load = lambda n: json.loads((out / f"{n}.json").read_text()) if (out / f"{n}.json").is_file() else None
     summary = {}
-    covs = [(f.name, np.load(out / f"coverage_{f.name}.npy")) for f in objs if (out / f"coverage_{f.name}.npy").is_file()]
+    covs = [(f.name, np.load(out / f"coverage_{f.name}.npy")) for f in objs
+            if (out / f"coverage_{f.name}.npy").is_file()]
     if covs:
         fig = Figure(figsize=(2.2 * len(covs) + 1.2, 2.6), dpi=100, layout="constrained")
         for i, (name, c) in enumerate(covs):
@@ -260,13 +262,16 @@ def report(out: Path, objs) -> dict:
         fig.savefig(out / "accuracy_error_vs_coverage.png")
         summary["error_vs_coverage_bins"] = labels
     # tables
-    for exp, names in (("stages", [("Init", "init", "stages_{o}_full_per_pixel"), ("latent", "row", "stages_{o}_latent_per_pixel"),
-                                   ("refine per-pixel", "row", "stages_{o}_full_per_pixel"),
-                                   ("refine shared", "row", "stages_{o}_full_shared")]),
-                       ("ablation", [(f"{v} {s}", "row", f"ablation_{{o}}_{v}_{s}") for v in VARIANTS for s in ("drop", "censor")]),
-                       ("gtstart", [(v, "row", f"gtstart_{{o}}_{v}") for v in VARIANTS]),
-                       ("full", [(v, "row", f"full_{{o}}_{v}") for v in VARIANTS]),
-                       ("frames", [(f"{k} {v}", "row", f"frames_{{o}}_{k}_{v}") for k in (25, 50, 100, 400) for v in VARIANTS])):
+    experiments = (
+        ("stages", [("Init", "init", "stages_{o}_full_per_pixel"),
+                    ("latent", "row", "stages_{o}_latent_per_pixel"),
+                    ("refine per-pixel", "row", "stages_{o}_full_per_pixel"),
+                    ("refine shared", "row", "stages_{o}_full_shared")]),
+        ("ablation", [(f"{v} {s}", "row", f"ablation_{{o}}_{v}_{s}") for v in VARIANTS for s in ("drop", "censor")]),
+        ("gtstart", [(v, "row", f"gtstart_{{o}}_{v}") for v in VARIANTS]),
+        ("full", [(v, "row", f"full_{{o}}_{v}") for v in VARIANTS]),
+        ("frames", [(f"{k} {v}", "row", f"frames_{{o}}_{k}_{v}") for k in (25, 50, 100, 400) for v in VARIANTS]))
+    for exp, names in experiments:
         table = {}
         for label, key, pattern in names:
             rows = {}

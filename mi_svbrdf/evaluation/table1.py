@@ -462,7 +462,8 @@ def table_markdown(rows: dict) -> str:
         lines.append(f"| {r} (ours) | " + " | ".join(_fmt(v[c], 2 if c == "nrm" else 4) for c in COLUMNS) + " |")
         if r in PAPER_TABLE1:
             p = PAPER_TABLE1[r]
-            lines.append(f"| {r} (paper) | " + " | ".join(_fmt(p.get(c), 2 if c == "nrm" else 4) for c in COLUMNS) + " |")
+            lines.append(f"| {r} (paper) | " + " | ".join(_fmt(p.get(c), 2 if c == "nrm" else 4)
+                                                          for c in COLUMNS) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -166,7 +166,7 @@ def contact_sheet(path, inputs, maps: dict, renders, relit, mask=None, max_cols:
     rows.append(("relit", [(f"relit {j}", linear_to_srgb(x)) for j, x in enumerate(relit[:max_cols])]))
     ncol = max(len(r[1]) for r in rows)
     fig = Figure(figsize=(2 * ncol, 2.1 * len(rows)), dpi=90)
-    for i, (label, imgs) in enumerate(rows):
+    for i, (_, imgs) in enumerate(rows):
         for j in range(ncol):
             ax = fig.add_subplot(len(rows), ncol, i * ncol + j + 1)
             ax.axis("off")
