@@ -118,7 +118,9 @@ def _map_previews(maps: dict) -> list:
     prev = []
     for k in ("diffuse", "specular", "roughness", "normal", "detail_normal"):
         if k in maps:
-            v = maps[k]
+            v = np.asarray(maps[k])
+            v = np.repeat(v[..., :1], 3, -1) if k == "roughness" and v.ndim == 3 else v
+            v = np.repeat(v[..., None], 3, -1) if v.ndim == 2 else v
             prev.append((k, _normal_preview(v) if "normal" in k else (np.clip(v, 0, 1) if k == "roughness"
                                                                       else linear_to_srgb(v))))
     return prev
@@ -139,7 +141,8 @@ def contact_sheet(path, inputs, maps: dict, renders, relit, mask=None, max_cols:
     rows = [("input", [(f"input {j}", linear_to_srgb(x)) for j, x in enumerate(inputs[:max_cols])])]
     rows.append(("maps", _map_previews(maps)))
     if gt:
-        rows.append(("truth", [(f"true {k}", v) for k, v in _map_previews(gt)]))
+        inside = np.ones(next(iter(gt.values())).shape[:2], bool) if mask is None else np.asarray(mask, bool)
+        rows.append(("truth", [(f"true {k}", np.where(inside[..., None], v, 0.0)) for k, v in _map_previews(gt)]))
         err = []
         m = np.ones(next(iter(gt.values())).shape[:2], bool) if mask is None else np.asarray(mask, bool)
         for k in ("diffuse", "specular", "roughness", "normal"):
