@@ -1,21 +1,24 @@
 """Specular parameters shared between the pixels of one material (basis BRDFs).
 
-With a few flashlight positions most pixels never catch their highlight: their half vector stays
-outside the GGX lobe in every frame, so their own k_s and α are not observable (docs/accuracy.md
-measures 70–97% of pixels for the paper's 5×5 grid). Following the basis-BRDF idea of object
-capture from flash photos (Lensch et al. 2003, Nam et al. 2018), the refinement therefore writes
+With a flashlight near the camera most pixels never catch their highlight: their half vector
+stays outside the GGX lobe in every frame, so their own k_s and α are not observable
+(docs/accuracy.md measures 25–70% of the pixels of the quick benchmark objects, whatever the
+number of frames). Following the basis-BRDF idea of object capture from flash photos (Lensch et
+al. 2003, Nam et al. 2018), the refinement therefore writes, in log space,
 
-    k_s(p) = Σ_k w_k(p) S_k,    α(p) = Σ_k w_k(p) A_k,    w(p) = softmax_k(b_k(p)),
+    k_s(p) = B_s(p) · exp(Σ_k w_k(p) s_k + r_s(p)),    α(p) = B_α(p) · exp(Σ_k w_k(p) a_k + r_α(p)),
+    w(p) = softmax_k(b_k(p)),
 
-with K basis materials (S_k, A_k) and per-pixel blending logits b(p). The basis is optimised
-from the gradients of every pixel at once, so a highlight caught anywhere on a material informs
-all of its pixels. The logits start from a soft k-means clustering of the latent stage's maps
-(k_d, k_s, α) and may move slowly (:attr:`SharingConfig.blend_lr_scale`), which lets a pixel
-with strong evidence pick another basis material.
+with K basis materials (s_k, a_k), per-pixel blending logits b(p) and residuals r(p) (see
+:class:`SharedSpecular` for B and the two modes). The basis is optimised from the gradients of
+every pixel at once, so a highlight caught anywhere on a material informs all of its pixels. The
+logits start from a soft k-means clustering of the starting maps (k_d, k_s, α); the logits and
+the residuals move only where a pixel covers its own lobe (the gate), which lets a pixel with
+evidence of its own depart from its material.
 
 The map gradients come from the fused renderer (:meth:`DeferredRenderer.loss_grad` w.r.t. the
-per-pixel k_s and α); this module applies the chain rule to the basis in vectorised numpy (a
-``K × P`` product), which costs well under a millisecond at 128².
+per-pixel k_s and α); this module applies the chain rule to the basis in vectorised numpy over
+``K × P`` arrays (``benchmarks/bench_refine.py`` measures what it costs per iteration).
 """
 from __future__ import annotations
 
@@ -165,7 +168,6 @@ class SharedSpecular:
         centres, labels = kmeans(x, config.materials, config.seed, config.kmeans_iterations)
         dist = ((x[:, None, :] - centres[None]) ** 2).sum(-1)           # (P, K)
         within = float(np.mean(dist[np.arange(len(x)), labels])) + 1e-6
-        self.labels = labels
         logits = (-dist / (2.0 * config.softness * within)).T            # (K, P)
         w = softmax(logits)
         P, K = len(x), len(centres)
