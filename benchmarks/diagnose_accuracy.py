@@ -127,7 +127,8 @@ def exp_gtstart(out, objs):
                 continue
             scan = load_scan(f / "uniform25")
             inp = prepare_inputs(scan, FitConfig(resolution=128, known_lights=True))
-            scene = load_geometry(mesh=_Mesh(*mesh_arrays(scan.load_mesh())))
+            v_, f_ = mesh_arrays(scan.load_mesh())
+            scene = load_geometry(vertices=v_, faces=f_)
             images = np.concatenate([inp.frames, inp.collocated[None]], 0)
             fixed = np.arange(len(images)) == len(images) - 1
             prob = build_problem(scene, inp.camera, images, scan.intensity, True, fixed_lights=fixed)
@@ -155,13 +156,6 @@ def exp_gtstart(out, objs):
             print(f"gtstart {f.name} {v}: {row}", flush=True)
 
 
-class _Mesh:
-    """Vertices and faces for ``load_geometry(mesh=...)``."""
-
-    def __init__(self, v, f):
-        self.vertices, self.faces = v, f
-
-
 def exp_coverage(out, objs, res=128):
     from mi_svbrdf.fit.confidence import lobe_coverage
     from mi_svbrdf.imaging import area_downsample
@@ -173,7 +167,8 @@ def exp_coverage(out, objs, res=128):
         f = uni.camera.width // res
         cam = uni.camera.scaled(res, res)
         gt = uni.load_gt()
-        scene = load_geometry(mesh=_Mesh(*mesh_arrays(uni.load_mesh())))
+        v_, f_ = mesh_arrays(uni.load_mesh())
+        scene = load_geometry(vertices=v_, faces=f_)
         gb = trace_gbuffer(scene, cam)
         r = DeferredRenderer(scene, gb)
         ds = lambda a: area_downsample(np.asarray(a, np.float32).reshape(a.shape[0], a.shape[1], -1)[None], f)[0]

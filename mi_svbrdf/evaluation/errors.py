@@ -42,33 +42,41 @@ def relight_wide_lights(camera, grid: tuple = RELIGHT_WIDE_GRID) -> np.ndarray:
             b.reshape(-1, 1) * np.asarray(up))
 
 
-def relight_wide_error(res, g: dict, mask, intensity_gt: float | None = None, chunk: int = 32) -> float | None:
-    """``relight_wide``: RMSE (images clipped to [0, 1], mask pixels) between renders of the fit
-    and of the ground-truth maps ``g``, with the same renderer and geometry and shadows, under
-    :func:`relight_wide_lights`. The truth uses the scan's intensity when known, else the fit's.
-    None when the ground truth lacks k_d, k_s, α or the normals."""
+def _fit_scene(res):
+    """(scene, G-buffer, renderer, SVBRDFMaps of the fit) on the geometry the fit traced; traced
+    once per :func:`result_errors` and shared by its render metrics."""
     from ..render import DeferredRenderer, SVBRDFMaps, load_geometry, trace_gbuffer
-    nb = g.get("base_normal", g.get("normal"))
-    if any(k not in g for k in ("diffuse", "specular", "roughness")) or nb is None:
-        return None
     v, f = res.geometry
     scene = load_geometry(vertices=v, faces=f)
     gb = trace_gbuffer(scene, res.camera)
-    r = DeferredRenderer(scene, gb)
     m = res.maps
-    flat = np.array([0, 0, 1.0])
-    fit = SVBRDFMaps.from_images(gb, m["diffuse"], m["specular"], m["roughness"][..., 0],
-                                 m["detail_normal"], np.where(gb.mask[..., None], m["base_normal"], flat))
+    sv = SVBRDFMaps.from_images(gb, m["diffuse"], m["specular"], m["roughness"][..., 0],
+                                m["detail_normal"], np.where(gb.mask[..., None], m["base_normal"], [0, 0, 1.0]))
+    return scene, gb, DeferredRenderer(scene, gb), sv
+
+
+def relight_wide_error(res, g: dict, mask, intensity_gt: float | None = None, chunk: int = 32,
+                       fit=None) -> float | None:
+    """``relight_wide``: RMSE (images clipped to [0, 1], mask pixels) between renders of the fit
+    and of the ground-truth maps ``g``, with the same renderer and geometry and shadows, under
+    :func:`relight_wide_lights`. The truth uses the scan's intensity when known, else the fit's.
+    None when the ground truth lacks k_d, k_s, α or the normals. ``fit``: :func:`_fit_scene`'s
+    tuple when the caller has it."""
+    from ..render import SVBRDFMaps
+    nb = g.get("base_normal", g.get("normal"))
+    if any(k not in g for k in ("diffuse", "specular", "roughness")) or nb is None:
+        return None
+    _, gb, r, sv = fit if fit is not None else _fit_scene(res)
     nd = g.get("detail_normal") if "base_normal" in g else None
     true = SVBRDFMaps.from_images(gb, g["diffuse"], g["specular"], g["roughness"][..., 0], nd,
-                                  np.where(gb.mask[..., None], nb, flat))
+                                  np.where(gb.mask[..., None], nb, [0, 0, 1.0]))
     lights = relight_wide_lights(res.camera)
     I_gt = res.intensity if intensity_gt is None else float(intensity_gt)
     se, count = 0.0, 0
     m2 = np.asarray(mask, bool) & gb.mask
     for i in range(0, len(lights), chunk):
         L = lights[i:i + chunk]
-        a = np.clip(r.render_images(fit, L, res.intensity, True), 0, 1)[:, m2]
+        a = np.clip(r.render_images(sv, L, res.intensity, True), 0, 1)[:, m2]
         b = np.clip(r.render_images(true, L, I_gt, True), 0, 1)[:, m2]
         se += float(np.square(a.astype(np.float64) - b).sum())
         count += a.size
@@ -107,23 +115,19 @@ def result_errors(res, scan) -> dict:
     gl = scan.lights()
     if gl is not None:
         out["light"] = metrics.light_error(res.lights, gl[res.frame_indices])
+    fit = _fit_scene(res)
     if scan.test:
-        out["render"] = test_render_error(res, scan, mask, f)
-    out["relight_wide"] = relight_wide_error(res, g, mask, scan.intensity)
+        out["render"] = test_render_error(res, scan, mask, f, fit=fit)
+    out["relight_wide"] = relight_wide_error(res, g, mask, scan.intensity, fit=fit)
     return out
 
 
-def test_render_error(res, scan, mask, factor, maps=None) -> float:
-    """Render RMSE of the fitted model under the scan's test lights (images clipped to [0, 1])."""
-    from ..render import SVBRDFMaps, load_geometry, render_images, trace_gbuffer
+def test_render_error(res, scan, mask, factor, fit=None) -> float:
+    """Render RMSE of the fitted model under the scan's test lights (images clipped to [0, 1]);
+    ``fit``: :func:`_fit_scene`'s tuple when the caller has it."""
     imgs, lights = scan.load_test()
     if factor > 1:
         imgs = area_downsample(imgs, factor)
-    m = maps if maps is not None else res.maps
-    v, f = res.geometry
-    scene = load_geometry(vertices=v, faces=f)
-    gb = trace_gbuffer(scene, res.camera)
-    sv = SVBRDFMaps.from_images(gb, m["diffuse"], m["specular"], m["roughness"][..., 0],
-                                m["detail_normal"], np.where(gb.mask[..., None], m["base_normal"], [0, 0, 1.0]))
-    est = np.clip(render_images(scene, gb, sv, lights, res.intensity, True), 0, 1)
+    _, _, r, sv = fit if fit is not None else _fit_scene(res)
+    est = np.clip(r.render_images(sv, lights, res.intensity, True), 0, 1)
     return metrics.render_rmse(est, np.clip(imgs, 0, 1), mask)

@@ -16,24 +16,35 @@ from __future__ import annotations
 import numpy as np
 
 
+def _unit(v):
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+
+
+class _Lobes:
+    """The per-pixel quantities every light shares (unit normals, α², the view direction)."""
+
+    def __init__(self, positions, normals, alpha, camera_origin):
+        self.p = np.asarray(positions, np.float64)
+        self.n = _unit(np.asarray(normals, np.float64))
+        self.a2 = np.square(np.asarray(alpha, np.float64).reshape(-1))
+        self.wv = _unit(np.asarray(camera_origin, np.float64)[None] - self.p)
+        self.nv = np.sum(self.wv * self.n, 1)
+
+    def ratio(self, light) -> np.ndarray:
+        wl = _unit(np.asarray(light, np.float64)[None] - self.p)
+        h = _unit(wl + self.wv)
+        nh = np.sum(h * self.n, 1)
+        c2 = np.clip(nh, 0.0, 1.0) ** 2
+        ratio = np.square(self.a2 / np.maximum(self.a2 * c2 + (1.0 - c2), 1e-12))
+        facing = (np.sum(wl * self.n, 1) > 0) & (self.nv > 0) & (nh > 0)
+        return np.where(facing, ratio, 0.0)
+
+
 def lobe_ratio(positions, normals, alpha, light, camera_origin) -> np.ndarray:
     """``D(h)/D_max`` of every pixel for one light, 0 where the surface faces away from the
     light or the camera. ``positions``/``normals`` ``(P, 3)``, ``alpha`` ``(P,)``, ``light``
     and ``camera_origin`` ``(3,)``."""
-    p = np.asarray(positions, np.float64)
-    n = np.asarray(normals, np.float64)
-    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-    a2 = np.square(np.asarray(alpha, np.float64).reshape(-1))
-    wl = np.asarray(light, np.float64)[None] - p
-    wl /= np.maximum(np.linalg.norm(wl, axis=1, keepdims=True), 1e-12)
-    wv = np.asarray(camera_origin, np.float64)[None] - p
-    wv /= np.maximum(np.linalg.norm(wv, axis=1, keepdims=True), 1e-12)
-    h = wl + wv
-    h /= np.maximum(np.linalg.norm(h, axis=1, keepdims=True), 1e-12)
-    c2 = np.clip(np.sum(h * n, 1), 0.0, 1.0) ** 2
-    ratio = np.square(a2 / np.maximum(a2 * c2 + (1.0 - c2), 1e-12))
-    facing = (np.sum(wl * n, 1) > 0) & (np.sum(wv * n, 1) > 0) & (np.sum(h * n, 1) > 0)
-    return np.where(facing, ratio, 0.0)
+    return _Lobes(positions, normals, alpha, camera_origin).ratio(light)
 
 
 def lobe_coverage(positions, normals, alpha, lights, camera_origin, visibility=None,
@@ -49,10 +60,11 @@ def lobe_coverage(positions, normals, alpha, lights, camera_origin, visibility=N
         visibility: optional ``(N, P)`` 0/1 shadow visibility (a shadowed frame covers nothing).
         level: the fraction of the lobe's maximum (½: the half maximum).
     """
+    lobes = _Lobes(positions, normals, alpha, camera_origin)
     lights = np.asarray(lights, np.float64).reshape(-1, 3)
-    count = np.zeros(len(np.asarray(positions)), np.float32)
+    count = np.zeros(len(lobes.p), np.float32)
     for i, l in enumerate(lights):
-        hit = lobe_ratio(positions, normals, alpha, l, camera_origin) >= level
+        hit = lobes.ratio(l) >= level
         if visibility is not None:
             hit &= np.asarray(visibility[i]).reshape(-1) > 0.5
         count += hit
