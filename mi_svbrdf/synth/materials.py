@@ -61,7 +61,7 @@ def _resize(a: np.ndarray, res: int) -> np.ndarray:
     return cv2.resize(a.astype(np.float32), (res, res), interpolation=cv2.INTER_CUBIC)
 
 
-def _fbm(rng: np.random.Generator, res: int, base: float = 4.0, octaves: int = 5,
+def fbm(rng: np.random.Generator, res: int, base: float = 4.0, octaves: int = 5,
          gain: float = 0.5, aspect: float = 1.0) -> np.ndarray:
     """Fractal value noise in about [-1, 1]: octaves of bicubically upsampled random grids.
 
@@ -85,12 +85,13 @@ def _fbm(rng: np.random.Generator, res: int, base: float = 4.0, octaves: int = 5
     return out / (total * 0.9)
 
 
-def _smooth(x, lo, hi):
+def smoothstep(x, lo, hi):
+    """Hermite step of ``x`` from 0 at ``lo`` to 1 at ``hi`` (clamped outside)."""
     t = np.clip((x - lo) / max(hi - lo, 1e-6), 0.0, 1.0)
     return t * t * (3.0 - 2.0 * t)
 
 
-def _hsv(h, s, v) -> np.ndarray:
+def hsv(h, s, v) -> np.ndarray:
     """HSV (each scalar or array, hue in [0, 1)) to RGB, vectorised."""
     h, s, v = np.broadcast_arrays(np.asarray(h, np.float32) % 1.0, np.asarray(s, np.float32),
                                   np.asarray(v, np.float32))
@@ -101,7 +102,7 @@ def _hsv(h, s, v) -> np.ndarray:
 def _colour(rng, sat=(0.35, 1.0), val=(0.25, 0.95), hue=None) -> np.ndarray:
     """A random, usually saturated colour (3,)."""
     h = rng.random() if hue is None else hue
-    return _hsv(h, rng.uniform(*sat), rng.uniform(*val))
+    return hsv(h, rng.uniform(*sat), rng.uniform(*val))
 
 
 def _palette(rng, n) -> np.ndarray:
@@ -109,7 +110,7 @@ def _palette(rng, n) -> np.ndarray:
     h0 = rng.random()
     spread = rng.choice([0.04, 0.1, 0.5])
     hs = h0 + spread * rng.uniform(-1, 1, n)
-    return np.stack([_hsv(h, rng.uniform(0.3, 1.0), rng.uniform(0.2, 0.95)) for h in hs])
+    return np.stack([hsv(h, rng.uniform(0.3, 1.0), rng.uniform(0.2, 0.95)) for h in hs])
 
 
 def _lerp(a, b, t):
@@ -119,7 +120,7 @@ def _lerp(a, b, t):
     return a + (b - a) * t
 
 
-def _grid(res):
+def pixel_grid(res):
     """Pixel-centre coordinates (u along columns, v along rows) in [0, 1)."""
     c = (np.arange(res, dtype=np.float32) + 0.5) / res
     return np.meshgrid(c, c)  # u[row, col] = col, v[row, col] = row
@@ -141,17 +142,17 @@ def _layer(kd, ks, alpha, height, slope):
     return dict(kd=kd, ks=ks, alpha=alpha, height=height.astype(np.float32), slope=float(slope))
 
 
-def _metal_ks(rng) -> np.ndarray:
-    """A coloured metal specular albedo: gold, copper, brass, steel, anodised tints."""
+def metal_specular(rng) -> np.ndarray:
+    """(3,) A coloured metal specular albedo: gold, copper, brass, steel, anodised tints."""
     kind = rng.integers(0, 5)
     if kind == 0:    # gold / brass
-        c = _hsv(rng.uniform(0.09, 0.15), rng.uniform(0.45, 0.8), rng.uniform(0.7, 0.95))
+        c = hsv(rng.uniform(0.09, 0.15), rng.uniform(0.45, 0.8), rng.uniform(0.7, 0.95))
     elif kind == 1:  # copper / bronze
-        c = _hsv(rng.uniform(0.02, 0.07), rng.uniform(0.45, 0.75), rng.uniform(0.6, 0.9))
+        c = hsv(rng.uniform(0.02, 0.07), rng.uniform(0.45, 0.75), rng.uniform(0.6, 0.9))
     elif kind == 2:  # steel / silver / aluminium
-        c = _hsv(rng.uniform(0, 1), rng.uniform(0.0, 0.08), rng.uniform(0.5, 0.95))
+        c = hsv(rng.uniform(0, 1), rng.uniform(0.0, 0.08), rng.uniform(0.5, 0.95))
     else:            # anodised, saturated
-        c = _hsv(rng.random(), rng.uniform(0.5, 0.95), rng.uniform(0.45, 0.9))
+        c = hsv(rng.random(), rng.uniform(0.5, 0.95), rng.uniform(0.45, 0.9))
     return c
 
 
@@ -160,15 +161,15 @@ def _metal_ks(rng) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 def _fam_fbm(rng, res):
-    n = _fbm(rng, res, base=rng.uniform(2, 10), octaves=6, gain=rng.uniform(0.4, 0.65))
-    m = _smooth(n, rng.uniform(-0.6, 0.1), rng.uniform(0.15, 0.7))
+    n = fbm(rng, res, base=rng.uniform(2, 10), octaves=6, gain=rng.uniform(0.4, 0.65))
+    m = smoothstep(n, rng.uniform(-0.6, 0.1), rng.uniform(0.15, 0.7))
     c1, c2 = _palette(rng, 2)
     kd = _lerp(c1, c2, m)
     ks_lvl = rng.uniform(0.02, 0.3)
     ks = np.full(3, ks_lvl, np.float32) * (0.7 + 0.6 * m[..., None])
     a1, a2 = rng.uniform(0.05, 0.9, 2)
     alpha = a1 + (a2 - a1) * m
-    fine = _fbm(rng, res, base=rng.uniform(16, 48), octaves=3)
+    fine = fbm(rng, res, base=rng.uniform(16, 48), octaves=3)
     return _layer(kd, ks, alpha, n + 0.3 * fine, rng.uniform(0.05, 0.4))
 
 
@@ -198,7 +199,7 @@ def _voronoi_cells(rng, res, n_pts, u, v):
 
 
 def _fam_voronoi(rng, res):
-    u, v = _grid(res)
+    u, v = pixel_grid(res)
     n_pts = int(rng.integers(6, 40))
     cell, edge, f1 = _voronoi_cells(rng, res, n_pts, u, v)
     pal = _palette(rng, 3)
@@ -206,7 +207,7 @@ def _fam_voronoi(rng, res):
     cell_col = w @ pal * rng.uniform(0.7, 1.15, (n_pts, 1)).astype(np.float32)
     kd = cell_col[cell]
     crack_w = rng.uniform(0.04, 0.25)
-    crack = 1.0 - _smooth(edge, 0.0, crack_w)  # 1 in the cracks
+    crack = 1.0 - smoothstep(edge, 0.0, crack_w)  # 1 in the cracks
     crack_col = _colour(rng, sat=(0.0, 0.4), val=(0.03, 0.25))
     kd = _lerp(kd, crack_col, crack)
     ks_cell = rng.uniform(0.03, 0.3) * rng.uniform(0.6, 1.2, n_pts).astype(np.float32)
@@ -215,12 +216,12 @@ def _fam_voronoi(rng, res):
     alpha = _lerp(a_cell[cell], rng.uniform(0.6, 1.0), crack)
     dome = rng.uniform(0.0, 1.0)
     height = (rng.uniform(-0.3, 0.3, n_pts).astype(np.float32)[cell] - 0.8 * crack
-              - dome * 0.4 * f1 + 0.1 * _fbm(rng, res, base=24, octaves=2))
+              - dome * 0.4 * f1 + 0.1 * fbm(rng, res, base=24, octaves=2))
     return _layer(kd, ks, alpha, height, rng.uniform(0.08, 0.45))
 
 
 def _fam_tiles(rng, res):
-    u, v = _grid(res)
+    u, v = pixel_grid(res)
     rows = int(rng.integers(2, 9))
     bricks = rng.random() < 0.6
     cols = max(1, int(round(rows / rng.uniform(1.5, 3.0)))) if bricks else rows
@@ -233,12 +234,12 @@ def _fam_tiles(rng, res):
     # distance to the nearest tile border, in patch units
     dist = np.minimum(np.minimum(fx, 1 - fx) / cols, np.minimum(fy, 1 - fy) / rows)  # patch units
     gwp = gw / rows  # grout half-width in patch units
-    tile = _smooth(dist, gwp * 0.5, gwp * 1.2)  # 0 in grout, 1 inside a tile
+    tile = smoothstep(dist, gwp * 0.5, gwp * 1.2)  # 0 in grout, 1 inside a tile
     tid = ((r.astype(np.int64) * 7919 + (c.astype(np.int64) % (cols + 1)) * 104729) % 9973)
     jit = np.random.default_rng(int(rng.integers(1 << 31))).random((9973, 4)).astype(np.float32)[tid]
     base = _palette(rng, 2)
     kd_tile = _lerp(base[0], base[1], jit[..., 0] * rng.uniform(0.2, 1.0))
-    kd_tile = kd_tile * (0.8 + 0.35 * jit[..., 1:2]) * (1 + 0.15 * _fbm(rng, res, base=20, octaves=3))[..., None]
+    kd_tile = kd_tile * (0.8 + 0.35 * jit[..., 1:2]) * (1 + 0.15 * fbm(rng, res, base=20, octaves=3))[..., None]
     grout = _colour(rng, sat=(0.0, 0.25), val=(0.05, 0.3))
     kd = _lerp(grout, kd_tile, tile)
     glaze = rng.random() < 0.5
@@ -246,25 +247,25 @@ def _fam_tiles(rng, res):
     ks = np.full(3, ks_t, np.float32) * (0.15 + 0.85 * tile[..., None])
     a_t = rng.uniform(0.03, 0.15) if glaze else rng.uniform(0.3, 0.8)
     alpha = _lerp(rng.uniform(0.7, 1.0), a_t * (0.8 + 0.4 * jit[..., 2]), tile)
-    height = 0.7 * tile + 0.1 * (jit[..., 3] - 0.5) + 0.06 * _fbm(rng, res, base=30, octaves=3) \
+    height = 0.7 * tile + 0.1 * (jit[..., 3] - 0.5) + 0.06 * fbm(rng, res, base=30, octaves=3) \
         * (1.0 if glaze else 2.5)
     return _layer(kd, ks, alpha, height, rng.uniform(0.08, 0.35))
 
 
 def _fam_wood(rng, res):
-    u, v = _grid(res)
+    u, v = pixel_grid(res)
     u, v = _rotate(u, v, rng.choice([0.0, np.pi / 2]) + rng.normal(0, 0.1))
-    warp = _fbm(rng, res, base=3, octaves=4, aspect=4.0)
+    warp = fbm(rng, res, base=3, octaves=4, aspect=4.0)
     cx, cy = rng.uniform(-1.5, 1.5), rng.uniform(-3, 3)
     # Rings around a far-away axis along u: distance in v mostly, with slow u dependence.
     d = np.sqrt((v - cy) ** 2 + 0.02 * (u - cx) ** 2) + 0.04 * warp
     freq = rng.uniform(6, 25)
     ring = 0.5 + 0.5 * np.sin(2 * np.pi * freq * d)
     ring = ring ** rng.uniform(1.0, 4.0)
-    grain = _fbm(rng, res, base=40, octaves=3, aspect=12.0)
+    grain = fbm(rng, res, base=40, octaves=3, aspect=12.0)
     hue = rng.uniform(0.03, 0.11) if rng.random() < 0.75 else rng.random()
-    early = _hsv(hue, rng.uniform(0.4, 0.8), rng.uniform(0.45, 0.85))
-    late = _hsv(hue + rng.normal(0, 0.015), rng.uniform(0.6, 0.95), rng.uniform(0.12, 0.45))
+    early = hsv(hue, rng.uniform(0.4, 0.8), rng.uniform(0.45, 0.85))
+    late = hsv(hue + rng.normal(0, 0.015), rng.uniform(0.6, 0.95), rng.uniform(0.12, 0.45))
     kd = _lerp(early, late, np.clip(ring + 0.15 * grain, 0, 1))
     coated = rng.random() < 0.5
     ks = np.full(3, rng.uniform(0.06, 0.2) if coated else rng.uniform(0.02, 0.06), np.float32)
@@ -274,7 +275,7 @@ def _fam_wood(rng, res):
 
 
 def _fam_fabric(rng, res):
-    u, v = _grid(res)
+    u, v = pixel_grid(res)
     n = int(rng.integers(6, 40))
     x, y = u * n, v * n
     cx, cy = np.floor(x), np.floor(y)
@@ -288,7 +289,7 @@ def _fam_fabric(rng, res):
     h_warp = prof_warp * (0.6 + 0.4 * along_warp)
     h_weft = prof_weft * (0.6 + 0.4 * along_weft)
     height = np.where(over, h_warp + 0.3, h_weft + 0.3)
-    fib = _fbm(rng, res, base=n * 3, octaves=2)
+    fib = fbm(rng, res, base=n * 3, octaves=2)
     c_warp, c_weft = _palette(rng, 2) if rng.random() < 0.6 else np.repeat(_colour(rng)[None], 2, 0)
     kd = np.where(over[..., None], c_warp, c_weft) * (0.75 + 0.3 * height[..., None] / 1.3)[..., :] \
         * (1 + 0.12 * fib[..., None])
@@ -299,9 +300,9 @@ def _fam_fabric(rng, res):
 
 
 def _fam_metal(rng, res):
-    u, v = _grid(res)
-    ks_col = _metal_ks(rng)
-    brushed = _fbm(rng, res, base=rng.uniform(30, 90), octaves=3, aspect=rng.uniform(20, 80))
+    u, v = pixel_grid(res)
+    ks_col = metal_specular(rng)
+    brushed = fbm(rng, res, base=rng.uniform(30, 90), octaves=3, aspect=rng.uniform(20, 80))
     if rng.random() < 0.5:
         brushed = brushed.T.copy()
     # Random straight scratches.
@@ -313,7 +314,7 @@ def _fam_metal(rng, res):
         wid = rng.uniform(0.5, 1.5, n_s) / res
         d = np.abs((u[..., None] - 0.5) * np.sin(th) - (v[..., None] - 0.5) * np.cos(th) - off)
         scratch = np.clip(1 - d / wid, 0, 1).max(-1).astype(np.float32)
-    blotch = _fbm(rng, res, base=rng.uniform(2, 6), octaves=4)
+    blotch = fbm(rng, res, base=rng.uniform(2, 6), octaves=4)
     ks = ks_col * (0.85 + 0.1 * blotch[..., None] - 0.3 * scratch[..., None])
     kd = _colour(rng, val=(0.0, 0.05)) * np.ones((1, 1, 1), np.float32)
     a0 = rng.uniform(0.04, 0.4)
@@ -324,12 +325,12 @@ def _fam_metal(rng, res):
 
 def _fam_paint(rng, res):
     base = _fam_fbm(rng, res) if rng.random() < 0.5 else _fam_metal(rng, res)
-    u, v = _grid(res)
+    u, v = pixel_grid(res)
     n_spots = int(rng.integers(3, 30))
     mask = np.zeros((res, res), np.float32)
     colidx = np.zeros((res, res), np.int64)
     pal = np.stack([_colour(rng, sat=(0.6, 1.0), val=(0.4, 1.0)) for _ in range(4)])
-    warp = 0.05 * _fbm(rng, res, base=6, octaves=3)
+    warp = 0.05 * fbm(rng, res, base=6, octaves=3)
     for i in range(n_spots):
         cx, cy = rng.random(2)
         rx, ry = rng.uniform(0.03, 0.18, 2)
@@ -337,7 +338,7 @@ def _fam_paint(rng, res):
             d = np.sqrt(((u - cx) / rx) ** 2 + ((v - cy) / ry) ** 2) + warp / rx
         else:
             d = np.maximum(np.abs(u - cx) / rx, np.abs(v - cy) / ry) + warp / rx
-        m = _smooth(1.0 - d, 0.0, 0.08)
+        m = smoothstep(1.0 - d, 0.0, 0.08)
         colidx = np.where(m > 0.5, i % 4, colidx)
         mask = np.maximum(mask, m)
     gloss = rng.random() < 0.5
@@ -355,18 +356,18 @@ def _fam_paint(rng, res):
 
 def _fam_rust(rng, res):
     metal = _fam_metal(rng, res)
-    n = _fbm(rng, res, base=rng.uniform(3, 10), octaves=6)
+    n = fbm(rng, res, base=rng.uniform(3, 10), octaves=6)
     t = rng.uniform(-0.4, 0.4)
-    m = _smooth(n, t, t + rng.uniform(0.05, 0.3))
+    m = smoothstep(n, t, t + rng.uniform(0.05, 0.3))
     patina = rng.random() < 0.35
     if patina:  # verdigris
-        c1 = _hsv(rng.uniform(0.38, 0.5), rng.uniform(0.3, 0.7), rng.uniform(0.35, 0.75))
-        c2 = _hsv(rng.uniform(0.45, 0.55), rng.uniform(0.2, 0.6), rng.uniform(0.2, 0.55))
+        c1 = hsv(rng.uniform(0.38, 0.5), rng.uniform(0.3, 0.7), rng.uniform(0.35, 0.75))
+        c2 = hsv(rng.uniform(0.45, 0.55), rng.uniform(0.2, 0.6), rng.uniform(0.2, 0.55))
     else:       # iron oxide
-        c1 = _hsv(rng.uniform(0.02, 0.08), rng.uniform(0.6, 0.95), rng.uniform(0.3, 0.7))
-        c2 = _hsv(rng.uniform(0.0, 0.06), rng.uniform(0.5, 0.9), rng.uniform(0.1, 0.35))
-    fine = _fbm(rng, res, base=rng.uniform(20, 50), octaves=3)
-    kd_r = _lerp(c1, c2, _smooth(fine, -0.5, 0.5))
+        c1 = hsv(rng.uniform(0.02, 0.08), rng.uniform(0.6, 0.95), rng.uniform(0.3, 0.7))
+        c2 = hsv(rng.uniform(0.0, 0.06), rng.uniform(0.5, 0.9), rng.uniform(0.1, 0.35))
+    fine = fbm(rng, res, base=rng.uniform(20, 50), octaves=3)
+    kd_r = _lerp(c1, c2, smoothstep(fine, -0.5, 0.5))
     m3 = m[..., None]
     kd = metal["kd"] * (1 - m3) + kd_r * m3
     ks = metal["ks"] * (1 - m3) + 0.03 * m3
@@ -394,12 +395,23 @@ def height_to_normal(height: np.ndarray) -> np.ndarray:
     return (n / np.linalg.norm(n, axis=-1, keepdims=True)).astype(np.float32)
 
 
-def _finish(layer, rng, res, family) -> Material:
-    h = layer["height"] - layer["height"].mean()
-    # Scale the height so the mean slope matches the layer's target; cap slopes at ~63 degrees.
+def finish_layer(kd, ks, alpha, height, slope: float, family: str) -> Material:
+    """Turn raw maps into a valid :class:`Material`.
+
+    Args:
+        kd, ks: ``(H, W, 3)`` albedos (any range; clipped to [0, 1], then k_d to ``1 - k_s``).
+        alpha: ``(H, W)`` GGX alpha (clipped to [ALPHA_MIN, ALPHA_MAX]).
+        height: ``(H, W)`` height field in arbitrary units: it is made zero-mean and scaled so
+            its mean slope is ``slope``; normals steeper than ~63 degrees are flattened to that.
+        slope: target mean slope |grad h| (height units of the patch width).
+        family: the label stored in :attr:`Material.family`.
+    """
+    h = np.asarray(height, np.float32)
+    res = h.shape[1]
+    h = h - h.mean()
     g_row, g_col = np.gradient(h)
-    slope = np.sqrt(g_row ** 2 + g_col ** 2).mean() * res
-    h = h * (layer["slope"] / max(slope, 1e-8))
+    mean_slope = np.sqrt(g_row ** 2 + g_col ** 2).mean() * res
+    h = h * (float(slope) / max(mean_slope, 1e-8))
     n = height_to_normal(h)
     cap = np.cos(np.deg2rad(63.0))
     if (n[..., 2] < cap).any():
@@ -409,10 +421,9 @@ def _finish(layer, rng, res, family) -> Material:
         xy_s = (xy / n[..., 2:3]) * np.minimum(1.0, lim / np.maximum(s, 1e-8))
         n = np.concatenate([xy_s, np.ones_like(xy_s[..., :1])], -1)
         n = n / np.linalg.norm(n, axis=-1, keepdims=True)
-    ks = np.clip(layer["ks"], 0.0, 1.0)
-    kd = np.clip(layer["kd"], 0.0, 1.0)
-    kd = np.minimum(kd, 1.0 - ks)
-    alpha = np.clip(layer["alpha"], ALPHA_MIN, ALPHA_MAX)
+    ks = np.clip(ks, 0.0, 1.0)
+    kd = np.minimum(np.clip(kd, 0.0, 1.0), 1.0 - ks)
+    alpha = np.clip(alpha, ALPHA_MIN, ALPHA_MAX)
     return Material(kd.astype(np.float32), ks.astype(np.float32), alpha.astype(np.float32),
                     n.astype(np.float32), h.astype(np.float32), family)
 
@@ -469,16 +480,17 @@ def generate_material(seed: int, res: int = 256, family: str | None = None,
     layer = _FAMILY_FN[parts[0]](rng, res)
     if len(parts) == 2:
         top = _FAMILY_FN[parts[1]](rng, res)
-        n = _fbm(rng, res, base=rng.uniform(2, 6), octaves=5)
+        n = fbm(rng, res, base=rng.uniform(2, 6), octaves=5)
         t = rng.uniform(-0.3, 0.3)
-        m = _smooth(n, t, t + rng.uniform(0.03, 0.25))
+        m = smoothstep(n, t, t + rng.uniform(0.03, 0.25))
         h1 = layer["height"] / (layer["height"].std() + 1e-6)
         h2 = top["height"] / (top["height"].std() + 1e-6)
         layer = dict(kd=_lerp(layer["kd"], top["kd"], m), ks=_lerp(layer["ks"], top["ks"], m),
                      alpha=layer["alpha"] + (top["alpha"] - layer["alpha"]) * m,
                      height=h1 + (h2 - h1) * m + 0.5 * m,
                      slope=0.5 * (layer["slope"] + top["slope"]))
-    return _finish(layer, rng, res, family)
+    return finish_layer(layer["kd"], layer["ks"], layer["alpha"], layer["height"], layer["slope"],
+                        family)
 
 
 # --------------------------------------------------------------------------------------------
@@ -493,7 +505,7 @@ def flash_preview(m: Material, light_height: float = 1.2, intensity: float = 2.0
     :mod:`mi_svbrdf.model.ggx`.
     """
     res = m.roughness.shape[0]
-    u, v = _grid(res)
+    u, v = pixel_grid(res)
     p = np.stack([u - 0.5, 0.5 - v, np.zeros_like(u)], -1)
     l = np.array([0.0, 0.0, light_height], np.float32) - p
     d2 = (l ** 2).sum(-1, keepdims=True)
