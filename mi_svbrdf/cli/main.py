@@ -45,34 +45,78 @@ def _cmd_render_scene(sub):
 
 
 def _cmd_materials(sub):
-    p = sub.add_parser("materials", help="draw procedural SVBRDF materials (contact sheet and/or map folders)")
+    p = sub.add_parser("materials", help="draw procedural SVBRDF materials (contact sheet, map folders, histograms)")
     number_arg(p, "--count", lo=1, hi=100000, default=16, help="number of materials (default 16)")
     number_arg(p, "--seed", lo=0, default=0, help="material i uses seed SEED + i (default 0)")
     number_arg(p, "--res", lo=16, hi=8192, default=256, help="side length in pixels (default 256)")
-    p.add_argument("--family", default=None, help="family (or two joined by '+'); default: random")
+    p.add_argument("--generator", choices=("families", "composed", "mix"), default="families",
+                   help="families: the fixed families (default); composed: the compositional generator; "
+                        "mix: the prior's training mix of both")
+    p.add_argument("--family", default=None, help="family (or two joined by '+'); --generator families only; "
+                   "default: random")
+    p.add_argument("--exclude", action="append", default=[], metavar="COMP",
+                   help="leave this component out of composed materials (repeatable)")
+    p.add_argument("--require", default=None, metavar="COMP", help="every composed material contains COMP")
     p.add_argument("--out", default=None, help="contact sheet PNG")
     p.add_argument("--maps-out", default=None, help="folder for one sub-folder of EXR maps per material")
+    p.add_argument("--hist", default=None, metavar="PNG",
+                   help="histograms of per-pixel alpha, k_s, k_d luminance and the metal fraction over the set")
 
     def run(a):
         from pathlib import Path
         from tqdm import tqdm
-        from mi_svbrdf.synth.materials import generate_material, material_sheet, write_material_maps
+        from mi_svbrdf.synth.composed import (COMPONENTS, check_components, distribution_stats,
+                                               generate_composed, generate_training_material,
+                                               write_histograms)
+        from mi_svbrdf.synth.materials import check_family, generate_material, material_sheet, write_material_maps
         if a.count < 1:
             raise ValueError(f"--count must be >= 1, got {a.count}")
-        if a.out is None and a.maps_out is None:
-            raise ValueError("give --out (contact sheet) and/or --maps-out (map folders)")
+        if a.out is None and a.maps_out is None and a.hist is None:
+            raise ValueError("give --out (contact sheet), --maps-out (map folders) and/or --hist (histograms)")
+        for flag, val in (("--out", a.out), ("--hist", a.hist)):
+            if val is not None and Path(val).suffix.lower() != ".png":
+                raise ValueError(f"{flag} {val!r}: expected a .png file")
+        if a.generator == "families":
+            check_family(a.family, "--family")
+            if a.exclude or a.require:
+                raise ValueError("--exclude/--require apply to --generator composed or mix")
+        elif a.family is not None:
+            raise ValueError("--family applies to --generator families only")
+        try:
+            exclude, require = check_components(tuple(a.exclude), a.require)
+        except ValueError as e:
+            raise ValueError(f"--{e} (components: {', '.join(COMPONENTS)})") from None
+        if a.generator == "mix" and require is not None:
+            raise ValueError("--require applies to --generator composed (the mix also draws old families)")
+
+        def draw(seed):
+            if a.generator == "composed":
+                return generate_composed(seed, a.res, exclude, require)
+            if a.generator == "mix":
+                return generate_training_material(seed, a.res, exclude=exclude)
+            return generate_material(seed, a.res, a.family)
+
         mats = []
         for i in tqdm(range(a.count), desc="materials", disable=a.count < 32):
-            m = generate_material(a.seed + i, a.res, a.family)
+            m = draw(a.seed + i)
             if a.maps_out:
-                write_material_maps(m, Path(a.maps_out) / f"{i:04d}_{m.family.replace('+', '-')}")
-            if a.out:
+                name = m.family.replace("composed:", "c-").replace("+", "-")
+                write_material_maps(m, Path(a.maps_out) / f"{i:04d}_{name}")
+            if a.out or a.hist:
                 mats.append(m)
         if a.out:
             material_sheet(mats, a.out, labels=[f"{a.seed + i} {m.family}" for i, m in enumerate(mats)])
             print(f"wrote {a.out}")
         if a.maps_out:
             print(f"wrote {a.count} material folders under {a.maps_out}")
+        if a.hist:
+            st = distribution_stats(mats)
+            write_histograms(st, a.hist, title=f"{st['count']} materials, --generator {a.generator}, {a.res}²")
+            al, ks = st["alpha"], st["ks_dielectric"]
+            print(f"metallic {st['metal_fraction']:.1%}; alpha q05/q50/q95 {al['q05']:.3f}/{al['q50']:.3f}/"
+                  f"{al['q95']:.3f}" + (f"; dielectric k_s q05/q50/q95 {ks['q05']:.3f}/{ks['q50']:.3f}/"
+                                       f"{ks['q95']:.3f}" if ks else ""))
+            print(f"wrote {a.hist}")
     p.set_defaults(func=run)
 
 
