@@ -58,6 +58,7 @@ def _cmd_materials(sub):
                    help="leave this component out of composed materials (repeatable)")
     p.add_argument("--require", default=None, metavar="COMP", help="every composed material contains COMP")
     p.add_argument("--out", default=None, help="contact sheet PNG")
+    number_arg(p, "--tile", lo=16, hi=1024, default=128, help="contact sheet panel size in pixels (default 128)")
     p.add_argument("--maps-out", default=None, help="folder for one sub-folder of EXR maps per material")
     p.add_argument("--hist", default=None, metavar="PNG",
                    help="histograms of per-pixel alpha, k_s, k_d luminance and the metal fraction over the set")
@@ -105,7 +106,8 @@ def _cmd_materials(sub):
             if a.out or a.hist:
                 mats.append(m)
         if a.out:
-            material_sheet(mats, a.out, labels=[f"{a.seed + i} {m.family}" for i, m in enumerate(mats)])
+            material_sheet(mats, a.out, labels=[f"{a.seed + i} {m.family}" for i, m in enumerate(mats)],
+                           tile=a.tile)
             print(f"wrote {a.out}")
         if a.maps_out:
             print(f"wrote {a.count} material folders under {a.maps_out}")
