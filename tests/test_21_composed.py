@@ -6,8 +6,9 @@ dielectric k_s 0.040, alpha q05 0.036 / q95 0.73; other seed blocks gave metalli
 import numpy as np
 import pytest
 
-from mi_svbrdf.synth.composed import (COMPONENTS, PATTERNS, components_of, distribution_stats,
-                                       generate_composed, generate_training_material, is_metallic)
+from mi_svbrdf.synth.composed import (COMPONENTS, PATTERNS, MapSampler, components_of,
+                                       distribution_stats, generate_composed, generate_training_material,
+                                       is_metallic)
 from mi_svbrdf.synth.materials import FAMILIES, height_to_normal
 
 MAPS = ("diffuse", "specular", "roughness", "detail_normal", "height")
@@ -140,8 +141,22 @@ def test07_cli(tmp_path):
     assert len(subs) == 3 and all("weave" in s.name and "wear" not in s.name for s in subs)
     m = generate_composed(5, 32, exclude=("wear",), require="weave")
     np.testing.assert_allclose(read_exr(subs[0] / "diffuse.exr"), m.diffuse, atol=1e-6)
-    assert main(["materials", "--generator", "mix", "--count", "2", "--res", "32",
-                 "--hist", str(tmp_path / "mix.png")]) == 0
+    assert main(["materials", "--generator", "mix", "--count", "4", "--res", "32", "--composed-fraction", "0",
+                 "--maps-out", str(tmp_path / "mix"), "--hist", str(tmp_path / "mix.png")]) == 0
+    assert not any("c-" in s.name for s in (tmp_path / "mix").iterdir())   # only the old families
+    assert (tmp_path / "mix.png").is_file()
+
+
+def test07b_sampler_streams_the_same_statistics(drawn):
+    sampler = MapSampler(max_pixels=1024)
+    for m in drawn[:10]:
+        sampler.add(m)
+    st = sampler.stats()
+    assert st == distribution_stats(drawn[:10], max_pixels=1024)
+    assert st["count"] == 10 and len(sampler.alpha) == 10 and all(a.size == 1024 for a in sampler.alpha)
+    assert sum(st["component_fraction"][p] > 0 for p in PATTERNS) >= 3
+    with pytest.raises(ValueError, match="no materials"):
+        MapSampler().stats()
 
 
 @pytest.mark.parametrize("args, msg", [
@@ -152,6 +167,8 @@ def test07_cli(tmp_path):
     (["--generator", "composed", "--family", "wood"], "--family applies"),
     (["--generator", "mix", "--require", "wood"], "--require applies"),
     (["--hist", "h.jpg"], "--hist 'h.jpg': expected a .png"),
+    (["--generator", "composed", "--composed-fraction", "0.5"], "--composed-fraction applies"),
+    (["--generator", "mix", "--composed-fraction", "1.5"], "--composed-fraction"),
 ])
 def test08_cli_bad_input(tmp_path, capsys, args, msg):
     from mi_svbrdf.cli import main

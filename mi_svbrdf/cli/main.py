@@ -57,6 +57,8 @@ def _cmd_materials(sub):
     p.add_argument("--exclude", action="append", default=[], metavar="COMP",
                    help="leave this component out of composed materials (repeatable)")
     p.add_argument("--require", default=None, metavar="COMP", help="every composed material contains COMP")
+    number_arg(p, "--composed-fraction", kind=float, lo=0, hi=1, default=None,
+               help="--generator mix: share of composed materials (default 0.75)")
     p.add_argument("--out", default=None, help="contact sheet PNG")
     number_arg(p, "--tile", lo=16, hi=1024, default=128, help="contact sheet panel size in pixels (default 128)")
     p.add_argument("--maps-out", default=None, help="folder for one sub-folder of EXR maps per material")
@@ -66,9 +68,8 @@ def _cmd_materials(sub):
     def run(a):
         from pathlib import Path
         from tqdm import tqdm
-        from mi_svbrdf.synth.composed import (COMPONENTS, check_components, distribution_stats,
-                                               generate_composed, generate_training_material,
-                                               write_histograms)
+        from mi_svbrdf.synth.composed import (COMPONENTS, MapSampler, check_components, generate_composed,
+                                               generate_training_material, write_histograms)
         from mi_svbrdf.synth.materials import check_family, generate_material, material_sheet, write_material_maps
         if a.count < 1:
             raise ValueError(f"--count must be >= 1, got {a.count}")
@@ -89,22 +90,27 @@ def _cmd_materials(sub):
             raise ValueError(f"--{e} (components: {', '.join(COMPONENTS)})") from None
         if a.generator == "mix" and require is not None:
             raise ValueError("--require applies to --generator composed (the mix also draws old families)")
+        if a.composed_fraction is not None and a.generator != "mix":
+            raise ValueError("--composed-fraction applies to --generator mix only")
+        fraction = 0.75 if a.composed_fraction is None else a.composed_fraction
 
         def draw(seed):
             if a.generator == "composed":
                 return generate_composed(seed, a.res, exclude, require)
             if a.generator == "mix":
-                return generate_training_material(seed, a.res, exclude=exclude)
+                return generate_training_material(seed, a.res, fraction, exclude)
             return generate_material(seed, a.res, a.family)
 
-        mats = []
+        mats, sampler = [], MapSampler()
         for i in tqdm(range(a.count), desc="materials", disable=a.count < 32):
             m = draw(a.seed + i)
             if a.maps_out:
                 name = m.family.replace("composed:", "c-").replace("+", "-")
                 write_material_maps(m, Path(a.maps_out) / f"{i:04d}_{name}")
-            if a.out or a.hist:
+            if a.out:
                 mats.append(m)
+            if a.hist:
+                sampler.add(m)
         if a.out:
             material_sheet(mats, a.out, labels=[f"{a.seed + i} {m.family}" for i, m in enumerate(mats)],
                            tile=a.tile)
@@ -112,12 +118,14 @@ def _cmd_materials(sub):
         if a.maps_out:
             print(f"wrote {a.count} material folders under {a.maps_out}")
         if a.hist:
-            st = distribution_stats(mats)
-            write_histograms(st, a.hist, title=f"{st['count']} materials, --generator {a.generator}, {a.res}²")
-            al, ks = st["alpha"], st["ks_dielectric"]
-            print(f"metallic {st['metal_fraction']:.1%}; alpha q05/q50/q95 {al['q05']:.3f}/{al['q50']:.3f}/"
-                  f"{al['q95']:.3f}" + (f"; dielectric k_s q05/q50/q95 {ks['q05']:.3f}/{ks['q50']:.3f}/"
-                                       f"{ks['q95']:.3f}" if ks else ""))
+            write_histograms(sampler, a.hist, title=f"{a.count} materials, --generator {a.generator}, {a.res}²")
+            st = sampler.stats()
+            print(f"metallic materials: {st['metal_fraction']:.1%} of {st['count']}")
+            print("per-pixel quantiles  q05 / q25 / q50 / q75 / q95")
+            for key, what in (("alpha", "alpha"), ("ks_dielectric", "k_s dielectric"),
+                              ("ks_metal", "k_s metallic"), ("kd_luminance", "k_d luminance")):
+                if st[key]:
+                    print(f"  {what:15s}" + " / ".join(f"{v:.3f}" for v in st[key].values()))
             print(f"wrote {a.hist}")
     p.set_defaults(func=run)
 

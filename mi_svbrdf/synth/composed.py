@@ -24,7 +24,8 @@ used, e.g. ``"composed:stone+noise+wear"``. Maps follow the frame convention of
 :mod:`mi_svbrdf.synth.materials`.
 
 :func:`generate_training_material` mixes composed materials with the old families, and
-:func:`distribution_stats` / :func:`write_histograms` describe a drawn set (for the model card).
+:class:`MapSampler`, :func:`distribution_stats` and :func:`write_histograms` describe a drawn set
+(for the model card).
 """
 from __future__ import annotations
 
@@ -602,71 +603,100 @@ def is_metallic(m: Material) -> bool:
     return bool((m.specular.mean(-1) > m.diffuse.mean(-1)).mean() > 0.5)
 
 
-def distribution_stats(materials, max_pixels: int = 4096) -> dict:
-    """Summary statistics of a drawn set: per-pixel quantiles of alpha, k_s (mean over rgb, for
-    dielectric and metallic materials) and k_d luminance, the fraction of metallic materials and
-    how often each component appears. Each material contributes at most ``max_pixels`` pixels.
+class MapSampler:
+    """Accumulates a subsample of each material's pixels, so a large set can be summarised
+    without keeping it in memory (:meth:`add` per material, then :meth:`stats` or
+    :func:`write_histograms`).
+
+    Args:
+        max_pixels: at most this many pixels (a regular stride) are kept per material.
     """
-    alpha, ks_d, ks_m, kd_l = [], [], [], []
-    metals, count = 0, 0
-    comp = {c: 0 for c in COMPONENTS}
-    for m in materials:
-        count += 1
-        a = m.roughness.reshape(-1)
-        step = max(1, a.size // max_pixels)
-        alpha.append(a[::step])
-        ks = m.specular.mean(-1).reshape(-1)[::step]
+
+    _LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
+
+    def __init__(self, max_pixels: int = 4096):
+        self.max_pixels = int(max_pixels)
+        self.alpha: list[np.ndarray] = []
+        """Per material, the sampled GGX alpha."""
+        self.ks_dielectric: list[np.ndarray] = []
+        """Per dielectric material, the sampled k_s (mean over rgb)."""
+        self.ks_metal: list[np.ndarray] = []
+        """Per metallic material (:func:`is_metallic`), the sampled k_s (mean over rgb)."""
+        self.kd_luminance: list[np.ndarray] = []
+        """Per material, the sampled k_d luminance (Rec. 709 weights)."""
+        self.count = 0
+        self.metals = 0
+        self.components = {c: 0 for c in COMPONENTS}
+
+    def add(self, m: Material) -> None:
+        step = max(1, m.roughness.size // self.max_pixels)
+        self.count += 1
+        self.alpha.append(m.roughness.reshape(-1)[::step].copy())
         met = is_metallic(m)
-        metals += met
-        (ks_m if met else ks_d).append(ks)
-        kd_l.append((m.diffuse.reshape(-1, 3)[::step] @ np.array([0.2126, 0.7152, 0.0722], np.float32)))
+        self.metals += met
+        (self.ks_metal if met else self.ks_dielectric).append(m.specular.mean(-1).reshape(-1)[::step])
+        self.kd_luminance.append(m.diffuse.reshape(-1, 3)[::step] @ self._LUMA)
         for c in components_of(m):
-            comp[c] += 1
-    if not count:
-        raise ValueError("distribution_stats: no materials given")
-    q = (0.05, 0.25, 0.5, 0.75, 0.95)
+            self.components[c] += 1
 
-    def quant(parts):
-        if not parts:
-            return None
-        return {f"q{int(p * 100):02d}": float(v) for p, v in zip(q, np.quantile(np.concatenate(parts), q))}
+    def stats(self) -> dict:
+        """A JSON-able summary: ``count``, ``metal_fraction``, the q05/q25/q50/q75/q95 per-pixel
+        quantiles of ``alpha``, ``ks_dielectric``, ``ks_metal`` and ``kd_luminance`` (``None``
+        where no material contributed), and ``component_fraction`` per component."""
+        if not self.count:
+            raise ValueError("MapSampler.stats: no materials added")
+        q = (0.05, 0.25, 0.5, 0.75, 0.95)
 
-    return dict(count=count, metal_fraction=metals / count, alpha=quant(alpha),
-                ks_dielectric=quant(ks_d), ks_metal=quant(ks_m), kd_luminance=quant(kd_l),
-                component_fraction={c: n / count for c, n in comp.items()},
-                _samples=dict(alpha=alpha, ks_d=ks_d, ks_m=ks_m, kd_l=kd_l))
+        def quant(parts):
+            if not parts:
+                return None
+            return {f"q{round(p * 100):02d}": float(v) for p, v in zip(q, np.quantile(np.concatenate(parts), q))}
+
+        return dict(count=self.count, metal_fraction=self.metals / self.count, alpha=quant(self.alpha),
+                    ks_dielectric=quant(self.ks_dielectric), ks_metal=quant(self.ks_metal),
+                    kd_luminance=quant(self.kd_luminance),
+                    component_fraction={c: n / self.count for c, n in self.components.items()})
 
 
-def write_histograms(stats: dict, path, title: str = "") -> Path:
-    """Write a PNG of the histograms in ``stats`` (from :func:`distribution_stats`): per-pixel
-    alpha and k_s (log axes, dielectric and metal stacked), k_d luminance, and the fractions of
-    metallic materials and of each component. Written atomically (matplotlib's Figure API)."""
+def distribution_stats(materials, max_pixels: int = 4096) -> dict:
+    """:meth:`MapSampler.stats` of ``materials`` (per-pixel quantiles of alpha, k_s and k_d
+    luminance, the fraction of metallic materials, how often each component appears)."""
+    sampler = MapSampler(max_pixels)
+    for m in materials:
+        sampler.add(m)
+    return sampler.stats()
+
+
+def write_histograms(sampler: MapSampler, path, title: str = "") -> Path:
+    """Write a PNG of the histograms of ``sampler``'s materials: per-pixel alpha and k_s (log
+    axes, dielectric and metallic stacked), k_d luminance, and the fractions of metallic
+    materials and of each component. Written atomically (matplotlib's Figure API)."""
     from matplotlib.figure import Figure
 
     from mi_svbrdf.io.atomic import atomic_write
-    smp = stats["_samples"]
+    st = sampler.stats()
     cat = lambda parts: np.concatenate(parts) if parts else np.zeros(0, np.float32)  # noqa: E731
     fig = Figure(figsize=(15, 3.4), dpi=100)
     axs = fig.subplots(1, 4)
-    a = cat(smp["alpha"])
+    a = cat(sampler.alpha)
     axs[0].hist(a, bins=np.geomspace(0.02, 1.0, 40), color="tab:blue")
     axs[0].set_xscale("log")
     axs[0].set_title(f"GGX α per pixel (median {np.median(a):.3f})")
     bins = np.geomspace(0.005, 1.0, 48)
-    axs[1].hist([cat(smp["ks_d"]), cat(smp["ks_m"])], bins=bins, stacked=True,
+    axs[1].axvspan(0.02, 0.08, color="tab:green", alpha=0.12, label="0.02–0.08")
+    axs[1].hist([cat(sampler.ks_dielectric), cat(sampler.ks_metal)], bins=bins, stacked=True,
                 label=["dielectric", "metallic"], color=["tab:gray", "tab:orange"])
     axs[1].set_xscale("log")
-    axs[1].axvspan(0.02, 0.08, color="tab:green", alpha=0.12, label="0.02–0.08")
     axs[1].legend(fontsize=8)
     axs[1].set_title("k_s per pixel (mean over rgb)")
-    axs[2].hist(cat(smp["kd_l"]), bins=40, range=(0, 1), color="tab:brown")
+    axs[2].hist(cat(sampler.kd_luminance), bins=40, range=(0, 1), color="tab:brown")
     axs[2].set_title("k_d luminance per pixel")
     names = ["metallic"] + list(COMPONENTS)
-    vals = [stats["metal_fraction"]] + [stats["component_fraction"][c] for c in COMPONENTS]
+    vals = [st["metal_fraction"]] + [st["component_fraction"][c] for c in COMPONENTS]
     axs[3].bar(range(len(names)), vals, color=["tab:orange"] + ["tab:blue"] * len(COMPONENTS))
     axs[3].set_xticks(range(len(names)), names, rotation=45, ha="right", fontsize=8)
     axs[3].set_ylim(0, 1)
     axs[3].set_title("fraction of materials")
-    fig.suptitle(title or f"{stats['count']} materials")
+    fig.suptitle(title or f"{st['count']} materials")
     fig.tight_layout()
     return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
