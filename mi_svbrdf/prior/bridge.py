@@ -27,6 +27,39 @@ class VisibilityHolder:
         self.vis = vis
 
 
+def maps_to_dr(maps, base_normal) -> SVBRDFMaps:
+    """``(P, 10)`` maps (:data:`ROWS` columns) and ``(3, P)`` base normals (numpy or torch, on
+    the CPU) → :class:`SVBRDFMaps`.
+
+    The maps are transposed once into a contiguous ``(10, P)`` float32 buffer whose rows Dr.Jit
+    takes without a further copy (the arrays keep the buffer alive); the values are the inputs'
+    float32 values unchanged."""
+    import mitsuba as mi
+    cols = np.ascontiguousarray(np.asarray(maps).T, dtype=np.float32)
+    nb = np.ascontiguousarray(base_normal, dtype=np.float32)
+    F = mi.Float
+
+    def vec(T, rows):
+        return T(*(F(cols[i]) for i in range(rows.start, rows.stop)))
+    return SVBRDFMaps(diffuse=vec(mi.Color3f, ROWS["diffuse"]), specular=vec(mi.Color3f, ROWS["specular"]),
+                      roughness=F(cols[ROWS["roughness"].start]),
+                      detail_normal=vec(mi.Vector3f, ROWS["detail_normal"]),
+                      base_normal=mi.Vector3f(F(nb[0]), F(nb[1]), F(nb[2])))
+
+
+def map_grads_to_rows(grads: dict, P: int) -> np.ndarray:
+    """The map gradients of :meth:`DeferredRenderer.loss_grad` (``diffuse``, ``specular``,
+    ``roughness``, ``detail_normal``) → one new ``(10, P)`` float32 array in :data:`ROWS` order,
+    filled row by row from Dr.Jit's evaluated components (no transposing copy)."""
+    out = np.empty((10, P), np.float32)
+    for k, rows in ROWS.items():
+        g = grads[k]
+        comps = (g,) if rows.stop - rows.start == 1 else tuple(g[c] for c in range(rows.stop - rows.start))
+        for i, c in zip(range(rows.start, rows.stop), comps):
+            out[i] = np.asarray(c)
+    return out
+
+
 def make_render_loss(renderer: DeferredRenderer, target: Target, visibility: VisibilityHolder):
     """Build ``loss(maps, base_normal, lights, intensity) -> torch scalar (1,)``.
 
@@ -36,13 +69,24 @@ def make_render_loss(renderer: DeferredRenderer, target: Target, visibility: Vis
         base_normal: ``(3, P)`` unit world-space base normals.
         lights: ``(N, 3)`` light positions.
         intensity: ``(1,)`` flash intensity.
+
+    Per call the maps cross into Dr.Jit with one transposing copy (:func:`maps_to_dr`) and their
+    gradient comes back as the transpose of a ``(10, P)`` array (:func:`map_grads_to_rows`): a
+    ``(P, 10)`` view with strides ``(1, P)``, which torch's backward through the pixel gather
+    consumes as fast as a contiguous one or faster. A visibility of width N·P is split into
+    per-light arrays once per array, not once per call.
     """
     import torch
+    split = {}                        # the last width-N·P visibility and its per-light split
 
-    def to_dr(a, T):
-        import mitsuba as mi
-        a = np.ascontiguousarray(a, dtype=np.float32)
-        return mi.Float(a.reshape(-1)) if T is None else T(a)
+    def per_light(vis, n):
+        if vis is None or isinstance(vis, (list, tuple)):
+            return vis
+        key = (vis.index, n)          # changes when the array is written, even in place
+        if split.get("key") != key:
+            split.clear()
+            split.update(key=key, source=vis, lanes=renderer.split_lanes(vis, n))
+        return split["lanes"]
 
     class _RenderLoss(torch.autograd.Function):
         @staticmethod
@@ -51,27 +95,17 @@ def make_render_loss(renderer: DeferredRenderer, target: Target, visibility: Vis
             if maps.shape != (renderer.P, 10) or base_normal.shape != (3, renderer.P):
                 raise ValueError(f"maps/base_normal: expected ({renderer.P}, 10) and (3, {renderer.P}), "
                                  f"got {tuple(maps.shape)} and {tuple(base_normal.shape)}")
-            cols = maps.detach().cpu().numpy().T          # (10, P) view
-            m = SVBRDFMaps(diffuse=to_dr(cols[ROWS["diffuse"]], mi.Color3f),
-                           specular=to_dr(cols[ROWS["specular"]], mi.Color3f),
-                           roughness=to_dr(cols[6], None),
-                           detail_normal=to_dr(cols[ROWS["detail_normal"]], mi.Vector3f),
-                           base_normal=to_dr(base_normal.detach().cpu().numpy(), mi.Vector3f))
-            L = to_dr(lights.detach().cpu().numpy().T, mi.Point3f)
-            vis = visibility.vis
-            if vis is not None and not isinstance(vis, (list, tuple)):
-                vis = renderer.split_lanes(vis, lights.shape[0])
+            m = maps_to_dr(maps.detach().cpu().numpy(), base_normal.detach().cpu().numpy())
+            L = mi.Point3f(np.ascontiguousarray(lights.detach().cpu().numpy().T, dtype=np.float32))
+            I = mi.Float(np.ascontiguousarray(intensity.detach().cpu().numpy(), dtype=np.float32).reshape(-1))
+            vis = per_light(visibility.vis, lights.shape[0])
             need_maps, need_nb, need_l, need_i = ctx.needs_input_grad
             wrt = ((tuple(ROWS) if need_maps else ()) + (("base_normal",) if need_nb else ()) +
                    (("lights",) if need_l else ()) + (("intensity",) if need_i else ()))
-            loss, g = renderer.loss_grad(m, L, to_dr(intensity.detach().cpu().numpy(), None), target, vis,
-                                         wrt=wrt)
+            loss, g = renderer.loss_grad(m, L, I, target, vis, wrt=wrt)
             grads = [None] * 4
             if need_maps:
-                gm = np.empty((renderer.P, 10), np.float32)
-                for k, rows in ROWS.items():
-                    gm[:, rows] = np.asarray(g[k], np.float32).reshape(rows.stop - rows.start, -1).T
-                grads[0] = torch.from_numpy(gm)
+                grads[0] = torch.from_numpy(map_grads_to_rows(g, renderer.P)).t()
             if need_nb:
                 grads[1] = torch.from_numpy(np.asarray(g["base_normal"], np.float32))
             if need_l:
@@ -84,6 +118,8 @@ def make_render_loss(renderer: DeferredRenderer, target: Target, visibility: Vis
         @staticmethod
         def backward(ctx, grad_out):
             s = grad_out.reshape(())
+            if bool(s == 1.0):            # loss.backward(): g·1 = g, so no copy (ctx keeps its
+                return tuple(ctx.grads)   # reference, so torch never writes into these)
             return tuple(None if g is None else g * s for g in ctx.grads)
 
     return _RenderLoss.apply
