@@ -141,3 +141,76 @@ def test04_cropped_latent_decodes_object_pixels_exactly():
     d = tight[:, rows - 8 * t0, cols - 8 * c0] - full[:, rows, cols]
     assert float(d.abs().max()) > 100 * CROP_ATOL
     assert latent_crop(model, mask, z.shape[2:], crop=False) == (0, 32, 0, 32)
+
+
+#: relative agreement of the light and intensity gradients with ``loss_grad`` called directly:
+#: they are reductions over pixels that Dr.Jit splits between threads, so they vary in the last
+#: bits from call to call (measured over 8 calls of loss_grad: 0 at 32², this test's size, up to
+#: 1.7e-6 relative at 256²); everything else must be bit-identical
+REDUCTION_RTOL = 1e-6
+
+
+def test05_bridge_returns_exactly_what_loss_grad_returns(rng):
+    import mitsuba as mi
+    from mi_svbrdf.prior.bridge import ROWS
+    cam, scene, gb = sphere_setup(32)
+    mat = generate_material(HELD_OUT_SEED + 2, res=32)
+    lights = grid_lights(3)                   # 9 lights: the last kernel chunk is padded
+    r = DeferredRenderer(scene, gb)
+    target = r.make_target(render_material(scene, gb, mat, lights))
+    P = r.P
+    maps = np.concatenate([rng.normal(0, 0.2, (P, 2)), rng.uniform(0.8, 1, (P, 1)), rng.uniform(0.05, 0.8, (P, 3)),
+                           rng.uniform(0.05, 0.7, (P, 1)), rng.uniform(0.0, 0.4, (P, 3))], 1).astype(np.float32)
+    maps[:, :3] /= np.linalg.norm(maps[:, :3], axis=1, keepdims=True)
+    nb = np.ascontiguousarray(gb.normals_np().T, dtype=np.float32)
+    Ln = (lights + rng.normal(0, 0.05, lights.shape)).astype(np.float32)
+    vis_lanes = r.visibility(Ln)
+
+    def direct(vis):
+        """loss_grad on inputs converted the plain way, gradients put back to the torch layouts."""
+        c = lambda rows: np.ascontiguousarray(maps.T[rows])
+        m = SVBRDFMaps(diffuse=mi.Color3f(c(slice(3, 6))), specular=mi.Color3f(c(slice(7, 10))),
+                       roughness=mi.Float(c(6)), detail_normal=mi.Vector3f(c(slice(0, 3))),
+                       base_normal=mi.Vector3f(nb))
+        wrt = tuple(ROWS) + ("base_normal", "lights", "intensity")
+        loss, g = r.loss_grad(m, mi.Point3f(np.ascontiguousarray(Ln.T)), mi.Float(np.float32([5.0])), target,
+                              vis, wrt=wrt)
+        gm = np.concatenate([np.asarray(g[k], np.float32).reshape(-1, P).T for k in ROWS], 1)
+        return (float(loss[0]), gm, np.asarray(g["base_normal"], np.float32), np.asarray(g["lights"], np.float32).T,
+                float(np.asarray(g["intensity"])[0]))
+
+    def bridged(f, scale=1.0):
+        t = [torch.tensor(maps, requires_grad=True), torch.tensor(nb, requires_grad=True),
+             torch.tensor(Ln, requires_grad=True), torch.tensor([5.0], requires_grad=True)]
+        loss = f(*t)
+        (scale * loss).backward()
+        return (float(loss.detach()[0]),) + tuple(x.grad.numpy() for x in t[:3]) + (float(t[3].grad[0]),)
+
+    def check(got, want, scale=1.0):
+        assert got[0] == want[0]                                   # the loss, bit for bit
+        np.testing.assert_array_equal(got[1], want[1] * np.float32(scale))      # maps
+        np.testing.assert_array_equal(got[2], want[2] * np.float32(scale))      # base normal
+        np.testing.assert_allclose(got[3], want[3] * scale, rtol=0, atol=REDUCTION_RTOL * np.abs(want[3]).max())
+        assert abs(got[4] - want[4] * scale) <= REDUCTION_RTOL * abs(want[4])
+
+    per_light = r.split_lanes(vis_lanes, len(Ln))
+    want = direct(per_light)
+    assert np.abs(want[1]).max() > 0 and np.abs(want[3]).max() > 0 and want[4] != 0
+    holder = VisibilityHolder(per_light)
+    f = make_render_loss(r, target, holder)
+    check(bridged(f), want)
+    check(bridged(f, 2.5), want, 2.5)                              # the incoming gradient scales
+    # a width-N·P visibility gives the same, and the bridge follows it when it changes (also in place)
+    holder.vis = vis_lanes
+    check(bridged(f), want)
+    holder.vis = mi.Float(vis_lanes)
+    holder.vis *= 0.0
+    dark = direct(r.split_lanes(holder.vis, len(Ln)))
+    assert dark[0] != want[0]
+    check(bridged(f), dark)
+    holder.vis = None
+    check(bridged(f), direct(None))
+    # only the maps asked for: only the maps get a gradient
+    m = torch.tensor(maps, requires_grad=True)
+    f(m, torch.tensor(nb), torch.tensor(Ln), torch.tensor([5.0])).backward()
+    np.testing.assert_array_equal(m.grad.numpy(), direct(None)[1])
