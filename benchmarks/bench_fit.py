@@ -3,7 +3,7 @@
 ``--write`` updates BENCHMARKS.md.
 
     .venv/bin/python benchmarks/bench_fit.py [--scan data/synth/00_composed/uniform25]
-        [--iters 6000,1000] [--res 256] [--json] [--write]
+        [--iters 6000,1000] [--res 256] [--prior FILE] [--json] [--write]
 """
 from __future__ import annotations
 
@@ -25,6 +25,7 @@ def main(argv=None):
     ap.add_argument("--iters", default="6000,1000")
     ap.add_argument("--res", type=int, default=None)
     ap.add_argument("--init", default="geometry")
+    ap.add_argument("--prior", default=None, help="auto-encoder weights (default: shipped)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--write", action="store_true")
     a = ap.parse_args(argv)
@@ -36,7 +37,7 @@ def main(argv=None):
     from mi_svbrdf.io.scan import load_scan
     li, ri = parse_iters(a.iters)
     scan = load_scan(a.scan)
-    cfg = FitConfig(init=a.init, resolution=a.res, latent=LatentConfig(iterations=li),
+    cfg = FitConfig(init=a.init, resolution=a.res, prior=a.prior, latent=LatentConfig(iterations=li),
                     refine=RefineConfig(iterations=ri))
     t = time.perf_counter()
     res = fit_scan(scan, cfg, progress=not a.json)
@@ -45,7 +46,8 @@ def main(argv=None):
                        "ms_per_iter": 1000 * r.seconds / max(r.iterations, 1)} for r in res.records}
     out = {"total_s": total, "seconds": res.seconds, "stages": stages, "frames": len(res.frame_indices),
            "res": res.camera.width, "iters": [li, ri], "machine": common.machine(),
-           "load_average": common.load_average(), "date": common.today(), "peak_rss_mb": common.peak_rss_mb()}
+           "load_average": common.load_average(), "date": common.today(), "peak_rss_mb": common.peak_rss_mb(),
+           "prior": a.prior or "shipped"}
     lat, ref = stages.get("latent"), stages.get("refine")
     if lat and ref:
         # what a 6000 + 1000 fit costs at the measured per-iteration rates (labelled as such)
@@ -61,7 +63,9 @@ def main(argv=None):
         other = ", ".join(f"{k} {v:.1f} s" for k, v in res.seconds.items() if k not in stages)
         proj = out.get("projected_full_protocol_s")
         res_flag = f" --res {a.res}" if a.res else ""
-        cmd = f".venv/bin/python benchmarks/bench_fit.py --scan {a.scan} --iters {a.iters}{res_flag} --write"
+        prior_flag = f" --prior {a.prior}" if a.prior else ""
+        cmd = (f".venv/bin/python benchmarks/bench_fit.py --scan {a.scan} --iters {a.iters}{res_flag}"
+               f"{prior_flag} --write")
         body = f"""Command: `{cmd}`
 — {out['date']}, {out['machine']}, load average at the end {out['load_average']}.
 Scan `{a.scan}` ({out['frames']} frames, fitted at {out['res']}²), init `{a.init}`. Total {total:.1f} s ({other}).
@@ -70,9 +74,10 @@ Scan `{a.scan}` ({out['frames']} frames, fitted at {out['res']}²), init `{a.ini
 |---|---|---|---|
 {rows}
 """ + (f"\nThis is the full protocol (6000 + 1000 iterations), run: {total / 60:.1f} minutes of wall time; "
-       f"target ≤ 8 minutes.\n" if [li, ri] == [6000, 1000] else
+       f"target ≤ 4 minutes (issue 14).\n" if [li, ri] == [6000, 1000] else
        f"\nAt these per-iteration rates a full-protocol fit (6000 + 1000 iterations) would take "
-       f"{proj / 60:.1f} minutes (projected from the measured rates, not run); target ≤ 8 minutes.\n" if proj else "")
+       f"{proj / 60:.1f} minutes (projected from the measured rates, not run); "
+       f"target ≤ 4 minutes (issue 14).\n" if proj else "")
         common.update_benchmarks_md(f"Full fit (`benchmarks/bench_fit.py`, {out['res']}²)", body)
     return out
 

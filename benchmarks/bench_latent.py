@@ -49,13 +49,13 @@ def main(argv=None):
     nb = torch.tensor(gb.normals_np().T.copy(), requires_grad=True)
     L = torch.tensor(lights + 0.05, dtype=torch.float32, requires_grad=True)
     I = torch.tensor([8.0])
-    idx = torch.from_numpy(gb.index)
+    rows = model.pixel_rows(gb.index, gb.mask.shape[1])
     opt = torch.optim.Adam([z, nb, L], lr=1e-3, betas=(0.5, 0.999))
     total, dec = [], []
     for _ in range(a.iters):
         t0 = time.perf_counter()
         opt.zero_grad(set_to_none=True)
-        m = model.decode(z).permute(0, 2, 3, 1).reshape(-1, 10).index_select(0, idx)
+        m = model.decode_rows(z, rows)
         t1 = time.perf_counter()
         loss = f(m, nb * torch.rsqrt((nb * nb).sum(0, keepdim=True)), L, I)
         loss.backward()
@@ -63,15 +63,19 @@ def main(argv=None):
         dr.sync_thread()
         total.append(time.perf_counter() - t0)
         dec.append(t1 - t0)
-    # decoder forward + backward alone
-    db = []
-    for _ in range(5):
+    # decoder forward + backward alone: the object pixels (as in a fit), and the whole maps
+    db, dfull = [], []
+    for _ in range(7):
         t0 = time.perf_counter()
-        out = model.decode(z)
-        out.sum().backward()
+        model.decode_rows(z, rows).sum().backward()
         db.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        model.decode(z).sum().backward()
+        dfull.append(time.perf_counter() - t0)
     res = {"latent_iter_ms": float(np.median(total[3:])) * 1000,
            "decoder_fwd_bwd_ms": float(np.median(db[1:])) * 1000,
+           "decoder_full_maps_fwd_bwd_ms": float(np.median(dfull[1:])) * 1000,
+           "decoder": model.config.arch,
            "first_iter_s": total[0], "peak_rss_mb": common.peak_rss_mb(),
            "machine": common.machine(), "load_average": common.load_average(), "date": common.today(),
            "threads": a.threads, "pixels": gb.count}
@@ -81,14 +85,17 @@ def main(argv=None):
         for k, v in res.items():
             print(f"{k:20s} {v:.3f}" if isinstance(v, float) else f"{k:20s} {v}")
     if a.write:
-        body = f"""Command: `.venv/bin/python benchmarks/bench_latent.py --write` — {res['date']}, {res['machine']},
-`llvm_ad_rgb`, {a.threads} threads, load average at the end {res['load_average']}.
+        prior = f" --prior {a.prior}" if a.prior else ""
+        cmd = f".venv/bin/python benchmarks/bench_latent.py{prior} --write"
+        body = f"""Command: `{cmd}` — {res['date']}, {res['machine']},
+`llvm_ad_rgb`, {a.threads} threads, load average at the end {res['load_average']}. Decoder `{res['decoder']}`.
 256², 25 lights, {res['pixels']} object pixels; decode → bridge → render + loss → backward → Adam (z, n_b, lights).
 
-| measure | value | target |
+| measure | value | target (issue 14) |
 |---|---|---|
-| latent iteration | {res['latent_iter_ms']:.1f} ms | ≤ 80 ms |
-| of which decoder forward + backward | {res['decoder_fwd_bwd_ms']:.1f} ms | |
+| latent iteration | {res['latent_iter_ms']:.1f} ms | ≤ 30 ms |
+| decoder forward + backward, the object pixels (as in a fit) | {res['decoder_fwd_bwd_ms']:.1f} ms | ≤ 20 ms |
+| decoder forward + backward, the whole 256² maps | {res['decoder_full_maps_fwd_bwd_ms']:.1f} ms | |
 | first iteration | {res['first_iter_s']:.2f} s | |
 | peak RSS | {res['peak_rss_mb']:.0f} MB | |
 """

@@ -71,3 +71,38 @@ def test03_init_rows_for_every_initializer(tiny_eval):
     # the geometry initializer's row is the Init row of the table (same objects, same maps)
     assert rows["geometry"]["diff"] == pytest.approx(res["rows"]["Init"]["diff"], rel=1e-6)
     assert "| learned |" in init_rows_markdown(rows)
+
+
+def test04_cells_are_keyed_by_the_prior_weights(tmp_path):
+    """Other weights (or the shipped file changing) never reuse a cached latent cell; the
+    Classic baseline, which uses no prior, keeps its cache."""
+    import shutil
+    from mi_svbrdf.cli import main
+    from mi_svbrdf.evaluation.table1 import cell_spec
+    from mi_svbrdf.prior.autoencoder import DEFAULT_WEIGHTS, V2_WEIGHTS
+    copy = tmp_path / "same.pt"
+    shutil.copyfile(DEFAULT_WEIGHTS, copy)
+    other = V2_WEIGHTS
+    base = EvalConfig(out=str(tmp_path / "out"))
+    cache = {p: cell_spec("data/synth/00_x/uniform25", EvalConfig(out=base.out, prior=p), "Opt_2")[2]
+             for p in (None, str(copy), str(other))}
+    assert cache[None] != cache[str(other)] and cache[str(copy)] != cache[str(other)]
+    assert cell_spec("s/uniform25", base, "Opt_2", method="classic")[0].get("prior_sha1") is None
+    assert main(["evaluate", "--prior", str(tmp_path / "missing.pt"), "--out", str(tmp_path / "o"),
+                 "--data", str(tmp_path / "d")]) == 2
+    assert not (tmp_path / "o").exists() and not (tmp_path / "d").exists()
+
+
+def test05_evaluate_cli_takes_a_prior_file(tmp_path, capsys):
+    import shutil
+    from mi_svbrdf.cli import main
+    from mi_svbrdf.prior.autoencoder import V2_WEIGHTS
+    w = tmp_path / "mine.pt"
+    shutil.copyfile(V2_WEIGHTS, w)
+    assert main(["evaluate", "--set", "mini", "--objects", "0", "--init-rows", "--prior", str(w),
+                 "--data", str(tmp_path / "d"), "--out", str(tmp_path / "o"), "--json"]) == 0
+    assert "image" in json.loads(capsys.readouterr().out.strip().splitlines()[-1])["init_rows"]
+    (tmp_path / "bad.pt").write_bytes(b"no")
+    assert main(["evaluate", "--prior", str(tmp_path / "bad.pt"), "--out", str(tmp_path / "o2"),
+                 "--data", str(tmp_path / "d2")]) == 2
+    assert "bad.pt" in capsys.readouterr().err and not (tmp_path / "o2").exists()

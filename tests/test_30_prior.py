@@ -155,6 +155,10 @@ def test09_prior_eval_cli(tmp_path, capsys):
     res = json.loads(capsys.readouterr().out)
     for k in ("diffuse_rmse", "specular_rmse", "roughness_rmse", "normal_deg", "chroma_ratio"):
         assert np.isfinite(res[k]) and np.isfinite(res["pca"][k]), k
+        assert np.isfinite(res["trivial"][k]), k
+    # the trained prior beats the trivial baseline (mean maps, flat normal) on every map
+    for k in ("diffuse_rmse", "specular_rmse", "roughness_rmse", "normal_deg"):
+        assert res[k] < res["trivial"][k], (k, res[k], res["trivial"][k])
     assert res["count"] == 2 and 0 < res["diffuse_rmse"] < 0.2 and 0.3 < res["chroma_ratio"] < 1.7
     assert main(["prior-eval", str(tmp_path / "missing")]) == 2
 
@@ -164,7 +168,8 @@ def test10_train_smoke(tmp_path):
     # 6 s of training: more than 5 steps even on a loaded 2-core machine (3 s gave exactly 5 at load 20)
     cfg = TrainConfig(minutes=0.1, out=str(tmp_path / "p.pt"), log_dir=str(tmp_path / "log"),
                       ae=AEConfig(latent_channels=4, widths=(8, 8, 8)), batch=2, crop=16,
-                      pool_size=3, pool_res=(32,), val_count=2, pca_materials=2, progress=False)
+                      pool_size=3, pool_res=(32,), scales=(1, 2), scale_weights=(0.5, 0.5),
+                      val_count=2, pca_materials=2, progress=False)
     s = train_prior(cfg)
     assert s["steps"] > 5
     model = load_prior(tmp_path / "p.pt")
@@ -176,14 +181,16 @@ def test10_train_smoke(tmp_path):
         load_prior(tmp_path / "bad.pt")
 
 
-def test11_pca_initialisation_is_the_linear_code():
-    """After init_linear_from_pca the model is exactly the raw-space PCA code."""
+@pytest.mark.parametrize("arch", ["v1", "v2"])
+def test11_pca_initialisation_is_the_linear_code(arch):
+    """After init_linear_from_pca the model is exactly the raw-space PCA code (both decoders:
+    v2 lays the patch out differently, so this checks its permutation)."""
     from mi_svbrdf.prior.autoencoder import inverse_activate
     torch.manual_seed(3)
     maps = torch.cat([material_to_tensor(generate_material(s, 32)) for s in range(3)])
     raw = inverse_activate(maps)
     pca = PCABaseline.fit(raw, 8)
-    model = SVBRDFAutoencoder(AEConfig(latent_channels=8, widths=(8, 8, 8)))
+    model = SVBRDFAutoencoder(AEConfig(latent_channels=8, widths=(8, 8, 8), arch=arch))
     model.init_linear_from_pca(pca.mean, pca.basis)
     with torch.no_grad():
         got = model(maps)
@@ -193,3 +200,150 @@ def test11_pca_initialisation_is_the_linear_code():
     assert (got - ref).abs().max() < 1e-4
     with pytest.raises(ValueError, match="basis"):
         model.init_linear_from_pca(pca.mean, pca.basis[:4])
+
+
+V2_TINY = AEConfig(latent_channels=3, widths=(0, 4, 8), blocks=1, arch="v2", out_kernel=1)
+
+
+@pytest.mark.parametrize("cfg", [TINY, V2_TINY], ids=["v1", "v2"])
+def test12_decode_rows_equals_full_decode(cfg):
+    """decode_rows (what the latent stage runs) gives the full decode's pixels, values and
+    gradients, for random pixels of a non-square latent."""
+    torch.manual_seed(4)
+    model = SVBRDFAutoencoder(cfg).eval()
+    with torch.no_grad():                   # the residual path's last layer starts at zero: wake it
+        for p in model.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    z = torch.randn(1, cfg.latent_channels, 3, 5, requires_grad=True)
+    idx = torch.randperm(24 * 40)[:200]
+    w = torch.randn(200, 10)
+    full = model.decode(z)[0].permute(1, 2, 0).reshape(-1, 10)[idx]
+    g_full, = torch.autograd.grad((full * w).sum(), z)
+    rows = model.decode_rows(z, model.pixel_rows(idx, 40))
+    g_rows, = torch.autograd.grad((rows * w).sum(), z)
+    assert (rows - full).abs().max() < 1e-5
+    assert (g_rows - g_full).abs().max() < 1e-4 * g_full.abs().max()
+    _assert_valid_maps(rows.T[None, :, :, None])
+    with pytest.raises(ValueError, match="batch"):
+        model.decode_rows(torch.zeros(2, cfg.latent_channels, 1, 1), model.pixel_rows([0], 8))
+
+
+def test13_v2_gradcheck_and_reach():
+    torch.manual_seed(5)
+    model = SVBRDFAutoencoder(V2_TINY).double()
+    z = torch.randn(1, 3, 2, 1, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(model.decode, (z,), eps=1e-6, atol=1e-6, rtol=1e-4)
+    # the reach is exact: a pixel does not change when latent cells beyond it change
+    reach = model.decoder_reach()
+    import math
+    m = math.ceil(reach)
+    c = m + 1                                                 # the watched cell
+    z = torch.randn(1, 3, 2 * m + 3, 2 * m + 3, dtype=torch.float64)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+        base = model.decode(z)[0, :, 8 * c:8 * c + 8, 8 * c:8 * c + 8]
+        far = z.clone()
+        far[:, :, 0] += 5.0                                   # cells m + 1 away: beyond the reach
+        far[:, :, :, -1] += 5.0
+        assert (model.decode(far)[0, :, 8 * c:8 * c + 8, 8 * c:8 * c + 8] - base).abs().max() < 1e-12
+        near = z.clone()
+        near[:, :, c - m + 1] += 5.0                          # within the reach
+        assert (model.decode(near)[0, :, 8 * c:8 * c + 8, 8 * c:8 * c + 8] - base).abs().max() > 1e-6
+
+
+def test14_train_resume_continues_and_checks_settings(tmp_path):
+    from mi_svbrdf.prior.train import TrainConfig, train_prior
+    kw = dict(out=str(tmp_path / "p.pt"), log_dir=str(tmp_path / "log"), generator="families",
+              ae=AEConfig(latent_channels=4, widths=(0, 8, 8), arch="v2"), batch=2, crop=16,
+              pool_size=3, pool_res=(32,), scales=(1, 2), scale_weights=(0.5, 0.5), val_count=2,
+              pca_materials=2, progress=False)
+    first = train_prior(TrainConfig(minutes=1, steps=6, **kw))
+    assert first["steps"] == 6                        # the step budget stops it
+    with pytest.raises(FileExistsError, match="--resume"):
+        train_prior(TrainConfig(minutes=1, steps=6, **kw))
+    with pytest.raises(ValueError, match="batch"):
+        train_prior(TrainConfig(minutes=1, steps=12, resume=True, **{**kw, "batch": 3}))
+    second = train_prior(TrainConfig(minutes=1, steps=12, resume=True, **kw))
+    assert second["resumed"] and second["steps"] == 12
+    assert second["train_seconds"] >= first["train_seconds"]
+    hist = json.loads((tmp_path / "log" / "history.json").read_text())["history"]
+    assert len(hist["val"]) >= 2                      # the first run's validation is kept
+    assert load_prior(tmp_path / "p.pt").extra["step"] == second["steps"]
+    with pytest.raises(FileNotFoundError, match="train_state"):
+        train_prior(TrainConfig(minutes=1, steps=6, resume=True, **{**kw, "log_dir": str(tmp_path / "other")}))
+
+
+def test15_trivial_baseline_by_hand():
+    from mi_svbrdf.prior.evaluate import trivial_baseline
+    t = material_to_tensor(generate_material(7, 16))
+    b = trivial_baseline(t)
+    assert torch.equal(b[:, 0:3], torch.tensor([0.0, 0.0, 1.0])[None, :, None, None].expand(1, 3, 16, 16))
+    for c in range(3, 10):
+        assert torch.allclose(b[0, c], t[0, c].mean().expand(16, 16))
+    flat = t.clone()
+    flat[:, 3:] = flat[:, 3:].mean((2, 3), keepdim=True)
+    flat[:, 0:3] = torch.tensor([0.0, 0.0, 1.0])[None, :, None, None]
+    m = aggregate([reconstruction_metrics(trivial_baseline(flat), flat)])
+    assert m["diffuse_rmse"] < 1e-7 and m["normal_deg"] < 1e-4
+
+
+def test16_resumed_training_equals_an_uninterrupted_run(tmp_path, monkeypatch):
+    """A run of 12 steps killed after step 6, then resumed, ends with the weights of the same run
+    left alone (pool, random states and optimiser all restored; one thread, so the arithmetic is
+    repeatable)."""
+    import mi_svbrdf.prior.train as tr
+    kw = dict(generator="mix", ae=AEConfig(latent_channels=4, widths=(0, 8, 8), arch="v2"), batch=2,
+              crop=16, pool_size=3, pool_res=(32,), scales=(1, 2), scale_weights=(0.5, 0.5), val_count=2,
+              pca_materials=2, progress=False, threads=1, minutes=5, warmup_steps=3, steps=12,
+              checkpoint_every_s=0.0)
+    a, b = tmp_path / "a", tmp_path / "b"
+    tr.train_prior(tr.TrainConfig(out=str(a / "p.pt"), log_dir=str(a / "log"), **kw))
+    real, calls = tr.prior_loss, []
+
+    def dies_at_step_7(*args):
+        calls.append(1)
+        if len(calls) == 7:
+            raise KeyboardInterrupt
+        return real(*args)
+    monkeypatch.setattr(tr, "prior_loss", dies_at_step_7)
+    with pytest.raises(KeyboardInterrupt):
+        tr.train_prior(tr.TrainConfig(out=str(b / "p.pt"), log_dir=str(b / "log"), **kw))
+    monkeypatch.setattr(tr, "prior_loss", real)
+    assert load_prior(b / "p.pt").extra["step"] == 6
+    tr.train_prior(tr.TrainConfig(resume=True, out=str(b / "p.pt"), log_dir=str(b / "log"), **kw))
+    wa, wb = load_prior(a / "p.pt").state_dict(), load_prior(b / "p.pt").state_dict()
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test17_shipped_v2_weights_are_trained():
+    """The v2 weights load as the v2 decoder and reconstruct held-out materials of the training
+    mix far better than an untrained network and than the trivial baseline (measured at these 4
+    materials, 128²: k_d 0.051, k_s 0.028, α 0.073, n_d 7.7°; untrained 0.37, 0.27, 0.36, 37.6°;
+    trivial 0.126, 0.049, 0.168, 12.1°)."""
+    from mi_svbrdf.prior.autoencoder import V2_WEIGHTS
+    from mi_svbrdf.prior.evaluate import trivial_baseline
+    from mi_svbrdf.synth.composed import generate_training_material
+    model = load_prior(V2_WEIGHTS)
+    assert model.config.arch == "v2"
+    t = torch.cat([material_to_tensor(generate_training_material(123_456 + i, 128)) for i in range(4)])
+    with torch.no_grad():
+        m = aggregate([reconstruction_metrics(model.decode(model.encode(t)), t)])
+    triv = aggregate([reconstruction_metrics(trivial_baseline(t), t)])
+    assert m["diffuse_rmse"] < 0.08 and m["normal_deg"] < 10.0 and 0.8 < m["chroma_ratio"] < 1.2, m
+    for k in ("diffuse_rmse", "specular_rmse", "roughness_rmse", "normal_deg"):
+        assert m[k] < 0.75 * triv[k], (k, m[k], triv[k])
+
+
+def test18_train_prior_cli_refuses_bad_flags_before_any_work(tmp_path, capsys):
+    from mi_svbrdf.cli import main
+    out, log = tmp_path / "p.pt", tmp_path / "log"
+    base = ["train-prior", "--minutes", "0.01", "--out", str(out), "--log-dir", str(log), "--no-progress"]
+    assert main(base + ["--exclude-component", "marble"]) == 2
+    assert "marble" in capsys.readouterr().err
+    assert main(base + ["--generator", "families", "--exclude-component", "wood"]) == 2
+    assert main(base + ["--exclude-family", "wood"]) == 2           # the mix has components instead
+    assert "--generator families" in capsys.readouterr().err
+    assert main(base + ["--resume"]) == 2                            # nothing to resume
+    assert "train_state" in capsys.readouterr().err
+    assert not out.exists()

@@ -32,6 +32,10 @@ def cmd_evaluate(sub):
     p.add_argument("--keep-maps", action="store_true",
                    help="also keep each cell's fitted maps as runs/<object>/<cell>.npz")
     p.add_argument("--variant", default="llvm_ad_rgb")
+    p.add_argument("--prior", default=None, metavar="FILE",
+                   help="auto-encoder weights of the latent stage (default: the shipped prior; e.g. "
+                        "mi_svbrdf/prior/weights/prior_v2.pt; with --ray on other machines the file "
+                        "must exist there at the same path)")
     threads_arg(p, help="Dr.Jit/torch threads of each fit (0: all cores in-process, 1 per Ray task)")
     from .cluster import add_cluster_args
     from .fit import add_accuracy_args
@@ -44,7 +48,14 @@ def cmd_evaluate(sub):
         check_cluster_args(a)
         from ..synth.generate import is_set_folder, set_objects
         kw = dict(set=a.set, data=a.data, out=a.out, init=a.init, fig8=not a.no_fig8,
-                  progress=not a.json, keep_maps=a.keep_maps, share=a.share, saturated=a.saturated)
+                  progress=not a.json, keep_maps=a.keep_maps, share=a.share, saturated=a.saturated,
+                  prior=a.prior)
+        if a.prior is not None:
+            import os
+            if not os.path.isfile(a.prior):
+                raise FileNotFoundError(f"--prior {a.prior}: no such file")
+            from ..prior.autoencoder import load_checkpoint
+            load_checkpoint(a.prior)                      # a readable checkpoint, before any work
         n = len(set_objects(a.set))
         if a.objects:
             try:

@@ -134,17 +134,41 @@ def _cmd_train_prior(sub):
     p = sub.add_parser("train-prior", help="train the SVBRDF auto-encoder on procedural materials")
     number_arg(p, "--minutes", kind=float, lo=0, lo_open=True, default=40.0, help="wall-clock budget (default 40)")
     p.add_argument("--out", default="mi_svbrdf/prior/weights/prior.pt", help="checkpoint path")
+    number_arg(p, "--steps", lo=0, default=0,
+               help="stop after this many steps, the LR schedule spanning them (default 0: the "
+                    "--minutes budget alone)")
     number_arg(p, "--seed", lo=0, default=0)
     p.add_argument("--log-dir", default="logs/prior", help="loss curve, held-out sheet, history.json")
     p.add_argument("--exclude-family", default=None, help="leave this family out of training")
+    p.add_argument("--generator", choices=("families", "composed", "mix"), default="mix",
+                   help="training materials: the 8 families, the compositional generator, or a mix "
+                        "(default mix: 75%% composed)")
+    p.add_argument("--exclude-component", action="append", default=[], metavar="COMP",
+                   help="leave this component of the compositional generator out (repeatable)")
+    number_arg(p, "--normal-weight", kind=float, lo=0, default=1.0,
+               help="weight of the mean n_d angle (radians) in the loss (default 1)")
+    p.add_argument("--arch", choices=("v1", "v2"), default="v2",
+                   help="decoder layout: v2 (default; fast, no 1/2-resolution level) or v1 (the first "
+                        "prior's: 32/64/128 channels with a 1/2-resolution level)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run whose state is in --log-dir (train_state.pt), same settings; "
+                        "--minutes may change (the schedule then spans the new budget)")
     threads_arg(p, default=2, help="torch threads (default 2)")
     p.add_argument("--no-progress", action="store_true")
 
     def run(a):
         from pathlib import Path
         from mi_svbrdf.io import guard
+        from mi_svbrdf.prior.autoencoder import V2_CONFIG, AEConfig
         from mi_svbrdf.prior.train import TrainConfig, train_prior
         from mi_svbrdf.synth.materials import FAMILIES
+        if a.exclude_component:
+            from mi_svbrdf.synth.composed import COMPONENTS
+            for c in a.exclude_component:
+                if c not in COMPONENTS:
+                    raise ValueError(f"--exclude-component {c!r} is not one of {', '.join(COMPONENTS)}")
+            if a.generator == "families":
+                raise ValueError("--exclude-component needs --generator composed or mix")
         guard.check_output_file(a.out, suffixes=(".pt",))
         guard.check_output(a.log_dir, command="train-prior", into=True, recognise=guard.is_log_folder,
                            flag="--log-dir")
@@ -153,11 +177,16 @@ def _cmd_train_prior(sub):
             guard.write_marker(a.log_dir, "train-prior")
         fams = ()
         if a.exclude_family:
+            if a.generator != "families":
+                raise ValueError("--exclude-family needs --generator families (the composed generator "
+                                 "has --exclude-component)")
             if a.exclude_family not in FAMILIES:
                 raise ValueError(f"--exclude-family {a.exclude_family!r} is not one of {', '.join(FAMILIES)}")
             fams = tuple(f for f in FAMILIES if f != a.exclude_family)
-        cfg = TrainConfig(minutes=a.minutes, seed=a.seed, out=a.out, log_dir=a.log_dir, families=fams,
-                          threads=a.threads, progress=not a.no_progress)
+        cfg = TrainConfig(minutes=a.minutes, steps=a.steps, seed=a.seed, out=a.out, log_dir=a.log_dir, families=fams,
+                          generator=a.generator, exclude_components=tuple(a.exclude_component),
+                          ae=AEConfig() if a.arch == "v1" else AEConfig(**V2_CONFIG), w_normal=a.normal_weight,
+                          resume=a.resume, threads=a.threads, progress=not a.no_progress)
         s = train_prior(cfg)
         v = s["final_val"]
         print(f"trained {s['steps']} steps in {s['train_seconds'] / 60:.1f} min; wrote {s['out']}; "
@@ -185,7 +214,8 @@ def _cmd_prior_eval(sub):
             return
         print(f"{res['count']} materials in {a.dir}")
         print(f"{'':12s}" + "".join(f"{k:>16s}" for k in METRIC_KEYS))
-        rows = [("autoencoder", res)] + ([("pca", res["pca"])] if "pca" in res else [])
+        rows = ([("autoencoder", res)] + ([("pca", res["pca"])] if "pca" in res else [])
+                + [("trivial", res["trivial"])])
         for name, r in rows:
             print(f"{name:12s}" + "".join(f"{r[k]:16.4f}" for k in METRIC_KEYS))
     p.set_defaults(func=run)

@@ -23,6 +23,7 @@ at 1500, and Fig. 8 on one object (15, the bunny) at 500 + 500 iterations.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import time
@@ -52,6 +53,9 @@ FIG8_K = (1, 2, 5, 10, 15, 25, 50)
 class EvalConfig:
     """Settings of :func:`run_evaluation`."""
 
+    prior: str | None = None
+    """Auto-encoder weights of the latent stage (None: the shipped ones). The cells' caches are
+    keyed by the weights' content, so other weights never reuse a cached cell."""
     share: int = 6
     """Basis materials sharing k_s and α in the refinement (0: per pixel; see
     :class:`mi_svbrdf.fit.sharing.SharingConfig`)."""
@@ -101,6 +105,15 @@ class EvalConfig:
         return cls(**base)
 
 
+@functools.lru_cache(maxsize=8)
+def _weights_digest(path) -> str:
+    from ..prior.autoencoder import DEFAULT_WEIGHTS
+    f = Path(path) if path is not None else DEFAULT_WEIGHTS
+    if not f.is_file():
+        raise FileNotFoundError(f"prior weights not found: {f}")
+    return hashlib.sha1(f.read_bytes()).hexdigest()
+
+
 def _key(d: dict) -> str:
     return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
@@ -133,7 +146,7 @@ def _fit_config(cfg: EvalConfig, known: bool, frames, iters):
     from ..fit.refine import ClassicConfig, RefineConfig
     from ..fit.sharing import SharingConfig
     return FitConfig(init=cfg.init, frames=frames, known_lights=known, resolution=cfg.res,
-                     saturated=cfg.saturated, latent=LatentConfig(iterations=iters[0]),
+                     saturated=cfg.saturated, prior=cfg.prior, latent=LatentConfig(iterations=iters[0]),
                      refine=RefineConfig(iterations=iters[1], sharing=SharingConfig(materials=cfg.share)),
                      classic=ClassicConfig(iterations=cfg.classic_iters))
 
@@ -179,6 +192,8 @@ def cell_spec(scan_dir, cfg: EvalConfig, mode: str, k: int | None = None, method
     known = mode == "Opt_1"
     fc = _fit_config(cfg, known, k, iters)
     spec = {"scan": str(scan_dir), "mode": mode, "method": method, "k": k, "fit": fc.to_dict()}
+    if method == "latent":
+        spec["prior_sha1"] = _weights_digest(cfg.prior)
     cache = Path(cfg.out) / "runs" / Path(scan_dir).parent.name / f"{mode}_{method}_k{k}_{_key(spec)}.json"
     return spec, fc, cache
 

@@ -95,7 +95,8 @@ def _latent_stage(problem, model, maps_img, lights, cfg: LatentConfig, progress,
     r0, r1, c0, c1 = latent_crop(model, gb.mask, z0.shape[2:], cfg.decode_crop)
     # object-pixel indices into the decoder output of the crop (8 pixels per cell)
     rows, cols = np.divmod(gb.index, W)
-    idx = torch.from_numpy(((rows - 8 * r0) * 8 * (c1 - c0) + (cols - 8 * c0)).astype(np.int64))
+    gather = model.pixel_rows(((rows - 8 * r0) * 8 * (c1 - c0) + (cols - 8 * c0)).astype(np.int64),
+                              8 * (c1 - c0))
     z = z0[:, :, r0:r1, c0:c1].clone().requires_grad_(True)
     nb0 = np.asarray(maps_img["base_normal"], np.float32).reshape(-1, 3)[gb.index]
     nb = torch.tensor(np.ascontiguousarray(nb0.T), requires_grad=True)
@@ -126,8 +127,8 @@ def _latent_stage(problem, model, maps_img, lights, cfg: LatentConfig, progress,
     render_loss = make_render_loss(problem.renderer, problem.target, vis)
 
     def decode():
-        # rows of the channels-last output: a view, then a gather of 40-byte rows
-        m = model.decode(z).permute(0, 2, 3, 1).reshape(-1, 10).index_select(0, idx)
+        # the object pixels only, as (P, 10) rows (the v2 decoder never forms the full maps)
+        m = model.decode_rows(z, gather)
         # (not F.normalize: its reduction over dim 0 costs 6 ms here, this 0.2 ms)
         return m, nb * torch.rsqrt((nb * nb).sum(0, keepdim=True).clamp_min(1e-12))
 

@@ -31,8 +31,11 @@ MAP_CHANNELS = {"detail_normal": slice(0, 3), "diffuse": slice(3, 6), "roughness
                 "specular": slice(7, 10)}
 N_MAP_CHANNELS = 10
 ALPHA_MIN, ALPHA_MAX = 0.02, 1.0
-#: The shipped weights, loaded by :func:`load_prior` by default.
+#: The shipped weights, loaded by :func:`load_prior` by default (the v1 decoder; see MODEL_CARD.md).
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "prior.pt"
+#: The v2 decoder's weights (faster latent iterations, weaker reconstructions: MODEL_CARD.md),
+#: for ``--prior``.
+V2_WEIGHTS = Path(__file__).resolve().parent / "weights" / "prior_v2.pt"
 
 
 @dataclass
@@ -47,14 +50,40 @@ class AEConfig:
     blocks: int = 1
     """Residual blocks per resolution level (1/4 and 1/8 in the encoder; 1/8, 1/4, 1/2 in the
     decoder)."""
+    arch: str = "v1"
+    """Decoder layout. ``"v1"``: levels at 1/8, 1/4 and 1/2, then a 3x3 conv and a 2x
+    depth-to-space to full resolution (the first shipped prior). ``"v2"``: levels at 1/8 and 1/4
+    only; the last conv emits a 4x4 block of raw maps per 1/4 cell, and the linear patch code is
+    added in the same layout, so no tensor at or near full resolution is ever formed when only
+    some pixels are needed (:meth:`SVBRDFAutoencoder.decode_rows`). ``widths[0]`` is unused."""
+    decoder_blocks8: int = -1
+    """Residual blocks at 1/8 in the decoder (-1: ``blocks``). Cheap: the 1/8 level has 1/16 of the
+    pixels of the 1/2 level."""
+    out_kernel: int = 3
+    """Kernel size (1 or 3) of the decoder's last conv."""
 
     def __post_init__(self):
         self.widths = tuple(int(w) for w in self.widths)
-        if len(self.widths) != 3 or min(self.widths) < 1:
+        if self.arch not in ("v1", "v2"):
+            raise ValueError(f"AEConfig.arch must be 'v1' or 'v2', got {self.arch!r}")
+        lo = 0 if self.arch == "v2" else 1
+        if len(self.widths) != 3 or min(self.widths[1:]) < 1 or self.widths[0] < lo:
             raise ValueError(f"AEConfig.widths must be 3 positive ints, got {self.widths}")
-        if self.latent_channels < 1 or self.blocks < 0:
-            raise ValueError(f"AEConfig: latent_channels >= 1 and blocks >= 0 needed, got "
-                             f"{self.latent_channels}, {self.blocks}")
+        if self.latent_channels < 1 or self.blocks < 0 or self.decoder_blocks8 < -1:
+            raise ValueError(f"AEConfig: latent_channels >= 1, blocks >= 0 and decoder_blocks8 >= -1 "
+                             f"needed, got {self.latent_channels}, {self.blocks}, {self.decoder_blocks8}")
+        if self.out_kernel not in (1, 3):
+            raise ValueError(f"AEConfig.out_kernel must be 1 or 3, got {self.out_kernel}")
+
+    @property
+    def blocks8(self) -> int:
+        """Residual blocks at 1/8 in the decoder."""
+        return self.blocks if self.decoder_blocks8 < 0 else self.decoder_blocks8
+
+
+#: The architecture new priors are trained with (``train-prior``); :class:`AEConfig`'s own
+#: defaults stay those of the first shipped prior, so old checkpoints load unchanged.
+V2_CONFIG = dict(arch="v2", widths=(0, 48, 96), blocks=1, decoder_blocks8=1, out_kernel=1)
 
 
 class _ResBlock(nn.Module):
@@ -96,6 +125,25 @@ def activate(raw: torch.Tensor) -> torch.Tensor:
     alpha = ALPHA_MIN + (ALPHA_MAX - ALPHA_MIN) * torch.sigmoid(raw[:, 6:7])
     ks = (1 - kd) * torch.sigmoid(raw[:, 7:10])
     return torch.cat([n, kd, alpha, ks], 1)
+
+
+def activate_rows(raw: torch.Tensor) -> torch.Tensor:
+    """:func:`activate` for pixel rows ``(P, 10)`` (the layout the renderer bridge takes)."""
+    pq = raw[:, 0:2]
+    inv = torch.rsqrt(1 + (pq * pq).sum(1, keepdim=True))
+    s = torch.sigmoid(raw[:, 3:10])
+    kd = s[:, 0:3]
+    alpha = ALPHA_MIN + (ALPHA_MAX - ALPHA_MIN) * s[:, 3:4]
+    return torch.cat([pq * inv, inv, kd, alpha, (1 - kd) * s[:, 4:7]], 1)
+
+
+def _v2_patch_order() -> np.ndarray:
+    """For the v2 linear decoder (a 1x1 conv to 640 channels at 1/8, laid out pixel-major
+    ``(row, col, channel)`` over the 8x8 patch): the index, in a channel-major flattened patch
+    (``PixelUnshuffle(8)`` order, the PCA's), of each of the 640 conv output channels."""
+    q = np.arange(64 * N_MAP_CHANNELS)
+    pix, ch = np.divmod(q, N_MAP_CHANNELS)
+    return ch * 64 + pix
 
 
 def inverse_activate(maps: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
@@ -142,13 +190,23 @@ class SVBRDFAutoencoder(nn.Module):
             nn.PixelUnshuffle(4), nn.Conv2d(16 * n, w4, 1), _level(w4, b),
             nn.SiLU(), nn.Conv2d(w4, w8, 4, stride=2, padding=1), _level(w8, b),
             nn.SiLU(), nn.Conv2d(w8, c, 1))
-        self.dec = nn.Sequential(
-            nn.Conv2d(c, w8, 3, padding=1), _level(w8, b),
-            nn.SiLU(), nn.Conv2d(w8, 4 * w4, 1), nn.PixelShuffle(2), _level(w4, b),
-            nn.SiLU(), nn.Conv2d(w4, 4 * w2, 1), nn.PixelShuffle(2), _level(w2, b),
-            nn.SiLU(), nn.Conv2d(w2, 4 * n, 3, padding=1), nn.PixelShuffle(2))
         self.enc_lin = nn.Sequential(nn.PixelUnshuffle(8), nn.Conv2d(64 * n, c, 1))
-        self.dec_lin = nn.Sequential(nn.Conv2d(c, 64 * n, 1), nn.PixelShuffle(8))
+        if config.arch == "v1":
+            self.dec = nn.Sequential(
+                nn.Conv2d(c, w8, 3, padding=1), _level(w8, config.blocks8),
+                nn.SiLU(), nn.Conv2d(w8, 4 * w4, 1), nn.PixelShuffle(2), _level(w4, b),
+                nn.SiLU(), nn.Conv2d(w4, 4 * w2, 1), nn.PixelShuffle(2), _level(w2, b),
+                nn.SiLU(), nn.Conv2d(w2, 4 * n, config.out_kernel, padding=config.out_kernel // 2),
+                nn.PixelShuffle(2))
+            self.dec_lin = nn.Sequential(nn.Conv2d(c, 64 * n, 1), nn.PixelShuffle(8))
+        else:
+            # ends at 1/4 with 16 * n channels laid out (i, j, channel) for the 4x4 sub-pixels
+            self.dec = nn.Sequential(
+                nn.Conv2d(c, w8, 3, padding=1), _level(w8, config.blocks8),
+                nn.SiLU(), nn.Conv2d(w8, 4 * w4, 1), nn.PixelShuffle(2), _level(w4, b),
+                nn.SiLU(), nn.Conv2d(w4, 16 * n, config.out_kernel, padding=config.out_kernel // 2))
+            # per 1/8 cell its 8x8 patch, laid out (row, col, channel)
+            self.dec_lin = nn.Sequential(nn.Conv2d(c, 64 * n, 1))
         self.to(memory_format=torch.channels_last)
 
     @torch.no_grad()
@@ -163,9 +221,11 @@ class SVBRDFAutoencoder(nn.Module):
         enc, dec = self.enc_lin[1], self.dec_lin[0]
         enc.weight.copy_(basis[:, :, None, None])
         enc.bias.copy_(-(basis @ mean))
-        dec.weight.copy_(basis.T[:, :, None, None])
-        dec.bias.copy_(mean)
-        for last in (self.enc[-1], self.dec[-2]):
+        order = torch.from_numpy(_v2_patch_order()) if self.config.arch == "v2" else slice(None)
+        dec.weight.copy_(basis.T[order][:, :, None, None])
+        dec.bias.copy_(mean[order])
+        last_dec = self.dec[-2] if self.config.arch == "v1" else self.dec[-1]
+        for last in (self.enc[-1], last_dec):
             last.weight.zero_()
             last.bias.zero_()
 
@@ -183,11 +243,56 @@ class SVBRDFAutoencoder(nn.Module):
         u = inverse_activate(maps).contiguous(memory_format=torch.channels_last)
         return self.enc(x) + self.enc_lin(u)
 
+    def _raw_parts(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """v2: the two addends of the raw maps, as views of channels-last storage with the 10
+        raw channels innermost: the convolutional part ``(B, 2h, 2w, 4, 4, 10)`` (each 1/4 cell
+        and its 4x4 sub-pixels) and the linear patch code ``(B, h, w, 8, 8, 10)``."""
+        self._check(z, self.config.latent_channels, "decode", 1)
+        z = z.contiguous(memory_format=torch.channels_last)
+        conv, lin = self.dec(z), self.dec_lin(z)          # (B, 160, 2h, 2w), (B, 640, h, w)
+        B, _, h, w = lin.shape
+        n = N_MAP_CHANNELS
+        return (conv.permute(0, 2, 3, 1).reshape(B, 2 * h, 2 * w, 4, 4, n),
+                lin.permute(0, 2, 3, 1).reshape(B, h, w, 8, 8, n))
+
     def decode_raw(self, z: torch.Tensor) -> torch.Tensor:
         """z (B, C, h, w) -> the 10 raw (pre-activation) channels at (8h, 8w)."""
+        if self.config.arch == "v2":
+            conv, lin = self._raw_parts(z)
+            B, h, w = lin.shape[:3]
+            n = N_MAP_CHANNELS
+            return (conv.permute(0, 5, 1, 3, 2, 4).reshape(B, n, 8 * h, 8 * w)
+                    + lin.permute(0, 5, 1, 3, 2, 4).reshape(B, n, 8 * h, 8 * w))
         self._check(z, self.config.latent_channels, "decode", 1)
         z = z.contiguous(memory_format=torch.channels_last)
         return self.dec(z) + self.dec_lin(z)
+
+    def pixel_rows(self, index, width: int) -> tuple[torch.Tensor, ...]:
+        """Gather indices for :meth:`decode_rows`: ``index`` are flat row-major indices
+        ``y * width + x`` into the decoded (8h, 8w = width) image. Computed once per fit."""
+        idx = torch.as_tensor(np.asarray(index), dtype=torch.int64)
+        if self.config.arch == "v1":
+            return (idx,)
+        if width % 8:
+            raise ValueError(f"pixel_rows: width must be a multiple of 8, got {width}")
+        y, x = idx // width, idx % width
+        return (((y // 4) * (width // 4) + x // 4) * 16 + (y % 4) * 4 + x % 4,
+                ((y // 8) * (width // 8) + x // 8) * 64 + (y % 8) * 8 + x % 8)
+
+    def decode_rows(self, z: torch.Tensor, rows: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        """Valid maps of some pixels only, as rows ``(P, 10)`` (:func:`activate_rows`), from a
+        single latent ``z (1, C, h, w)``; ``rows`` from :meth:`pixel_rows`. Equals
+        ``decode(z)[0]`` at those pixels; v2 never forms the full-resolution maps."""
+        if z.shape[0] != 1:
+            raise ValueError(f"decode_rows: one latent at a time, got a batch of {z.shape[0]}")
+        n = N_MAP_CHANNELS
+        if self.config.arch == "v2":
+            conv, lin = self._raw_parts(z)
+            raw = (conv.reshape(-1, n).index_select(0, rows[0])
+                   + lin.reshape(-1, n).index_select(0, rows[1]))
+        else:
+            raw = self.decode_raw(z).permute(0, 2, 3, 1).reshape(-1, n).index_select(0, rows[0])
+        return activate_rows(raw)
 
     def decoder_reach(self) -> float:
         """Receptive radius of the decoder in latent cells: an output pixel depends only on the

@@ -163,17 +163,36 @@ def material_folders(root) -> list[Path]:
     return subs
 
 
+def trivial_baseline(maps: torch.Tensor) -> torch.Tensor:
+    """The trivial reconstruction of maps ``(B, 10, H, W)``: each material's mean k_d, alpha
+    and k_s everywhere, and a flat normal (0, 0, 1). A prior that does not beat it has learned
+    nothing about the spatial structure of materials."""
+    out = maps.mean((2, 3), keepdim=True).expand_as(maps).clone()
+    out[:, 0:2] = 0.0
+    out[:, 2] = 1.0
+    return out
+
+
 @torch.no_grad()
-def evaluate_folder(root, model, pca: PCABaseline | None = None) -> dict:
-    """Encode -> decode every material under ``root``; returns the averaged metrics, with the
-    PCA baseline's under ``"pca"`` when ``pca`` is given."""
-    ae, lin = [], []
-    for folder in material_folders(root):
-        t = read_material_folder(folder)
+def evaluate_tensors(tensors, model, pca: PCABaseline | None = None) -> dict:
+    """Encode -> decode every maps tensor ``(1, 10, H, W)`` of ``tensors``; returns the averaged
+    metrics, with the PCA baseline's under ``"pca"`` when ``pca`` is given and the
+    :func:`trivial_baseline`'s under ``"trivial"``."""
+    ae, lin, triv = [], [], []
+    for t in tensors:
         ae.append(reconstruction_metrics(model.decode(model.encode(t)), t))
+        triv.append(reconstruction_metrics(trivial_baseline(t), t))
         if pca is not None:
             lin.append(reconstruction_metrics(pca.reconstruct(t), t))
+    if not ae:
+        raise ValueError("evaluate_tensors: no materials")
     out = aggregate(ae)
+    out["trivial"] = aggregate(triv)
     if pca is not None:
         out["pca"] = aggregate(lin)
     return out
+
+
+def evaluate_folder(root, model, pca: PCABaseline | None = None) -> dict:
+    """:func:`evaluate_tensors` over every material folder under ``root``."""
+    return evaluate_tensors((read_material_folder(f) for f in material_folders(root)), model, pca)

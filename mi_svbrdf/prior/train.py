@@ -1,13 +1,18 @@
 """Training of the SVBRDF auto-encoder on procedural materials (:mod:`mi_svbrdf.synth.materials`).
 
-The data is a pool of materials that is refreshed as training runs (a few new materials per
-step, generated in numpy), cropped at random, optionally downscaled 2x, flipped and rotated by
-multiples of 90 degrees with the normals transformed to match (:func:`augment`). Training is
-time-budgeted: the learning rate follows a cosine over the wall-clock budget, and a checkpoint
-(usable by :func:`mi_svbrdf.prior.autoencoder.load_prior`) is written periodically.
+The data is a pool of materials that is refreshed as training runs (new materials every step,
+generated in numpy by :func:`training_material`: the compositional generator of
+:mod:`mi_svbrdf.synth.composed` mixed with the original families), cropped at random at several
+scales (a crop of ``crop * s`` pixels average-pooled ``s`` times, so that features appear at the
+sizes that 256², 128² and 64² fits see them), flipped and rotated by multiples of 90 degrees with
+the normals transformed to match (:func:`augment`). Training is time-budgeted: the learning rate
+follows a cosine over the wall-clock budget, and a checkpoint (usable by
+:func:`mi_svbrdf.prior.autoencoder.load_prior`) is written periodically, together with the
+training state (``<log_dir>/train_state.pt``: optimiser, step, elapsed time, history, the pool's
+material ids and the random states) from which ``resume=True`` continues.
 
-Seeds: training material ``i`` uses ``generate_material(TRAIN_SEED_BASE + 10_000_000 * seed + i)``;
-the validation materials shown in the sheet use ``VAL_SEED_BASE + i``. Evaluate on seeds below
+Seeds: training material ``i`` uses seed ``TRAIN_SEED_BASE + 10_000_000 * seed + i``; the
+validation materials shown in the sheet use ``VAL_SEED_BASE + i``. Evaluate on seeds below
 ``VAL_SEED_BASE`` (e.g. ``materials --seed 777000``) to stay disjoint from both.
 """
 from __future__ import annotations
@@ -23,7 +28,7 @@ import torch.nn.functional as F
 
 from mi_svbrdf.io.atomic import atomic_write
 from mi_svbrdf.training import LRSchedule
-from mi_svbrdf.prior.autoencoder import (AEConfig, SVBRDFAutoencoder, inverse_activate,
+from mi_svbrdf.prior.autoencoder import (V2_CONFIG, AEConfig, SVBRDFAutoencoder, inverse_activate,
                                          material_to_tensor, save_prior, tensor_to_maps)
 from mi_svbrdf.prior.evaluate import PCABaseline, aggregate, reconstruction_metrics
 
@@ -37,28 +42,43 @@ class TrainConfig(LRSchedule):
 
     minutes: float = 40.0
     """Wall-clock training budget (the LR schedule spans it)."""
+    steps: int = 0
+    """Step budget (0: none). When set, the LR schedule spans the steps instead of the minutes
+    and training stops at this many steps (``minutes`` still caps the wall time), so runs on a
+    machine with changing load see the same schedule: the leave-one-out runs use it."""
     seed: int = 0
     """Seeds torch and the material stream."""
     out: str = "mi_svbrdf/prior/weights/prior.pt"
     """Checkpoint path (written every ``checkpoint_every_s`` and at the end)."""
     log_dir: str = "logs/prior"
     """Folder for the loss curve PNG, the held-out sheet and the JSON history."""
-    ae: AEConfig = field(default_factory=AEConfig)
-    """Architecture."""
+    ae: AEConfig = field(default_factory=lambda: AEConfig(**V2_CONFIG))
+    """Architecture (default: the fast v2 decoder)."""
+    generator: str = "mix"
+    """Training materials: ``"families"`` (the 8 original families), ``"composed"`` (the
+    compositional generator) or ``"mix"`` (composed with probability ``composed_fraction``)."""
+    composed_fraction: float = 0.75
+    """Share of composed materials when ``generator`` is ``"mix"``."""
     families: tuple[str, ...] = ()
-    """Families to draw training materials from; empty means all of FAMILIES."""
+    """Families the family part draws from; empty means all of FAMILIES."""
+    exclude_components: tuple[str, ...] = ()
+    """Components of the compositional generator never used (leave-one-out training)."""
     batch: int = 16
     """Crops per step."""
     crop: int = 64
     """Crop side in pixels (multiple of 8)."""
-    pool_size: int = 384
+    pool_size: int = 256
     """Materials held in memory."""
-    pool_res: tuple[int, ...] = (128, 256)
+    pool_res: tuple[int, ...] = (256,)
     """Resolutions the pool's materials are generated at (drawn uniformly)."""
-    refresh_per_step: int = 2
-    """Pool entries replaced by new materials each step."""
-    downscale_prob: float = 0.25
-    """Probability that a crop is taken at twice the size and average-pooled 2x."""
+    refresh_per_step: float = 1.0
+    """Pool entries replaced by new materials per step (a fraction: on average)."""
+    scales: tuple[int, ...] = (1, 2, 4)
+    """Crop scales: a crop at scale s covers ``crop * s`` pixels and is average-pooled s times."""
+    scale_weights: tuple[float, ...] = (0.45, 0.35, 0.2)
+    """Probabilities of ``scales``."""
+    resume: bool = False
+    """Continue from ``<log_dir>/train_state.pt`` (same settings, except ``minutes``)."""
     warmup_steps: int = 150
     """Linear warm-up steps."""
     w_diffuse: float = 1.0
@@ -91,10 +111,29 @@ class TrainConfig(LRSchedule):
             self.ae = AEConfig(**self.ae)
         if self.crop % 8 or self.crop < 8:
             raise ValueError(f"TrainConfig.crop must be a positive multiple of 8, got {self.crop}")
-        if min(self.pool_res) < self.crop * (2 if self.downscale_prob > 0 else 1):
-            raise ValueError(f"TrainConfig.pool_res {self.pool_res} too small for crop {self.crop}")
+        self.scales = tuple(int(v) for v in self.scales)
+        self.scale_weights = tuple(float(v) for v in self.scale_weights)
+        self.exclude_components = tuple(self.exclude_components)
+        if len(self.scales) != len(self.scale_weights) or min(self.scales) < 1 or min(self.scale_weights) < 0 \
+                or sum(self.scale_weights) <= 0:
+            raise ValueError(f"TrainConfig.scales {self.scales} / scale_weights {self.scale_weights}: "
+                             f"positive scales and one non-negative weight each needed")
+        if min(self.pool_res) < self.crop * max(self.scales):
+            raise ValueError(f"TrainConfig.pool_res {self.pool_res} too small for crop {self.crop} at "
+                             f"scale {max(self.scales)}")
         if self.minutes <= 0:
             raise ValueError(f"TrainConfig.minutes must be > 0, got {self.minutes}")
+        if self.steps < 0:
+            raise ValueError(f"TrainConfig.steps must be >= 0, got {self.steps}")
+        if self.generator not in ("families", "composed", "mix"):
+            raise ValueError(f"TrainConfig.generator must be families, composed or mix, got {self.generator!r}")
+        if not 0 <= self.composed_fraction <= 1:
+            raise ValueError(f"TrainConfig.composed_fraction must be in [0, 1], got {self.composed_fraction}")
+        if self.families and self.generator != "families":
+            raise ValueError("TrainConfig.families restricts the 8 original families: it needs "
+                             "generator='families'")
+        if self.refresh_per_step < 0:
+            raise ValueError(f"TrainConfig.refresh_per_step must be >= 0, got {self.refresh_per_step}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -126,48 +165,89 @@ def augment(maps: torch.Tensor, rot: int, flip_cols: bool, flip_rows: bool) -> t
     return x
 
 
-def downscale2(maps: torch.Tensor) -> torch.Tensor:
-    """2x average pooling of a maps tensor (B, 10, H, W), re-normalising n_d (stays valid)."""
-    y = F.avg_pool2d(maps, 2)
+def downscale2(maps: torch.Tensor, factor: int = 2) -> torch.Tensor:
+    """``factor``-times average pooling of a maps tensor (B, 10, H, W), re-normalising n_d (stays
+    valid)."""
+    y = F.avg_pool2d(maps, factor)
     n = y[:, 0:3] / torch.linalg.vector_norm(y[:, 0:3], dim=1, keepdim=True)
     return torch.cat([n, y[:, 3:]], 1)
 
 
-class MaterialPool:
-    """A refreshed in-memory pool of procedural materials, from which crops are drawn."""
+def training_material(cfg: TrainConfig, index: int, res: int):
+    """Training material ``index`` of ``cfg``'s stream (seed ``TRAIN_SEED_BASE + 10_000_000 *
+    cfg.seed + index``)."""
+    return stream_material(cfg, TRAIN_SEED_BASE + 10_000_000 * cfg.seed + index, res)
 
-    def __init__(self, cfg: TrainConfig):
-        from mi_svbrdf.synth.materials import FAMILIES, generate_material
-        self._gen = generate_material
-        self.families = tuple(cfg.families) or FAMILIES
+
+def stream_material(cfg: TrainConfig, seed: int, res: int):
+    """The material of ``seed`` from the generator ``cfg.generator`` (with its exclusions)."""
+    from mi_svbrdf.synth.materials import FAMILIES, generate_material
+    fams = tuple(cfg.families) or FAMILIES
+    if cfg.generator == "families":
+        return generate_material(seed, res, families=fams)
+    from mi_svbrdf.synth.composed import generate_composed, generate_training_material
+    if cfg.generator == "composed":
+        return generate_composed(seed, res, exclude=cfg.exclude_components)
+    return generate_training_material(seed, res, composed_fraction=cfg.composed_fraction,
+                                      exclude=cfg.exclude_components)
+
+
+class MaterialPool:
+    """A refreshed in-memory pool of procedural materials, from which crops are drawn.
+
+    Each entry is identified by its stream index and resolution (``ids``), so a resumed run
+    rebuilds exactly the pool it stopped with."""
+
+    def __init__(self, cfg: TrainConfig, ids: list | None = None, next_index: int = 0,
+                 rng_state: dict | None = None, refresh_debt: float = 0.0, progress: bool = False):
+        from tqdm import tqdm
         self.cfg = cfg
         self.rng = np.random.default_rng([cfg.seed, 77])
-        self.next_index = 0
+        if rng_state is not None:
+            self.rng.bit_generator.state = rng_state
+        self.next_index = next_index
+        self.ids: list[tuple[int, int]] = []
         self.items: list[torch.Tensor] = []
-        for _ in range(cfg.pool_size):
-            self.items.append(self._new())
+        self._refresh_debt = float(refresh_debt)
+        todo = ids if ids is not None else [None] * cfg.pool_size
+        for spec in tqdm(todo, desc="material pool", disable=not progress, mininterval=5.0):
+            if spec is None:
+                spec = self._next_id()
+            self.ids.append(tuple(spec))
+            self.items.append(self._make(*spec))
+        self._p = np.asarray(cfg.scale_weights) / sum(cfg.scale_weights)
 
-    def _new(self) -> torch.Tensor:
-        seed = TRAIN_SEED_BASE + 10_000_000 * self.cfg.seed + self.next_index
+    def _next_id(self) -> tuple[int, int]:
+        spec = (self.next_index, int(self.rng.choice(self.cfg.pool_res)))
         self.next_index += 1
-        res = int(self.rng.choice(self.cfg.pool_res))
-        return material_to_tensor(self._gen(seed, res, families=self.families))[0]
+        return spec
 
-    def refresh(self, n: int):
-        for _ in range(n):
-            self.items[int(self.rng.integers(len(self.items)))] = self._new()
+    def _make(self, index: int, res: int) -> torch.Tensor:
+        return material_to_tensor(training_material(self.cfg, index, res))[0]
+
+    def refresh(self, n: float):
+        self._refresh_debt += n
+        while self._refresh_debt >= 1:
+            self._refresh_debt -= 1
+            k = int(self.rng.integers(len(self.items)))
+            self.ids[k] = self._next_id()
+            self.items[k] = self._make(*self.ids[k])
+
+    def state(self) -> dict:
+        return {"ids": [list(i) for i in self.ids], "next_index": self.next_index,
+                "rng": self.rng.bit_generator.state, "refresh_debt": self._refresh_debt}
 
     def batch(self, size: int, crop: int) -> torch.Tensor:
         out = []
         for _ in range(size):
             m = self.items[int(self.rng.integers(len(self.items)))]
-            down = self.rng.random() < self.cfg.downscale_prob
-            c = crop * 2 if down else crop
+            s = int(self.cfg.scales[int(self.rng.choice(len(self._p), p=self._p))])
+            c = crop * s
             h, w = m.shape[1:]
             r0, c0 = int(self.rng.integers(h - c + 1)), int(self.rng.integers(w - c + 1))
             x = m[:, r0:r0 + c, c0:c0 + c][None]
-            if down:
-                x = downscale2(x)
+            if s > 1:
+                x = downscale2(x, s)
             x = augment(x, int(self.rng.integers(4)), bool(self.rng.integers(2)), bool(self.rng.integers(2)))
             out.append(x)
         return torch.cat(out, 0).contiguous(memory_format=torch.channels_last)
@@ -260,27 +340,67 @@ def train_prior(cfg: TrainConfig) -> dict:
         return _train_prior(cfg)
 
 
+#: TrainConfig fields a resumed run may change.
+RESUMABLE_CHANGES = ("minutes", "steps", "resume", "progress", "threads", "checkpoint_every_s", "val_every_s")
+
+
+def _state_path(cfg: TrainConfig) -> Path:
+    return Path(cfg.log_dir) / "train_state.pt"
+
+
+def _check_resume(cfg_dict: dict, saved: dict, path: Path):
+    for k, v in cfg_dict.items():
+        if k in RESUMABLE_CHANGES:
+            continue
+        old = saved.get(k)
+        if json.loads(json.dumps(old, default=list)) != json.loads(json.dumps(v, default=list)):
+            raise ValueError(f"{path}: written with {k}={old!r}, this run has {k}={v!r}; resume with "
+                             f"the same settings (only {', '.join(RESUMABLE_CHANGES)} may change)")
+
+
 def _train_prior(cfg: TrainConfig) -> dict:
     from tqdm import tqdm
-    from mi_svbrdf.synth.materials import FAMILIES, generate_material
+    from mi_svbrdf.synth.materials import FAMILIES
 
-    torch.manual_seed(cfg.seed)
     out, log_dir = Path(cfg.out), Path(cfg.log_dir)
-    log_dir.mkdir(parents=True, exist_ok=True)
     families = tuple(cfg.families) or FAMILIES
     for f in families:
         if f not in FAMILIES:
             raise ValueError(f"TrainConfig.families: unknown family {f!r} (have: {', '.join(FAMILIES)})")
+    if cfg.generator != "families":
+        from mi_svbrdf.synth.composed import COMPONENTS
+        for c in cfg.exclude_components:
+            if c not in COMPONENTS:
+                raise ValueError(f"TrainConfig.exclude_components: unknown component {c!r} "
+                                 f"(have: {', '.join(COMPONENTS)})")
+    cfg_dict = json.loads(json.dumps(asdict(cfg), default=list))
+    state_path = _state_path(cfg)
+    saved = None
+    if cfg.resume:
+        if not state_path.is_file():
+            raise FileNotFoundError(f"resume: no training state at {state_path} (train without --resume "
+                                    f"first, with the same --log-dir)")
+        saved = torch.load(state_path, map_location="cpu", weights_only=True)
+        _check_resume(cfg_dict, saved["config"], state_path)
+    elif state_path.is_file():
+        raise FileExistsError(f"{state_path} exists: pass --resume to continue that run, or choose "
+                              f"another --log-dir (nothing was overwritten)")
+    log_dir.mkdir(parents=True, exist_ok=True)
 
+    torch.manual_seed(cfg.seed)
     t_setup = time.time()
-    vmats = [generate_material(VAL_SEED_BASE + i, 128, families=families) for i in range(cfg.val_count)]
+    vmats = [stream_material(cfg, VAL_SEED_BASE + i, 128) for i in range(cfg.val_count)]
     val = torch.cat([material_to_tensor(m) for m in vmats])
     val_fams = [m.family for m in vmats]
     # PCA baseline on training materials (the start of the training stream: seeds are shared).
-    pca_maps = torch.cat([material_to_tensor(generate_material(
-        TRAIN_SEED_BASE + 10_000_000 * cfg.seed + i, 128, families=families)) for i in range(cfg.pca_materials)])
+    pca_maps = torch.cat([material_to_tensor(training_material(cfg, i, 128)) for i in range(cfg.pca_materials)])
     pca = PCABaseline.fit(pca_maps, cfg.ae.latent_channels, seed=cfg.seed)
-    pool = MaterialPool(cfg)
+    if saved is None:
+        pool = MaterialPool(cfg, progress=cfg.progress)
+    else:
+        pool = MaterialPool(cfg, ids=saved["pool"]["ids"], next_index=saved["pool"]["next_index"],
+                            rng_state=saved["pool"]["rng"], refresh_debt=saved["pool"].get("refresh_debt", 0.0),
+                            progress=cfg.progress)
     setup_s = time.time() - t_setup
 
     model = SVBRDFAutoencoder(cfg.ae)
@@ -289,28 +409,39 @@ def _train_prior(cfg: TrainConfig) -> dict:
     raw_pca = PCABaseline.fit(inverse_activate(pca_maps), cfg.ae.latent_channels, seed=cfg.seed)
     del pca_maps
     model.init_linear_from_pca(raw_pca.mean, raw_pca.basis)
-    model.train()
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    budget = cfg.minutes * 60.0
     history = {"train": [], "val": []}
-    cfg_dict = asdict(cfg)
+    step, elapsed0, ema = 0, 0.0, None
+    if saved is not None:
+        model.load_state_dict(saved["model"])
+        opt.load_state_dict(saved["opt"])
+        history, step, elapsed0, ema = saved["history"], saved["step"], saved["elapsed"], saved["ema"]
+        torch.set_rng_state(saved["torch_rng"])
+    model.train()
+    budget = cfg.minutes * 60.0
 
     def extra(step, elapsed, final):
-        return {"train_config": json.loads(json.dumps(cfg_dict, default=list)), "step": step,
-                "train_seconds": elapsed, "final": final, "pca": pca.to_dict(),
-                "families": list(families), "materials_seen": pool.next_index}
+        return {"train_config": cfg_dict, "step": step, "train_seconds": elapsed, "final": final,
+                "pca": pca.to_dict(), "families": list(families), "materials_seen": pool.next_index}
 
-    t0 = time.time()
-    last_ck = last_val = t0
-    ema, step = None, 0
-    bar = tqdm(total=int(budget), unit="s", disable=not cfg.progress, mininterval=5.0,
-               bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt}s [{elapsed}<{remaining}] {postfix}")
+    def checkpoint(step, elapsed, final):
+        save_prior(model, out, extra(step, elapsed, final))
+        state = {"config": cfg_dict, "model": model.state_dict(), "opt": opt.state_dict(), "step": step,
+                 "elapsed": elapsed, "ema": ema, "history": history, "pool": pool.state(),
+                 "torch_rng": torch.get_rng_state()}
+        atomic_write(state_path, lambda tmp: torch.save(state, tmp))
+        _loss_curve(history, log_dir / "loss_curve.png")
+
+    t0 = time.time() - elapsed0
+    last_ck = last_val = time.time()
+    bar = tqdm(total=int(budget), initial=int(min(elapsed0, budget)), unit="s", disable=not cfg.progress,
+               mininterval=5.0, bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt}s [{elapsed}<{remaining}] {postfix}")
     while True:
         now = time.time()
         elapsed = now - t0
-        if elapsed >= budget:
+        if elapsed >= budget or (cfg.steps and step >= cfg.steps):
             break
-        frac = elapsed / budget
+        frac = step / cfg.steps if cfg.steps else elapsed / budget
         lr = cfg.lr_at(step, frac)
         for g in opt.param_groups:
             g["lr"] = lr
@@ -338,21 +469,20 @@ def _train_prior(cfg: TrainConfig) -> dict:
                        f"ks {v['specular_rmse']:.4f} a {v['roughness_rmse']:.4f} "
                        f"n {v['normal_deg']:.2f} deg chroma {v['chroma_ratio']:.3f}")
         if now - last_ck >= cfg.checkpoint_every_s:
-            save_prior(model, out, extra(step, elapsed, False))
-            _loss_curve(history, log_dir / "loss_curve.png")
+            checkpoint(step, elapsed, False)
             last_ck = now
     bar.close()
-    elapsed = time.time() - t0
+    elapsed = max(time.time() - t0, elapsed0)
     model.eval()
     v = _validate(model, val)
     v["step"], v["seconds"] = step, elapsed
     history["val"].append(v)
-    save_prior(model, out, extra(step, elapsed, True))
-    _loss_curve(history, log_dir / "loss_curve.png")
+    checkpoint(step, elapsed, True)
     _recon_sheet(model, val, val_fams, log_dir / "heldout_sheet.png")
     summary = {"steps": step, "train_seconds": elapsed, "setup_seconds": setup_s,
                "materials_seen": pool.next_index, "final_val": v, "out": str(out),
-               "params": sum(p.numel() for p in model.parameters()), "config": cfg_dict}
-    (log_dir / "history.json").write_text(json.dumps({"summary": summary, "history": history},
-                                                     indent=1, default=list))
+               "params": sum(p.numel() for p in model.parameters()), "config": cfg_dict,
+               "resumed": saved is not None}
+    atomic_write(log_dir / "history.json", lambda tmp: Path(tmp).write_text(
+        json.dumps({"summary": summary, "history": history}, indent=1, default=list)))
     return summary
