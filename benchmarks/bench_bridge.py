@@ -67,32 +67,20 @@ def main(argv=None):
     common.setup(a.threads)
     import drjit as dr
     import torch
-    from bench_render import scene_setup
-    from mi_svbrdf.fit.latent import encode_maps
+    from bench_latent import latent_setup
     from mi_svbrdf.prior import bridge
-    from mi_svbrdf.prior.autoencoder import load_prior
-    from mi_svbrdf.render import DeferredRenderer
     import mitsuba as mi
-    cam, mesh, scene, gb, maps, lights, (kd, ks, al) = scene_setup()
-    model = load_prior(a.prior)
-    r = DeferredRenderer(scene, gb)
-    target = r.make_target(np.clip(r.render_images(maps, lights, 8.0), 0, 1))
-    vis = bridge.VisibilityHolder(r.visibility(lights, per_light=True))
+    ls = latent_setup(a.prior)
+    model, gb, r, target, vis = ls.model, ls.gb, ls.renderer, ls.target, ls.vis
+    z, nb, L, I, rows = ls.z, ls.nb, ls.L, ls.I, ls.rows
     losses = {"bridge": bridge.make_render_loss(r, target, vis)}
     if a.baseline:
         old = load_bridge_at(a.baseline)
         losses["baseline"] = old.make_render_loss(r, target, old.VisibilityHolder(vis.vis))
-    img = {"diffuse": kd, "specular": ks, "roughness": al, "detail_normal": np.broadcast_to([0, 0, 1.0], kd.shape)}
-    z0, _ = encode_maps(model, img, gb.mask)
-    z = z0.clone().requires_grad_()
-    nb = torch.tensor(gb.normals_np().T.copy(), requires_grad=True)
-    L = torch.tensor(lights + 0.05, dtype=torch.float32, requires_grad=True)
-    I = torch.tensor([8.0])
-    idx = torch.from_numpy(gb.index)
     wrt = tuple(bridge.ROWS) + ("base_normal", "lights")
 
     def decode():
-        m = model.decode(z).permute(0, 2, 3, 1).reshape(-1, 10).index_select(0, idx)
+        m = model.decode_rows(z, rows)                  # the object pixels, as the latent stage
         return m, nb * torch.rsqrt((nb * nb).sum(0, keepdim=True))
 
     res = {}

@@ -27,6 +27,7 @@ import common  # noqa: E402
 def _separable(model):
     """Replace every 3x3 convolution of the decoder's residual blocks by a depthwise 3x3 and a
     pointwise 1x1 (same channels)."""
+    import torch
     from torch import nn
     for m in model.dec.modules():
         for name in ("c1", "c2"):
@@ -35,7 +36,7 @@ def _separable(model):
                 setattr(m, name, nn.Sequential(nn.Conv2d(c.in_channels, c.in_channels, 3, padding=1,
                                                          groups=c.in_channels),
                                                nn.Conv2d(c.in_channels, c.out_channels, 1)))
-    return model.to(memory_format=__import__("torch").channels_last)
+    return model.to(memory_format=torch.channels_last)
 
 
 def main(argv=None):

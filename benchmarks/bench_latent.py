@@ -21,6 +21,32 @@ import numpy as np
 import common  # noqa: E402
 
 
+def latent_setup(prior=None):
+    """The latent-stage problem both this bench and ``bench_bridge`` time: the scene of
+    ``bench_render.scene_setup`` at 256² with 25 lights, its target, per-light visibility, the
+    prior, and the leaves of one iteration (z encoded from the constant start maps, n_b, lights
+    off by 0.05, intensity) with the gather rows of the object pixels (as the latent stage has)."""
+    import torch
+    from types import SimpleNamespace
+    from bench_render import scene_setup
+    from mi_svbrdf.fit.latent import encode_maps
+    from mi_svbrdf.prior.autoencoder import load_prior
+    from mi_svbrdf.prior.bridge import VisibilityHolder
+    from mi_svbrdf.render import DeferredRenderer
+    cam, mesh, scene, gb, maps, lights, (kd, ks, al) = scene_setup()
+    model = load_prior(prior)
+    r = DeferredRenderer(scene, gb)
+    target = r.make_target(np.clip(r.render_images(maps, lights, 8.0), 0, 1))
+    vis = VisibilityHolder(r.visibility(lights, per_light=True))
+    img = {"diffuse": kd, "specular": ks, "roughness": al, "detail_normal": np.broadcast_to([0, 0, 1.0], kd.shape)}
+    z0, _ = encode_maps(model, img, gb.mask)
+    return SimpleNamespace(
+        model=model, gb=gb, renderer=r, target=target, vis=vis, z=z0.clone().requires_grad_(),
+        nb=torch.tensor(gb.normals_np().T.copy(), requires_grad=True),
+        L=torch.tensor(lights + 0.05, dtype=torch.float32, requires_grad=True), I=torch.tensor([8.0]),
+        rows=model.pixel_rows(gb.index, gb.mask.shape[1]))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
@@ -32,24 +58,10 @@ def main(argv=None):
     common.setup(a.threads)
     import drjit as dr
     import torch
-    from bench_render import scene_setup
-    from mi_svbrdf.fit.latent import encode_maps
-    from mi_svbrdf.prior.autoencoder import load_prior
-    from mi_svbrdf.prior.bridge import VisibilityHolder, make_render_loss
-    from mi_svbrdf.render import DeferredRenderer
-    cam, mesh, scene, gb, maps, lights, (kd, ks, al) = scene_setup()
-    model = load_prior(a.prior)
-    r = DeferredRenderer(scene, gb)
-    target = r.make_target(np.clip(r.render_images(maps, lights, 8.0), 0, 1))
-    vis = VisibilityHolder(r.visibility(lights, per_light=True))
-    f = make_render_loss(r, target, vis)
-    img = {"diffuse": kd, "specular": ks, "roughness": al, "detail_normal": np.broadcast_to([0, 0, 1.0], kd.shape)}
-    z0, _ = encode_maps(model, img, gb.mask)
-    z = z0.clone().requires_grad_()
-    nb = torch.tensor(gb.normals_np().T.copy(), requires_grad=True)
-    L = torch.tensor(lights + 0.05, dtype=torch.float32, requires_grad=True)
-    I = torch.tensor([8.0])
-    rows = model.pixel_rows(gb.index, gb.mask.shape[1])
+    from mi_svbrdf.prior.bridge import make_render_loss
+    ls = latent_setup(a.prior)
+    model, gb, z, nb, L, I, rows = ls.model, ls.gb, ls.z, ls.nb, ls.L, ls.I, ls.rows
+    f = make_render_loss(ls.renderer, ls.target, ls.vis)
     opt = torch.optim.Adam([z, nb, L], lr=1e-3, betas=(0.5, 0.999))
     total, dec = [], []
     for _ in range(a.iters):

@@ -51,11 +51,8 @@ def cmd_evaluate(sub):
                   progress=not a.json, keep_maps=a.keep_maps, share=a.share, saturated=a.saturated,
                   prior=a.prior)
         if a.prior is not None:
-            import os
-            if not os.path.isfile(a.prior):
-                raise FileNotFoundError(f"--prior {a.prior}: no such file")
             from ..prior.autoencoder import load_checkpoint
-            load_checkpoint(a.prior)                      # a readable checkpoint, before any work
+            load_checkpoint(a.prior)      # missing or unreadable: an error naming it, before any work
         n = len(set_objects(a.set))
         if a.objects:
             try:
