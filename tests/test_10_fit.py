@@ -114,11 +114,14 @@ def test05_interrupted_fit_resumes_from_its_checkpoint(scan48, tmp_path, monkeyp
     real_step = optim.Adam.step
     calls = {"n": 0}
 
-    def flaky(self, keys=None, grads=None):
-        calls["n"] += 1
+    # one call per iteration: the maps' optimiser (the shared basis has an Adam of its own)
+    main = lambda grads: grads is not None and "diffuse" in grads
+
+    def flaky(self, keys=None, grads=None, **kw):
+        calls["n"] += main(grads)
         if calls["n"] == 45:
             raise KeyboardInterrupt
-        return real_step(self, keys, grads)
+        return real_step(self, keys, grads, **kw)
     monkeypatch.setattr(optim.Adam, "step", flaky)
     with pytest.raises(KeyboardInterrupt):
         run_fit(scan48, out, no_latent(), progress=False, quiet=True)
@@ -128,9 +131,9 @@ def test05_interrupted_fit_resumes_from_its_checkpoint(scan48, tmp_path, monkeyp
         assert int(f["__iteration__"]) == 40
     monkeypatch.setattr(optim.Adam, "step", real_step)
     calls["n"] = 0
-    def counted_step(self, keys=None, grads=None):
-        calls["n"] += 1
-        return real_step(self, keys, grads)
+    def counted_step(self, keys=None, grads=None, **kw):
+        calls["n"] += main(grads)
+        return real_step(self, keys, grads, **kw)
     monkeypatch.setattr(optim.Adam, "step", counted_step)
     res, _ = run_fit(scan48, out, no_latent(), resume=True, progress=False, quiet=True)
     assert calls["n"] == 20, "resume must run only the remaining 20 iterations"

@@ -20,6 +20,10 @@ SHARING_SPECULAR_GAIN = 0.7
 #: specular search on a metal sphere (k_s 0.4, α 0.15): relative k_s and absolute α tolerance of
 #: the best probe's means (measured 2026-12-15, lights known: k_s 0.374, α 0.161)
 SEARCH_KS_TOL = 0.15
+#: the basis' float32 Dr.Jit gradients against the float64 reference, as a fraction of the
+#: largest gradient of each parameter (measured 2026-12-17: 4e-5, on the logits, whose c − c̄
+#: cancels; 1e-7 on the others)
+FLOAT32_GRAD_TOL = 2e-4
 SEARCH_ALPHA_TOL = 0.04
 
 
@@ -66,54 +70,80 @@ def test01_kmeans_is_deterministic_and_separates_materials(rng):
     assert f.shape == (50, 5) and np.isfinite(f).all()
 
 
+def reference_maps(prm: dict, base) -> tuple:
+    """The basis' maps in float64 numpy, straight from the formula of :class:`SharedSpecular`
+    (no clipping: the test keeps the maps inside their ranges)."""
+    b = prm["blend"]
+    w = np.exp(b - b.max(0))
+    w /= w.sum(0)
+    ks = np.exp(w.T @ prm["log_specular"] + prm["res_specular"])
+    al = np.exp(w.T @ prm["log_roughness"] + prm["res_roughness"])
+    if base is not None:
+        ks, al = ks * base[0], al * base[1]
+    return ks, al, w
+
+
 @pytest.mark.parametrize("mode", ["correct", "replace"])
 def test02_shared_basis_chain_rule_matches_finite_differences(rng, mode):
+    """The Dr.Jit maps and gradients of the basis equal a float64 numpy reference of the same
+    formula, whose chain rule is checked against central differences."""
+    import mitsuba as mi
     P = 40
     kd = np.concatenate([np.full((20, 3), 0.1), np.full((20, 3), 0.8)])
     sh = SharedSpecular(kd, rng.uniform(0.05, 0.5, (P, 3)), rng.uniform(0.1, 0.6, P),
                         SharingConfig(materials=2, mode=mode), lr=1e-3, beta1=0.5, alpha_range=(0.01, 1.0))
     assert sh.K == 2
+    prm = sh.arrays()
+    assert prm["blend"].shape == (2, P) and prm["log_specular"].shape == (2, 3)
     if mode == "correct":                     # starts exactly at the given maps
-        assert np.allclose(sh.maps(np.float64)[1], np.clip(sh.base[1], 0.01, 1.0))
-        sh.params["log_specular"] = rng.normal(0, 0.1, (2, 3))
-        sh.params["log_roughness"] = rng.normal(0, 0.1, 2)
-    sh.params["res_specular"] = rng.normal(0, 0.1, (P, 3))
-    sh.params["res_roughness"] = rng.normal(0, 0.1, P)
-    ts, ta = rng.uniform(0, 1, (P, 3)), rng.uniform(0, 1, P)
-    loss = lambda: 0.5 * (np.square(sh.maps(np.float64)[0] - ts).sum() + np.square(sh.maps(np.float64)[1] - ta).sum())
-    ks, al = sh.maps(np.float64)
+        assert np.allclose(sh.maps(np.float64)[1], np.clip(sh.base[1], 0.01, 1.0), rtol=1e-5)
+        prm["log_specular"] = rng.normal(0, 0.1, (2, 3))
+        prm["log_roughness"] = rng.normal(0, 0.1, 2)
+    prm["blend"] = prm["blend"] + rng.normal(0, 0.3, (2, P))
+    prm["res_specular"] = rng.normal(0, 0.1, (P, 3))
+    prm["res_roughness"] = rng.normal(0, 0.1, P)
+    sh.load_arrays(prm)
+    ks, al, w = reference_maps(prm, sh.base)
     assert ks.max() < 1 and al.min() > 0.01          # no clipping inside this test
+    got_ks, got_al = sh.maps(np.float64)
+    assert np.allclose(got_ks, ks, rtol=1e-5) and np.allclose(got_al, al, rtol=1e-5)
+    assert np.allclose(sh.weights(), w, rtol=1e-5, atol=1e-7)
+    ts, ta = rng.uniform(0, 1, (P, 3)), rng.uniform(0, 1, P)
+    def loss(q):
+        k, a, _ = reference_maps(q, sh.base)
+        return 0.5 * (np.square(k - ts).sum() + np.square(a - ta).sum())
     gks, gal = ks - ts, al - ta
-    w = sh.weights()
-    s_, a_ = sh.basis()
     qs, qa = gks * ks, gal * al
-    analytic = {"log_specular": w @ qs, "log_roughness": w @ qa, "res_specular": qs, "res_roughness": qa}
-    c = qs @ s_.T + qa[:, None] * a_[None]
-    analytic["blend"] = (w.T * (c - (c * w.T).sum(1, keepdims=True))).T
-    for k, g in analytic.items():
-        p = sh.params[k]
-        for idx in [(0,) * p.ndim, tuple(s - 1 for s in p.shape)]:
-            h = 1e-5
-            p[idx] += h
-            up = loss()
-            p[idx] -= 2 * h
-            down = loss()
-            p[idx] += h
-            fd = (up - down) / (2 * h)
+    ref = {"log_specular": w @ qs, "log_roughness": w @ qa, "res_specular": qs, "res_roughness": qa}
+    c = qs @ prm["log_specular"].T + qa[:, None] * prm["log_roughness"][None]
+    ref["blend"] = (w.T * (c - (c * w.T).sum(1, keepdims=True))).T
+    for k, g in ref.items():                          # the reference chain rule
+        for idx in [(0,) * g.ndim, tuple(n - 1 for n in g.shape)]:
+            h, q = 1e-6, {x: np.copy(v) for x, v in prm.items()}
+            q[k][idx] += h
+            up = loss(q)
+            q[k][idx] -= 2 * h
+            fd = (up - loss(q)) / (2 * h)
             assert abs(fd - g[idx]) <= 1e-6 * max(1.0, abs(fd)), (k, idx, fd, g[idx])
+    got = sh.gradients(mi.Color3f(np.ascontiguousarray(gks.T.astype(np.float32))), mi.Float(gal.astype(np.float32)))
+    got = sh.as_arrays(got)
+    for k, g in ref.items():                          # Dr.Jit (float32) against it
+        assert np.abs(got[k] - g).max() <= FLOAT32_GRAD_TOL * np.abs(g).max(), (k, np.abs(got[k] - g).max())
     state = {k: np.copy(v) for k, v in sh.state_dict().items()}
     # the gate: pixels that saw no highlight of their own keep their logits and residuals
     gate = np.zeros(P)
     gate[:5] = 2.0
     sh.set_gate(gate)
     sh.step(gks.astype(np.float32), gal.astype(np.float32))
-    assert not np.allclose(sh.params["log_specular"], state["s_p_log_specular"])
-    for k in ("blend", "res_roughness"):
-        moved = np.abs(sh.params[k] - state[f"s_p_{k}"]).reshape(-1, P if k == "blend" else 1)
-        moved = moved.max(0) if k == "blend" else moved[:, 0]
+    after = sh.arrays()
+    assert not np.allclose(after["log_specular"], state["s_p_log_specular"])
+    for k in ("blend", "res_roughness", "res_specular"):
+        moved = np.abs(after[k] - state[f"s_p_{k}"])
+        moved = moved.max(0) if k == "blend" else moved.reshape(P, -1).max(1)
         assert (moved[:5] > 0).all() and (moved[5:] == 0).all(), k
     sh.load_state_dict(state)
-    assert np.array_equal(sh.params["log_specular"], state["s_p_log_specular"]) and sh.t == 0
+    assert np.array_equal(sh.arrays()["log_specular"], state["s_p_log_specular"]) and sh.t == 0
+    assert np.array_equal(sh.gate, state["s_gate"])
 
 
 def test03_lobe_ratio_and_coverage():

@@ -16,27 +16,35 @@ from __future__ import annotations
 import numpy as np
 
 
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
 def _unit(v):
-    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+    """Normalise the columns of a ``(3, P)`` array."""
+    return v / np.maximum(np.sqrt(_dot(v, v)), 1e-12)
 
 
 class _Lobes:
-    """The per-pixel quantities every light shares (unit normals, α², the view direction)."""
+    """The per-pixel quantities every light shares (unit normals, α², the view direction), in
+    float32 and as ``(3, P)`` columns: the refinement's gate recounts the coverage every
+    ``shadow_every`` iterations."""
 
     def __init__(self, positions, normals, alpha, camera_origin):
-        self.p = np.asarray(positions, np.float64)
-        self.n = _unit(np.asarray(normals, np.float64))
-        self.a2 = np.square(np.asarray(alpha, np.float64).reshape(-1))
-        self.wv = _unit(np.asarray(camera_origin, np.float64)[None] - self.p)
-        self.nv = np.sum(self.wv * self.n, 1)
+        self.p = np.ascontiguousarray(np.asarray(positions, np.float32).reshape(-1, 3).T)
+        self.n = _unit(np.asarray(normals, np.float32).reshape(-1, 3).T)
+        self.a2 = np.square(np.asarray(alpha, np.float32).reshape(-1))
+        self.wv = _unit(np.asarray(camera_origin, np.float32).reshape(3, 1) - self.p)
+        self.nv = _dot(self.wv, self.n)
 
     def ratio(self, light) -> np.ndarray:
-        wl = _unit(np.asarray(light, np.float64)[None] - self.p)
-        h = _unit(wl + self.wv)
-        nh = np.sum(h * self.n, 1)
-        c2 = np.clip(nh, 0.0, 1.0) ** 2
+        wl = _unit(np.asarray(light, np.float32).reshape(3, 1) - self.p)
+        nl = _dot(wl, self.n)
+        wl += self.wv                                     # h, unnormalised
+        nh = (nl + self.nv) / np.maximum(np.sqrt(_dot(wl, wl)), 1e-12)
+        c2 = np.square(np.clip(nh, 0.0, 1.0))
         ratio = np.square(self.a2 / np.maximum(self.a2 * c2 + (1.0 - c2), 1e-12))
-        facing = (np.sum(wl * self.n, 1) > 0) & (self.nv > 0) & (nh > 0)
+        facing = (nl > 0) & (self.nv > 0) & (nh > 0)
         return np.where(facing, ratio, 0.0)
 
 
@@ -62,7 +70,7 @@ def lobe_coverage(positions, normals, alpha, lights, camera_origin, visibility=N
     """
     lobes = _Lobes(positions, normals, alpha, camera_origin)
     lights = np.asarray(lights, np.float64).reshape(-1, 3)
-    count = np.zeros(len(lobes.p), np.float32)
+    count = np.zeros(lobes.p.shape[1], np.float32)
     for i, l in enumerate(lights):
         hit = lobes.ratio(l) >= level
         if visibility is not None:

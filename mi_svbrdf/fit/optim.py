@@ -57,11 +57,13 @@ class Adam:
         dr.enable_grad(value)
         self.params[key] = value
 
-    def step(self, keys=None, grads: dict | None = None):
+    def step(self, keys=None, grads: dict | None = None, masks: dict | None = None):
         """One Adam step on ``keys`` (default: all, or the keys of ``grads``).
 
         The gradients are those accumulated by ``dr.backward``, or given explicitly as ``grads``
-        (name → array, e.g. from :meth:`DeferredRenderer.loss_grad`)."""
+        (name → array, e.g. from :meth:`DeferredRenderer.loss_grad`). ``masks`` (name → array
+        of the parameter's width) multiplies that parameter's step lane by lane (the moments
+        still update): a lane whose mask is 0 does not move."""
         import drjit as dr
         import mitsuba as mi
         self.t += 1
@@ -74,7 +76,8 @@ class Adam:
         g = {k: (dr.grad(self.params[k]) if grads is None else grads[k]) for k in keys}
         sub = lambda d: {k: d[k] for k in keys}
         det = {k: type(self.params[k])(dr.detach(self.params[k])) for k in keys}
-        new, m, v = self._update(det, sub(self.m), sub(self.v), g, scale)
+        masks = {k: masks[k] for k in keys if k in masks} if masks else {}
+        new, m, v = self._update(det, sub(self.m), sub(self.v), g, scale, masks)
         self.params.update(new)
         self.m.update(m)
         self.v.update(v)
@@ -89,12 +92,13 @@ class Adam:
         b1, b2, eps = self.beta1, self.beta2, self.eps
         lr_scale, project = dict(self.lr_scale), dict(self.project)
 
-        def update(x, m, v, g, scale):
+        def update(x, m, v, g, scale, masks):
             out_x, out_m, out_v = {}, {}, {}
             for k in x:
                 mk = b1 * m[k] + (1 - b1) * g[k]
                 vk = b2 * v[k] + (1 - b2) * dr.square(g[k])
-                nk = x[k] - (scale * lr_scale.get(k, 1.0)) * mk / (dr.sqrt(vk) + eps)
+                delta = (scale * lr_scale.get(k, 1.0)) * mk / (dr.sqrt(vk) + eps)
+                nk = x[k] - (delta * masks[k] if k in masks else delta)
                 if k in project:
                     nk = project[k](nk)
                 out_x[k], out_m[k], out_v[k] = type(x[k])(nk), mk, vk

@@ -94,7 +94,7 @@ def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_
         if light_mask is not None and "lights" in g:
             g["lights"] = g["lights"] * light_mask     # fixed lights get no step
         if shared is not None:
-            shared.step(np.asarray(g.pop("specular"), np.float32).T, np.asarray(g.pop("roughness"), np.float32))
+            shared.step(g.pop("specular"), g.pop("roughness"))
         grads = {wrt[k]: v for k, v in g.items()}
         if shared is not None and it[0] < warm:
             grads = {k: v for k, v in grads.items() if k not in HELD_IN_WARMUP}
@@ -148,8 +148,7 @@ def refine(problem: FitProblem, maps: SVBRDFMaps, lights: np.ndarray, config: Re
         if shared is None:
             ks, al = o["specular"], o["roughness"]
         else:
-            ks_np, al_np = shared.maps()
-            ks, al = mi.Color3f(np.ascontiguousarray(ks_np.T)), mi.Float(al_np)
+            ks, al = shared.maps_dr()
         return SVBRDFMaps(o["diffuse"], ks, al, o["detail_normal"], o["base_normal"])
     opt, rec = _run(problem, params, project, lr_scale, make, cfg, "refine", L, progress, checkpoint,
                     intensity=I0, shared=shared)

@@ -17,8 +17,9 @@ the residuals move only where a pixel covers its own lobe (the gate), which lets
 evidence of its own depart from its material.
 
 The map gradients come from the fused renderer (:meth:`DeferredRenderer.loss_grad` w.r.t. the
-per-pixel k_s and α); this module applies the chain rule to the basis in vectorised numpy over
-``K × P`` arrays (``benchmarks/bench_refine.py`` measures what it costs per iteration).
+per-pixel k_s and α); this module applies the chain rule to the basis in Dr.Jit, on the same
+arrays, and steps with one fused Adam kernel (``benchmarks/bench_refine.py`` measures what it
+costs per iteration).
 """
 from __future__ import annotations
 
@@ -117,13 +118,6 @@ def kmeans(x: np.ndarray, k: int, seed: int = 0, iterations: int = 30) -> tuple:
     return c, labels
 
 
-def _mix(w: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """``w.T @ x`` for weights ``(K, P)`` and per-basis values ``(K,)`` or ``(K, C)``, without
-    BLAS: its thread pool makes these thin products 100× slower on a loaded 2-core machine
-    (measured: 107 ms per step at 256² with ``@``)."""
-    return np.einsum("kp,k...->p...", w, x)
-
-
 def _pool(w: np.ndarray, x: np.ndarray) -> np.ndarray:
     """``w @ x`` for weights ``(K, P)`` and per-pixel values ``(P,)`` or ``(P, C)``, without BLAS."""
     return np.einsum("kp,p...->k...", w, x)
@@ -136,7 +130,8 @@ def softmax(logits: np.ndarray) -> np.ndarray:
 
 
 class SharedSpecular:
-    """The shared basis and blending logits of one refinement, with their own Adam.
+    """The shared basis and blending logits of one refinement, as Dr.Jit arrays with their own
+    fused Adam (:class:`mi_svbrdf.fit.optim.Adam`).
 
     Per pixel, in log space, ``k_s = B_s · exp(Σ_k w_k s_k + r_s)`` and
     ``α = B_α · exp(Σ_k w_k a_k + r_α)`` with the blending weights ``w = softmax(b)``, the
@@ -148,6 +143,11 @@ class SharedSpecular:
     - mode ``replace`` (the default): ``B = 1`` and the basis starts at the materials' mean log k_s and log α:
       the basis replaces the starting maps.
 
+    The clustering that starts the logits runs once, in numpy. Every iteration then stays in
+    Dr.Jit: the maps, the chain rule from the renderer's per-pixel gradients to the basis (its
+    sums over the pixels are ``scatter_reduce`` into K-wide arrays) and one Adam kernel, with
+    the gate as a per-pixel factor on the steps of the logits and residuals.
+
     Args:
         diffuse, specular, roughness: the starting per-pixel maps (``(P, 3)``, ``(P, 3)``,
             ``(P,)`` numpy) the clustering and the basis start from.
@@ -155,6 +155,9 @@ class SharedSpecular:
         lr, beta1: the stage's Adam settings.
         alpha_range: (min, max) of α.
     """
+
+    #: the per-pixel parameters whose steps the gate multiplies
+    GATED = ("blend", "res_specular", "res_roughness")
 
     def __init__(self, diffuse, specular, roughness, config: SharingConfig, lr: float, beta1: float,
                  alpha_range: tuple):
@@ -171,105 +174,214 @@ class SharedSpecular:
         logits = (-dist / (2.0 * config.softness * within)).T            # (K, P)
         w = softmax(logits)
         P, K = len(x), len(centres)
+        self.P, self._K = P, K
         if config.mode == "replace":
             wsum = w.sum(1, keepdims=True) + 1e-12
             logS, logA = _pool(w, np.log(ks)) / wsum, _pool(w, np.log(al)) / wsum[:, 0]
-            self.base = (np.ones((P, 3)), np.ones(P))
+            self.base = None
         else:
             logS, logA = np.zeros((K, 3)), np.zeros(K)
             self.base = (ks, al)
-        self.params = {"log_specular": logS, "log_roughness": logA, "blend": logits,
-                       "res_specular": np.zeros((P, 3)), "res_roughness": np.zeros(P)}
-        self.gate = np.zeros(P)
-        self.m = {k: np.zeros_like(v) for k, v in self.params.items()}
-        self.v = {k: np.zeros_like(v) for k, v in self.params.items()}
-        self.t = 0
-        self.lr, self.beta1, self.beta2 = float(lr), float(beta1), 0.999
+        self.lr, self.beta1 = float(lr), float(beta1)
         self.scale = {"log_specular": config.lr_scale, "log_roughness": config.lr_scale,
                       "blend": config.blend_lr_scale, "res_specular": config.residual_lr_scale,
                       "res_roughness": config.residual_lr_scale}
-        #: parameters whose per-pixel steps are multiplied by the gate, and the gate's layout
-        self._gated = {"blend": lambda g: g[None, :], "res_specular": lambda g: g[:, None],
-                       "res_roughness": lambda g: g}
+        self._opt = None
+        self._grad_fn = None
+        self._gate = np.zeros(P)
+        self.load_arrays({"log_specular": logS, "log_roughness": logA, "blend": logits,
+                          "res_specular": np.zeros((P, 3)), "res_roughness": np.zeros(P)})
+
+    # -- layout: numpy (K, 3), (K,), (K, P), (P, 3), (P,) <-> Dr.Jit Color3f/Float -------------
+    def _to_dr(self, arrays: dict) -> dict:
+        import mitsuba as mi
+        c3 = lambda a: mi.Color3f(np.ascontiguousarray(np.asarray(a, np.float32).T))
+        f1 = lambda a: mi.Float(np.ascontiguousarray(np.asarray(a, np.float32)))
+        out = {"log_specular": c3(arrays["log_specular"]), "log_roughness": f1(arrays["log_roughness"]),
+               "res_specular": c3(arrays["res_specular"]), "res_roughness": f1(arrays["res_roughness"])}
+        blend = np.asarray(arrays["blend"])
+        out.update({f"blend_{k}": f1(blend[k]) for k in range(len(blend))})
+        return out
+
+    def as_arrays(self, d: dict) -> dict:
+        """Numpy float64 arrays in the layout of :meth:`arrays` from Dr.Jit arrays keyed like the
+        optimiser (its parameters, moments, or :meth:`gradients`)."""
+        c3 = lambda a: np.asarray(a, np.float64).T.copy()
+        f1 = lambda a: np.asarray(a, np.float64).copy()
+        return {"log_specular": c3(d["log_specular"]), "log_roughness": f1(d["log_roughness"]),
+                "res_specular": c3(d["res_specular"]), "res_roughness": f1(d["res_roughness"]),
+                "blend": np.stack([f1(d[f"blend_{k}"]) for k in range(self._K)])}
+
+    def _make_opt(self, params: dict):
+        from .optim import Adam
+        scale = {k: self.scale[k.split("_")[0] if k.startswith("blend_") else k] for k in params}
+        return Adam(params, lr=self.lr, beta1=self.beta1, lr_scale=scale)
+
+    def load_arrays(self, arrays: dict, moments: tuple | None = None, t: int = 0):
+        """Set the parameters from numpy arrays in the layout of :meth:`arrays` (and, for a
+        checkpoint, Adam's moments and step count)."""
+        import mitsuba as mi
+        params = self._to_dr(arrays)
+        self._opt = self._make_opt(params)
+        if moments is not None:
+            m, v = (self._to_dr(x) for x in moments)
+            self._opt.load_state_dict({"t": t, "params": params, "m": m, "v": v})
+        self._base_dr = None
+        if self.base is not None:
+            self._base_dr = (mi.Color3f(np.ascontiguousarray(self.base[0].T.astype(np.float32))),
+                             mi.Float(self.base[1].astype(np.float32)))
+        self._set_gate_dr()
+
+    def arrays(self) -> dict:
+        """The parameters as float64 numpy arrays: log_specular (K, 3), log_roughness (K,),
+        blend (K, P), res_specular (P, 3), res_roughness (P,)."""
+        return self.as_arrays(self._opt.params)
+
+    @property
+    def t(self) -> int:
+        return self._opt.t
+
+    @property
+    def gate(self) -> np.ndarray:
+        return self._gate
+
+    def _set_gate_dr(self):
+        import drjit as dr
+        import mitsuba as mi
+        g = mi.Float(self._gate.astype(np.float32))
+        self._masks = {k: g for k in self._opt.params if k.split("_")[0] in ("blend", "res")}
+        dr.eval(self._masks)
 
     def set_gate(self, coverage: np.ndarray):
         """Per-pixel gate from the number of frames covering each pixel's own lobe ``(P,)``."""
-        self.gate = np.clip(np.asarray(coverage, np.float64).reshape(-1) / max(self.cfg.gate_frames, 1e-9), 0, 1)
+        self._gate = np.clip(np.asarray(coverage, np.float64).reshape(-1) / max(self.cfg.gate_frames, 1e-9), 0, 1)
+        self._set_gate_dr()
 
     @property
     def K(self) -> int:
-        return int(self.params["blend"].shape[0])
+        return self._K
+
+    def _weights_dr(self, p: dict) -> list:
+        import drjit as dr
+        b = [p[f"blend_{k}"] for k in range(self._K)]
+        top = b[0]
+        for x in b[1:]:
+            top = dr.maximum(top, x)
+        e = [dr.exp(x - top) for x in b]
+        inv = dr.rcp(sum(e[1:], e[0]))
+        return [x * inv for x in e]
+
+    def _raw_dr(self, p: dict, w: list, base) -> tuple:
+        import drjit as dr
+        import mitsuba as mi
+        s, a = p["log_specular"], p["log_roughness"]
+        ls, la = p["res_specular"], p["res_roughness"]
+        for k in range(self._K):
+            ls = ls + w[k] * dr.gather(mi.Color3f, s, k)
+            la = la + w[k] * dr.gather(mi.Float, a, k)
+        ks, al = dr.exp(ls), dr.exp(la)
+        if base is not None:
+            ks, al = ks * base[0], al * base[1]
+        return ks, al
+
+    def maps_dr(self) -> tuple:
+        """(k_s ``mi.Color3f``, α ``mi.Float``) of every pixel, clipped to their ranges."""
+        import drjit as dr
+        p = {k: dr.detach(v) for k, v in self._opt.params.items()}
+        ks, al = self._raw_dr(p, self._weights_dr(p), self._base_dr)
+        ks, al = dr.clip(ks, 0.0, 1.0), dr.clip(al, *self.alpha_range)
+        dr.eval(ks, al)
+        return ks, al
 
     def weights(self) -> np.ndarray:
         """``(K, P)`` blending weights."""
-        return softmax(self.params["blend"])
+        import drjit as dr
+        p = {k: dr.detach(v) for k, v in self._opt.params.items()}
+        return np.stack([np.asarray(x, np.float64) for x in self._weights_dr(p)])
 
     def basis(self) -> tuple:
         """(s (K, 3), a (K,)): the basis' log factors of k_s and α (mode ``replace``: log k_s
         and log α themselves)."""
-        return self.params["log_specular"], self.params["log_roughness"]
-
-    def _raw(self, w=None) -> tuple:
-        w = self.weights() if w is None else w
-        s, a = self.basis()
-        ks = self.base[0] * np.exp(_mix(w, s) + self.params["res_specular"])
-        al = self.base[1] * np.exp(_mix(w, a) + self.params["res_roughness"])
-        return ks, al
+        a = self.arrays()
+        return a["log_specular"], a["log_roughness"]
 
     def maps(self, dtype=np.float32) -> tuple:
-        """(k_s (P, 3), α (P,)) of every pixel."""
-        ks, al = self._raw()
-        return np.clip(ks, 0.0, 1.0).astype(dtype), np.clip(al, *self.alpha_range).astype(dtype)
+        """(k_s (P, 3), α (P,)) of every pixel, as numpy."""
+        ks, al = self.maps_dr()
+        return np.asarray(ks).T.astype(dtype), np.asarray(al).astype(dtype)
 
-    def step(self, g_specular: np.ndarray, g_roughness: np.ndarray):
-        """One Adam step from the loss gradients of the per-pixel k_s ``(P, 3)`` and α ``(P,)``.
+    def gradients(self, g_specular, g_roughness) -> dict:
+        """The loss gradients of the parameters (Dr.Jit, keyed like the optimiser: ``blend_k``
+        per material) from those of the per-pixel k_s (``mi.Color3f``) and α (``mi.Float``).
+        Where a map sits clipped at a bound and its gradient pushes further out, the gradient
+        is dropped, so that no parameter runs away behind the clip. Recorded once with
+        ``dr.freeze`` and replayed."""
+        import drjit as dr
+        if self._grad_fn is None:
+            self._grad_fn = dr.freeze(self._gradients)
+        p = {k: type(v)(dr.detach(v)) for k, v in self._opt.params.items()}
+        return self._grad_fn(p, self._base_dr, g_specular, g_roughness)
 
-        The basis steps on the gradients of every pixel; the steps of the per-pixel logits and
-        residuals are multiplied by the gate. Where a map sits clipped at a bound and its
-        gradient pushes further out, the gradient is dropped, so that no parameter runs away
-        behind the clip."""
-        w = self.weights()
-        s, a = self.basis()
-        ks, al = self._raw(w)
-        gs = np.asarray(g_specular, np.float64)
-        ga = np.asarray(g_roughness, np.float64)
+    def _gradients(self, p, base, g_specular, g_roughness) -> dict:
+        import drjit as dr
+        import mitsuba as mi
+        w = self._weights_dr(p)
+        ks, al = self._raw_dr(p, w, base)
         lo, hi = self.alpha_range
-        gs = np.where((ks > 1.0) & (gs < 0), 0.0, gs)
-        ga = np.where(((al > hi) & (ga < 0)) | ((al < lo) & (ga > 0)), 0.0, ga)
-        qs, qa = gs * np.minimum(ks, 1.0), ga * np.clip(al, lo, hi)      # ∂L/∂(log-space sums)
-        grads = {"log_specular": _pool(w, qs), "log_roughness": _pool(w, qa)}
+        gs = dr.select((ks > 1.0) & (g_specular < 0), 0.0, g_specular)
+        ga = dr.select(((al > hi) & (g_roughness < 0)) | ((al < lo) & (g_roughness > 0)), 0.0, g_roughness)
+        qs, qa = gs * dr.minimum(ks, 1.0), ga * dr.clip(al, lo, hi)        # ∂L/∂(log-space sums)
+        K = self._K
+        pooled = dr.zeros(mi.Float, 4 * K)                                  # Σ_p w_k (qs, qa)
+        for k in range(K):
+            for c, q in enumerate((qs.x, qs.y, qs.z, qa)):
+                dr.scatter_reduce(dr.ReduceOp.Add, pooled, w[k] * q, mi.UInt32(4 * k + c))
+        idx = dr.arange(mi.UInt32, K) * 4
+        grads = {"log_specular": mi.Color3f(dr.gather(mi.Float, pooled, idx), dr.gather(mi.Float, pooled, idx + 1),
+                                            dr.gather(mi.Float, pooled, idx + 2)),
+                 "log_roughness": dr.gather(mi.Float, pooled, idx + 3)}
         if self.scale["blend"] > 0:
-            c = np.einsum("pc,kc->pk", qs, s) + qa[:, None] * a[None]    # (P, K): ∂L/∂w_k
-            cbar = (c * w.T).sum(1, keepdims=True)
-            grads["blend"] = (w.T * (c - cbar)).T
+            s, a = p["log_specular"], p["log_roughness"]
+            c = [dr.dot(qs, dr.gather(mi.Color3f, s, k)) + qa * dr.gather(mi.Float, a, k) for k in range(K)]
+            cbar = w[0] * c[0]
+            for k in range(1, K):
+                cbar = cbar + w[k] * c[k]
+            grads.update({f"blend_{k}": w[k] * (c[k] - cbar) for k in range(K)})
         if self.scale["res_specular"] > 0:
             grads["res_specular"], grads["res_roughness"] = qs, qa
-        self.t += 1
-        b1, b2 = self.beta1, self.beta2
-        step = self.lr * np.sqrt(1 - b2 ** self.t) / (1 - b1 ** self.t)
-        for k, g in grads.items():
-            self.m[k] = b1 * self.m[k] + (1 - b1) * g
-            self.v[k] = b2 * self.v[k] + (1 - b2) * g * g
-            delta = step * self.scale[k] * self.m[k] / (np.sqrt(self.v[k]) + 1e-8)
-            if k in self._gated:
-                delta = delta * self._gated[k](self.gate)
-            self.params[k] = self.params[k] - delta
+        dr.eval(grads)
+        return grads
+
+    def step(self, g_specular, g_roughness):
+        """One Adam step from the loss gradients of the per-pixel k_s and α (Dr.Jit
+        ``Color3f``/``Float``, or numpy ``(P, 3)``/``(P,)``). The basis steps on the gradients of
+        every pixel; the steps of the per-pixel logits and residuals are multiplied by the gate."""
+        import mitsuba as mi
+        if isinstance(g_specular, np.ndarray):
+            g_specular = mi.Color3f(np.ascontiguousarray(g_specular.T.astype(np.float32)))
+        if isinstance(g_roughness, np.ndarray):
+            g_roughness = mi.Float(g_roughness.astype(np.float32))
+        grads = self.gradients(g_specular, g_roughness)
+        self._opt.step(grads=grads, masks={k: self._masks[k] for k in grads if k in self._masks})
 
     def state_dict(self) -> dict:
         """Flat numpy arrays for a checkpoint (prefix ``s_``)."""
-        out = {"s_t": np.int64(self.t), "s_gate": self.gate}
-        for k in self.params:
-            out[f"s_p_{k}"], out[f"s_m_{k}"], out[f"s_v_{k}"] = self.params[k], self.m[k], self.v[k]
+        st = self._opt.state_dict()
+        out = {"s_t": np.int64(st["t"]), "s_gate": self._gate}
+        for x, d in (("p", st["params"]), ("m", st["m"]), ("v", st["v"])):
+            for k, v in self.as_arrays(d).items():
+                out[f"s_{x}_{k}"] = v
         return out
 
     def load_state_dict(self, arrays: dict):
-        for k in self.params:
-            if arrays[f"s_p_{k}"].shape != self.params[k].shape:
+        now = self.arrays()
+        for k in now:
+            if arrays[f"s_p_{k}"].shape != now[k].shape:
                 raise ValueError(f"checkpoint: shared basis {k} has shape {arrays[f's_p_{k}'].shape}, "
-                                 f"this fit needs {self.params[k].shape}")
-            self.params[k], self.m[k], self.v[k] = (np.array(arrays[f"s_{x}_{k}"]) for x in "pmv")
-        self.t = int(arrays["s_t"])
-        self.gate = np.array(arrays["s_gate"])
+                                 f"this fit needs {now[k].shape}")
+        get = lambda x: {k: np.array(arrays[f"s_{x}_{k}"]) for k in now}
+        self._gate = np.array(arrays["s_gate"])
+        self.load_arrays(get("p"), (get("m"), get("v")), int(arrays["s_t"]))
 
     def summary(self) -> dict:
         """Each basis material's mean k_s and α over its pixels, and its share of the pixels
@@ -280,4 +392,4 @@ class SharedSpecular:
         S, A = _pool(w, ks) / wsum[:, None], _pool(w, al) / wsum
         share = w.sum(1) / w.shape[1]
         return {"mode": self.cfg.mode, "specular": S.round(5).tolist(), "roughness": A.round(5).tolist(),
-                "share": share.round(4).tolist(), "gated_share": round(float((self.gate > 0).mean()), 4)}
+                "share": share.round(4).tolist(), "gated_share": round(float((self._gate > 0).mean()), 4)}
