@@ -1,5 +1,7 @@
 """Roughness and specular that are really recovered (issue 13): the shared specular basis, the
 censored loss, lobe coverage / confidence, and the rou_corr and relight_wide metrics."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import trimesh
@@ -25,6 +27,8 @@ SEARCH_KS_TOL = 0.15
 #: cancels; 1e-7 on the others)
 FLOAT32_GRAD_TOL = 2e-4
 SEARCH_ALPHA_TOL = 0.04
+#: normals the search keeps against the tilted start's error (measured 2026-12-17: 0.36° / 13.0°)
+SEARCH_NORMAL_GAIN = 0.15
 
 
 def two_material_sphere(res=48, intensity=5.0, lights_n=3, ks=(0.35, 0.12), alpha=(0.08, 0.3)):
@@ -269,3 +273,31 @@ def test08_specular_search_finds_the_basin_of_a_metal():
     assert min(score.values()) < 0.95 * score[(0.04, 0.5)]           # measured: 0.0160 vs 0.0180
     assert abs(res.mean_specular - 0.4) <= SEARCH_KS_TOL * 0.4, res.summary()
     assert abs(res.mean_roughness - 0.15) <= SEARCH_ALPHA_TOL, res.summary()
+
+
+def test09_specular_search_keeps_the_normals_its_best_probe_found():
+    """The initializer's normals tilted by about 13°, lights known: the search returns its best
+    probe's composed normal as n_b (with a flat n_d), closer to the truth than the start, which
+    is what the latent stage then starts from; with ``keep_normals=False`` the start's normals
+    come back unchanged. Measured 2026-12-17: 13.0° at the start, 0.36° kept."""
+    from mi_svbrdf.evaluation import metrics
+    from mi_svbrdf.fit.specular_search import SpecularSearchConfig, search_specular
+    from mi_svbrdf.model import compose_normal
+    from mi_svbrdf.render import DeferredRenderer
+    cam, scene, gb, gt, lights, (kd, ks_img, a_img) = two_material_sphere(lights_n=5)
+    imgs = np.clip(DeferredRenderer(scene, gb).render_images(gt, lights, 5.0), 0, 1)
+    problem = build_problem(scene, cam, imgs, 5.0, True)
+    n_true = gb.normals_np()
+    tilted = n_true + np.array([0.25, 0.0, 0.0])
+    tilted /= np.linalg.norm(tilted, axis=1, keepdims=True)
+    start = SVBRDFMaps.from_images(gb, kd, np.full_like(ks_img, 0.1), np.full_like(a_img, 0.4),
+                                   base_normal=gb.scatter(tilted))
+    err = lambda m: metrics.normal_error_deg(
+        gb.scatter(np.asarray(compose_normal(m.base_normal, m.detail_normal)).T), gb.scatter(n_true), gb.mask)
+    cfg = SpecularSearchConfig(specular=(0.15,), roughness=(0.1, 0.3))
+    kept = search_specular(problem, start, lights, 5.0, cfg, known_lights=True)
+    held = search_specular(problem, start, lights, 5.0, replace(cfg, keep_normals=False), known_lights=True)
+    e0, e_kept, e_held = err(start), err(kept.maps), err(held.maps)
+    assert np.allclose(np.asarray(kept.maps.detail_normal)[2], 1.0)
+    assert e_held == pytest.approx(e0, abs=1e-3)
+    assert e_kept <= SEARCH_NORMAL_GAIN * e0, (e0, e_kept)

@@ -366,8 +366,9 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
         search = search_specular(problem, maps0, lights, init.intensity,
                                  replace(cfg.specular_search, iterations=probe), known_lights=cfg.known_lights)
         maps = search.maps
-        start_maps = dict(init_maps, **{k: v for k, v in maps.to_images(gb).items()
-                                        if k in ("diffuse", "specular", "roughness")})
+        kept = ("diffuse", "specular", "roughness") + \
+            (("base_normal", "detail_normal") if cfg.specular_search.keep_normals else ())
+        start_maps = dict(init_maps, **{k: v for k, v in maps.to_images(gb).items() if k in kept})
         seconds["specular_search"] = time.time() - t
         interrupts.check()
     opt_lights = not cfg.known_lights

@@ -12,8 +12,9 @@ candidate runs a short refinement (the shared basis, so that the highlights of a
 material vote together; the unknown lights move as in the fit) and is scored by its mean loss
 over the last iterations. Probes with the lights held scored every start within 20% of each
 other on the demo object and picked a wrong one; with the lights free they reach the losses of
-whole fits. The best probe's k_d, k_s and α (the normals stay the initializer's) are what the
-latent stage (or the baseline) starts from.
+whole fits. The best probe's k_d, k_s, α and normals are what the latent stage (or the baseline)
+starts from: its normals are composed into n_b with a flat n_d, so that the encoder's n_d does
+not have to reproduce them.
 """
 from __future__ import annotations
 
@@ -41,6 +42,11 @@ class SpecularSearchConfig:
     """A candidate's score is its mean loss over this many last iterations."""
     materials: int = 6
     """Basis materials of the probes' shared k_s and α (0: per pixel)."""
+    keep_normals: bool = True
+    """The start the search returns carries its best probe's normals (composed into n_b, n_d
+    flat), which moved with its maps, instead of the initializer's. On the quick benchmark
+    (Opt_2, 6 objects, docs/accuracy.md) this lowered every mean error: nrm 4.80° → 3.75°,
+    diff 0.083 → 0.072, spe 0.105 → 0.088, rou 0.147 → 0.126, light 0.058 → 0.044."""
 
 
 @dataclass
@@ -79,7 +85,9 @@ def search_specular(problem, maps, lights, intensity: float,
         config: :class:`SpecularSearchConfig`.
         known_lights: the lights are known: the probes never move them.
     """
+    import drjit as dr
     import mitsuba as mi
+    from ..model import compose_normal
     from ..render import SVBRDFMaps
     from .refine import RefineConfig, refine
     from .sharing import SharingConfig
@@ -98,8 +106,12 @@ def search_specular(problem, maps, lights, intensity: float,
             tail = rec.losses[-max(1, min(cfg.score_last, len(rec.losses))):]
             scores.append((float(ks), float(a), float(np.mean(tail))))
             if best is None or scores[-1][2] < best[0][2]:
-                best = (scores[-1], SVBRDFMaps(out.diffuse, out.specular, out.roughness,
-                                               maps.detail_normal, maps.base_normal))
+                nd, nb = maps.detail_normal, maps.base_normal
+                if cfg.keep_normals:      # the probe's composed normal as n_b, with a flat n_d
+                    nb = dr.normalize(compose_normal(out.base_normal, out.detail_normal))
+                    nd = dr.zeros(mi.Vector3f, P)
+                    nd.z = 1.0
+                best = (scores[-1], SVBRDFMaps(out.diffuse, out.specular, out.roughness, nd, nb))
     (ks, a, _), m = best
     return SpecularSearchResult(specular=ks, roughness=a, scores=scores, maps=m,
                                 mean_specular=float(np.mean(np.asarray(m.specular))),
