@@ -29,6 +29,9 @@ FLOAT32_GRAD_TOL = 2e-4
 SEARCH_ALPHA_TOL = 0.04
 #: normals the search keeps against the tilted start's error (measured 2026-12-17: 0.36° / 13.0°)
 SEARCH_NORMAL_GAIN = 0.15
+#: normals after a 100-iteration polish against the 20-iteration probe alone (measured
+#: 2026-12-17: 0.31° / 2.87°, from 13.0° at the start)
+POLISH_GAIN = 0.3
 
 
 def two_material_sphere(res=48, intensity=5.0, lights_n=3, ks=(0.35, 0.12), alpha=(0.08, 0.3)):
@@ -294,10 +297,34 @@ def test09_specular_search_keeps_the_normals_its_best_probe_found():
                                    base_normal=gb.scatter(tilted))
     err = lambda m: metrics.normal_error_deg(
         gb.scatter(np.asarray(compose_normal(m.base_normal, m.detail_normal)).T), gb.scatter(n_true), gb.mask)
-    cfg = SpecularSearchConfig(specular=(0.15,), roughness=(0.1, 0.3))
+    cfg = SpecularSearchConfig(specular=(0.15,), roughness=(0.1, 0.3), polish=0)
     kept = search_specular(problem, start, lights, 5.0, cfg, known_lights=True)
     held = search_specular(problem, start, lights, 5.0, replace(cfg, keep_normals=False), known_lights=True)
     e0, e_kept, e_held = err(start), err(kept.maps), err(held.maps)
     assert np.allclose(np.asarray(kept.maps.detail_normal)[2], 1.0)
     assert e_held == pytest.approx(e0, abs=1e-3)
     assert e_kept <= SEARCH_NORMAL_GAIN * e0, (e0, e_kept)
+
+
+def test10_polish_continues_the_best_probe():
+    """Probes cut to 20 iterations leave the tilted normals part-way; ``polish`` continues the
+    best probe alone and brings them closer (see POLISH_GAIN)."""
+    from mi_svbrdf.evaluation import metrics
+    from mi_svbrdf.fit.specular_search import SpecularSearchConfig, search_specular
+    from mi_svbrdf.model import compose_normal
+    from mi_svbrdf.render import DeferredRenderer
+    cam, scene, gb, gt, lights, (kd, ks_img, a_img) = two_material_sphere(lights_n=5)
+    imgs = np.clip(DeferredRenderer(scene, gb).render_images(gt, lights, 5.0), 0, 1)
+    problem = build_problem(scene, cam, imgs, 5.0, True)
+    n_true = gb.normals_np()
+    tilted = n_true + np.array([0.25, 0.0, 0.0])
+    tilted /= np.linalg.norm(tilted, axis=1, keepdims=True)
+    start = SVBRDFMaps.from_images(gb, kd, np.full_like(ks_img, 0.1), np.full_like(a_img, 0.4),
+                                   base_normal=gb.scatter(tilted))
+    err = lambda m: metrics.normal_error_deg(
+        gb.scatter(np.asarray(compose_normal(m.base_normal, m.detail_normal)).T), gb.scatter(n_true), gb.mask)
+    cfg = SpecularSearchConfig(specular=(0.15,), roughness=(0.3,), iterations=20, score_last=5, polish=0)
+    short = search_specular(problem, start, lights, 5.0, cfg, known_lights=True)
+    polished = search_specular(problem, start, lights, 5.0, replace(cfg, polish=100), known_lights=True)
+    assert np.allclose(np.asarray(polished.maps.detail_normal)[2], 1.0)
+    assert err(polished.maps) <= POLISH_GAIN * err(short.maps), (err(short.maps), err(polished.maps))

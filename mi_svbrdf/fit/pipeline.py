@@ -62,9 +62,9 @@ class FitConfig:
     overall brightness of the maps, which otherwise trades off against the distance of the
     unknown lights (I/d²)."""
     specular_search: SpecularSearchConfig = field(default_factory=SpecularSearchConfig)
-    """The search of the starting k_s and α after the light search
+    """The search of the starting k_s, α and normals after the light search
     (:mod:`mi_svbrdf.fit.specular_search`; ``iterations=0`` keeps the initializer's). Its probes
-    run at most as many iterations as the longest stage of the fit."""
+    and its polish run at most as many iterations as the longest stage of the fit."""
     saturation: float = SATURATION_LINEAR
     """A frame channel at or above this (linear) value is saturated: clipped by the camera, so
     its true value is only known to be at least this (see ``saturated``)."""
@@ -364,11 +364,15 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
         from .specular_search import search_specular
         t = time.time()
         search = search_specular(problem, maps0, lights, init.intensity,
-                                 replace(cfg.specular_search, iterations=probe), known_lights=cfg.known_lights)
+                                 replace(cfg.specular_search, iterations=probe,
+                                         polish=min(cfg.specular_search.polish, max(stages))),
+                                 known_lights=cfg.known_lights)
         maps = search.maps
         kept = ("diffuse", "specular", "roughness") + \
             (("base_normal", "detail_normal") if cfg.specular_search.keep_normals else ())
         start_maps = dict(init_maps, **{k: v for k, v in maps.to_images(gb).items() if k in kept})
+        if cfg.specular_search.keep_lights and not cfg.known_lights:
+            lights = search.lights
         seconds["specular_search"] = time.time() - t
         interrupts.check()
     opt_lights = not cfg.known_lights

@@ -12,13 +12,15 @@ candidate runs a short refinement (the shared basis, so that the highlights of a
 material vote together; the unknown lights move as in the fit) and is scored by its mean loss
 over the last iterations. Probes with the lights held scored every start within 20% of each
 other on the demo object and picked a wrong one; with the lights free they reach the losses of
-whole fits. The best probe's k_d, k_s, α and normals are what the latent stage (or the baseline)
-starts from: its normals are composed into n_b with a flat n_d, so that the encoder's n_d does
-not have to reproduce them.
+whole fits. The best probe is then continued alone (``polish``), and its k_d, k_s, α and
+normals are what the latent stage (or the baseline) starts from: its normals are composed into
+n_b with a flat n_d, so that the encoder's n_d does not have to reproduce them. Returning the
+initializer's normals instead made the latent stage start at 8× the probe's loss
+(docs/accuracy.md, section 7).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -47,6 +49,15 @@ class SpecularSearchConfig:
     flat), which moved with its maps, instead of the initializer's. On the quick benchmark
     (Opt_2, 6 objects, docs/accuracy.md) this lowered every mean error: nrm 4.80° → 3.75°,
     diff 0.083 → 0.072, spe 0.105 → 0.088, rou 0.147 → 0.126, light 0.058 → 0.044."""
+    polish: int = 1000
+    """Further refinement iterations of the best probe alone, from where it ended (its maps,
+    normals and lights), before its start is returned (the fit caps it at its longest stage).
+    Quick benchmark, Opt_2 means (docs/accuracy.md): polish 0 / 150 / 300 / 1000 gave nrm 3.75° /
+    3.22° / 2.76° / 2.57°, spe 0.088 / 0.081 / 0.074 / 0.070, diff 0.072 / 0.064 / 0.060 / 0.056."""
+    keep_lights: bool = False
+    """The fit goes on from the best probe's lights (unknown lights only), which moved with its
+    maps and normals, instead of the light search's (measured with polish 0 and 150: no gain, so
+    off)."""
 
 
 @dataclass
@@ -65,6 +76,8 @@ class SpecularSearchResult:
     """Mean k_s of :attr:`maps` over the object."""
     mean_roughness: float = 0.0
     """Mean α of :attr:`maps` over the object."""
+    lights: np.ndarray | None = None
+    """``(N, 3)`` lights at the end of the best probe."""
 
     def summary(self) -> dict:
         """For summary.json."""
@@ -98,21 +111,31 @@ def search_specular(problem, maps, lights, intensity: float,
     rc = RefineConfig(iterations=cfg.iterations, lr=cfg.lr, optimize_lights=cfg.optimize_lights and not known_lights,
                       sharing=SharingConfig(materials=cfg.materials))
     scores, best = [], None
+    flat = dr.zeros(mi.Vector3f, P)
+    flat.z = 1.0
     for ks in cfg.specular:
         for a in cfg.roughness:
             cand = SVBRDFMaps(maps.diffuse, mi.Color3f(np.full((3, P), ks, np.float32)),
                               mi.Float(np.full(P, a, np.float32)), maps.detail_normal, maps.base_normal)
-            out, _, _, rec = refine(problem, cand, lights, rc, progress=False, intensity=intensity)
+            out, out_lights, _, rec = refine(problem, cand, lights, rc, progress=False, intensity=intensity)
             tail = rec.losses[-max(1, min(cfg.score_last, len(rec.losses))):]
             scores.append((float(ks), float(a), float(np.mean(tail))))
             if best is None or scores[-1][2] < best[0][2]:
                 nd, nb = maps.detail_normal, maps.base_normal
-                if cfg.keep_normals:      # the probe's composed normal as n_b, with a flat n_d
-                    nb = dr.normalize(compose_normal(out.base_normal, out.detail_normal))
-                    nd = dr.zeros(mi.Vector3f, P)
-                    nd.z = 1.0
-                best = (scores[-1], SVBRDFMaps(out.diffuse, out.specular, out.roughness, nd, nb))
-    (ks, a, _), m = best
-    return SpecularSearchResult(specular=ks, roughness=a, scores=scores, maps=m,
+                if cfg.keep_normals or cfg.polish > 0:  # the probe's composed normal as n_b, n_d flat
+                    nb, nd = dr.normalize(compose_normal(out.base_normal, out.detail_normal)), flat
+                best = (scores[-1], SVBRDFMaps(out.diffuse, out.specular, out.roughness, nd, nb),
+                        np.asarray(out_lights, np.float64))
+    (ks, a, _), m, best_lights = best
+    if cfg.polish > 0:
+        m, best_lights, _, _ = refine(problem, m, best_lights, replace(rc, iterations=cfg.polish), progress=False,
+                                      intensity=intensity)
+        best_lights = np.asarray(best_lights, np.float64)
+        if cfg.keep_normals:
+            nb = dr.normalize(compose_normal(m.base_normal, m.detail_normal))
+            m = SVBRDFMaps(m.diffuse, m.specular, m.roughness, flat, nb)
+        else:
+            m = SVBRDFMaps(m.diffuse, m.specular, m.roughness, maps.detail_normal, maps.base_normal)
+    return SpecularSearchResult(specular=ks, roughness=a, scores=scores, maps=m, lights=best_lights,
                                 mean_specular=float(np.mean(np.asarray(m.specular))),
                                 mean_roughness=float(np.mean(np.asarray(m.roughness))))
