@@ -13,6 +13,8 @@ Scene: bench_render's (256², a sphere, random maps). Measured in one run, in on
 A stage's per-iteration figure is the difference of two runs, ``(T(3n) − T(n)) / 2n`` with
 ``n = --iters`` (default 100, the gate's refresh period, so both runs refresh it equally often),
 after one warm-up run that compiles the kernels; its setup is ``T(n) − n · per-iteration``. The
+per-pixel and shared pairs alternate ``--repeats`` times (default 5) and each figure is the
+median, because single pairs on the 2-core VM scattered by ±30%. The
 lights are optimised. ``--json`` prints one object; ``--write`` updates BENCHMARKS.md.
 
     .venv/bin/python benchmarks/bench_refine.py [--json] [--write] [--iters N]
@@ -64,13 +66,17 @@ def main(argv=None):
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--write", action="store_true", help="update BENCHMARKS.md")
     ap.add_argument("--iters", type=int, default=100)
+    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args(argv)
     common.setup(a.threads)
     cam, mesh, scene, gb, maps, lights, _ = scene_setup()
-    res = {}
-    for name, k in (("per_pixel", 0), ("shared", 6)):
-        res[f"{name}_ms"], res[f"{name}_setup_ms"] = time_refine(scene, cam, maps, lights, a.iters, k)
+    res, runs = {}, {"per_pixel": [], "shared": []}
+    for _ in range(a.repeats):
+        for name, k in (("per_pixel", 0), ("shared", 6)):
+            runs[name].append(time_refine(scene, cam, maps, lights, a.iters, k))
+    for name, r in runs.items():
+        res[f"{name}_ms"], res[f"{name}_setup_ms"] = (float(np.median([x[i] for x in r])) for i in (0, 1))
     res["shared_over_per_pixel"] = res["shared_ms"] / res["per_pixel_ms"]
     for n in (5, 10, 20):
         res[f"lights_{n * n}_ms"] = time_refine(scene, cam, maps, grid(n), max(10, a.iters // (n * n // 25)), 0)[0]
@@ -86,7 +92,8 @@ def main(argv=None):
 `llvm_ad_rgb`, {a.threads} threads, load average at the end {res['load_average']}.
 bench_render's scene (256², {res['pixels']} object pixels); ms per refinement iteration (fused
 loss_grad + Adam + the shared basis' Dr.Jit step), lights optimised: the steady per-iteration
-cost, from two runs of {a.iters} and {3 * a.iters} iterations; "setup" is the fixed cost per call.
+cost, from two runs of {a.iters} and {3 * a.iters} iterations (median of {a.repeats} alternating pairs);
+"setup" is the fixed cost per call.
 
 | measure | value | target |
 |---|---|---|

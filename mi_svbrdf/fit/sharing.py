@@ -123,6 +123,11 @@ def _pool(w: np.ndarray, x: np.ndarray) -> np.ndarray:
     return np.einsum("kp,p...->k...", w, x)
 
 
+def _group(key: str) -> str:
+    """The parameter group of an optimiser key (``blend_k`` → ``blend``)."""
+    return "blend" if key.startswith("blend_") else key
+
+
 def softmax(logits: np.ndarray) -> np.ndarray:
     """Softmax over axis 0 of ``(K, P)`` logits."""
     e = np.exp(logits - logits.max(0, keepdims=True))
@@ -214,7 +219,7 @@ class SharedSpecular:
 
     def _make_opt(self, params: dict):
         from .optim import Adam
-        scale = {k: self.scale[k.split("_")[0] if k.startswith("blend_") else k] for k in params}
+        scale = {k: self.scale[_group(k)] for k in params}
         return Adam(params, lr=self.lr, beta1=self.beta1, lr_scale=scale)
 
     def load_arrays(self, arrays: dict, moments: tuple | None = None, t: int = 0):
@@ -249,7 +254,7 @@ class SharedSpecular:
         import drjit as dr
         import mitsuba as mi
         g = mi.Float(self._gate.astype(np.float32))
-        self._masks = {k: g for k in self._opt.params if k.split("_")[0] in ("blend", "res")}
+        self._masks = {k: g for k in self._opt.params if _group(k) in self.GATED}
         dr.eval(self._masks)
 
     def set_gate(self, coverage: np.ndarray):
