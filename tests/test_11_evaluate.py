@@ -8,11 +8,12 @@ from mi_svbrdf.evaluation.table1 import COLUMNS, PAPER_TABLE1, ROWS, EvalConfig,
 
 
 #: (lower, upper) bound of every row's error at these tiny settings: half the smallest and 1.5x the
-#: largest value over the five rows, measured 2026-12-15 after issue 13's specular search and shared
-#: basis (diff 0.039-0.074, rou 0.102-0.284, spe 0.021-0.070, nrm 10.3-13.0°, render 0.037-0.073);
-#: Opt_2 / Opt_3 light 0.155 / 0.116.
-TINY_BOUNDS = {"diff": (0.0195, 0.111), "rou": (0.051, 0.427), "spe": (0.0105, 0.105), "nrm": (5.1, 19.5),
-               "render": (0.018, 0.110)}
+#: largest value over the five rows, measured 2026-12-17 after the specular search began to keep
+#: its best probe's normals and to polish it (diff 0.037-0.074, rou 0.049-0.284, spe 0.021-0.070,
+#: nrm 3.2-13.0°, render 0.031-0.073); Opt_2 / Opt_3 light 0.138 / 0.103 (the bound below is the
+#: one measured 2026-12-15, 1.5x of 0.155).
+TINY_BOUNDS = {"diff": (0.0183, 0.111), "rou": (0.0244, 0.427), "spe": (0.0105, 0.105), "nrm": (1.6, 19.5),
+               "render": (0.0156, 0.110)}
 TINY_LIGHT_MAX = 0.233
 
 

@@ -150,7 +150,8 @@ class SharedSpecular:
 
     The clustering that starts the logits runs once, in numpy. Every iteration then stays in
     Dr.Jit: the maps, the chain rule from the renderer's per-pixel gradients to the basis (its
-    sums over the pixels are ``scatter_reduce`` into K-wide arrays) and one Adam kernel, with
+    sums over the pixels are ``scatter_reduce`` into K-wide arrays, all evaluated as one
+    kernel) and one Adam kernel, with
     the gate as a per-pixel factor on the steps of the logits and residuals.
 
     Args:
@@ -192,7 +193,6 @@ class SharedSpecular:
                       "blend": config.blend_lr_scale, "res_specular": config.residual_lr_scale,
                       "res_roughness": config.residual_lr_scale}
         self._opt = None
-        self._grad_fn = None
         self._gate = np.zeros(P)
         self.load_arrays({"log_specular": logS, "log_roughness": logA, "blend": logits,
                           "res_specular": np.zeros((P, 3)), "res_roughness": np.zeros(P)})
@@ -319,13 +319,13 @@ class SharedSpecular:
         """The loss gradients of the parameters (Dr.Jit, keyed like the optimiser: ``blend_k``
         per material) from those of the per-pixel k_s (``mi.Color3f``) and α (``mi.Float``).
         Where a map sits clipped at a bound and its gradient pushes further out, the gradient
-        is dropped, so that no parameter runs away behind the clip. Recorded once with
-        ``dr.freeze`` and replayed."""
+        is dropped, so that no parameter runs away behind the clip. (Not a ``dr.freeze``
+        recording: replaying one was no faster here, 1.0 against 0.93 ms, and a frozen bound
+        method ties the instance into a reference cycle whose collection during another
+        recording aborted the process.)"""
         import drjit as dr
-        if self._grad_fn is None:
-            self._grad_fn = dr.freeze(self._gradients)
         p = {k: type(v)(dr.detach(v)) for k, v in self._opt.params.items()}
-        return self._grad_fn(p, self._base_dr, g_specular, g_roughness)
+        return self._gradients(p, self._base_dr, g_specular, g_roughness)
 
     def _gradients(self, p, base, g_specular, g_roughness) -> dict:
         import drjit as dr
