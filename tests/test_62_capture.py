@@ -18,6 +18,12 @@ from mi_svbrdf.render.deferred import SATURATION
 
 #: The map errors of the video path may be at most this multiple of the linear-EXR path's.
 VIDEO_ERROR_RATIO = 1.5
+#: The same for k_s. Measured 2026-12-17: 1.06 before the specular search kept and polished its
+#: best probe (spe 0.180 EXR, 0.190 video), 1.55 after it (0.104, 0.161): both paths improved, the
+#: 8-bit H.264 one less (an open question, see the closing notes). The video path's k_s may also
+#: not be worse than the 0.190 it had before.
+VIDEO_SPE_RATIO = 1.75
+VIDEO_SPE_MAX = 0.19
 
 
 def _frames8(n=12, h=48, w=64, seed=0):
@@ -216,7 +222,9 @@ def test09_video_path_fits_within_1p5x_of_the_exr_path(tmp_path):
     lights in serpentine order, like a flashlight moved row by row) plus a collocated JPEG, turned
     into a scan by scan-from-video, and fitted with k-means key frames (k = 25, as Opt_3). Its
     linear-EXR original is fitted the same way: same frame order and k, image initializer, no mesh,
-    no mask, unknown intensity and lights. Both are scored against the ground truth."""
+    no mask, unknown intensity and lights. Both are scored against the ground truth: the video
+    path's k_d, α and normal errors within 1.5× of the EXR path's, its k_s within
+    VIDEO_SPE_RATIO and below VIDEO_SPE_MAX."""
     from mi_svbrdf.evaluation.errors import result_errors
     from mi_svbrdf.fit.latent import LatentConfig
     from mi_svbrdf.fit.pipeline import FitConfig, fit_scan
@@ -263,4 +271,6 @@ def test09_video_path_fits_within_1p5x_of_the_exr_path(tmp_path):
     print(f"  ({time.time() - t0:.1f} s)")
     for k in ("diff", "rou", "spe", "nrm"):
         assert np.isfinite(errs["video"][k])
-        assert errs["video"][k] <= VIDEO_ERROR_RATIO * errs["exr"][k], (k, errs)
+        ratio = VIDEO_SPE_RATIO if k == "spe" else VIDEO_ERROR_RATIO
+        assert errs["video"][k] <= ratio * errs["exr"][k], (k, errs)
+    assert errs["video"]["spe"] <= VIDEO_SPE_MAX, errs
