@@ -371,8 +371,6 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
         kept = ("diffuse", "specular", "roughness") + \
             (("base_normal", "detail_normal") if cfg.specular_search.keep_normals else ())
         start_maps = dict(init_maps, **{k: v for k, v in maps.to_images(gb).items() if k in kept})
-        if cfg.specular_search.keep_lights and not cfg.known_lights:
-            lights = search.lights
         seconds["specular_search"] = time.time() - t
         interrupts.check()
     opt_lights = not cfg.known_lights

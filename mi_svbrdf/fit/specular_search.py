@@ -54,10 +54,6 @@ class SpecularSearchConfig:
     normals and lights), before its start is returned (the fit caps it at its longest stage).
     Quick benchmark, Opt_2 means (docs/accuracy.md): polish 0 / 150 / 300 / 1000 gave nrm 3.75° /
     3.22° / 2.76° / 2.57°, spe 0.088 / 0.081 / 0.074 / 0.070, diff 0.072 / 0.064 / 0.060 / 0.056."""
-    keep_lights: bool = False
-    """The fit goes on from the best probe's lights (unknown lights only), which moved with its
-    maps and normals, instead of the light search's (measured with polish 0 and 150: no gain, so
-    off)."""
 
 
 @dataclass
@@ -76,8 +72,6 @@ class SpecularSearchResult:
     """Mean k_s of :attr:`maps` over the object."""
     mean_roughness: float = 0.0
     """Mean α of :attr:`maps` over the object."""
-    lights: np.ndarray | None = None
-    """``(N, 3)`` lights at the end of the best probe."""
 
     def summary(self) -> dict:
         """For summary.json."""
@@ -128,14 +122,13 @@ def search_specular(problem, maps, lights, intensity: float,
                         np.asarray(out_lights, np.float64))
     (ks, a, _), m, best_lights = best
     if cfg.polish > 0:
-        m, best_lights, _, _ = refine(problem, m, best_lights, replace(rc, iterations=cfg.polish), progress=False,
-                                      intensity=intensity)
-        best_lights = np.asarray(best_lights, np.float64)
+        m, _, _, _ = refine(problem, m, best_lights, replace(rc, iterations=cfg.polish), progress=False,
+                            intensity=intensity)
         if cfg.keep_normals:
             nb = dr.normalize(compose_normal(m.base_normal, m.detail_normal))
             m = SVBRDFMaps(m.diffuse, m.specular, m.roughness, flat, nb)
         else:
             m = SVBRDFMaps(m.diffuse, m.specular, m.roughness, maps.detail_normal, maps.base_normal)
-    return SpecularSearchResult(specular=ks, roughness=a, scores=scores, maps=m, lights=best_lights,
+    return SpecularSearchResult(specular=ks, roughness=a, scores=scores, maps=m,
                                 mean_specular=float(np.mean(np.asarray(m.specular))),
                                 mean_roughness=float(np.mean(np.asarray(m.roughness))))
