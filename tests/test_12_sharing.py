@@ -328,3 +328,13 @@ def test10_polish_continues_the_best_probe():
     polished = search_specular(problem, start, lights, 5.0, replace(cfg, polish=100), known_lights=True)
     assert np.allclose(np.asarray(polished.maps.detail_normal)[2], 1.0)
     assert err(polished.maps) <= POLISH_GAIN * err(short.maps), (err(short.maps), err(polished.maps))
+
+
+def test11_shared_refinement_is_bit_reproducible():
+    """Two identical refinements with the shared basis give identical maps: the basis' sums over
+    the pixels are ordered reductions (atomic scatter-adds differed in the 5th digit from run to
+    run, measured 2026-12-17)."""
+    setup = two_material_sphere(res=64)
+    a = fit_specular(*setup, 5.0, materials=6, iters=100)
+    b = fit_specular(*setup, 5.0, materials=6, iters=100)
+    assert a[0] == b[0] and a[1] == b[1] and a[3].losses == b[3].losses

@@ -150,8 +150,7 @@ class SharedSpecular:
 
     The clustering that starts the logits runs once, in numpy. Every iteration then stays in
     Dr.Jit: the maps, the chain rule from the renderer's per-pixel gradients to the basis (its
-    sums over the pixels are ``scatter_reduce`` into K-wide arrays, all evaluated as one
-    kernel) and one Adam kernel, with
+    4K sums over the pixels are ``dr.sum`` reductions) and one Adam kernel, with
     the gate as a per-pixel factor on the steps of the logits and residuals.
 
     Args:
@@ -337,14 +336,15 @@ class SharedSpecular:
         ga = dr.select(((al > hi) & (g_roughness < 0)) | ((al < lo) & (g_roughness > 0)), 0.0, g_roughness)
         qs, qa = gs * dr.minimum(ks, 1.0), ga * dr.clip(al, lo, hi)        # ∂L/∂(log-space sums)
         K = self._K
-        pooled = dr.zeros(mi.Float, 4 * K)                                  # Σ_p w_k (qs, qa)
+        # Σ_p w_k (qs, qa) for every k: dr.sum's reductions (atomic scatter-adds would sum in a
+        # different order on every run, and fits are meant to be bit-reproducible)
+        idx = dr.arange(mi.UInt32, K)
+        dr.eval(w, qs, qa)                    # once, not inside each of the 4K reductions
+        pooled = [dr.zeros(mi.Float, K) for _ in range(4)]
         for k in range(K):
             for c, q in enumerate((qs.x, qs.y, qs.z, qa)):
-                dr.scatter_reduce(dr.ReduceOp.Add, pooled, w[k] * q, mi.UInt32(4 * k + c))
-        idx = dr.arange(mi.UInt32, K) * 4
-        grads = {"log_specular": mi.Color3f(dr.gather(mi.Float, pooled, idx), dr.gather(mi.Float, pooled, idx + 1),
-                                            dr.gather(mi.Float, pooled, idx + 2)),
-                 "log_roughness": dr.gather(mi.Float, pooled, idx + 3)}
+                pooled[c] = dr.select(idx == k, dr.sum(w[k] * q), pooled[c])
+        grads = {"log_specular": mi.Color3f(pooled[0], pooled[1], pooled[2]), "log_roughness": pooled[3]}
         if self.scale["blend"] > 0:
             s, a = p["log_specular"], p["log_roughness"]
             c = [dr.dot(qs, dr.gather(mi.Color3f, s, k)) + qa * dr.gather(mi.Float, a, k) for k in range(K)]
