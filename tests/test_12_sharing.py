@@ -278,13 +278,10 @@ def test08_specular_search_finds_the_basin_of_a_metal():
     assert abs(res.mean_roughness - 0.15) <= SEARCH_ALPHA_TOL, res.summary()
 
 
-def test09_specular_search_keeps_the_normals_its_best_probe_found():
-    """The initializer's normals tilted by about 13°, lights known: the search returns its best
-    probe's composed normal as n_b (with a flat n_d), closer to the truth than the start, which
-    is what the latent stage then starts from; with ``keep_normals=False`` the start's normals
-    come back unchanged. Measured 2026-12-17: 13.0° at the start, 0.36° kept."""
-    from mi_svbrdf.evaluation import metrics
-    from mi_svbrdf.fit.specular_search import SpecularSearchConfig, search_specular
+def tilted_sphere():
+    """The two-material sphere under 5×5 known lights, with a start whose normals are tilted by
+    about 13° and k_s 0.1 / α 0.4; returns (problem, lights, start, err), err(maps) the mean
+    angle of the maps' composed normal to the truth."""
     from mi_svbrdf.model import compose_normal
     from mi_svbrdf.render import DeferredRenderer
     cam, scene, gb, gt, lights, (kd, ks_img, a_img) = two_material_sphere(lights_n=5)
@@ -297,6 +294,16 @@ def test09_specular_search_keeps_the_normals_its_best_probe_found():
                                    base_normal=gb.scatter(tilted))
     err = lambda m: metrics.normal_error_deg(
         gb.scatter(np.asarray(compose_normal(m.base_normal, m.detail_normal)).T), gb.scatter(n_true), gb.mask)
+    return problem, lights, start, err
+
+
+def test09_specular_search_keeps_the_normals_its_best_probe_found():
+    """The initializer's normals tilted by about 13°, lights known: the search returns its best
+    probe's composed normal as n_b (with a flat n_d), closer to the truth than the start, which
+    is what the latent stage then starts from; with ``keep_normals=False`` the start's normals
+    come back unchanged. Measured 2026-12-17: 13.0° at the start, 0.36° kept."""
+    from mi_svbrdf.fit.specular_search import SpecularSearchConfig, search_specular
+    problem, lights, start, err = tilted_sphere()
     cfg = SpecularSearchConfig(specular=(0.15,), roughness=(0.1, 0.3), polish=0)
     kept = search_specular(problem, start, lights, 5.0, cfg, known_lights=True)
     held = search_specular(problem, start, lights, 5.0, replace(cfg, keep_normals=False), known_lights=True)
@@ -309,20 +316,8 @@ def test09_specular_search_keeps_the_normals_its_best_probe_found():
 def test10_polish_continues_the_best_probe():
     """Probes cut to 20 iterations leave the tilted normals part-way; ``polish`` continues the
     best probe alone and brings them closer (see POLISH_GAIN)."""
-    from mi_svbrdf.evaluation import metrics
     from mi_svbrdf.fit.specular_search import SpecularSearchConfig, search_specular
-    from mi_svbrdf.model import compose_normal
-    from mi_svbrdf.render import DeferredRenderer
-    cam, scene, gb, gt, lights, (kd, ks_img, a_img) = two_material_sphere(lights_n=5)
-    imgs = np.clip(DeferredRenderer(scene, gb).render_images(gt, lights, 5.0), 0, 1)
-    problem = build_problem(scene, cam, imgs, 5.0, True)
-    n_true = gb.normals_np()
-    tilted = n_true + np.array([0.25, 0.0, 0.0])
-    tilted /= np.linalg.norm(tilted, axis=1, keepdims=True)
-    start = SVBRDFMaps.from_images(gb, kd, np.full_like(ks_img, 0.1), np.full_like(a_img, 0.4),
-                                   base_normal=gb.scatter(tilted))
-    err = lambda m: metrics.normal_error_deg(
-        gb.scatter(np.asarray(compose_normal(m.base_normal, m.detail_normal)).T), gb.scatter(n_true), gb.mask)
+    problem, lights, start, err = tilted_sphere()
     cfg = SpecularSearchConfig(specular=(0.15,), roughness=(0.3,), iterations=20, score_last=5, polish=0)
     short = search_specular(problem, start, lights, 5.0, cfg, known_lights=True)
     polished = search_specular(problem, start, lights, 5.0, replace(cfg, polish=100), known_lights=True)

@@ -179,7 +179,7 @@ class SharedSpecular:
         logits = (-dist / (2.0 * config.softness * within)).T            # (K, P)
         w = softmax(logits)
         P, K = len(x), len(centres)
-        self.P, self._K = P, K
+        self._K = K
         if config.mode == "replace":
             wsum = w.sum(1, keepdims=True) + 1e-12
             logS, logA = _pool(w, np.log(ks)) / wsum, _pool(w, np.log(al)) / wsum[:, 0]

@@ -105,8 +105,6 @@ def search_specular(problem, maps, lights, intensity: float,
     rc = RefineConfig(iterations=cfg.iterations, lr=cfg.lr, optimize_lights=cfg.optimize_lights and not known_lights,
                       sharing=SharingConfig(materials=cfg.materials))
     scores, best = [], None
-    flat = dr.zeros(mi.Vector3f, P)
-    flat.z = 1.0
     for ks in cfg.specular:
         for a in cfg.roughness:
             cand = SVBRDFMaps(maps.diffuse, mi.Color3f(np.full((3, P), ks, np.float32)),
@@ -115,20 +113,18 @@ def search_specular(problem, maps, lights, intensity: float,
             tail = rec.losses[-max(1, min(cfg.score_last, len(rec.losses))):]
             scores.append((float(ks), float(a), float(np.mean(tail))))
             if best is None or scores[-1][2] < best[0][2]:
-                nd, nb = maps.detail_normal, maps.base_normal
-                if cfg.keep_normals or cfg.polish > 0:  # the probe's composed normal as n_b, n_d flat
-                    nb, nd = dr.normalize(compose_normal(out.base_normal, out.detail_normal)), flat
-                best = (scores[-1], SVBRDFMaps(out.diffuse, out.specular, out.roughness, nd, nb),
-                        np.asarray(out_lights, np.float64))
+                best = (scores[-1], out, out_lights)
     (ks, a, _), m, best_lights = best
-    if cfg.polish > 0:
-        m, _, _, _ = refine(problem, m, best_lights, replace(rc, iterations=cfg.polish), progress=False,
-                            intensity=intensity)
-        if cfg.keep_normals:
-            nb = dr.normalize(compose_normal(m.base_normal, m.detail_normal))
-            m = SVBRDFMaps(m.diffuse, m.specular, m.roughness, flat, nb)
-        else:
-            m = SVBRDFMaps(m.diffuse, m.specular, m.roughness, maps.detail_normal, maps.base_normal)
+    flat = dr.zeros(mi.Vector3f, P)
+    flat.z = 1.0
+    # the probe's composed normal as n_b, with a flat n_d (the polish starts from it too)
+    composed = lambda x: SVBRDFMaps(x.diffuse, x.specular, x.roughness, flat,
+                                    dr.normalize(compose_normal(x.base_normal, x.detail_normal)))
+    if cfg.polish > 0:                            # the best probe goes on alone, from where it ended
+        m = refine(problem, composed(m), best_lights, replace(rc, iterations=cfg.polish), progress=False,
+                   intensity=intensity)[0]
+    m = composed(m) if cfg.keep_normals else \
+        SVBRDFMaps(m.diffuse, m.specular, m.roughness, maps.detail_normal, maps.base_normal)
     return SpecularSearchResult(specular=ks, roughness=a, scores=scores, maps=m,
                                 mean_specular=float(np.mean(np.asarray(m.specular))),
                                 mean_roughness=float(np.mean(np.asarray(m.roughness))))
