@@ -323,6 +323,8 @@ def test10_polish_continues_the_best_probe():
     polished = search_specular(problem, start, lights, 5.0, replace(cfg, polish=100), known_lights=True)
     assert np.allclose(np.asarray(polished.maps.detail_normal)[2], 1.0)
     assert err(polished.maps) <= POLISH_GAIN * err(short.maps), (err(short.maps), err(polished.maps))
+    with pytest.raises(ValueError, match="polish"):
+        search_specular(problem, start, lights, 5.0, replace(cfg, polish=-1), known_lights=True)
 
 
 def test11_shared_refinement_is_bit_reproducible():

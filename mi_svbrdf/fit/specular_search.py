@@ -101,6 +101,8 @@ def search_specular(problem, maps, lights, intensity: float,
     cfg = config or SpecularSearchConfig()
     if not cfg.specular or not cfg.roughness:
         raise ValueError("SpecularSearchConfig: specular and roughness need at least one candidate each")
+    if cfg.polish < 0:
+        raise ValueError(f"SpecularSearchConfig.polish: expected iterations >= 0, got {cfg.polish}")
     P = problem.renderer.P
     rc = RefineConfig(iterations=cfg.iterations, lr=cfg.lr, optimize_lights=cfg.optimize_lights and not known_lights,
                       sharing=SharingConfig(materials=cfg.materials))
