@@ -111,8 +111,12 @@ def exp_full(out, objs):
 
 
 def exp_gtstart(out, objs):
-    """The refinement from the ground truth with the lights known and fixed."""
+    """The refinement from the ground truth with the lights known and fixed. Its relight_wide
+    (the fit's renders against the truth's, the evaluation's wide light grid) is what the data
+    allows near the truth: the floor the issue's relight_wide target is compared with."""
+    from types import SimpleNamespace
     from mi_svbrdf.evaluation import metrics
+    from mi_svbrdf.evaluation.errors import relight_wide_error
     from mi_svbrdf.imaging import area_downsample
     from mi_svbrdf.fit.pipeline import FitConfig, prepare_inputs
     from mi_svbrdf.fit.problem import build_problem
@@ -120,6 +124,7 @@ def exp_gtstart(out, objs):
     from mi_svbrdf.fit.sharing import SharingConfig
     from mi_svbrdf.io.scan import load_scan
     from mi_svbrdf.render import SVBRDFMaps, load_geometry, mesh_arrays
+    from mi_svbrdf.synth.protocol import compose_normal_np
     for f in objs:
         for v, K in VARIANTS.items():
             path = out / f"gtstart_{f.name}_{v}.json"
@@ -151,7 +156,12 @@ def exp_gtstart(out, objs):
                    "rou": metrics.map_rmse(r, gt["roughness"][..., 0], m),
                    "spe": metrics.map_rmse(o["specular"], gt["specular"], m),
                    "rou_corr": metrics.pearson(r, gt["roughness"][..., 0], m),
+                   "nrm": metrics.normal_error_deg(compose_normal_np(o["base_normal"], o["detail_normal"]),
+                                                   gt["normal"], m),
                    "loss_at_truth": rec.losses[0], "loss_end": rec.losses[-1]}
+            fitted = SimpleNamespace(geometry=(v_, f_), camera=inp.camera, intensity=scan.intensity,
+                                     maps={**o, "roughness": r[..., None]})
+            row["relight_wide"] = relight_wide_error(fitted, gt, m, scan.intensity)
             path.write_text(json.dumps({"row": row}, indent=1))
             print(f"gtstart {f.name} {v}: {row}", flush=True)
 

@@ -32,6 +32,11 @@ SEARCH_NORMAL_GAIN = 0.15
 #: normals after a 100-iteration polish against the 20-iteration probe alone (measured
 #: 2026-12-17: 0.31° / 2.87°, from 13.0° at the start)
 POLISH_GAIN = 0.3
+#: metal trials on a half-metal sphere started in the diffuse basin: the metal half's mean k_d
+#: with the trials against without (measured 2026-12-17: 0.112 / 0.170, truth 0.01), and its
+#: mean |k_s error| (0.207 / 0.261)
+METAL_KD_GAIN = 0.8
+METAL_KS_GAIN = 0.85
 
 
 def two_material_sphere(res=48, intensity=5.0, lights_n=3, ks=(0.35, 0.12), alpha=(0.08, 0.3)):
@@ -335,3 +340,80 @@ def test11_shared_refinement_is_bit_reproducible():
     a = fit_specular(*setup, 5.0, materials=6, iters=100)
     b = fit_specular(*setup, 5.0, materials=6, iters=100)
     assert a[0] == b[0] and a[1] == b[1] and a[3].losses == b[3].losses
+
+
+def test12_metal_trials_move_a_diffuse_looking_metal_into_k_s():
+    """Left half a dielectric (k_d orange, k_s 0.04, α 0.5), right half a broad copper-like metal
+    (k_d 0.01, k_s (0.7, 0.45, 0.3), α 0.45) under a narrow 5×5 grid, started with the metal's
+    colour painted into k_d, lights known: without metal trials the fit stays in that basin; with
+    them (SpecularSearchConfig.metal_regions) regions of the metal are converted, and its k_d
+    falls and k_s comes closer to the truth, while the dielectric half keeps its maps."""
+    from mi_svbrdf.fit.specular_search import SpecularSearchConfig, search_specular
+    from mi_svbrdf.render import DeferredRenderer
+    cam, scene, gb, _, lights, (kd, _, _) = two_material_sphere(lights_n=5)
+    lights = lights * np.array([0.4, 0.4, 1.0])
+    H, W = kd.shape[:2]
+    left = (np.arange(W) < W // 2)[None, :].repeat(H, 0)
+    kd_t = np.where(left[..., None], [0.6, 0.3, 0.15], [0.01, 0.01, 0.01])
+    ks_t = np.where(left[..., None], [0.04, 0.04, 0.04], [0.7, 0.45, 0.3])
+    gt = SVBRDFMaps.from_images(gb, kd_t, ks_t, np.where(left, 0.5, 0.45))
+    imgs = np.clip(DeferredRenderer(scene, gb).render_images(gt, lights, 5.0), 0, 1)
+    problem = build_problem(scene, cam, imgs, 5.0, True)
+    start = SVBRDFMaps.from_images(gb, np.where(left[..., None], kd_t, [0.5, 0.3, 0.2]), np.full((H, W, 3), 0.04),
+                                   np.full((H, W), 0.4))
+    cfg = SpecularSearchConfig(specular=(0.04,), roughness=(0.4,), iterations=150, polish=150,
+                               metal_features=(1.0, 0.0, 0.0))
+    out = {}
+    for n in (0, 4):
+        res = search_specular(problem, start, lights, 5.0, replace(cfg, metal_regions=n), known_lights=True)
+        out[n] = (res, res.maps.to_images(gb))
+    metal, diel = gb.mask & ~left, gb.mask & left
+    assert out[0][0].metal == [] and any(t[3] for t in out[4][0].metal), out[4][0].metal
+    kd_of = {n: o["diffuse"][metal].mean() for n, (_, o) in out.items()}
+    ks_err = {n: np.abs(o["specular"][metal] - ks_t[metal]).mean() for n, (_, o) in out.items()}
+    assert kd_of[4] <= METAL_KD_GAIN * kd_of[0], kd_of
+    assert ks_err[4] <= METAL_KS_GAIN * ks_err[0], ks_err
+    for k in ("diffuse", "specular"):
+        assert np.abs(out[4][1][k][diel] - out[0][1][k][diel]).mean() < 0.01, k
+    assert out[4][0].summary()["metal"] and len(out[4][0].summary()["metal"][0]) == 4
+
+
+def test13_grey_specular_prior_gradient_matches_central_differences(rng):
+    """RefineConfig.specular_chroma's term: zero for grey k_s, and its k_s gradient (k_d's share
+    held) against central differences of its value, to float32 accuracy; on a metal pixel
+    (k_d = 0) it is zero."""
+    import drjit as dr
+    import mitsuba as mi
+    from mi_svbrdf.fit.refine import specular_chroma_term
+    P = 40
+    kd = rng.uniform(0.05, 0.8, (P, 3))
+    kd[0] = 0.0                                             # a metal
+    ks = rng.uniform(0.02, 0.6, (P, 3))
+
+    def maps(ks_):
+        c3 = lambda a: mi.Color3f(np.ascontiguousarray(a.T.astype(np.float32)))
+        n = mi.Vector3f(np.zeros(P, np.float32), np.zeros(P, np.float32), np.ones(P, np.float32))
+        return SVBRDFMaps(c3(kd), c3(ks_), mi.Float(np.full(P, 0.3, np.float32)), n, n)
+
+    zero = mi.Color3f(np.zeros((3, P), np.float32))
+    w = mi.Float(0.5)
+    grey, _ = specular_chroma_term(maps(np.repeat(ks[:, :1], 3, 1)), zero, w)
+    assert grey == pytest.approx(0.0, abs=1e-9)
+    value, g = specular_chroma_term(maps(ks), zero, w)
+    g = np.asarray(g).T
+    assert value > 0 and np.all(g[0] == 0.0)
+    lum_d, lum_s = kd.mean(1), ks.mean(1)
+    share = lum_d / (lum_d + lum_s + 1e-6)                 # held, as in the term
+
+    def value_np(ks_):
+        ls = np.log(ks_ + 1e-3)
+        d = ls - ls.mean(1, keepdims=True)
+        return 0.5 * np.mean(share * (d ** 2).sum(1))
+    assert value == pytest.approx(value_np(ks), rel=1e-5)
+    h = 1e-6
+    for p, c in [(1, 0), (5, 2), (17, 1), (39, 0)]:
+        e = np.zeros_like(ks)
+        e[p, c] = h
+        fd = (value_np(ks + e) - value_np(ks - e)) / (2 * h)
+        assert g[p, c] == pytest.approx(fd, rel=2e-3, abs=1e-7), (p, c)
+    dr.eval()

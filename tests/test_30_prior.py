@@ -347,3 +347,27 @@ def test18_train_prior_cli_refuses_bad_flags_before_any_work(tmp_path, capsys):
     assert main(base + ["--resume"]) == 2                            # nothing to resume
     assert "train_state" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test19_train_prior_cli_passes_loss_and_decoder_flags(tmp_path, capsys, monkeypatch):
+    """--specular-weight and --out-kernel reach the TrainConfig; --out-kernel with v1 is refused
+    before anything is written."""
+    import mi_svbrdf.prior.train as train
+    from mi_svbrdf.cli import main
+    out, log = tmp_path / "p.pt", tmp_path / "log"
+    base = ["train-prior", "--minutes", "0.01", "--out", str(out), "--log-dir", str(log), "--no-progress"]
+    assert main(base + ["--arch", "v1", "--out-kernel", "3"]) == 2
+    assert "--out-kernel" in capsys.readouterr().err
+    assert not out.exists() and not log.exists()
+    seen = {}
+
+    def fake(cfg):
+        seen["cfg"] = cfg
+        return {"steps": 0, "train_seconds": 0.0, "out": str(out),
+                "final_val": dict(diffuse_rmse=0, specular_rmse=0, roughness_rmse=0, normal_deg=0, chroma_ratio=1)}
+    monkeypatch.setattr(train, "train_prior", fake)
+    assert main(base + ["--out-kernel", "3", "--specular-weight", "3"]) == 0
+    cfg = seen["cfg"]
+    assert cfg.ae.arch == "v2" and cfg.ae.out_kernel == 3 and cfg.w_specular == 3.0
+    assert main(base + ["--arch", "v1"]) == 0
+    assert seen["cfg"].ae.out_kernel == 3 and seen["cfg"].w_specular == 1.5      # v1's own 3x3; the default weight

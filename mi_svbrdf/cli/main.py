@@ -147,6 +147,11 @@ def _cmd_train_prior(sub):
                    help="leave this component of the compositional generator out (repeatable)")
     number_arg(p, "--normal-weight", kind=float, lo=0, default=1.0,
                help="weight of the mean n_d angle (radians) in the loss (default 1)")
+    number_arg(p, "--specular-weight", kind=float, lo=0, default=1.5,
+               help="weight of the k_s L1 loss (default 1.5)")
+    p.add_argument("--out-kernel", type=int, choices=(1, 3), default=None,
+                   help="v2 only: size of the output convolution (default 1; 3 gives each 4x4 output "
+                        "block its neighbours' features, about 1.26x the decoder's cost)")
     p.add_argument("--arch", choices=("v1", "v2"), default="v2",
                    help="decoder layout: v2 (default; fast, no 1/2-resolution level) or v1 (the first "
                         "prior's: 32/64/128 channels with a 1/2-resolution level)")
@@ -162,6 +167,8 @@ def _cmd_train_prior(sub):
         from mi_svbrdf.prior.autoencoder import V2_CONFIG, AEConfig
         from mi_svbrdf.prior.train import TrainConfig, train_prior
         from mi_svbrdf.synth.materials import FAMILIES
+        if a.out_kernel is not None and a.arch != "v2":
+            raise ValueError("--out-kernel applies to --arch v2 (v1's output convolution is 3x3)")
         if a.exclude_component:
             from mi_svbrdf.synth.composed import COMPONENTS
             for c in a.exclude_component:
@@ -175,6 +182,7 @@ def _cmd_train_prior(sub):
         guard.make_dir(a.log_dir)
         if not (Path(a.log_dir) / guard.MARKER).is_file():
             guard.write_marker(a.log_dir, "train-prior")
+        ae = AEConfig() if a.arch == "v1" else AEConfig(**{**V2_CONFIG, "out_kernel": a.out_kernel or 1})
         fams = ()
         if a.exclude_family:
             if a.generator != "families":
@@ -185,7 +193,7 @@ def _cmd_train_prior(sub):
             fams = tuple(f for f in FAMILIES if f != a.exclude_family)
         cfg = TrainConfig(minutes=a.minutes, steps=a.steps, seed=a.seed, out=a.out, log_dir=a.log_dir, families=fams,
                           generator=a.generator, exclude_components=tuple(a.exclude_component),
-                          ae=AEConfig() if a.arch == "v1" else AEConfig(**V2_CONFIG), w_normal=a.normal_weight,
+                          ae=ae, w_normal=a.normal_weight, w_specular=a.specular_weight,
                           resume=a.resume, threads=a.threads, progress=not a.no_progress)
         s = train_prior(cfg)
         v = s["final_val"]

@@ -21,6 +21,9 @@ from .problem import FitProblem
 from .sharing import SharedSpecular, SharingConfig
 
 #: Parameters the shared basis' warm-up holds (:attr:`SharingConfig.warmup`).
+#: Offset inside the log of k_s in :func:`specular_chroma_term`.
+_CHROMA_EPS = 1e-3
+
 HELD_IN_WARMUP = ("detail_normal", "base_normal", "normal", "lights", "intensity")
 
 
@@ -33,6 +36,11 @@ class RefineConfig(StageConfig):
     sharing: SharingConfig = field(default_factory=SharingConfig)
     """k_s and α shared between the pixels of a material through a basis
     (:mod:`mi_svbrdf.fit.sharing`); ``sharing.materials = 0`` keeps them per pixel."""
+    specular_chroma: float = 0.0
+    """Weight of a grey-specular prior (:func:`specular_chroma_term`): the chroma of log k_s,
+    weighted per pixel by how dielectric it looks (k_d's share of the albedo), is added to the
+    loss, so that colour the frames cannot place goes into k_d, as for real dielectrics (and
+    glTF's metallic-roughness model), rather than into k_s. 0: off."""
 
 
 @dataclass
@@ -50,6 +58,30 @@ class ClassicConfig(RefineConfig):
     ``min_improvement`` (relative) over the window before."""
     min_improvement: float = 1e-3
     """Relative improvement below which the loss counts as stalled."""
+    specular_chroma: float = 0.0
+    """The baseline has no grey-specular prior (eq. 6)."""
+
+
+def specular_chroma_term(maps: SVBRDFMaps, g_specular, weight):
+    """The grey-specular prior of :attr:`RefineConfig.specular_chroma`: its value (a float)
+    and ``g_specular`` plus its gradient w.r.t. k_s.
+
+    ``weight · mean_p w(p) Σ_c (log k_s,c − mean_c log k_s)²`` with ``w = kd / (kd + ks)`` (the
+    luminances' ratio, held constant): dielectrics, whose specular reflectance is achromatic,
+    are pulled towards grey k_s; metals (k_d near 0) keep their coloured k_s."""
+    import drjit as dr
+    ks, kd = maps.specular, maps.diffuse
+    ls = dr.log(ks + _CHROMA_EPS)
+    d = ls - (ls[0] + ls[1] + ls[2]) / 3.0
+    lum_d, lum_s = (kd[0] + kd[1] + kd[2]) / 3.0, (ks[0] + ks[1] + ks[2]) / 3.0
+    w = dr.detach(lum_d / (lum_d + lum_s + 1e-6))
+    P = dr.width(w)
+    scale = weight * w * (2.0 / P)
+    value = dr.sum(weight * w * (d[0] * d[0] + d[1] * d[1] + d[2] * d[2])) / P
+    g = g_specular + type(g_specular)(scale * d[0] / (ks[0] + _CHROMA_EPS), scale * d[1] / (ks[1] + _CHROMA_EPS),
+                                      scale * d[2] / (ks[2] + _CHROMA_EPS))
+    dr.eval(g, value)
+    return float(value[0]), g
 
 
 def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_maps, cfg,
@@ -84,13 +116,20 @@ def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_
         wrt.update(specular="specular", roughness="roughness")
     light_mask = problem.light_grad_mask()
     warm = int(round(shared.cfg.warmup * cfg.iterations)) if shared is not None else 0
+    weight = getattr(cfg, "specular_chroma", 0.0)
+    chroma = dr.opaque(mi.Float, weight) if weight > 0 else None
     it = [start]                                  # the iteration the next step() runs
 
     def step():
         if shared is not None and (it[0] - start) % cfg.shadow_every == 0:
             shared.set_gate(own_lobe_coverage(r, make_maps(opt), np.asarray(lights_of()).T, vis,
                                               level=shared.cfg.gate_level))
-        loss, g = r.loss_grad(make_maps(opt), lights_of(), intensity_of(), target, vis, wrt=tuple(wrt))
+        maps_now = make_maps(opt)
+        loss, g = r.loss_grad(maps_now, lights_of(), intensity_of(), target, vis, wrt=tuple(wrt))
+        loss_value = float(loss[0])
+        if chroma is not None and "specular" in g:
+            penalty, g["specular"] = specular_chroma_term(maps_now, g["specular"], chroma)
+            loss_value += penalty
         if light_mask is not None and "lights" in g:
             g["lights"] = g["lights"] * light_mask     # fixed lights get no step
         if shared is not None:
@@ -100,7 +139,7 @@ def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_
             grads = {k: v for k, v in grads.items() if k not in HELD_IN_WARMUP}
         opt.step(grads=grads)
         it[0] += 1
-        return float(loss[0])
+        return loss_value
 
     def refresh_shadows():
         nonlocal vis

@@ -44,6 +44,26 @@ class SpecularSearchConfig:
     """A candidate's score is its mean loss over this many last iterations."""
     materials: int = 6
     """Basis materials of the probes' shared k_s and α (0: per pixel)."""
+    specular_chroma: float = 0.0
+    """The probes' grey-specular prior (:attr:`RefineConfig.specular_chroma`)."""
+    metal_regions: int = 8
+    """After the polish, the number of k-means regions (:attr:`metal_features`) of the start in
+    which the metal hypothesis is tried (0: none). Under lights near the camera a broad lobe looks like a
+    diffuse term, so a metal is easily fitted as a coloured diffuse albedo with a weak
+    specular: each region that looks dielectric gets its albedo moved into k_s (k_d to
+    ``metal_diffuse`` of itself), and the region keeps that start when a short refinement from
+    it ends below the same refinement from the unchanged start."""
+    metal_iterations: int = 300
+    """Refinement iterations of each metal trial (and of the reference it is compared with)."""
+    metal_diffuse: float = 0.05
+    """The fraction of k_d that a metal trial leaves in k_d."""
+    metal_features: tuple = (1.0, 0.0, 0.5)
+    """Weights of the k_d, α and k_s features of the metal trials' regions
+    (:func:`mi_svbrdf.fit.sharing.material_features`). Quick benchmark, Opt_2 (docs/accuracy.md
+    section 11): with (1, 0, 0.5) trials were kept on 00, 03 and 17, and diff fell from 0.026 /
+    0.081 / 0.111 to 0.022 / 0.041 / 0.096; (1, 0, 0) kept none on 17 and made 00 worse."""
+    metal_min_share: float = 0.03
+    """Regions smaller than this share of the object's pixels are not tried."""
     keep_normals: bool = True
     """The start the search returns carries its best probe's normals (composed into n_b, n_d
     flat), which moved with its maps, instead of the initializer's. On the quick benchmark
@@ -72,12 +92,16 @@ class SpecularSearchResult:
     """Mean k_s of :attr:`maps` over the object."""
     mean_roughness: float = 0.0
     """Mean α of :attr:`maps` over the object."""
+    metal: list = field(default_factory=list)
+    """``(share of the pixels, score of the trial, score of the reference, kept)`` of every
+    metal trial (:attr:`SpecularSearchConfig.metal_regions`)."""
 
     def summary(self) -> dict:
         """For summary.json."""
         return {"start_specular": self.specular, "start_roughness": self.roughness,
                 "mean_specular": round(self.mean_specular, 5), "mean_roughness": round(self.mean_roughness, 5),
-                "scores": [[k, a, round(s, 6)] for k, a, s in self.scores]}
+                "scores": [[k, a, round(s, 6)] for k, a, s in self.scores],
+                "metal": [[round(f, 4), round(t, 6), round(r, 6), bool(k)] for f, t, r, k in self.metal]}
 
 
 def search_specular(problem, maps, lights, intensity: float,
@@ -105,7 +129,7 @@ def search_specular(problem, maps, lights, intensity: float,
         raise ValueError(f"SpecularSearchConfig.polish: expected iterations >= 0, got {cfg.polish}")
     P = problem.renderer.P
     rc = RefineConfig(iterations=cfg.iterations, lr=cfg.lr, optimize_lights=cfg.optimize_lights and not known_lights,
-                      sharing=SharingConfig(materials=cfg.materials))
+                      sharing=SharingConfig(materials=cfg.materials), specular_chroma=cfg.specular_chroma)
     scores, best = [], None
     for ks in cfg.specular:
         for a in cfg.roughness:
@@ -125,8 +149,55 @@ def search_specular(problem, maps, lights, intensity: float,
     if cfg.polish > 0:                            # the best probe goes on alone, from where it ended
         m = refine(problem, composed(m), best_lights, replace(rc, iterations=cfg.polish), progress=False,
                    intensity=intensity)[0]
+    metal = []
+    if cfg.metal_regions > 0:
+        m, metal = _metal_trials(problem, composed(m), best_lights, rc, cfg, intensity)
     m = composed(m) if cfg.keep_normals else \
         SVBRDFMaps(m.diffuse, m.specular, m.roughness, maps.detail_normal, maps.base_normal)
-    return SpecularSearchResult(specular=ks, roughness=a, scores=scores, maps=m,
+    return SpecularSearchResult(specular=ks, roughness=a, scores=scores, maps=m, metal=metal,
                                 mean_specular=float(np.mean(np.asarray(m.specular))),
                                 mean_roughness=float(np.mean(np.asarray(m.roughness))))
+
+
+#: A region whose mean k_d is below this is a metal already: no metal trial.
+METAL_DIFFUSE_MIN = 0.03
+
+
+def _metal_trials(problem, m, lights, rc, cfg: SpecularSearchConfig, intensity) -> tuple:
+    """The metal hypothesis per region of ``m`` (:attr:`SpecularSearchConfig.metal_regions`):
+    (the maps with every accepted region converted, the trials' records)."""
+    import mitsuba as mi
+    from ..render import SVBRDFMaps
+    from .refine import refine
+    from .sharing import kmeans, material_features
+    kd, ks, al = np.asarray(m.diffuse).T, np.asarray(m.specular).T, np.asarray(m.roughness)
+    _, labels = kmeans(material_features(kd, ks, al, cfg.metal_features), cfg.metal_regions, seed=0)
+    trial_cfg = replace(rc, iterations=cfg.metal_iterations)
+
+    def score(start):
+        rec = refine(problem, start, lights, trial_cfg, progress=False, intensity=intensity)[3]
+        return float(np.mean(rec.losses[-max(1, min(cfg.score_last, len(rec.losses))):]))
+
+    def converted(sel):
+        kd2, ks2 = kd.copy(), ks.copy()
+        ks2[sel] = np.minimum(ks[sel] + (1.0 - cfg.metal_diffuse) * kd[sel], 0.95)
+        kd2[sel] = cfg.metal_diffuse * kd[sel]
+        return kd2, ks2
+
+    def with_maps(kd2, ks2):
+        return SVBRDFMaps(mi.Color3f(np.ascontiguousarray(kd2.T)), mi.Color3f(np.ascontiguousarray(ks2.T)),
+                          m.roughness, m.detail_normal, m.base_normal)
+    reference, trials, accepted = None, [], np.zeros(len(labels), bool)
+    for j in range(int(labels.max()) + 1):
+        sel = labels == j
+        share = float(sel.mean())
+        if share < cfg.metal_min_share or kd[sel].mean() < METAL_DIFFUSE_MIN:    # small, or already metal
+            continue
+        if reference is None:
+            reference = score(m)
+        t = score(with_maps(*converted(sel)))
+        trials.append((share, t, reference, t < reference))
+        accepted |= sel if t < reference else False
+    if not accepted.any():
+        return m, trials
+    return with_maps(*converted(accepted)), trials
