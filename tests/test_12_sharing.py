@@ -376,6 +376,10 @@ def test12_metal_trials_move_a_diffuse_looking_metal_into_k_s():
     for k in ("diffuse", "specular"):
         assert np.abs(out[4][1][k][diel] - out[0][1][k][diel]).mean() < 0.01, k
     assert out[4][0].summary()["metal"] and len(out[4][0].summary()["metal"][0]) == 4
+    for bad in (dict(metal_regions=-1), dict(metal_iterations=0), dict(metal_diffuse=1.0)):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            search_specular(problem, start, lights, 5.0, replace(replace(cfg, metal_regions=4), **bad),
+                            known_lights=True)
 
 
 def test13_grey_specular_prior_gradient_matches_central_differences(rng):

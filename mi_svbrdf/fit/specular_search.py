@@ -52,7 +52,8 @@ class SpecularSearchConfig:
     diffuse term, so a metal is easily fitted as a coloured diffuse albedo with a weak
     specular: each region that looks dielectric gets its albedo moved into k_s (k_d to
     ``metal_diffuse`` of itself), and the region keeps that start when a short refinement from
-    it ends below the same refinement from the unchanged start."""
+    it ends below the same refinement from the unchanged start. When several regions pass,
+    their union is tried too and kept only if it ends below the best single region."""
     metal_iterations: int = 300
     """Refinement iterations of each metal trial (and of the reference it is compared with)."""
     metal_diffuse: float = 0.05
@@ -94,7 +95,8 @@ class SpecularSearchResult:
     """Mean α of :attr:`maps` over the object."""
     metal: list = field(default_factory=list)
     """``(share of the pixels, score of the trial, score of the reference, kept)`` of every
-    metal trial (:attr:`SpecularSearchConfig.metal_regions`)."""
+    metal trial (:attr:`SpecularSearchConfig.metal_regions`); when several regions passed, the
+    last entry is their union, whose reference is the best single region's score."""
 
     def summary(self) -> dict:
         """For summary.json."""
@@ -127,6 +129,11 @@ def search_specular(problem, maps, lights, intensity: float,
         raise ValueError("SpecularSearchConfig: specular and roughness need at least one candidate each")
     if cfg.polish < 0:
         raise ValueError(f"SpecularSearchConfig.polish: expected iterations >= 0, got {cfg.polish}")
+    if cfg.metal_regions < 0 or (cfg.metal_regions > 0 and cfg.metal_iterations < 1):
+        raise ValueError(f"SpecularSearchConfig.metal_regions / metal_iterations: expected regions >= 0 and, "
+                         f"with regions, iterations >= 1; got {cfg.metal_regions} / {cfg.metal_iterations}")
+    if not 0.0 <= cfg.metal_diffuse < 1.0:
+        raise ValueError(f"SpecularSearchConfig.metal_diffuse: expected a fraction in [0, 1), got {cfg.metal_diffuse}")
     P = problem.renderer.P
     rc = RefineConfig(iterations=cfg.iterations, lr=cfg.lr, optimize_lights=cfg.optimize_lights and not known_lights,
                       sharing=SharingConfig(materials=cfg.materials), specular_chroma=cfg.specular_chroma)
@@ -187,7 +194,7 @@ def _metal_trials(problem, m, lights, rc, cfg: SpecularSearchConfig, intensity) 
     def with_maps(kd2, ks2):
         return SVBRDFMaps(mi.Color3f(np.ascontiguousarray(kd2.T)), mi.Color3f(np.ascontiguousarray(ks2.T)),
                           m.roughness, m.detail_normal, m.base_normal)
-    reference, trials, accepted = None, [], np.zeros(len(labels), bool)
+    reference, trials, kept = None, [], []
     for j in range(int(labels.max()) + 1):
         sel = labels == j
         share = float(sel.mean())
@@ -197,7 +204,17 @@ def _metal_trials(problem, m, lights, rc, cfg: SpecularSearchConfig, intensity) 
             reference = score(m)
         t = score(with_maps(*converted(sel)))
         trials.append((share, t, reference, t < reference))
-        accepted |= sel if t < reference else False
-    if not accepted.any():
+        if t < reference:
+            kept.append((t, j))
+    if not kept:
         return m, trials
-    return with_maps(*converted(accepted)), trials
+    best_t, best_j = min(kept)
+    chosen = labels == best_j
+    if len(kept) > 1:
+        # the regions were tried one at a time: their union must beat the best of them
+        union = np.isin(labels, [j for _, j in kept])
+        t = score(with_maps(*converted(union)))
+        trials.append((float(union.mean()), t, best_t, t < best_t))
+        if t < best_t:
+            chosen = union
+    return with_maps(*converted(chosen)), trials
