@@ -46,9 +46,11 @@ class SpecularSearchConfig:
     """Basis materials of the probes' shared k_s and α (0: per pixel)."""
     specular_chroma: float = 0.0
     """The probes' grey-specular prior (:attr:`RefineConfig.specular_chroma`)."""
-    metal_regions: int = 8
+    metal_regions: int = 0
     """After the polish, the number of k-means regions (:attr:`metal_features`) of the start in
-    which the metal hypothesis is tried (0: none). Under lights near the camera a broad lobe looks like a
+    which the metal hypothesis is tried (0, the default: none; docs/accuracy.md section 11
+    measured 8: diff better in every row of the quick Table 1, roughness and lights worse, so it
+    is not on by default). Under lights near the camera a broad lobe looks like a
     diffuse term, so a metal is easily fitted as a coloured diffuse albedo with a weak
     specular: each region that looks dielectric gets its albedo moved into k_s (k_d to
     ``metal_diffuse`` of itself), and the region keeps that start when a short refinement from
@@ -60,9 +62,10 @@ class SpecularSearchConfig:
     """The fraction of k_d that a metal trial leaves in k_d."""
     metal_features: tuple = (1.0, 0.0, 0.5)
     """Weights of the k_d, α and k_s features of the metal trials' regions
-    (:func:`mi_svbrdf.fit.sharing.material_features`). Quick benchmark, Opt_2 (docs/accuracy.md
-    section 11): with (1, 0, 0.5) trials were kept on 00, 03 and 17, and diff fell from 0.026 /
-    0.081 / 0.111 to 0.022 / 0.041 / 0.096; (1, 0, 0) kept none on 17 and made 00 worse."""
+    (:func:`mi_svbrdf.fit.sharing.material_features`). Quick benchmark, Opt_2, a driver
+    (docs/accuracy.md section 11): with (1, 0, 0.5) trials were kept on 00, 03 and 17, and diff
+    fell from 0.026 / 0.081 / 0.111 to 0.022 / 0.041 / 0.096; (1, 0, 0) kept none on 17 and made
+    00 worse."""
     metal_min_share: float = 0.03
     """Regions smaller than this share of the object's pixels are not tried."""
     keep_normals: bool = True
