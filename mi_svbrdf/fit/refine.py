@@ -20,10 +20,10 @@ from .confidence import own_lobe_coverage
 from .problem import FitProblem
 from .sharing import SharedSpecular, SharingConfig
 
-#: Parameters the shared basis' warm-up holds (:attr:`SharingConfig.warmup`).
 #: Offset inside the log of k_s in :func:`specular_chroma_term`.
 _CHROMA_EPS = 1e-3
 
+#: Parameters the shared basis' warm-up holds (:attr:`SharingConfig.warmup`).
 HELD_IN_WARMUP = ("detail_normal", "base_normal", "normal", "lights", "intensity")
 
 
@@ -126,10 +126,9 @@ def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_
                                               level=shared.cfg.gate_level))
         maps_now = make_maps(opt)
         loss, g = r.loss_grad(maps_now, lights_of(), intensity_of(), target, vis, wrt=tuple(wrt))
-        loss_value = float(loss[0])
+        penalty = 0.0
         if chroma is not None and "specular" in g:
             penalty, g["specular"] = specular_chroma_term(maps_now, g["specular"], chroma)
-            loss_value += penalty
         if light_mask is not None and "lights" in g:
             g["lights"] = g["lights"] * light_mask     # fixed lights get no step
         if shared is not None:
@@ -139,7 +138,7 @@ def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_
             grads = {k: v for k, v in grads.items() if k not in HELD_IN_WARMUP}
         opt.step(grads=grads)
         it[0] += 1
-        return loss_value
+        return float(loss[0]) + penalty
 
     def refresh_shadows():
         nonlocal vis
