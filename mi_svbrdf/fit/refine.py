@@ -116,8 +116,7 @@ def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_
         wrt.update(specular="specular", roughness="roughness")
     light_mask = problem.light_grad_mask()
     warm = int(round(shared.cfg.warmup * cfg.iterations)) if shared is not None else 0
-    weight = getattr(cfg, "specular_chroma", 0.0)
-    chroma = dr.opaque(mi.Float, weight) if weight > 0 else None
+    chroma = dr.opaque(mi.Float, cfg.specular_chroma) if cfg.specular_chroma > 0 else None
     it = [start]                                  # the iteration the next step() runs
 
     def step():

@@ -146,8 +146,7 @@ def search_specular(problem, maps, lights, intensity: float,
             cand = SVBRDFMaps(maps.diffuse, mi.Color3f(np.full((3, P), ks, np.float32)),
                               mi.Float(np.full(P, a, np.float32)), maps.detail_normal, maps.base_normal)
             out, out_lights, _, rec = refine(problem, cand, lights, rc, progress=False, intensity=intensity)
-            tail = rec.losses[-max(1, min(cfg.score_last, len(rec.losses))):]
-            scores.append((float(ks), float(a), float(np.mean(tail))))
+            scores.append((float(ks), float(a), _score(rec.losses, cfg.score_last)))
             if best is None or scores[-1][2] < best[0][2]:
                 best = (scores[-1], out, out_lights)
     (ks, a, _), m, best_lights = best
@@ -169,6 +168,12 @@ def search_specular(problem, maps, lights, intensity: float,
                                 mean_roughness=float(np.mean(np.asarray(m.roughness))))
 
 
+def _score(losses: list, last: int) -> float:
+    """A short refinement's score: its mean loss over the ``last`` iterations
+    (:attr:`SpecularSearchConfig.score_last`)."""
+    return float(np.mean(losses[-max(1, min(last, len(losses))):]))
+
+
 #: A region whose mean k_d is below this is a metal already: no metal trial.
 METAL_DIFFUSE_MIN = 0.03
 
@@ -185,8 +190,8 @@ def _metal_trials(problem, m, lights, rc, cfg: SpecularSearchConfig, intensity) 
     trial_cfg = replace(rc, iterations=cfg.metal_iterations)
 
     def score(start):
-        rec = refine(problem, start, lights, trial_cfg, progress=False, intensity=intensity)[3]
-        return float(np.mean(rec.losses[-max(1, min(cfg.score_last, len(rec.losses))):]))
+        return _score(refine(problem, start, lights, trial_cfg, progress=False, intensity=intensity)[3].losses,
+                      cfg.score_last)
 
     def converted(sel):
         kd2, ks2 = kd.copy(), ks.copy()
