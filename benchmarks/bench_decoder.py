@@ -6,7 +6,8 @@ network of the given layout (speed does not depend on the weights).
 
 Rows: the first prior's decoder (v1); v1 with depthwise-separable residual convolutions; the
 v2 layouts (no level at 1/2, 4x4 sub-pixel output, object pixels gathered without forming the
-full maps) at several widths; v2 under ``torch.compile`` and under bf16 autocast. "object
+full maps) at several widths; v2 with a level at 1/2 (``widths[0] > 0``, 2x2 sub-pixel output) at
+16, 24 and 32 channels; v2 under ``torch.compile`` and under bf16 autocast. "object
 pixels" decodes the 45% of pixels a typical scan covers (as the latent stage does); "full maps"
 decodes every pixel.
 """
@@ -79,6 +80,9 @@ def main(argv=None):
         "v2, 3x3 out": ({**v2, "out_kernel": 3}, None),
         "v2, 64/128": ({**v2, "widths": (0, 64, 128)}, None),
         "v2, 32/96": ({**v2, "widths": (0, 32, 96)}, None),
+        "v2 + 1/2 level (16 ch, 2x2 out)": ({**v2, "widths": (16, 48, 96)}, None),
+        "v2 + 1/2 level (24 ch, 2x2 out)": ({**v2, "widths": (24, 48, 96)}, None),
+        "v2 + 1/2 level (32 ch, 2x2 out)": ({**v2, "widths": (32, 48, 96)}, None),
     }
     out = {"rows": {}, "threads": a.threads, "machine": common.machine(), "date": common.today()}
     for name, (cfg, tf) in rows.items():

@@ -3,7 +3,11 @@ decode z (torch) → bridge → deferred render + loss (Dr.Jit) → backward →
 lights. Also reports the decoder's share. ``--json`` prints one object (key ``latent_iter_ms``);
 ``--write`` updates BENCHMARKS.md.
 
-    .venv/bin/python benchmarks/bench_latent.py [--json] [--write] [--prior FILE]
+    .venv/bin/python benchmarks/bench_latent.py [--json] [--write] [--prior FILE] [--res 256]
+        [--torch-threads N]
+
+``--res 128`` times the resolution the quick protocol fits at; ``--torch-threads`` sets torch's
+threads apart from Dr.Jit's (``--threads``), as ``LatentConfig.threads`` does in a fit.
 """
 from __future__ import annotations
 
@@ -21,9 +25,9 @@ import numpy as np
 import common  # noqa: E402
 
 
-def latent_setup(prior=None):
+def latent_setup(prior=None, res=256):
     """The latent-stage problem both this bench and ``bench_bridge`` time: the scene of
-    ``bench_render.scene_setup`` at 256² with 25 lights, its target, per-light visibility, the
+    ``bench_render.scene_setup`` at ``res``² (default 256²) with 25 lights, its target, per-light visibility, the
     prior, and the leaves of one iteration (z encoded from the constant start maps, n_b, lights
     off by 0.05, intensity) with the gather rows of the object pixels (as the latent stage has)."""
     import torch
@@ -33,7 +37,7 @@ def latent_setup(prior=None):
     from mi_svbrdf.prior.autoencoder import load_prior
     from mi_svbrdf.prior.bridge import VisibilityHolder
     from mi_svbrdf.render import DeferredRenderer
-    cam, mesh, scene, gb, maps, lights, (kd, ks, al) = scene_setup()
+    cam, mesh, scene, gb, maps, lights, (kd, ks, al) = scene_setup(res)
     model = load_prior(prior)
     r = DeferredRenderer(scene, gb)
     target = r.make_target(np.clip(r.render_images(maps, lights, 8.0), 0, 1))
@@ -54,12 +58,21 @@ def main(argv=None):
     ap.add_argument("--iters", type=int, default=20)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--prior", default=None)
+    ap.add_argument("--res", type=int, default=256, help="image side (a multiple of 8; default 256)")
+    ap.add_argument("--torch-threads", type=int, default=0, help="torch threads (0: as --threads)")
     a = ap.parse_args(argv)
+    if a.res < 8 or a.res % 8:
+        ap.error(f"--res must be a positive multiple of 8, got {a.res}")
+    if a.write and (a.res != 256 or a.torch_threads):
+        ap.error("--write records the default run only (256², torch threads as --threads)")
     common.setup(a.threads)
+    if a.torch_threads:
+        import torch
+        torch.set_num_threads(a.torch_threads)
     import drjit as dr
     import torch
     from mi_svbrdf.prior.bridge import make_render_loss
-    ls = latent_setup(a.prior)
+    ls = latent_setup(a.prior, a.res)
     model, gb, z, nb, L, I, rows = ls.model, ls.gb, ls.z, ls.nb, ls.L, ls.I, ls.rows
     f = make_render_loss(ls.renderer, ls.target, ls.vis)
     opt = torch.optim.Adam([z, nb, L], lr=1e-3, betas=(0.5, 0.999))
@@ -90,7 +103,8 @@ def main(argv=None):
            "decoder": model.config.arch,
            "first_iter_s": total[0], "peak_rss_mb": common.peak_rss_mb(),
            "machine": common.machine(), "load_average": common.load_average(), "date": common.today(),
-           "threads": a.threads, "pixels": gb.count}
+           "threads": a.threads, "torch_threads": a.torch_threads or a.threads, "res": a.res,
+           "pixels": gb.count}
     if a.json:
         print(json.dumps(res))
     else:

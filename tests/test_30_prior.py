@@ -181,8 +181,8 @@ def test10_train_smoke(tmp_path):
         load_prior(tmp_path / "bad.pt")
 
 
-@pytest.mark.parametrize("arch", ["v1", "v2"])
-def test11_pca_initialisation_is_the_linear_code(arch):
+@pytest.mark.parametrize("arch,w2", [("v1", 8), ("v2", 0), ("v2", 8)], ids=["v1", "v2", "v2-half"])
+def test11_pca_initialisation_is_the_linear_code(arch, w2):
     """After init_linear_from_pca the model is exactly the raw-space PCA code (both decoders:
     v2 lays the patch out differently, so this checks its permutation)."""
     from mi_svbrdf.prior.autoencoder import inverse_activate
@@ -190,7 +190,7 @@ def test11_pca_initialisation_is_the_linear_code(arch):
     maps = torch.cat([material_to_tensor(generate_material(s, 32)) for s in range(3)])
     raw = inverse_activate(maps)
     pca = PCABaseline.fit(raw, 8)
-    model = SVBRDFAutoencoder(AEConfig(latent_channels=8, widths=(8, 8, 8), arch=arch))
+    model = SVBRDFAutoencoder(AEConfig(latent_channels=8, widths=(w2, 8, 8), arch=arch))
     model.init_linear_from_pca(pca.mean, pca.basis)
     with torch.no_grad():
         got = model(maps)
@@ -203,9 +203,11 @@ def test11_pca_initialisation_is_the_linear_code(arch):
 
 
 V2_TINY = AEConfig(latent_channels=3, widths=(0, 4, 8), blocks=1, arch="v2", out_kernel=1)
+#: v2 with a level at 1/2 (2x2 sub-pixel output).
+V2_HALF_TINY = AEConfig(latent_channels=3, widths=(4, 4, 8), blocks=1, arch="v2", out_kernel=1)
 
 
-@pytest.mark.parametrize("cfg", [TINY, V2_TINY], ids=["v1", "v2"])
+@pytest.mark.parametrize("cfg", [TINY, V2_TINY, V2_HALF_TINY], ids=["v1", "v2", "v2-half"])
 def test12_decode_rows_equals_full_decode(cfg):
     """decode_rows (what the latent stage runs) gives the full decode's pixels, values and
     gradients, for random pixels of a non-square latent."""
@@ -228,9 +230,10 @@ def test12_decode_rows_equals_full_decode(cfg):
         model.decode_rows(torch.zeros(2, cfg.latent_channels, 1, 1), model.pixel_rows([0], 8))
 
 
-def test13_v2_gradcheck_and_reach():
+@pytest.mark.parametrize("cfg", [V2_TINY, V2_HALF_TINY], ids=["v2", "v2-half"])
+def test13_v2_gradcheck_and_reach(cfg):
     torch.manual_seed(5)
-    model = SVBRDFAutoencoder(V2_TINY).double()
+    model = SVBRDFAutoencoder(cfg).double()
     z = torch.randn(1, 3, 2, 1, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(model.decode, (z,), eps=1e-6, atol=1e-6, rtol=1e-4)
     # the reach is exact: a pixel does not change when latent cells beyond it change
@@ -350,14 +353,16 @@ def test18_train_prior_cli_refuses_bad_flags_before_any_work(tmp_path, capsys):
 
 
 def test19_train_prior_cli_passes_loss_and_decoder_flags(tmp_path, capsys, monkeypatch):
-    """--specular-weight and --out-kernel reach the TrainConfig; --out-kernel with v1 is refused
-    before anything is written."""
+    """--specular-weight, --out-kernel and --half-width reach the TrainConfig; --out-kernel or
+    --half-width with v1 is refused before anything is written."""
     import mi_svbrdf.prior.train as train
     from mi_svbrdf.cli import main
     out, log = tmp_path / "p.pt", tmp_path / "log"
     base = ["train-prior", "--minutes", "0.01", "--out", str(out), "--log-dir", str(log), "--no-progress"]
     assert main(base + ["--arch", "v1", "--out-kernel", "3"]) == 2
     assert "--out-kernel" in capsys.readouterr().err
+    assert main(base + ["--arch", "v1", "--half-width", "16"]) == 2
+    assert "--half-width" in capsys.readouterr().err
     assert not out.exists() and not log.exists()
     seen = {}
 
@@ -369,5 +374,8 @@ def test19_train_prior_cli_passes_loss_and_decoder_flags(tmp_path, capsys, monke
     assert main(base + ["--out-kernel", "3", "--specular-weight", "3"]) == 0
     cfg = seen["cfg"]
     assert cfg.ae.arch == "v2" and cfg.ae.out_kernel == 3 and cfg.w_specular == 3.0
+    assert cfg.ae.widths == (0, 48, 96) and cfg.ae.sub_pixels == 4
+    assert main(base + ["--half-width", "16"]) == 0
+    assert seen["cfg"].ae.widths == (16, 48, 96) and seen["cfg"].ae.sub_pixels == 2
     assert main(base + ["--arch", "v1"]) == 0
     assert seen["cfg"].ae.out_kernel == 3 and seen["cfg"].w_specular == 1.5      # v1's own 3x3; the default weight

@@ -152,6 +152,9 @@ def _cmd_train_prior(sub):
     p.add_argument("--out-kernel", type=int, choices=(1, 3), default=None,
                    help="v2 only: size of the output convolution (default 1; 3 gives each 4x4 output "
                         "block its neighbours' features, about 1.26x the decoder's cost)")
+    number_arg(p, "--half-width", lo=0, default=0,
+               help="v2 only: channels of a decoder level at 1/2 resolution (default 0: none, the "
+                    "shipped v2; 16 costs about 1.2x the decoder's time, bench_decoder.py)")
     p.add_argument("--arch", choices=("v1", "v2"), default="v2",
                    help="decoder layout: v2 (default; fast, no 1/2-resolution level) or v1 (the first "
                         "prior's: 32/64/128 channels with a 1/2-resolution level)")
@@ -169,6 +172,8 @@ def _cmd_train_prior(sub):
         from mi_svbrdf.synth.materials import FAMILIES
         if a.out_kernel is not None and a.arch != "v2":
             raise ValueError("--out-kernel applies to --arch v2 (v1's output convolution is 3x3)")
+        if a.half_width and a.arch != "v2":
+            raise ValueError("--half-width applies to --arch v2 (v1 always has its 32-channel 1/2 level)")
         if a.exclude_component:
             from mi_svbrdf.synth.composed import COMPONENTS
             for c in a.exclude_component:
@@ -182,7 +187,8 @@ def _cmd_train_prior(sub):
         guard.make_dir(a.log_dir)
         if not (Path(a.log_dir) / guard.MARKER).is_file():
             guard.write_marker(a.log_dir, "train-prior")
-        ae = AEConfig() if a.arch == "v1" else AEConfig(**{**V2_CONFIG, "out_kernel": a.out_kernel or 1})
+        ae = AEConfig() if a.arch == "v1" else AEConfig(**{**V2_CONFIG, "out_kernel": a.out_kernel or 1,
+                                                            "widths": (a.half_width,) + V2_CONFIG["widths"][1:]})
         fams = ()
         if a.exclude_family:
             if a.generator != "families":

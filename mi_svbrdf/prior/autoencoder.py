@@ -55,7 +55,9 @@ class AEConfig:
     depth-to-space to full resolution (the first shipped prior). ``"v2"``: levels at 1/8 and 1/4
     only; the last conv emits a 4x4 block of raw maps per 1/4 cell, and the linear patch code is
     added in the same layout, so no tensor at or near full resolution is ever formed when only
-    some pixels are needed (:meth:`SVBRDFAutoencoder.decode_rows`). ``widths[0]`` is unused."""
+    some pixels are needed (:meth:`SVBRDFAutoencoder.decode_rows`). With ``widths[0] > 0`` v2
+    also has a level at 1/2 (``widths[0]`` channels) and emits 2x2 blocks per 1/2 cell;
+    ``widths[0] = 0`` (the shipped v2) has none."""
     decoder_blocks8: int = -1
     """Residual blocks at 1/8 in the decoder (-1: ``blocks``). Cheap: the 1/8 level has 1/16 of the
     pixels of the 1/2 level."""
@@ -74,6 +76,12 @@ class AEConfig:
                              f"needed, got {self.latent_channels}, {self.blocks}, {self.decoder_blocks8}")
         if self.out_kernel not in (1, 3):
             raise ValueError(f"AEConfig.out_kernel must be 1 or 3, got {self.out_kernel}")
+
+    @property
+    def sub_pixels(self) -> int:
+        """v2: the side of the block of output pixels each cell of the decoder's last conv emits
+        (4 at 1/4 resolution; 2 when ``widths[0] > 0`` adds a level at 1/2)."""
+        return 2 if self.widths[0] else 4
 
     @property
     def blocks8(self) -> int:
@@ -200,11 +208,15 @@ class SVBRDFAutoencoder(nn.Module):
                 nn.PixelShuffle(2))
             self.dec_lin = nn.Sequential(nn.Conv2d(c, 64 * n, 1), nn.PixelShuffle(8))
         else:
-            # ends at 1/4 with 16 * n channels laid out (i, j, channel) for the 4x4 sub-pixels
+            # ends at 1/4 (or, with a 1/2 level, at 1/2) with sub² * n channels laid out
+            # (i, j, channel) for the sub x sub sub-pixels of each cell
+            sub, k = config.sub_pixels, config.out_kernel
+            half = ([nn.SiLU(), nn.Conv2d(w4, 4 * w2, 1), nn.PixelShuffle(2), _level(w2, b)]
+                    if w2 else [])
             self.dec = nn.Sequential(
                 nn.Conv2d(c, w8, 3, padding=1), _level(w8, config.blocks8),
-                nn.SiLU(), nn.Conv2d(w8, 4 * w4, 1), nn.PixelShuffle(2), _level(w4, b),
-                nn.SiLU(), nn.Conv2d(w4, 16 * n, config.out_kernel, padding=config.out_kernel // 2))
+                nn.SiLU(), nn.Conv2d(w8, 4 * w4, 1), nn.PixelShuffle(2), _level(w4, b), *half,
+                nn.SiLU(), nn.Conv2d(w2 or w4, sub * sub * n, k, padding=k // 2))
             # per 1/8 cell its 8x8 patch, laid out (row, col, channel)
             self.dec_lin = nn.Sequential(nn.Conv2d(c, 64 * n, 1))
         self.to(memory_format=torch.channels_last)
@@ -245,14 +257,15 @@ class SVBRDFAutoencoder(nn.Module):
 
     def _raw_parts(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """v2: the two addends of the raw maps, as views of channels-last storage with the 10
-        raw channels innermost: the convolutional part ``(B, 2h, 2w, 4, 4, 10)`` (each 1/4 cell
-        and its 4x4 sub-pixels) and the linear patch code ``(B, h, w, 8, 8, 10)``."""
+        raw channels innermost: the convolutional part ``(B, 8h/s, 8w/s, s, s, 10)`` (each cell
+        of the last conv and its s x s sub-pixels, s = :attr:`AEConfig.sub_pixels`) and the
+        linear patch code ``(B, h, w, 8, 8, 10)``."""
         self._check(z, self.config.latent_channels, "decode", 1)
         z = z.contiguous(memory_format=torch.channels_last)
-        conv, lin = self.dec(z), self.dec_lin(z)          # (B, 160, 2h, 2w), (B, 640, h, w)
+        conv, lin = self.dec(z), self.dec_lin(z)          # (B, s²·10, 8h/s, 8w/s), (B, 640, h, w)
         B, _, h, w = lin.shape
-        n = N_MAP_CHANNELS
-        return (conv.permute(0, 2, 3, 1).reshape(B, 2 * h, 2 * w, 4, 4, n),
+        n, s = N_MAP_CHANNELS, self.config.sub_pixels
+        return (conv.permute(0, 2, 3, 1).reshape(B, 8 * h // s, 8 * w // s, s, s, n),
                 lin.permute(0, 2, 3, 1).reshape(B, h, w, 8, 8, n))
 
     def decode_raw(self, z: torch.Tensor) -> torch.Tensor:
@@ -276,7 +289,8 @@ class SVBRDFAutoencoder(nn.Module):
         if width % 8:
             raise ValueError(f"pixel_rows: width must be a multiple of 8, got {width}")
         y, x = idx // width, idx % width
-        return (((y // 4) * (width // 4) + x // 4) * 16 + (y % 4) * 4 + x % 4,
+        s = self.config.sub_pixels
+        return (((y // s) * (width // s) + x // s) * (s * s) + (y % s) * s + x % s,
                 ((y // 8) * (width // 8) + x // 8) * 64 + (y % 8) * 8 + x % 8)
 
     def decode_rows(self, z: torch.Tensor, rows: tuple[torch.Tensor, ...]) -> torch.Tensor:
