@@ -319,15 +319,17 @@ def test16_resumed_training_equals_an_uninterrupted_run(tmp_path, monkeypatch):
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
-def test17_shipped_v2_weights_are_trained():
-    """The v2 weights load as the v2 decoder and reconstruct held-out materials of the training
-    mix far better than an untrained network and than the trivial baseline (measured at these 4
-    materials, 128²: k_d 0.051, k_s 0.028, α 0.073, n_d 7.7°; untrained 0.37, 0.27, 0.36, 37.6°;
-    trivial 0.126, 0.049, 0.168, 12.1°)."""
-    from mi_svbrdf.prior.autoencoder import V2_WEIGHTS
+@pytest.mark.parametrize("which", ["V2_WEIGHTS", "V2_MIX_WEIGHTS"])
+def test17_shipped_v2_weights_are_trained(which):
+    """Both v2 weights load as the v2 decoder and reconstruct held-out materials of the
+    compositional mix (which ``prior_v2.pt`` never saw) far better than an untrained network and
+    than the trivial baseline. Measured at these 4 materials, 128²: ``prior_v2.pt`` k_d 0.050,
+    k_s 0.022, α 0.067, n_d 6.8°; ``prior_v2_mix.pt`` 0.051, 0.028, 0.073, 7.7°; untrained 0.37,
+    0.27, 0.36, 37.6°; trivial 0.126, 0.049, 0.168, 12.1°."""
+    import mi_svbrdf.prior.autoencoder as ae
     from mi_svbrdf.prior.evaluate import trivial_baseline
     from mi_svbrdf.synth.composed import generate_training_material
-    model = load_prior(V2_WEIGHTS)
+    model = load_prior(getattr(ae, which))
     assert model.config.arch == "v2"
     t = torch.cat([material_to_tensor(generate_training_material(123_456 + i, 128)) for i in range(4)])
     with torch.no_grad():
