@@ -115,6 +115,13 @@ def _level(c: int, blocks: int):
     return nn.Sequential(*[_ResBlock(c) for _ in range(blocks)])
 
 
+def _up(cin: int, cout: int, blocks: int) -> list:
+    """One decoder step up: SiLU, a 1x1 conv to 4 * ``cout``, a 2x depth-to-space, and the new
+    level's residual blocks (a list, spliced into the decoder's Sequential so that its module
+    indices, and the shipped checkpoints' keys, stay as they were)."""
+    return [nn.SiLU(), nn.Conv2d(cin, 4 * cout, 1), nn.PixelShuffle(2), _level(cout, blocks)]
+
+
 def normalize_input(maps: torch.Tensor) -> torch.Tensor:
     """Map a valid maps tensor to roughly zero-mean, unit-scale encoder features (10 channels):
     normal slopes (x/z, y/z), n_d z, albedos, log-alpha."""
@@ -205,8 +212,7 @@ class SVBRDFAutoencoder(nn.Module):
         if config.arch == "v1":
             self.dec = nn.Sequential(
                 nn.Conv2d(c, w8, 3, padding=1), _level(w8, config.blocks8),
-                nn.SiLU(), nn.Conv2d(w8, 4 * w4, 1), nn.PixelShuffle(2), _level(w4, b),
-                nn.SiLU(), nn.Conv2d(w4, 4 * w2, 1), nn.PixelShuffle(2), _level(w2, b),
+                *_up(w8, w4, b), *_up(w4, w2, b),
                 nn.SiLU(), nn.Conv2d(w2, 4 * n, config.out_kernel, padding=config.out_kernel // 2),
                 nn.PixelShuffle(2))
             self.dec_lin = nn.Sequential(nn.Conv2d(c, 64 * n, 1), nn.PixelShuffle(8))
@@ -214,11 +220,9 @@ class SVBRDFAutoencoder(nn.Module):
             # ends at 1/4 (or, with a 1/2 level, at 1/2) with sub² * n channels laid out
             # (i, j, channel) for the sub x sub sub-pixels of each cell
             sub, k = config.sub_pixels, config.out_kernel
-            half = ([nn.SiLU(), nn.Conv2d(w4, 4 * w2, 1), nn.PixelShuffle(2), _level(w2, b)]
-                    if w2 else [])
             self.dec = nn.Sequential(
                 nn.Conv2d(c, w8, 3, padding=1), _level(w8, config.blocks8),
-                nn.SiLU(), nn.Conv2d(w8, 4 * w4, 1), nn.PixelShuffle(2), _level(w4, b), *half,
+                *_up(w8, w4, b), *(_up(w4, w2, b) if w2 else []),
                 nn.SiLU(), nn.Conv2d(w2 or w4, sub * sub * n, k, padding=k // 2))
             # per 1/8 cell its 8x8 patch, laid out (row, col, channel)
             self.dec_lin = nn.Sequential(nn.Conv2d(c, 64 * n, 1))
