@@ -197,11 +197,11 @@ def test09_initializer_choice_and_the_scans_geometry(scan48):
     nv = len(mesh_arrays(scan.load_mesh())[0])
     for name in ("learned", "image"):
         cfg = no_latent(init=name)
-        _, res, (v, f) = initialise(prepare_inputs(scan, cfg), cfg)
+        _, res, (v, f), _ = initialise(prepare_inputs(scan, cfg), cfg)
         assert res.initializer == name
         assert len(v) == nv, f"{name}: the scan's mesh must be traced, not the estimated depth"
         cfg = no_latent(init=name, geometry_from_scan=False)
-        _, _, (v2, _) = initialise(prepare_inputs(scan, cfg), cfg)
+        _, _, (v2, _), _ = initialise(prepare_inputs(scan, cfg), cfg)
         assert len(v2) != nv
     # auto: geometry when the scan has a mesh, the learned network when it has none
     cfg = no_latent()
@@ -243,3 +243,57 @@ def test11_collocated_frame_is_fitted_but_not_reported(scan48):
         res = fit_scan(scan, no_latent(collocated_frame=on, refine=RefineConfig(iterations=10)),
                        progress=False)
         assert res.lights.shape == (25, 3) and all(np.shape(x) == (25, 3) for x in res.records[0].lights)
+
+
+def _fit_bytes(scan, threads: int) -> dict:
+    """The maps, lights and intensity of a short fit with every stage on (unknown lights), run
+    with ``threads`` Dr.Jit threads (torch follows FitConfig.torch_threads), as raw bytes."""
+    import drjit as dr
+    before = dr.thread_count()
+    dr.set_thread_count(threads)
+    try:
+        cfg = FitConfig(latent=LatentConfig(iterations=30), refine=RefineConfig(iterations=30),
+                        specular_search=SpecularSearchConfig(iterations=8, polish=8))
+        res = fit_scan(scan, cfg, progress=False)
+    finally:
+        dr.set_thread_count(before)
+    out = {k: np.ascontiguousarray(v, np.float32).tobytes() for k, v in res.maps.items()}
+    out["lights"] = np.ascontiguousarray(res.lights).tobytes()
+    out["intensity"] = np.float64(res.intensity).tobytes()
+    return out
+
+
+@pytest.mark.slow
+def test12_a_fit_gives_the_same_bytes_at_every_thread_count(scan48):
+    # Every reduction of the fit has a fixed order (no expanded scatter-adds, torch at
+    # FitConfig.torch_threads), so 1, 2 and 4 threads and a rerun give identical maps and lights.
+    scan = load_scan(scan48)
+    ref = _fit_bytes(scan, 1)
+    for threads in (2, 4, 2):
+        got = _fit_bytes(scan, threads)
+        differ = sorted(k for k in ref if got[k] != ref[k])
+        assert not differ, f"{threads} threads: {differ} differ from the 1-thread fit"
+
+
+def test13_estimated_geometry_casts_no_shadows_unless_asked(scan48, monkeypatch):
+    # FitConfig.shadows="auto": shadow rays only against the scan's own geometry; a surface the
+    # image initializer inflated casts none (its unseen back would invent occluders).
+    seen = []
+    from mi_svbrdf.fit import problem as problem_mod
+    real = problem_mod.build_problem
+
+    def spy(*a, **kw):
+        p = real(*a, **kw)
+        seen.append(p.cast_shadows)
+        return p
+    monkeypatch.setattr(problem_mod, "build_problem", spy)
+    scan = load_scan(scan48)
+    short = dict(refine=RefineConfig(iterations=2))
+    for kw, want in ((dict(), True), (dict(init="image", geometry_from_scan=False), False),
+                     (dict(init="image", geometry_from_scan=False, shadows="on"), True),
+                     (dict(shadows="off"), False)):
+        seen.clear()
+        fit_scan(scan, no_latent(**kw, **short), progress=False)
+        assert seen == [want], f"{kw}: cast_shadows {seen}, expected {want}"
+    with pytest.raises(ValueError, match="FitConfig.shadows"):
+        FitConfig(shadows="sometimes")

@@ -220,3 +220,44 @@ def test08_registry_and_depth_anchor():
     r = fi.init_from_image(img, cam, mask=hit, distance=3.0,
                            config=fi.ImageInitConfig(depth_anchor="mean"))
     assert r.depth[r.mask].mean() == pytest.approx(3.0, rel=1e-6)
+
+
+#: Silhouette inflation of a sphere, fov 10° and 70° (128², the sphere 35% of the half frame),
+#: in units of its radius R. Measured 2026-12-20: mean position error 0.026 / 0.056 R, max 0.144
+#: / 0.151 R; depth extent 0.85 of the true cap's at both fovs; longest mesh edge 0.156 R.
+SPHERE_MEAN_ERR, SPHERE_MAX_ERR = 0.08, 0.2
+SPHERE_EXTENT = (0.75, 1.1)
+SPHERE_MAX_EDGE = 0.2
+
+
+@pytest.mark.parametrize("fov", [10.0, 70.0])
+def test09_a_sphere_silhouette_inflates_to_a_sphere_in_world_units(fov, variant):
+    dist = 2.0
+    radius = 0.35 * dist * np.tan(np.radians(fov / 2))
+    cam, _, hit, p, _, _ = _sphere(res=128, radius=radius, fov=fov, dist=dist)
+    depth, _ = fi.depth_from_silhouette(hit, cam)
+    q = fi.depth_to_positions(depth, cam)
+    err = np.linalg.norm(q - p, axis=-1)[hit] / radius
+    assert err.mean() < SPHERE_MEAN_ERR and err.max() < SPHERE_MAX_ERR, \
+        f"fov {fov}: position error mean {err.mean():.3f} R, max {err.max():.3f} R"
+    extent = np.ptp(q[hit][:, 2]) / np.ptp(p[hit][:, 2])
+    assert SPHERE_EXTENT[0] < extent < SPHERE_EXTENT[1], f"fov {fov}: depth extent {extent:.3f} of the truth"
+    v, f = depth_to_mesh_arrays(depth, cam, hit)
+    edges = np.linalg.norm(v[f] - v[np.roll(f, 1, axis=1)], axis=-1).max() / radius
+    assert edges < SPHERE_MAX_EDGE, f"fov {fov}: a mesh edge of {edges:.3f} R"
+    # no geometry outside the mask: every vertex projects into the mask grown by one pixel
+    uv = cam.project_np(v.astype(np.float64))
+    col = np.clip((uv[:, 0] * cam.width).astype(int), 0, cam.width - 1)
+    row = np.clip((uv[:, 1] * cam.height).astype(int), 0, cam.height - 1)
+    grown = cv2.dilate(hit.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    assert grown[row, col].all(), f"fov {fov}: {(~grown[row, col]).sum()} vertices outside the mask"
+    # the inflated sphere casts no shadow on itself under lights within 20° of the view axis
+    from mi_svbrdf.render import DeferredRenderer, load_geometry, trace_gbuffer
+    scene = load_geometry(vertices=v, faces=f)
+    r = DeferredRenderer(scene, trace_gbuffer(scene, cam))
+    ang = np.radians([5.0, 20.0])[:, None]
+    az = np.linspace(0, 2 * np.pi, 6, endpoint=False)[None, :]
+    lights = 3 * dist * np.stack([np.sin(ang) * np.cos(az), np.sin(ang) * np.sin(az),
+                                  np.cos(ang) * np.ones_like(az)], -1).reshape(-1, 3)
+    shadowed = (np.asarray(r.visibility(lights)) < 0.5).mean()
+    assert shadowed == 0.0, f"fov {fov}: {shadowed:.4f} of the lanes shadowed by the inflated sphere"

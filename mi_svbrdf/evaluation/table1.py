@@ -413,7 +413,7 @@ def init_rows(cfg: EvalConfig, folders=None, names=None) -> dict:
             fc = _fit_config(cfg, False, None, (0, 0))
             fc.init = name
             inputs = prepare_inputs(scan, fc)
-            scene, init, geometry = initialise(inputs, fc)
+            scene, init, geometry, _ = initialise(inputs, fc)
             gb = trace_gbuffer(scene, inputs.camera)
             maps = initial_maps(gb, init)
             res = FitResult(camera=inputs.camera, mask=gb.mask, maps=maps, init_maps=maps,

@@ -108,7 +108,7 @@ def own_lobe_coverage(renderer, maps, lights, visibility=None, level: float = 0.
                          np.asarray(gb.camera.origin, np.float64), vis, level)
 
 
-def confidence_map(renderer, maps, lights, weights=None) -> np.ndarray:
+def confidence_map(renderer, maps, lights, weights=None, shadows: bool = True) -> np.ndarray:
     """``(H, W, 3)`` float32 confidence of a fit, zero off the object:
 
     - R: frames covering the pixel's own fitted lobe (:func:`lobe_coverage`, with shadows);
@@ -116,8 +116,16 @@ def confidence_map(renderer, maps, lights, weights=None) -> np.ndarray:
       high, k_s and α were inferred from other pixels of the same material;
     - B: 1 where the pixel is measured (R ≥ 1) or inferred from a material of which at least 10%
       was measured (G ≥ 0.1), else 0: there k_s and α come from the prior alone.
+
+    ``shadows``: whether the geometry casts shadows (:attr:`FitProblem.cast_shadows`); without,
+    every light counts as visible, as in the fit.
     """
-    own = own_lobe_coverage(renderer, maps, lights)
+    vis = None
+    if not shadows:
+        import mitsuba as mi
+        ones = mi.Float(np.ones(renderer.P, np.float32))
+        vis = [ones] * int(np.asarray(lights).reshape(-1, 3).shape[0])
+    own = own_lobe_coverage(renderer, maps, lights, vis)
     mat = material_coverage(own, weights)
     flag = ((own >= 1) | (mat >= 0.1)).astype(np.float32)
     return renderer.gb.scatter(np.stack([own, mat, flag], 1))

@@ -25,6 +25,10 @@ from .refine import ClassicConfig, RefineConfig
 from .specular_search import SpecularSearchConfig
 
 
+#: Values of :attr:`FitConfig.shadows`.
+SHADOW_POLICIES = ("auto", "on", "off")
+
+
 @dataclass
 class FitConfig:
     """Settings of a whole fit (written into ``summary.json``)."""
@@ -71,6 +75,22 @@ class FitConfig:
     saturated: str = "censor"
     """What the loss does with saturated channels: ``censor`` keeps them as one-sided terms
     (the prediction is penalised only below the threshold), ``drop`` removes their pixels."""
+    shadows: str = "auto"
+    """Which geometry casts shadows: ``auto`` (the default) traces shadow rays only against
+    geometry the scan gives (its mesh or depth map); a surface that an initializer estimated
+    from the image (the silhouette inflation of ``image``, the depth of ``learned``) casts
+    none, because its unseen back and its depth errors would invent occluders. ``on``: always;
+    ``off``: never."""
+    torch_threads: int = 1
+    """torch intra-op threads of the fit's torch work (the initializer network, the encoder and
+    the decoder), restored afterwards. With 1 the maps do not depend on the thread count: oneDNN
+    and MKL choose their summation order by the number of threads, so torch with 2 threads gives
+    other bytes than with 1. 0 leaves torch's setting (faster on some machines, not repeatable
+    across thread counts)."""
+
+    def __post_init__(self):
+        if self.shadows not in SHADOW_POLICIES:
+            raise ValueError(f"FitConfig.shadows: expected one of {SHADOW_POLICIES}, got {self.shadows!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -205,7 +225,8 @@ def prepare_inputs(scan: Scan, config: FitConfig) -> FitInputs:
 
 
 def initialise(inputs: FitInputs, config: FitConfig):
-    """(scene, InitResult, geometry arrays) for the chosen initializer."""
+    """(scene, InitResult, geometry arrays, whether the geometry came from the scan) for the
+    chosen initializer."""
     from ..render.geometry import depth_to_mesh_arrays
     from ..initializers import INITIALIZERS, InitInputs
     scan, cam = inputs.scan, inputs.camera
@@ -227,14 +248,16 @@ def initialise(inputs: FitInputs, config: FitConfig):
         ii.normals = gb.scatter(gb.normals_np())
         ii.mask = gb.mask if inputs.mask is None else (gb.mask & inputs.mask)
         res = INITIALIZERS[name](ii)
+        from_scan = True
     else:
         res = INITIALIZERS[name](ii)
-        if has_geo and config.geometry_from_scan:
+        from_scan = has_geo and config.geometry_from_scan
+        if from_scan:
             v, f = _scan_geometry(inputs)
         else:
             v, f = depth_to_mesh_arrays(res.depth, cam, res.mask)
         scene = load_geometry(vertices=v, faces=f)
-    return scene, res, (v, f)
+    return scene, res, (v, f), from_scan
 
 
 def _scan_geometry(inputs: FitInputs):
@@ -308,10 +331,16 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
 
     With ``state_dir``, finished stages and checkpoints are kept there and reused on a rerun.
     """
+    from ..threads import torch_threads
+    cfg = config or FitConfig()
+    with torch_threads(cfg.torch_threads):
+        return _fit_scan(scan, cfg, progress, state_dir, method)
+
+
+def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str) -> FitResult:
     from .problem import build_problem
     from .lights import search_lights
     from .refine import classic, refine
-    cfg = config or FitConfig()
     if method not in ("latent", "classic"):
         raise ValueError(f"method must be 'latent' or 'classic', got {method!r}")
     seconds = {}
@@ -319,7 +348,8 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
     inputs = prepare_inputs(scan, cfg)
     seconds["load"] = time.time() - t
     t = time.time()
-    scene, init, geometry = initialise(inputs, cfg)
+    scene, init, geometry, from_scan = initialise(inputs, cfg)
+    shadows = cfg.shadows == "on" or (cfg.shadows == "auto" and from_scan)
     seconds["init"] = time.time() - t
     interrupts.check()                  # a Ctrl-C that an import swallowed (between stages)
     n_frames = len(inputs.frames)
@@ -332,7 +362,7 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
         fixed = np.arange(n_frames + 1) == n_frames
     problem = build_problem(scene, inputs.camera, images, init.intensity,
                             intensity_known=scan.intensity is not None, fixed_lights=fixed,
-                            saturation=cfg.saturation, saturated=cfg.saturated)
+                            saturation=cfg.saturation, saturated=cfg.saturated, cast_shadows=shadows)
     gb = problem.gbuffer
     init_maps = initial_maps(gb, init)
     maps0 = problem.maps_from_images(init_maps)
@@ -346,7 +376,7 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
             lights0 = st[1]
         else:
             lights0 = search_lights(scene, inputs.camera, inputs.frames, init_maps, init.intensity,
-                                    cfg.lights).lights
+                                    replace(cfg.lights, shadows=cfg.lights.shadows and shadows)).lights
             _save_stage(state_dir, "lights", gb, maps0, lights0, init.intensity, None)
     seconds["light_search"] = time.time() - t
     interrupts.check()
@@ -406,7 +436,7 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
               cfg.classic)
     from .confidence import confidence_map
     blend = next((r.blend for r in reversed(records) if r.blend is not None), None)
-    confidence = confidence_map(problem.renderer, maps, lights, blend)
+    confidence = confidence_map(problem.renderer, maps, lights, blend, shadows=shadows)
     lights = np.asarray(lights, np.float64)[:n_frames]          # without the collocated flash
     for rec in records:
         rec.lights = [np.asarray(x)[:n_frames] for x in rec.lights]

@@ -32,6 +32,9 @@ class FitProblem:
     fixed_lights: np.ndarray | None = None
     """``(N,)`` bool: lights every stage keeps where they are, even when it optimises the others
     (the collocated frame's flash, which sits at the camera); None: none."""
+    cast_shadows: bool = True
+    """Whether :attr:`scene` casts shadows. False for geometry an initializer estimated (see
+    :attr:`FitConfig.shadows`): every light is then visible wherever the surface faces it."""
 
     def light_grad_mask(self):
         """``mi.Float`` of width N, 0 for the fixed lights and 1 for the others (None: no fixed
@@ -47,7 +50,10 @@ class FitProblem:
 
     def visibility(self, lights, per_light: bool = True):
         """Detached shadow visibility under ``lights`` (N, 3): N width-P arrays (the form
-        :meth:`DeferredRenderer.loss_grad` takes), or one of width N·P."""
+        :meth:`DeferredRenderer.loss_grad` takes), or one of width N·P; None (every light
+        visible) without :attr:`cast_shadows`."""
+        if not self.cast_shadows:
+            return None
         return self.renderer.visibility(as_points(lights), per_light=per_light)
 
     def maps_from_images(self, maps: dict) -> SVBRDFMaps:
@@ -59,10 +65,11 @@ class FitProblem:
 
 def build_problem(scene, camera: Camera, images: np.ndarray, intensity: float,
                   intensity_known: bool, fixed_lights=None, saturation: float = SATURATION,
-                  saturated: str = "censor") -> FitProblem:
+                  saturated: str = "censor", cast_shadows: bool = True) -> FitProblem:
     """Trace the G-buffer of ``scene`` and compact ``images`` ((N, H, W, 3) linear);
     ``fixed_lights`` is an optional (N,) bool mask (:attr:`FitProblem.fixed_lights`);
-    ``saturation`` and ``saturated`` go to :meth:`DeferredRenderer.make_target`."""
+    ``saturation`` and ``saturated`` go to :meth:`DeferredRenderer.make_target`;
+    ``cast_shadows``: :attr:`FitProblem.cast_shadows`."""
     gb = trace_gbuffer(scene, camera)
     r = DeferredRenderer(scene, gb)
     if fixed_lights is not None:
@@ -73,4 +80,4 @@ def build_problem(scene, camera: Camera, images: np.ndarray, intensity: float,
                       images=np.asarray(images, np.float32),
                       target=r.make_target(images, saturation, saturated),
                       intensity=float(intensity), intensity_known=bool(intensity_known),
-                      fixed_lights=fixed_lights)
+                      fixed_lights=fixed_lights, cast_shadows=bool(cast_shadows))

@@ -367,14 +367,32 @@ def _loss_grad_kernel(wrt, params, visibility, positions, camera, zero_index, ch
     import mitsuba as mi
     P = dr.width(positions)
     n_lights = dr.width(params["lights"])
-    expand = dr.ReduceMode.Expand
-    for k in wrt:
+    # Lights and intensity enter every pixel's lane through per-pixel copies (AD leaves of width
+    # P), so their gradients are per-pixel arrays that add up over the chunks in a fixed order and
+    # are reduced once, by ``dr.sum``, at the end. (Differentiating a gather from the width-N
+    # array instead reduces them with an expanded scatter-add, whose order of summation depends
+    # on thread scheduling: the fit would differ from run to run and with the thread count.)
+    want_lights, want_intensity = "lights" in wrt, "intensity" in wrt
+    map_keys = tuple(k for k in wrt if k in MAP_KEYS)
+    for k in map_keys:
         dr.enable_grad(params[k])
         if k in NORMAL_KEYS:
             continue
         zero = dr.zeros(type(params[k]), dr.width(params[k]))
         dr.make_opaque(zero)
         dr.set_grad(params[k], zero)
+
+    def leaf(T, source, index, grad: bool):
+        value = dr.gather(T, dr.detach(source), index)
+        dr.make_opaque(value)
+        if grad:
+            dr.enable_grad(value)
+            zero = dr.zeros(T, P)
+            dr.make_opaque(zero)
+            dr.set_grad(value, zero)
+        return value
+
+    intensity = leaf(mi.Float, params["intensity"], zero_index, want_intensity)
     lane_loss = dr.zeros(mi.Float, P)
     dr.make_opaque(lane_loss)
     # The composed normal is evaluated once, and the chunks differentiate with respect to that
@@ -389,15 +407,15 @@ def _loss_grad_kernel(wrt, params, visibility, positions, camera, zero_index, ch
         dr.make_opaque(zero)
         dr.set_grad(n_world, zero)
     C = LIGHTS_PER_KERNEL
+    light_grads = []                                  # Σ_p ∂L/∂light_i, light by light
     for c, offset in enumerate(chunk_offsets):
-        # A width-P gather (not a broadcast of width 1) keeps the reverse-mode reduction of the
-        # light and intensity gradients inside the kernel, as an expanded scatter-add.
-        intensity = dr.gather(mi.Float, params["intensity"], zero_index, mode=expand)
         acc = mi.Float(0.0)
+        leaves = []
         for j in range(C):
             i = c * C + j
             index = dr.minimum(zero_index + offset + j, n_lights - 1)
-            light = dr.gather(mi.Point3f, params["lights"], index, mode=expand)
+            light = leaf(mi.Point3f, params["lights"], index, want_lights and i < n_lights)
+            leaves.append(light)
             value = shade_point_light(positions, camera, light, n_world, params["diffuse"],
                                       params["specular"], params["roughness"], intensity)
             if visibility is not None:
@@ -416,19 +434,34 @@ def _loss_grad_kernel(wrt, params, visibility, positions, camera, zero_index, ch
                 term = term + dr.sum(type(value)(value - dr.detach(value)) * slope)
             acc = acc + term * weight[i]
         grads = {}
+        pending = []
         if wrt:
             dr.set_grad(acc, norm)
             dr.enqueue(dr.ADMode.Backward, acc)
             dr.traverse(dr.ADMode.Backward)
-            grads = {k: dr.grad(params[k]) for k in wrt if k not in NORMAL_KEYS}
+            grads = {k: dr.grad(params[k]) for k in map_keys if k not in NORMAL_KEYS}
+            if want_intensity:
+                pending.append(dr.grad(intensity))
+            if want_lights:
+                pending += [dr.grad(l) for j, l in enumerate(leaves) if c * C + j < n_lights]
         lane_loss = lane_loss + dr.detach(acc)
-        dr.eval(lane_loss, grads, dr.grad(n_world) if normal_grad else None)
+        dr.eval(lane_loss, grads, pending, dr.grad(n_world) if normal_grad else None)
+        if want_lights:
+            light_grads += [mi.Point3f(dr.sum(g.x), dr.sum(g.y), dr.sum(g.z)) for g in pending[int(want_intensity):]]
     if normal_grad:
         dr.set_grad(n_graph, dr.grad(n_world))
         dr.enqueue(dr.ADMode.Backward, n_graph)
         dr.traverse(dr.ADMode.Backward)
-        grads = {k: dr.grad(params[k]) for k in wrt}
-        dr.eval(grads)
+    grads = {k: dr.grad(params[k]) for k in map_keys}
+    if want_lights:
+        light_index = dr.arange(mi.UInt32, n_lights)
+        g_lights = dr.zeros(mi.Point3f, n_lights)
+        for i, g in enumerate(light_grads):
+            g_lights = dr.select(light_index == i, g, g_lights)
+        grads["lights"] = g_lights
+    if want_intensity:
+        grads["intensity"] = dr.sum(dr.grad(intensity))
+    dr.eval(grads)
     return dr.sum(lane_loss) * norm, grads
 
 
