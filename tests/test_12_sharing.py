@@ -276,7 +276,7 @@ def test08_specular_search_finds_the_basin_of_a_metal():
     problem = build_problem(scene, cam, imgs, 5.0, True)
     start = SVBRDFMaps.from_images(gb, kd, np.full((H, W, 3), 0.1), np.full((H, W), 0.4))
     res = search_specular(problem, start, lights, 5.0, SpecularSearchConfig(), known_lights=True)
-    assert len(res.scores) == 9
+    assert len(res.scores) == 12
     score = {(k, a): s for k, a, s in res.scores}
     assert min(score.values()) < 0.95 * score[(0.04, 0.5)]           # measured: 0.0160 vs 0.0180
     assert abs(res.mean_specular - 0.4) <= SEARCH_KS_TOL * 0.4, res.summary()
@@ -361,8 +361,9 @@ def test12_metal_trials_move_a_diffuse_looking_metal_into_k_s():
     problem = build_problem(scene, cam, imgs, 5.0, True)
     start = SVBRDFMaps.from_images(gb, np.where(left[..., None], kd_t, [0.5, 0.3, 0.2]), np.full((H, W, 3), 0.04),
                                    np.full((H, W), 0.4))
+    # held_back=0: the metal trials alone decide here (the held-back choice has test14)
     cfg = SpecularSearchConfig(specular=(0.04,), roughness=(0.4,), iterations=150, polish=150,
-                               metal_features=(1.0, 0.0, 0.0))
+                               metal_features=(1.0, 0.0, 0.0), held_back=0)
     out = {}
     for n in (0, 4):
         res = search_specular(problem, start, lights, 5.0, replace(cfg, metal_regions=n), known_lights=True)
@@ -421,3 +422,36 @@ def test13_grey_specular_prior_gradient_matches_central_differences(rng):
         fd = (value_np(ks + e) - value_np(ks - e)) / (2 * h)
         assert g[p, c] == pytest.approx(fd, rel=2e-3, abs=1e-7), (p, c)
     dr.eval()
+
+
+def test14_held_back_frames_decide_between_the_search_and_the_plain_start():
+    """A one-material sphere with a sharp highlight (k_s 0.3, α 0.05) under 5×5 lights (known,
+    so held-back frames are scored under their true lights): when the only candidate is a broad
+    lobe (0.4, 0.5), the plain start at the truth wins on the held-back frames and is kept; when
+    the plain start is the broad lobe and the candidates hold the truth, the search's pick is
+    kept. Either way the returned α is the sharp one."""
+    from mi_svbrdf.fit.specular_search import SpecularSearchConfig, held_back_frames, search_specular
+    from mi_svbrdf.render import DeferredRenderer
+    cam, scene, gb, _, lights, (kd, _, _) = two_material_sphere(lights_n=5)
+    H, W = kd.shape[:2]
+    kd = np.full_like(kd, 0.3)
+    gt = SVBRDFMaps.from_images(gb, kd, np.full((H, W, 3), 0.3), np.full((H, W), 0.05))
+    imgs = np.clip(DeferredRenderer(scene, gb).render_images(gt, lights, 5.0), 0, 1)
+    problem = build_problem(scene, cam, imgs, 5.0, True)
+    assert list(held_back_frames(problem, 4)) == [2, 6, 10, 14, 18, 22]
+    assert held_back_frames(problem, 0) is None
+    sharp = SVBRDFMaps.from_images(gb, kd, np.full((H, W, 3), 0.3), np.full((H, W), 0.05))
+    broad = SVBRDFMaps.from_images(gb, kd, np.full((H, W, 3), 0.4), np.full((H, W), 0.5))
+    cfg = SpecularSearchConfig(iterations=60, polish=60, materials=1)
+    plain_wins = search_specular(problem, sharp, lights, 5.0, replace(cfg, specular=(0.4,), roughness=(0.5,)),
+                                 known_lights=True)
+    search_wins = search_specular(problem, broad, lights, 5.0, replace(cfg, specular=(0.3,), roughness=(0.05,)),
+                                  known_lights=True)
+    d1, d2 = plain_wins.held_back, search_wins.held_back
+    assert d1["kept"] == "plain" and d1["plain"] < d1["search"], d1
+    assert d2["kept"] == "search" and d2["search"] < d2["plain"], d2
+    for res in (plain_wins, search_wins):
+        assert res.mean_roughness < 0.1, res.summary()
+    assert plain_wins.summary()["held_back"]["frames"] == [2, 6, 10, 14, 18, 22]
+    with pytest.raises(ValueError, match="held_back"):
+        search_specular(problem, sharp, lights, 5.0, replace(cfg, held_back=1), known_lights=True)

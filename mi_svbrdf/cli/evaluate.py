@@ -19,9 +19,12 @@ def _is_eval_folder(folder) -> bool:
 
 def cmd_evaluate(sub):
     p = sub.add_parser("evaluate", help="run the synthetic benchmark: Table 1, Fig. 6 and Fig. 8")
-    p.add_argument("--set", default="benchmark", choices=("benchmark", "mini"))
+    p.add_argument("--set", default="benchmark", choices=("benchmark", "mini", "wild"),
+                   help="benchmark (Table 1), mini, or wild: the out-of-distribution set, never tuned on "
+                        "(mi_svbrdf.synth.wild; lights unknown, with and without the specular search)")
     p.add_argument("--quick", action="store_true", help="the 2-core protocol (about 30 minutes)")
-    p.add_argument("--data", default="data/synth", help="scan folder (missing scans are generated)")
+    p.add_argument("--data", default=None,
+                   help="scan folder (missing scans are generated; default data/synth, data/wild for --set wild)")
     p.add_argument("--out", default="eval", help="output folder")
     p.add_argument("--init", default="image", help="initializer: image | geometry | learned")
     p.add_argument("--no-fig8", action="store_true", help="skip the Fig. 8 sweep over k")
@@ -46,6 +49,9 @@ def cmd_evaluate(sub):
         from .cluster import check_cluster_args, executor_from_args, unit_threads
         from ..io import guard
         check_cluster_args(a)
+        if a.set == "wild":
+            return _run_wild(a)
+        a.data = a.data or "data/synth"
         from ..synth.generate import is_set_folder, set_objects
         kw = dict(set=a.set, data=a.data, out=a.out, init=a.init, fig8=not a.no_fig8,
                   progress=not a.json, keep_maps=a.keep_maps, share=a.share, saturated=a.saturated,
@@ -89,3 +95,33 @@ def cmd_evaluate(sub):
             print(json.dumps({"rows": res["rows"], "failed": res["failed"]}))
         return 1 if res["failed"] else 0
     p.set_defaults(func=run)
+
+
+def _run_wild(a):
+    """``evaluate --set wild``."""
+    from ..evaluation.wild import WildEvalConfig, run_wild
+    from ..io import guard
+    objects = None
+    if a.objects:
+        try:
+            objects = tuple(int(x) for x in a.objects.split(","))
+        except ValueError:
+            raise ValueError(f"--objects {a.objects!r}: expected comma-separated integers") from None
+    if a.ray is not None or a.quick or a.init_rows or a.prior is not None:
+        raise ValueError("--set wild: runs in-process at the quick protocol (128², 1000 + 1000) with the "
+                         "shipped prior; --ray, --quick, --init-rows and --prior do not apply")
+    cfg = WildEvalConfig(data=a.data or "data/wild", out=a.out if a.out != "eval" else "eval_wild",
+                         init=a.init, objects=objects, progress=not a.json)
+    guard.check_output(cfg.data, command="evaluate", into=True, flag="--data")
+    guard.check_output(cfg.out, inputs=[cfg.data], command="evaluate", into=True)
+    guard.make_dir(cfg.out)
+    if not (Path(cfg.out) / guard.MARKER).is_file():
+        guard.write_marker(cfg.out, "evaluate")
+    setup(a)
+    res = run_wild(cfg)
+    from ..evaluation.wild import wild_markdown
+    print(wild_markdown(res))
+    print(f"wrote {cfg.out}/wild.md, wild.json")
+    if a.json:
+        print(json.dumps({"rows": res["rows"], "means": res["means"]}))
+    return 0

@@ -237,11 +237,12 @@ def _cmd_prior_eval(sub):
 
 def _cmd_generate(sub):
     p = sub.add_parser("generate", help="write a named set of synthetic scans with ground truth")
-    p.add_argument("--set", default="benchmark", dest="set_name", choices=("benchmark", "mini"),
-                   help="object set: benchmark (15 composed + 6 meshes) or mini (default benchmark)")
+    p.add_argument("--set", default="benchmark", dest="set_name", choices=("benchmark", "mini", "wild"),
+                   help="object set: benchmark (15 composed + 6 meshes), mini, or wild (the out-of-distribution "
+                        "set of mi_svbrdf.synth.wild; --res only, default 128) (default benchmark)")
     number_arg(p, "--seed", lo=0, default=0, help="seed of the set's shapes and materials (default 0)")
     p.add_argument("--out", default="data/synth", help="output folder (default data/synth)")
-    number_arg(p, "--res", lo=16, hi=8192, default=256, help="image width and height (default 256)")
+    number_arg(p, "--res", lo=16, hi=8192, default=None, help="image width and height (default 256; wild 128)")
     number_arg(p, "--only", lo=1, default=None, metavar="N", help="only the set's first N objects")
     p.add_argument("--png", action="store_true", help="8-bit sRGB PNG frames instead of linear EXR")
     p.add_argument("--video", action="store_true", help="also a video scan (mp4 of a flashlight sweep)")
@@ -258,6 +259,17 @@ def _cmd_generate(sub):
         from mi_svbrdf.synth.protocol import ProtocolConfig
         from .cluster import executor_from_args, unit_threads
         check_family(a.family, "--family")
+        if a.set_name == "wild":
+            from mi_svbrdf.synth.wild import generate_wild
+            if a.png or a.video or a.family or a.ray is not None or a.only is not None:
+                raise ValueError("--set wild: takes --out and --res only (its materials and frames are fixed)")
+            out = a.out if a.out != "data/synth" else "data/wild"
+            guard.check_output(out, command="generate", into=True)
+            set_variant(a.variant)
+            done = generate_wild(out, res=a.res or 128)
+            print(f"{len(done)} objects in {out}")
+            return
+        a.res = a.res or 256
         guard.check_output(a.out, command="generate", into=True, recognise=is_set_folder)
         cfg = GenerateConfig(protocol=ProtocolConfig(res=a.res), material_family=a.family,
                              frame_format="png" if a.png else "exr", video=a.video)

@@ -31,8 +31,9 @@ class SpecularSearchConfig:
 
     specular: tuple = (0.04, 0.15, 0.4)
     """Candidate constant k_s (all three channels): a dielectric's, a middle and a metal's."""
-    roughness: tuple = (0.1, 0.25, 0.5)
-    """Candidate constant α."""
+    roughness: tuple = (0.03, 0.1, 0.25, 0.5)
+    """Candidate constant α, down to a narrow lobe (0.03, near the model's minimum of 0.02) so
+    that a small, sharp highlight has a start that can hold it."""
     iterations: int = 150
     """Refinement iterations per candidate (0: no search, the initializer's constants stay)."""
     optimize_lights: bool = True
@@ -73,6 +74,13 @@ class SpecularSearchConfig:
     flat), which moved with its maps, instead of the initializer's. On the quick benchmark
     (Opt_2, 6 objects, docs/accuracy.md) this lowered every mean error: nrm 4.80° → 3.75°,
     diff 0.083 → 0.072, spe 0.105 → 0.088, rou 0.147 → 0.126, light 0.058 → 0.044."""
+    held_back: int = 4
+    """Every ``held_back``-th frame (of the frames whose light is not fixed) is held back from
+    the probes and the polishes and decides between the best probe and the plain start (the
+    initializer's constant k_s and α, polished the same way): each is scored on the held-back
+    frames, with their lights searched for its maps (:func:`mi_svbrdf.fit.lights.search_lights`),
+    and the lower held-back loss is kept. So the search never returns a start the data likes
+    less than the one it replaces. 0: no frames held back, the best probe is always kept."""
     polish: int = 1000
     """Further refinement iterations of the best probe alone, from where it ended (its maps,
     normals and lights), before its start is returned (the fit caps it at its longest stage).
@@ -100,13 +108,18 @@ class SpecularSearchResult:
     """``(share of the pixels, score of the trial, score of the reference, kept)`` of every
     metal trial (:attr:`SpecularSearchConfig.metal_regions`); when several regions passed, the
     last entry is their union, whose reference is the best single region's score."""
+    held_back: dict | None = None
+    """The held-back decision (:attr:`SpecularSearchConfig.held_back`): the frames, the
+    held-back losses of the search's pick and of the plain start, and which was kept; None
+    without held-back frames."""
 
     def summary(self) -> dict:
         """For summary.json."""
         return {"start_specular": self.specular, "start_roughness": self.roughness,
                 "mean_specular": round(self.mean_specular, 5), "mean_roughness": round(self.mean_roughness, 5),
                 "scores": [[k, a, round(s, 6)] for k, a, s in self.scores],
-                "metal": [[round(f, 4), round(t, 6), round(r, 6), bool(k)] for f, t, r, k in self.metal]}
+                "metal": [[round(f, 4), round(t, 6), round(r, 6), bool(k)] for f, t, r, k in self.metal],
+                "held_back": self.held_back}
 
 
 def search_specular(problem, maps, lights, intensity: float,
@@ -137,35 +150,99 @@ def search_specular(problem, maps, lights, intensity: float,
                          f"with regions, iterations >= 1; got {cfg.metal_regions} / {cfg.metal_iterations}")
     if not 0.0 <= cfg.metal_diffuse < 1.0:
         raise ValueError(f"SpecularSearchConfig.metal_diffuse: expected a fraction in [0, 1), got {cfg.metal_diffuse}")
+    if cfg.held_back < 0 or cfg.held_back == 1:
+        raise ValueError(f"SpecularSearchConfig.held_back: expected 0 or a step >= 2, got {cfg.held_back}")
     P = problem.renderer.P
     rc = RefineConfig(iterations=cfg.iterations, lr=cfg.lr, optimize_lights=cfg.optimize_lights and not known_lights,
                       sharing=SharingConfig(materials=cfg.materials), specular_chroma=cfg.specular_chroma)
+    held = held_back_frames(problem, cfg.held_back)
+    train = problem if held is None else with_frames_held_back(problem, held)
     scores, best = [], None
     for ks in cfg.specular:
         for a in cfg.roughness:
             cand = SVBRDFMaps(maps.diffuse, mi.Color3f(np.full((3, P), ks, np.float32)),
                               mi.Float(np.full(P, a, np.float32)), maps.detail_normal, maps.base_normal)
-            out, out_lights, _, rec = refine(problem, cand, lights, rc, progress=False, intensity=intensity)
+            out, out_lights, out_I, rec = refine(train, cand, lights, rc, progress=False, intensity=intensity)
             scores.append((float(ks), float(a), _score(rec.losses, cfg.score_last)))
             if best is None or scores[-1][2] < best[0][2]:
-                best = (scores[-1], out, out_lights)
-    (ks, a, _), m, best_lights = best
+                best = (scores[-1], out, out_lights, out_I)
+    (ks, a, _), m, best_lights, best_I = best
     flat = dr.zeros(mi.Vector3f, P)
     flat.z = 1.0
     # the probe's composed normal as n_b, with a flat n_d (the polish starts from it too)
     composed = lambda x: SVBRDFMaps(x.diffuse, x.specular, x.roughness, flat,
                                     dr.normalize(compose_normal(x.base_normal, x.detail_normal)))
+    polish = replace(rc, iterations=cfg.polish)
     if cfg.polish > 0:                            # the best probe goes on alone, from where it ended
-        m = refine(problem, composed(m), best_lights, replace(rc, iterations=cfg.polish), progress=False,
-                   intensity=intensity)[0]
+        m, _, best_I, _ = refine(train, composed(m), best_lights, polish, progress=False, intensity=intensity)
+    decision = None
+    if held is not None:
+        # the plain start, polished the same way, against the search's pick, on frames neither saw
+        plain = maps
+        plain_I = intensity
+        if cfg.polish > 0:
+            plain, _, plain_I, _ = refine(train, maps, lights, polish, progress=False, intensity=intensity)
+        s_search = held_back_loss(problem, held, m, best_I, known_lights, lights)
+        s_plain = held_back_loss(problem, held, plain, plain_I, known_lights, lights)
+        decision = {"frames": [int(i) for i in held], "search": round(s_search, 6), "plain": round(s_plain, 6),
+                    "kept": "search" if s_search <= s_plain else "plain"}
+        if s_plain < s_search:
+            m = plain
     metal = []
     if cfg.metal_regions > 0:
         m, metal = _metal_trials(problem, composed(m), best_lights, rc, cfg, intensity)
     m = composed(m) if cfg.keep_normals else \
         SVBRDFMaps(m.diffuse, m.specular, m.roughness, maps.detail_normal, maps.base_normal)
-    return SpecularSearchResult(specular=ks, roughness=a, scores=scores, maps=m, metal=metal,
+    return SpecularSearchResult(specular=ks, roughness=a, scores=scores, maps=m, metal=metal, held_back=decision,
                                 mean_specular=float(np.mean(np.asarray(m.specular))),
                                 mean_roughness=float(np.mean(np.asarray(m.roughness))))
+
+
+def held_back_frames(problem, step: int):
+    """Indices of the frames held back (every ``step``-th frame whose light is not fixed, from
+    the middle of the first step), or None when ``step`` is 0 or too few frames remain."""
+    if step <= 0:
+        return None
+    free = [i for i in range(problem.count)
+            if problem.fixed_lights is None or not bool(problem.fixed_lights[i])]
+    held = free[step // 2::step]
+    if not held or len(free) - len(held) < 2:
+        return None
+    return np.asarray(held, np.int64)
+
+
+def with_frames_held_back(problem, held):
+    """A copy of ``problem`` whose loss leaves out the frames ``held`` (weight 0)."""
+    import drjit as dr
+    import mitsuba as mi
+    t = problem.target
+    weights = [dr.zeros(mi.Float, problem.renderer.P) if i in set(int(h) for h in held) else w
+               for i, w in enumerate(t.weight_per_light)]
+    count = float(sum(float(dr.sum(w)[0]) for w in weights))
+    lanes = np.concatenate([np.asarray(w) for w in weights])
+    target = replace(t, weight=mi.Float(lanes), weight_per_light=weights,
+                     norm=dr.opaque(mi.Float, 1.0 / (3.0 * count)))
+    return replace(problem, target=target)
+
+
+def held_back_loss(problem, held, maps, intensity: float, known_lights: bool, lights) -> float:
+    """The fit's loss on the frames ``held`` under ``maps``: their lights are searched for these
+    maps (the paper's light search), or taken from ``lights`` when the lights are known."""
+    import drjit as dr
+    from .lights import LightSearchConfig, search_lights
+    r = problem.renderer
+    images = problem.images[held]
+    if known_lights:
+        lh = np.asarray(lights, np.float64)[held]
+    else:
+        img = {k: v for k, v in maps.to_images(problem.gbuffer).items()}
+        lh = search_lights(problem.scene, problem.camera, images, img, float(intensity),
+                           LightSearchConfig()).lights
+    target = r.make_target(images)
+    with dr.suspend_grad():
+        vis = problem.visibility(lh, per_light=False)
+        value = r.shade(maps, lh, float(intensity), vis)
+        return float(r.loss(value, target)[0])
 
 
 def _score(losses: list, last: int) -> float:

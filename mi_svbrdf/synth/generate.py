@@ -73,6 +73,9 @@ class GenerateConfig:
     """Frames of the sweep video."""
     video_fps: int = 30
     """Frame rate of the sweep video."""
+    renderer: object = None
+    """Optional ``renderer(obj, lights, intensity=None) -> (N, H, W, 3)`` linear images used
+    instead of the deferred renderer (e.g. :func:`mi_svbrdf.synth.wild.path_trace`)."""
 
     def __post_init__(self):
         if self.frame_format not in ("exr", "png"):
@@ -173,6 +176,8 @@ def render(obj: SynthObject, lights: np.ndarray, intensity: float | None = None,
     from mi_svbrdf.render import DeferredRenderer
     config = config or GenerateConfig()
     intensity = obj.intensity if intensity is None else intensity
+    if config.renderer is not None:
+        return np.asarray(config.renderer(obj, np.asarray(lights, np.float64).reshape(-1, 3), intensity), np.float32)
     r = DeferredRenderer(obj.scene, obj.gb)
     lights = np.asarray(lights, dtype=np.float64).reshape(-1, 3)
     out = [r.render_images(obj.maps, lights[i:i + config.chunk], intensity, config.shadows)
@@ -218,7 +223,7 @@ def _write_images(folder: Path, sub: str, images, fmt: str) -> list:
     return files
 
 
-def _rebase(files: dict, prefix: str) -> dict:
+def rebase_files(files: dict, prefix: str) -> dict:
     out = {k: prefix + v for k, v in files.items() if k != "gt"}
     out["gt"] = {k: prefix + v for k, v in files["gt"].items()}
     return out
@@ -286,7 +291,7 @@ def write_video_scan(obj: SynthObject, folder, gt_files: dict, config: GenerateC
     return folder
 
 
-class _Atomic:
+class AtomicFolder:
     """Build a folder in a temp folder beside ``dest``; rename it into place on success."""
 
     def __init__(self, dest: Path):
@@ -312,8 +317,8 @@ def generate_object(obj: SynthObject, out_dir, config: GenerateConfig | None = N
     """Write ``obj`` as an object folder ``out_dir`` (gt/, uniform25/, dense400/ [, video/])."""
     config = config or GenerateConfig()
     camera = obj.gb.camera
-    with _Atomic(Path(out_dir)) as tmp:
-        files = _rebase(write_gt(obj, tmp / "gt"), "../gt/")
+    with AtomicFolder(Path(out_dir)) as tmp:
+        files = rebase_files(write_gt(obj, tmp / "gt"), "../gt/")
         write_scan(obj, tmp / UNIFORM, P.lights_train(camera, config.protocol), files, config)
         write_scan(obj, tmp / DENSE, P.lights_dense(camera, config.protocol), files, config)
         if config.video:
@@ -338,8 +343,8 @@ def generate_scan(seed: int, out_dir, res: int = 256, kind: str = "composed", de
     obj = make_object(seed, kind, config, index=index)
     camera = obj.gb.camera
     lights = (P.lights_dense if dense else P.lights_train)(camera, config.protocol)
-    with _Atomic(Path(out_dir)) as tmp:
-        files = _rebase(write_gt(obj, tmp / "gt"), "gt/")
+    with AtomicFolder(Path(out_dir)) as tmp:
+        files = rebase_files(write_gt(obj, tmp / "gt"), "gt/")
         write_scan(obj, tmp, lights, files, config)
         from mi_svbrdf.io.guard import write_marker
         write_marker(tmp, "generate", {"seed": int(seed), "index": int(index), "kind": kind})
@@ -427,7 +432,7 @@ def generate_set(name: str = "benchmark", seed: int = 0, out="data/synth",
     out.mkdir(parents=True, exist_ok=True)
     if not (out / guard.MARKER).is_file():
         guard.write_marker(out, "generate", {"set": name, "seed": int(seed)})
-    for stale in [*out.glob(".tmp-*"), *out.glob(".*.tmp-*")]:   # _Atomic's and write_folder's
+    for stale in [*out.glob(".tmp-*"), *out.glob(".*.tmp-*")]:   # AtomicFolder's and write_folder's
         if stale.is_dir():
             shutil.rmtree(stale, ignore_errors=True)
     if executor is not None:
