@@ -187,11 +187,17 @@ class Cell:
 
 def cell_spec(scan_dir, cfg: EvalConfig, mode: str, k: int | None = None, method: str = "latent",
               iters=None) -> tuple:
-    """``(spec, FitConfig, cache file)`` of one cell: the cache is keyed by the spec."""
+    """``(spec, FitConfig, cache file)`` of one cell: the cache is keyed by the spec's content,
+    the scan named by its object and scan folder (not its absolute path: the same data elsewhere
+    reuses the cell; :func:`run_cells` checks the scan's files), the settings and the digest of
+    the code that computes it (:func:`~mi_svbrdf.evaluation.provenance.code_digest`)."""
+    from .provenance import code_digest
     iters = tuple(iters or cfg.iters)
     known = mode == "Opt_1"
     fc = _fit_config(cfg, known, k, iters)
-    spec = {"scan": str(scan_dir), "mode": mode, "method": method, "k": k, "fit": fc.to_dict()}
+    scan = Path(scan_dir)
+    spec = {"scan": f"{scan.parent.name}/{scan.name}", "mode": mode, "method": method, "k": k, "fit": fc.to_dict(),
+            "code": code_digest()}
     if method == "latent":
         spec["prior_sha1"] = _weights_digest(cfg.prior)
     cache = Path(cfg.out) / "runs" / Path(scan_dir).parent.name / f"{mode}_{method}_k{k}_{_key(spec)}.json"

@@ -59,16 +59,6 @@ class WildEvalConfig:
             raise ValueError(f"WildEvalConfig.iters: expected two counts >= 0, got {self.iters}")
 
 
-def code_digest() -> str:
-    """sha1 of the package's Python sources and shipped weights (what a cell's result depends on)."""
-    root = Path(__file__).resolve().parents[1]
-    h = hashlib.sha1()
-    for f in sorted([*root.rglob("*.py"), *root.rglob("weights/*.pt")]):
-        h.update(str(f.relative_to(root)).encode())
-        h.update(f.read_bytes())
-    return h.hexdigest()[:16]
-
-
 def fit_config(cfg: WildEvalConfig, cell: str):
     """The :class:`~mi_svbrdf.fit.pipeline.FitConfig` of a cell."""
     from ..fit.latent import LatentConfig
@@ -114,6 +104,7 @@ def run_wild(cfg: WildEvalConfig) -> dict:
     from ..synth.generate import UNIFORM
     out = Path(cfg.out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
+    from .provenance import code_digest
     digest = code_digest()
     rows = {c: {} for c in cfg.cells}
     extra = {c: {} for c in cfg.cells}

@@ -47,6 +47,10 @@ class LearnedInitConfig:
     work_res: int | None = 128
     """Longest image side the network runs at (rounded to its stride); None: the image's own
     size (padded to the stride)."""
+    depth_scale: str = "silhouette"
+    """Where the depth's relief gets its size: ``silhouette`` (the network's relief scaled to the
+    silhouette inflation's, which is in world units for the camera's fov and distance; see
+    :func:`lens_scaled_depth`) or ``network`` (as predicted, right only near the training fov)."""
     tta: bool = True
     """Average the outputs over the four mirror flips of the input (4x the network time)."""
     detail_transfer: bool = False
@@ -85,6 +89,9 @@ class LearnedInitConfig:
         if self.calibrate not in ("both", "diffuse", "none"):
             raise ValueError(f"LearnedInitConfig.calibrate must be 'both', 'diffuse' or 'none', "
                              f"got {self.calibrate!r}")
+        if self.depth_scale not in ("silhouette", "network"):
+            raise ValueError(f"LearnedInitConfig.depth_scale must be 'silhouette' or 'network', "
+                             f"got {self.depth_scale!r}")
         if self.diffuse_source not in ("network", "chroma", "shading"):
             raise ValueError(f"LearnedInitConfig.diffuse_source must be 'network', 'chroma' or "
                              f"'shading', got {self.diffuse_source!r}")
@@ -224,6 +231,30 @@ def _chroma_diffuse(c, kd, mask, sat, sigma) -> np.ndarray:
     return np.clip(lk[..., None] * chroma, 0.0, 1.0)
 
 
+def lens_scaled_depth(depth: np.ndarray, mask: np.ndarray, camera, distance=None) -> tuple:
+    """The network's depth with its relief put into world units by the silhouette and the lens.
+
+    The network was trained at one field of view, and predicts a relief (depth below the
+    object's silhouette) of the size objects had there, whatever the lens: under a long lens it
+    is several times too deep (a sphere at fov 10° came out 5.7× deeper than wide). The
+    silhouette inflation (:func:`~mi_svbrdf.initializers.builtin.depth_from_silhouette`)
+    measures relief in world units from the fov and distance, so it fixes the scale: the
+    network's relief ``r`` (its silhouette depth, the median over the mask's border pixels, minus
+    its depth, at least 0) is scaled by ``mean(r_inflated) / mean(r)`` and hung from the
+    inflation's silhouette depth. The network keeps the shape, the camera the size. Returns
+    ``(depth, scale)``."""
+    import cv2
+    from mi_svbrdf.initializers.builtin import depth_from_silhouette
+    inflated, dinfo = depth_from_silhouette(mask, camera, distance)
+    base = dinfo["base_depth"]
+    border = mask & ~(cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0)
+    rim = float(np.median(depth[border])) if border.any() else float(depth[mask].max())
+    relief = np.maximum(rim - depth, 0.0)
+    r_net, r_inf = float(relief[mask].mean()), float((base - inflated)[mask].mean())
+    scale = r_inf / r_net if r_net > 0 else 0.0
+    return np.where(mask, base - scale * relief, 0.0), scale
+
+
 def init_learned(inputs: InitInputs, config: LearnedInitConfig | None = None) -> InitResult:
     """The ``learned`` initializer (see the module docstring)."""
     import cv2
@@ -245,6 +276,8 @@ def init_learned(inputs: InitInputs, config: LearnedInitConfig | None = None) ->
     nb = out["normal"] @ R
     _, _, fwd = cam.axes()
     depth = np.where(mask, out["depth"][..., 0] * dist, 0.0)
+    if cfg.depth_scale == "silhouette":
+        depth, info["depth_relief_scale"] = lens_scaled_depth(depth, mask, cam, inputs.distance)
     positions = depth_to_positions(depth, cam)
     v = np.asarray(cam.origin) - positions
     v /= np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
