@@ -266,7 +266,8 @@ def test09_a_sphere_silhouette_inflates_to_a_sphere_in_world_units(fov, variant)
 #: The learned initializer's depth on a sphere (128², 35% of the half frame), in units of R.
 #: Measured 2026-12-20 with the relief scaled by the silhouette: mean position error 0.119 /
 #: 0.093 R at fov 10° / 60°, depth extent 1.32 / 1.33 of the truth; as the network predicts it
-#: (``depth_scale="network"``): 2.01 / 0.35 R and 5.7 / 1.0.
+#: (``depth_scale="network"``, what ``auto`` keeps inside the training fovs 40-70°): 2.01 / 0.35 R
+#: and 5.7 / 1.0.
 LEARNED_SPHERE_MEAN_ERR, LEARNED_SPHERE_EXTENT = 0.2, 1.5
 
 
@@ -277,12 +278,15 @@ def test10_learned_depth_follows_the_lens(fov):
     dist = 2.0
     radius = 0.35 * dist * np.tan(np.radians(fov / 2))
     cam, img, hit, p, _, _ = _sphere(res=128, radius=radius, fov=fov, dist=dist, intensity=4.0)
-    r = fi.initialize("learned", fi.InitInputs(img, cam, mask=hit))
+    r = fi.initialize("learned", fi.InitInputs(img, cam, mask=hit), LearnedInitConfig(depth_scale="silhouette"))
     q = fi.depth_to_positions(r.depth, cam)
     err = np.linalg.norm(q - p, axis=-1)[hit].mean() / radius
     extent = np.ptp(q[hit][:, 2]) / np.ptp(p[hit][:, 2])
     assert err < LEARNED_SPHERE_MEAN_ERR and extent < LEARNED_SPHERE_EXTENT, \
         f"fov {fov}: position error {err:.3f} R, depth extent {extent:.2f} of the truth"
     assert r.info["depth_relief_scale"] > 0
+    # auto: the network's own relief inside its training fovs, the silhouette's outside them
+    auto = fi.initialize("learned", fi.InitInputs(img, cam, mask=hit))
+    assert ("depth_relief_scale" in auto.info) == (fov == 10.0)
     with pytest.raises(ValueError, match="depth_scale"):
         LearnedInitConfig(depth_scale="sometimes")

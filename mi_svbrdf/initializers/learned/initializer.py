@@ -47,10 +47,14 @@ class LearnedInitConfig:
     work_res: int | None = 128
     """Longest image side the network runs at (rounded to its stride); None: the image's own
     size (padded to the stride)."""
-    depth_scale: str = "silhouette"
-    """Where the depth's relief gets its size: ``silhouette`` (the network's relief scaled to the
-    silhouette inflation's, which is in world units for the camera's fov and distance; see
-    :func:`lens_scaled_depth`) or ``network`` (as predicted, right only near the training fov)."""
+    depth_scale: str = "auto"
+    """Where the depth's relief gets its size: ``network`` (as predicted), ``silhouette`` (the
+    network's relief scaled to the silhouette inflation's, which is in world units for the
+    camera's fov and distance; see :func:`lens_scaled_depth`), or ``auto``: the network's
+    inside ``trained_fov``, the silhouette's outside it, where the network extrapolates."""
+    trained_fov: tuple = (40.0, 70.0)
+    """Horizontal fov range (degrees) of the network's training captures
+    (:attr:`mi_svbrdf.initializers.learned.data.SampleConfig.fov_range`)."""
     tta: bool = True
     """Average the outputs over the four mirror flips of the input (4x the network time)."""
     detail_transfer: bool = False
@@ -89,8 +93,8 @@ class LearnedInitConfig:
         if self.calibrate not in ("both", "diffuse", "none"):
             raise ValueError(f"LearnedInitConfig.calibrate must be 'both', 'diffuse' or 'none', "
                              f"got {self.calibrate!r}")
-        if self.depth_scale not in ("silhouette", "network"):
-            raise ValueError(f"LearnedInitConfig.depth_scale must be 'silhouette' or 'network', "
+        if self.depth_scale not in ("auto", "silhouette", "network"):
+            raise ValueError(f"LearnedInitConfig.depth_scale must be 'auto', 'silhouette' or 'network', "
                              f"got {self.depth_scale!r}")
         if self.diffuse_source not in ("network", "chroma", "shading"):
             raise ValueError(f"LearnedInitConfig.diffuse_source must be 'network', 'chroma' or "
@@ -276,7 +280,8 @@ def init_learned(inputs: InitInputs, config: LearnedInitConfig | None = None) ->
     nb = out["normal"] @ R
     _, _, fwd = cam.axes()
     depth = np.where(mask, out["depth"][..., 0] * dist, 0.0)
-    if cfg.depth_scale == "silhouette":
+    lo, hi = cfg.trained_fov
+    if cfg.depth_scale == "silhouette" or (cfg.depth_scale == "auto" and not lo <= cam.fov_deg <= hi):
         depth, info["depth_relief_scale"] = lens_scaled_depth(depth, mask, cam, inputs.distance)
     positions = depth_to_positions(depth, cam)
     v = np.asarray(cam.origin) - positions
