@@ -336,3 +336,175 @@ def test10_output_guard_rules(result, tmp_path, capsys):
     with pytest.raises(guard.OutputError, match="not written by mi-svbrdf"):
         export(result, other, "mitsuba", overwrite=True)
     assert (other / "keep.txt").read_text() == "x"
+
+
+# ------------------------------------------------------------------------------ issue 27
+#: a coloured metal (copper-like k_s over a near-black k_d) and a dielectric (grey k_s 0.04)
+COPPER_KS, COPPER_KD = (0.95, 0.64, 0.54), (0.01, 0.01, 0.01)
+PLASTIC_KS, PLASTIC_KD = (0.04, 0.04, 0.04), (0.5, 0.2, 0.1)
+
+
+@pytest.fixture(scope="module")
+def two_material_result(result, tmp_path_factory):
+    """The fixture's result with constant maps: the left half of the image a coloured metal, the
+    right half a dielectric."""
+    from mi_svbrdf.io.exr import write_exr
+    out = tmp_path_factory.mktemp("two") / "result"
+    shutil.copytree(result, out)
+    kd = read_exr(out / "diffuse.exr")
+    H, W = kd.shape[:2]
+    left = (np.arange(W) < W // 2)[None, :, None]
+    write_exr(out / "diffuse.exr", np.where(left, COPPER_KD, PLASTIC_KD).astype(np.float32)
+              * np.ones((H, W, 3), np.float32))
+    write_exr(out / "specular.exr", np.where(left, COPPER_KS, PLASTIC_KS).astype(np.float32)
+              * np.ones((H, W, 3), np.float32))
+    return out
+
+
+def _decode_srgb(u8):
+    return srgb_to_linear(u8.astype(np.float64) / 255)
+
+
+def test11_core_profile_encodes_metal_and_dielectric_texels(two_material_result, tmp_path):
+    out = tmp_path / "core.glb"
+    export(two_material_result, out, "glb", ExportConfig(profile="core"))
+    doc = _gltf(out)
+    assert not doc.extensionsUsed and not doc.materials[0].extensions
+    pbr = doc.materials[0].pbrMetallicRoughness
+    assert pbr.metallicFactor == 1.0 and pbr.roughnessFactor == 1.0
+    base = _image(doc, pbr.baseColorTexture.index)
+    mr = _image(doc, pbr.metallicRoughnessTexture.index)
+    m = base[..., 3] == 255
+    W = m.shape[1]
+    left = m.copy()
+    left[:, W // 2 - 2:] = False          # away from the boundary (the texture padding)
+    right = m.copy()
+    right[:, :W // 2 + 2] = False
+    assert left.sum() > 20 and right.sum() > 20
+    metal, rgb = mr[..., 2].astype(np.float64) / 255, _decode_srgb(base[..., :3])
+    # the coloured metal: metallic ~ 1, base colour ~ k_s (coloured: red > green > blue)
+    assert metal[left].min() > 0.95
+    assert np.abs(rgb[left] - COPPER_KS).max() < 0.03
+    # what core glTF shows there: F0 = (1 - m) 0.04 + m base ~ k_s, diffuse (1 - m) base ~ k_d
+    f0 = (1 - metal[left, None]) * 0.04 + metal[left, None] * rgb[left]
+    assert np.abs(f0 - COPPER_KS).max() < 0.03
+    assert np.abs((1 - metal[left, None]) * rgb[left] - COPPER_KD).max() < 0.03
+    # the dielectric: metallic 0 and base colour = k_d (F0 0.04 is then core glTF's own)
+    assert np.all(mr[..., 2][right] == 0)
+    assert np.abs(rgb[right] - PLASTIC_KD).max() < 0.01
+    # roughness unchanged: G = sqrt(alpha)
+    alpha = read_exr(two_material_result / "roughness.exr")[..., 0]
+    g = mr[..., 1][m].astype(np.float64) / 255
+    assert np.abs(g - np.sqrt(alpha[m])).max() <= 0.5 / 255 + 1e-6
+
+
+def test12_core_encoding_least_squares():
+    from mi_svbrdf.io.export import core_encoding
+    kd = np.array([[0.5, 0.2, 0.1], [0.01, 0.01, 0.01], [0.3, 0.3, 0.3], [0.0, 0.0, 0.0]])
+    ks = np.array([[0.04, 0.04, 0.04], [0.95, 0.64, 0.54], [0.5, 0.5, 0.5], [0.9, 0.9, 0.9]])
+    base, metal = core_encoding(kd, ks)
+    assert metal[0] == 0 and np.allclose(base[0], kd[0], atol=1e-9)
+    assert metal[1] > 0.95 and metal[3] == 1 and np.allclose(base[3], ks[3], atol=1e-9)
+    # a bright grey k_s over a grey k_d: partly metal, both lobes within 0.1
+    assert 0.2 < metal[2] < 0.8
+    assert np.abs((1 - metal[2]) * base[2] - kd[2]).max() < 0.1
+    assert np.abs((1 - metal[2]) * 0.04 + metal[2] * base[2] - ks[2]).max() < 0.1
+    # metallic on the 8-bit grid, base colour in [0, 1]
+    assert np.allclose(metal * 255, np.round(metal * 255)) and base.min() >= 0 and base.max() <= 1
+    # compensating glTF's (1 - F) divides the dielectric's base colour by 0.96
+    base_c, metal_c = core_encoding(kd[:1], ks[:1], compensate_layering=True)
+    assert metal_c[0] == 0 and np.allclose(base_c[0], kd[0] / 0.96, atol=1e-9)
+
+
+def test13_texture_set_mtl_names_the_textures(result, tmp_path):
+    out = tmp_path / "tex"
+    export(result, out, "textures")
+    obj = (out / "mesh.obj").read_text().splitlines()
+    assert "mtllib mesh.mtl" in obj
+    use = [i for i, ln in enumerate(obj) if ln.startswith("usemtl ")]
+    first_face = next(i for i, ln in enumerate(obj) if ln.startswith("f "))
+    assert len(use) == 1 and use[0] < first_face
+    name = obj[use[0]].split(None, 1)[1]
+    mtl = (out / "mesh.mtl").read_text().splitlines()
+    keys = {}
+    current = None
+    for ln in mtl:
+        parts = ln.split()
+        if not parts or parts[0].startswith("#"):
+            continue
+        if parts[0] == "newmtl":
+            current = parts[1]
+        elif current == name:
+            keys[parts[0]] = parts[1:]
+    assert current == name
+    for key, file in (("map_Kd", "base_color.png"), ("map_Ks", "specular_color.png"),
+                      ("map_Pr", "roughness.png"), ("norm", "normal.png"), ("map_Bump", "normal.png")):
+        assert keys[key][-1] == file and (out / file).is_file(), key
+    assert float(keys["Pm"][0]) == 0.0 and float(keys["Pr"][0]) == 1.0
+    assert keys["map_Bump"][:2] == ["-bm", "1"]
+    assert "mesh.mtl" in json.loads((out / "material.json").read_text())["files"]
+    # trimesh follows mtllib / usemtl to the diffuse texture
+    import trimesh
+    mesh = trimesh.load(str(out / "mesh.obj"), process=False)
+    img = mesh.visual.material.image
+    assert img is not None and img.size == (Camera(**json.loads(
+        (result / "summary.json").read_text())["camera"]).width,) * 2
+
+
+def test14_light_node_at_the_camera_and_camera_first(result, glb, tmp_path):
+    out = tmp_path / "light.glb"
+    export(result, out, "glb", ExportConfig(light=True))
+    doc = _gltf(out)
+    assert "KHR_lights_punctual" in doc.extensionsUsed
+    lights = doc.extensions["KHR_lights_punctual"]["lights"]
+    assert len(lights) == 1 and lights[0]["type"] == "point"
+    intensity = json.loads((result / "lights.json").read_text())["intensity"]
+    assert lights[0]["intensity"] == pytest.approx(intensity, rel=1e-6)
+    scene = doc.scenes[doc.scene]
+    lnodes = [i for i in scene.nodes if (doc.nodes[i].extensions or {}).get("KHR_lights_punctual")]
+    assert len(lnodes) == 1
+    ln = doc.nodes[lnodes[0]]
+    cam = json.loads((result / "summary.json").read_text())["camera"]
+    assert ln.extensions["KHR_lights_punctual"]["light"] == 0
+    assert np.allclose(ln.translation, cam["origin"], atol=1e-6) and ln.matrix is None
+    # the capture camera is the scene's first node (a viewer's default view)
+    first = doc.nodes[scene.nodes[0]]
+    assert first.camera == 0 and doc.cameras[0].name == "capture_camera"
+    assert np.allclose(np.asarray(first.matrix).reshape(4, 4).T[:3, 3], cam["origin"], atol=1e-6)
+    # no light unless asked for
+    default = _gltf(glb)
+    assert "KHR_lights_punctual" not in (default.extensionsUsed or [])
+    assert not (default.extensions or {}).get("KHR_lights_punctual")
+
+
+@pytest.mark.parametrize("cfg", [ExportConfig(profile="core"), ExportConfig(profile="core", light=True),
+                                 ExportConfig(light=True, compensate_layering=True),
+                                 ExportConfig(profile="core", compensate_layering=True, camera=False)],
+                         ids=["core", "core_light", "specular_light_compensated", "core_compensated_nocam"])
+def test15_khronos_validator_every_profile(result, tmp_path, cfg):
+    node, lib = _validator()
+    if node is None or not lib.is_dir():
+        pytest.skip("glTF-Validator not run: node or .tools/node_modules/gltf-validator missing")
+    out = tmp_path / "p.glb"
+    export(result, out, "glb", cfg)
+    r = subprocess.run([node, str(ROOT / "scripts" / "gltf_validate.js"), str(out)],
+                       capture_output=True, text=True, timeout=120)
+    issues = json.loads(r.stdout)["issues"]
+    assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, issues["messages"]
+    assert r.returncode == 0
+
+
+def test16_cli_profile_light_flags(result, tmp_path, capsys):
+    g = tmp_path / "c.glb"
+    assert cli_main(["export", str(result), "--out", str(g), "--profile", "core", "--light"]) == 0
+    doc = _gltf(g)
+    assert doc.extensionsUsed == ["KHR_lights_punctual"]
+    assert doc.materials[0].pbrMetallicRoughness.metallicFactor == 1.0
+    # the default stays the KHR_materials_specular profile, without a light
+    d = tmp_path / "d.glb"
+    assert cli_main(["export", str(result), "--out", str(d)]) == 0
+    assert sorted(_gltf(d).extensionsUsed) == ["KHR_materials_ior", "KHR_materials_specular"]
+    assert cli_main(["export", str(result), "--format", "textures", "--out", str(tmp_path / "t"),
+                     "--profile", "core"]) == 2
+    err = capsys.readouterr().err
+    assert "--profile" in err and len(err.strip().splitlines()) == 1

@@ -17,6 +17,16 @@ def cmd_export(sub):
     p.add_argument("--ior", type=float, default=1.5,
                    help="ior written in KHR_materials_ior; the specular factors keep F0 = k_s (default 1.5)")
     p.add_argument("--no-camera", action="store_true", help="glb: leave out the capture camera node")
+    p.add_argument("--profile", default="specular", choices=("specular", "core"),
+                   help="glb material: specular (default): k_s in KHR_materials_specular, exact where "
+                        "the extension is read; core: k_d and k_s encoded into metallic-roughness with a "
+                        "per-texel metallic, for viewers and engines without glTF extensions")
+    p.add_argument("--light", action="store_true",
+                   help="glb: add a KHR_lights_punctual point light at the capture camera with the fitted "
+                        "intensity (candela)")
+    p.add_argument("--compensate-layering", action="store_true",
+                   help="glb: divide the base colour by (1 - F0), undoing glTF's (1 - F) on the diffuse "
+                        "at normal incidence")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")
     p.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant (default llvm_ad_rgb)")
 
@@ -33,7 +43,10 @@ def cmd_export(sub):
             check_glb_output(out, res, a.overwrite)
         else:
             guard.check_output(out, inputs=[res], overwrite=a.overwrite, command="export")
-        cfg = ExportConfig(ior=a.ior, camera=not a.no_camera)
+        if a.format != "glb" and (a.profile != "specular" or a.light or a.compensate_layering):
+            raise ValueError("--profile, --light and --compensate-layering apply to --format glb only")
+        cfg = ExportConfig(ior=a.ior, camera=not a.no_camera, profile=a.profile, light=a.light,
+                           compensate_layering=a.compensate_layering)
         if a.format != "mitsuba":
             from .common import set_variant
             set_variant(a.variant)

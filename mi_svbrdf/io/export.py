@@ -53,6 +53,14 @@ from .tangents import (barycentric_2d, interpolated_frame, vertex_normals, verte
 
 FORMATS = ("glb", "textures", "mitsuba")
 
+#: material profiles of the .glb: ``specular`` (metallic 0, k_s in KHR_materials_specular: exact
+#: in viewers that read the extension) and ``core`` (k_d and k_s encoded into core glTF's
+#: metallic-roughness, a per-texel metallic: for viewers and engines without the extension)
+PROFILES = ("specular", "core")
+
+#: F0 of core glTF's dielectric (ior 1.5): what a viewer without KHR_materials_specular shows
+CORE_DIELECTRIC_F0 = 0.04
+
 #: ``asset.generator`` of the .glb files this module writes (an existing .glb is replaced only
 #: when its generator starts with it: the file's equivalent of the output guard's marker)
 GENERATOR = "mi_svbrdf"
@@ -79,7 +87,18 @@ class ExportConfig:
     """Texels outside the object are filled with their nearest object texel's value up to this
     distance, so that texture filtering at the silhouette does not blend in black."""
     camera: bool = True
-    """Also write the capture camera as a glTF camera node (looking at the object as captured)."""
+    """Also write the capture camera as a glTF camera node (looking at the object as captured);
+    it is the first node of the scene, the view a viewer that picks the first camera opens on."""
+    profile: str = "specular"
+    """Material encoding of the .glb (one of :data:`PROFILES`): ``specular`` writes k_s through
+    KHR_materials_specular (metallic 0); ``core`` encodes k_d and k_s into metallic-roughness
+    only (see :func:`core_encoding`)."""
+    light: bool = False
+    """Also write a KHR_lights_punctual point light at the capture camera with the fitted
+    intensity (candela = our radiant intensity I: a pixel is I · f · cos / d² in both)."""
+    compensate_layering: bool = False
+    """Divide the dielectric base colour by (1 − F0) (clipped to 1), undoing at normal incidence
+    the (1 − F) that glTF puts on the diffuse and our model does not."""
 
 
 @dataclass
@@ -116,6 +135,8 @@ class ExportMaps:
     """``(H, W)`` int64 face of :class:`ExportMesh` under each texel centre (-1: none)."""
     extras: dict = field(default_factory=dict)
     """Counts for the report (faces kept and dropped, texels without a face)."""
+    intensity: float | None = None
+    """The fitted light intensity I (``lights.json``), None when the result has none."""
 
 
 # ------------------------------------------------------------------------------ reading
@@ -175,6 +196,8 @@ def build_export(result_dir, config: ExportConfig | None = None):
         raise ValueError(f"ExportConfig.ior must be > 1, got {cfg.ior}")
     if cfg.pad < 0:
         raise ValueError(f"ExportConfig.pad must be >= 0, got {cfg.pad}")
+    if cfg.profile not in PROFILES:
+        raise ValueError(f"ExportConfig.profile must be one of {', '.join(PROFILES)}, got {cfg.profile!r}")
     _need_variant()
     res, camera, V, F = _load(result_dir)
     H, W = camera.height, camera.width
@@ -251,7 +274,12 @@ def build_export(result_dir, config: ExportConfig | None = None):
     extras = {"faces_in_ply": int(len(F)), "faces_exported": int(len(src)),
               "faces_dropped_at_frame_edge": dropped_frame,
               "mask_texels": int(mask.sum()), "texels_without_face": int((mask & ~covered).sum())}
-    return mesh, ExportMaps(camera, covered, maps, n_ts.astype(np.float32), texel_face, extras)
+    intensity = (res.get("lights") or {}).get("intensity")
+    if cfg.light and not (isinstance(intensity, (int, float)) and intensity > 0):
+        raise ExportError(f"{Path(result_dir) / 'lights.json'}: no positive 'intensity' for the "
+                          "exported light (ExportConfig.light)")
+    return mesh, ExportMaps(camera, covered, maps, n_ts.astype(np.float32), texel_face, extras,
+                            None if intensity is None else float(intensity))
 
 
 # ------------------------------------------------------------------------------ textures
@@ -286,12 +314,53 @@ def _u8(x) -> np.ndarray:
     return np.round(np.clip(x, 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
+def core_encoding(kd: np.ndarray, ks: np.ndarray, f0: float = CORE_DIELECTRIC_F0,
+                  compensate_layering: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """k_d and k_s (linear RGB ``(..., 3)``) in core glTF's metallic-roughness: ``(base colour
+    (..., 3) linear, metallic (...))``.
+
+    Core glTF mixes a dielectric (diffuse ``base``, F0 = ``f0``) and a metal (F0 = ``base``, no
+    diffuse) by ``metallic`` m, so a texel shows diffuse ``(1 − m) · base`` and F0
+    ``(1 − m) · f0 + m · base``. Per texel, m runs over the 256 values an 8-bit texture holds;
+    for each, the base colour is the least-squares solution (clipped to [0, 1]) of
+    ``(1 − m) · base = k_d`` and ``(1 − m) · f0 + m · base = k_s`` over the three channels, and
+    the m with the least squared error is kept. A grey k_s of 0.04 gives m = 0 and base = k_d
+    exactly; a bright or coloured k_s over a dark k_d (a metal) gives m → 1 and base → k_s.
+    With ``compensate_layering`` the dielectric part's base colour is divided by ``1 − f0``
+    (clipped to 1), so that glTF's ``(1 − F)`` on the diffuse gives back k_d at normal incidence.
+    """
+    kd = np.clip(np.asarray(kd, np.float64), 0.0, 1.0)
+    ks = np.clip(np.asarray(ks, np.float64), 0.0, 1.0)
+    shape = kd.shape[:-1]
+    kd, ks = kd.reshape(-1, 3), ks.reshape(-1, 3)
+    # the diffuse a glTF renderer shows for (m, base) is (1 - m) * base * g: g = 1 - f0 at normal
+    # incidence when the layering is compensated for in the encoding, else 1 (our k_d as is)
+    g = (1.0 - f0) if compensate_layering else 1.0
+    best_err = np.full(len(kd), np.inf)
+    best_m = np.zeros(len(kd))
+    best_b = np.zeros_like(kd)
+    for k in range(256):
+        m = k / 255.0
+        a_d, a_s, c_s = (1.0 - m) * g, m, (1.0 - m) * f0
+        den = a_d * a_d + a_s * a_s
+        b = np.clip((a_d * kd + a_s * (ks - c_s)) / den, 0.0, 1.0)
+        err = np.sum((a_d * b - kd) ** 2 + (c_s + a_s * b - ks) ** 2, axis=1)
+        better = err < best_err - 1e-15
+        best_err[better], best_m[better], best_b[better] = err[better], m, b[better]
+    return best_b.reshape(shape + (3,)), best_m.reshape(shape)
+
+
 def texture_images(em: ExportMaps, config: ExportConfig | None = None) -> dict:
     """The textures as integer arrays ``(H, W, C)`` (RGB order), keyed by role:
 
-    ``base_color`` (RGBA u8: sRGB k_d, mask alpha), ``metallic_roughness`` (RGB u8),
-    ``specular_color`` (RGB u8: sRGB k_s), ``normal`` (RGB u8: tangent space, OpenGL),
-    ``roughness`` (u8: sqrt(alpha)), ``alpha`` (u16: alpha), ``mask`` (u8).
+    ``base_color`` (RGBA u8: sRGB k_d, mask alpha), ``metallic_roughness`` (RGB u8: G =
+    sqrt(alpha), B = 0), ``specular_color`` (RGB u8: sRGB k_s), ``normal`` (RGB u8: tangent
+    space, OpenGL), ``roughness`` (u8: sqrt(alpha)), ``alpha`` (u16: alpha), ``mask`` (u8);
+    ``gltf_base_color`` (the .glb's base colour of the ``specular`` profile: ``base_color``, or
+    with ``compensate_layering`` k_d / (1 − k_s)); and with ``profile = "core"``
+    (:func:`core_encoding`): ``core_base_color`` (RGBA u8:
+    sRGB base colour, mask alpha), ``core_metallic_roughness`` (RGB u8: G = sqrt(alpha), B =
+    metallic), ``metallic`` (u8).
     """
     cfg = config or ExportConfig()
     m, pad = em.mask, cfg.pad
@@ -303,8 +372,12 @@ def texture_images(em: ExportMaps, config: ExportConfig | None = None) -> dict:
     rough = np.sqrt(np.clip(alpha, 0, 1))
     a8 = m.astype(np.uint8) * 255
     mr = np.stack([np.full(m.shape, 255, np.uint8), _u8(rough), np.zeros(m.shape, np.uint8)], -1)
-    return {
+    kd_spec = kd
+    if cfg.compensate_layering:       # glTF's diffuse is (1 - F) k_d, F -> k_s at normal incidence
+        kd_spec = np.clip(kd / np.maximum(1.0 - ks, 1e-3), 0.0, 1.0)
+    out = {
         "base_color": np.concatenate([_u8(linear_to_srgb(kd)), a8[..., None]], axis=-1),
+        "gltf_base_color": np.concatenate([_u8(linear_to_srgb(kd_spec)), a8[..., None]], axis=-1),
         "metallic_roughness": mr,
         "specular_color": _u8(linear_to_srgb(ks)),
         "normal": _u8(nts * 0.5 + 0.5),
@@ -312,6 +385,14 @@ def texture_images(em: ExportMaps, config: ExportConfig | None = None) -> dict:
         "alpha": np.round(np.clip(alpha, 0, 1) * 65535.0).astype(np.uint16),
         "mask": a8,
     }
+    if cfg.profile == "core":
+        base_core, metal = core_encoding(kd, ks, compensate_layering=cfg.compensate_layering)
+        mr_core = mr.copy()
+        mr_core[..., 2] = _u8(metal)
+        out["core_base_color"] = np.concatenate([_u8(linear_to_srgb(base_core)), a8[..., None]], axis=-1)
+        out["core_metallic_roughness"] = mr_core
+        out["metallic"] = _u8(metal)
+    return out
 
 
 def _png_bytes(img: np.ndarray) -> bytes:
@@ -374,35 +455,57 @@ def gltf_document(mesh: ExportMesh, em: ExportMaps, config: ExportConfig | None 
     i_tan = add_accessor(mesh.tangents.astype(np.float32), "VEC4", g.ARRAY_BUFFER)
     i_uv = add_accessor(mesh.uv.astype(np.float32), "VEC2", g.ARRAY_BUFFER, True)
 
-    roles = ("base_color", "metallic_roughness", "specular_color", "normal")
-    images = [g.Image(bufferView=add_view(_png_bytes(tex[r])), mimeType="image/png", name=r)
-              for r in roles]
-    textures = [g.Texture(sampler=0, source=k, name=r) for k, r in enumerate(roles)]
+    core = cfg.profile == "core"
+    if core:
+        roles = {"base_color": "core_base_color", "metallic_roughness": "core_metallic_roughness",
+                 "normal": "normal"}
+    else:
+        roles = {"base_color": "gltf_base_color", "metallic_roughness": "metallic_roughness",
+                 "normal": "normal", "specular_color": "specular_color"}
+    names = list(roles)
+    images = [g.Image(bufferView=add_view(_png_bytes(tex[roles[r]])), mimeType="image/png", name=r)
+              for r in names]
+    textures = [g.Texture(sampler=0, source=k, name=r) for k, r in enumerate(names)]
+    ti = {r: k for k, r in enumerate(names)}
     sampler = g.Sampler(magFilter=g.LINEAR, minFilter=g.LINEAR_MIPMAP_LINEAR,
                         wrapS=g.CLAMP_TO_EDGE, wrapT=g.CLAMP_TO_EDGE)
-    scale = 1.0 / f0_of_ior(cfg.ior)
+    base_note = "k_d (sRGB)" + (", divided by (1 - k_s): glTF's (1 - F) layering undone at normal "
+                                "incidence" if cfg.compensate_layering else "")
+    if core:
+        extensions = {}
+        notes = {"profile": "core: metallic-roughness only, no extensions",
+                 "baseColor": "least-squares fit of (1 - m) base = k_d and (1 - m) 0.04 + m base = k_s "
+                              "(sRGB)" + (", diffuse part / 0.96" if cfg.compensate_layering else ""),
+                 "metallic": "m per texel (B channel)", "roughness": "sqrt(alpha) (G channel)"}
+        used = []
+    else:
+        scale = 1.0 / f0_of_ior(cfg.ior)
+        extensions = {
+            "KHR_materials_specular": {"specularFactor": 1.0,
+                                       "specularColorFactor": [scale, scale, scale],
+                                       "specularColorTexture": {"index": ti["specular_color"]}},
+            "KHR_materials_ior": {"ior": float(cfg.ior)},
+        }
+        notes = {"profile": "specular: KHR_materials_specular carries k_s, metallic 0",
+                 "baseColor": base_note, "roughness": "sqrt(alpha) (G channel)",
+                 "specularColor": "k_s (sRGB) times specularColorFactor = 1/F0(ior): F0 = k_s"}
+        used = ["KHR_materials_specular", "KHR_materials_ior"]
+    notes = {"model": "k_d/pi + F D G / (4 n.l n.v), Schlick F from F0 = k_s, GGX alpha", **notes,
+             "normal": "tangent space, OpenGL (+Y up), mesh TANGENT attribute"}
     material = g.Material(
         name="mi_svbrdf",
         pbrMetallicRoughness=g.PbrMetallicRoughness(
-            baseColorTexture=g.TextureInfo(index=0), metallicFactor=0.0, roughnessFactor=1.0,
-            metallicRoughnessTexture=g.TextureInfo(index=1)),
-        normalTexture=g.NormalMaterialTexture(index=3, scale=1.0),
+            baseColorTexture=g.TextureInfo(index=ti["base_color"]),
+            metallicFactor=1.0 if core else 0.0, roughnessFactor=1.0,
+            metallicRoughnessTexture=g.TextureInfo(index=ti["metallic_roughness"])),
+        normalTexture=g.NormalMaterialTexture(index=ti["normal"], scale=1.0),
         alphaMode=g.MASK, alphaCutoff=0.5, doubleSided=False,
-        extensions={
-            "KHR_materials_specular": {"specularFactor": 1.0,
-                                       "specularColorFactor": [scale, scale, scale],
-                                       "specularColorTexture": {"index": 2}},
-            "KHR_materials_ior": {"ior": float(cfg.ior)},
-        },
-        extras={"mi_svbrdf": {
-            "model": "k_d/pi + F D G / (4 n.l n.v), Schlick F from F0 = k_s, GGX alpha",
-            "baseColor": "k_d (sRGB)", "roughness": "sqrt(alpha) (G channel)",
-            "specularColor": "k_s (sRGB) times specularColorFactor = 1/F0(ior): F0 = k_s",
-            "normal": "tangent space, OpenGL (+Y up), mesh TANGENT attribute"}})
+        extensions=extensions, extras={"mi_svbrdf": notes})
     prim = g.Primitive(attributes=g.Attributes(POSITION=i_pos, NORMAL=i_nrm, TANGENT=i_tan,
                                                TEXCOORD_0=i_uv),
                        indices=i_idx, material=0, mode=g.TRIANGLES)
-    nodes = [g.Node(mesh=0, name="object")]
+    # the camera first: viewers that open on a glTF camera take the scene's first one
+    nodes = []
     cameras = []
     cam = em.camera
     if cfg.camera:
@@ -411,9 +514,20 @@ def gltf_document(mesh: ExportMesh, em: ExportMaps, config: ExportConfig | None 
                             perspective=g.Perspective(aspectRatio=float(cam.aspect), yfov=float(yfov),
                                                       znear=0.01))]
         nodes.append(g.Node(camera=0, matrix=_camera_matrix(cam), name="capture_camera"))
+    nodes.append(g.Node(mesh=0, name="object"))
+    doc_ext = {}
+    if cfg.light:
+        if em.intensity is None or not em.intensity > 0:
+            raise ExportError("no positive light intensity for the exported light (ExportConfig.light)")
+        doc_ext["KHR_lights_punctual"] = {"lights": [
+            {"type": "point", "name": "capture_light", "color": [1.0, 1.0, 1.0],
+             "intensity": float(em.intensity)}]}
+        nodes.append(g.Node(name="capture_light", translation=[float(x) for x in cam.origin],
+                            extensions={"KHR_lights_punctual": {"light": 0}}))
+        used.append("KHR_lights_punctual")
     doc = g.GLTF2(
         asset=g.Asset(version="2.0", generator=f"{GENERATOR} {__version__} (pygltflib)"),
-        extensionsUsed=["KHR_materials_specular", "KHR_materials_ior"],
+        extensionsUsed=used, extensions=doc_ext,
         scene=0, scenes=[g.Scene(nodes=list(range(len(nodes))), name="scan")], nodes=nodes,
         meshes=[g.Mesh(primitives=[prim], name="object")], materials=[material],
         accessors=accessors, bufferViews=views, buffers=[g.Buffer(byteLength=len(blob))],
@@ -485,12 +599,49 @@ def _check_folder_out(out, result_dir, overwrite: bool) -> Path:
     return guard.check_output(out, inputs=[result_dir], overwrite=overwrite, command="export")
 
 
-def _write_obj(path: Path, mesh: ExportMesh):
-    """Wavefront OBJ with positions, UVs (OBJ's v runs up: 1 − v) and normals."""
+#: the material of the texture set's ``mesh.obj`` (``mesh.mtl``, ``usemtl``)
+MTL_MATERIAL = "mi_svbrdf"
+
+
+def mtl_text(ior: float = 1.5) -> str:
+    """``mesh.mtl``: the texture set's maps under the keys of the Wavefront MTL format and of its
+    PBR extension (Pr, Pm, map_Pr, norm: read by Blender's OBJ importer and others). The MTL
+    model has no Schlick F0: ``map_Ks`` names k_s (= F0), which importers read as a specular
+    colour; roughness is the perceptual one (sqrt(alpha)), as in glTF and Blender."""
+    return "\n".join([
+        "# mi_svbrdf export --format textures: the maps of mesh.obj (see material.json)",
+        "# f = k_d/pi + F D G / (4 n.l n.v), GGX alpha = Pr^2, Schlick F0 = k_s (specular_color.png)",
+        f"newmtl {MTL_MATERIAL}",
+        "Ka 0 0 0",
+        "Kd 1 1 1",
+        "Ks 1 1 1",
+        "Ke 0 0 0",
+        f"Ni {ior:.6g}",
+        "d 1",
+        "illum 2",
+        "Pr 1",
+        "Pm 0",
+        "map_Kd base_color.png",
+        "map_Ks specular_color.png",
+        "map_Pr roughness.png",
+        "# tangent-space normal map, OpenGL convention (+Y up): norm (PBR extension) and map_Bump -bm",
+        "norm normal.png",
+        "map_Bump -bm 1 normal.png",
+        "",
+    ])
+
+
+def _write_obj(path: Path, mesh: ExportMesh, mtl: str | None = None):
+    """Wavefront OBJ with positions, UVs (OBJ's v runs up: 1 − v) and normals; with ``mtl`` (a
+    file name beside it) it names that material library and uses :data:`MTL_MATERIAL`."""
     lines = ["# mi_svbrdf export: the surface the capture camera saw; UVs = its projection"]
+    if mtl:
+        lines.append(f"mtllib {mtl}")
     lines += [f"v {x:.7g} {y:.7g} {z:.7g}" for x, y, z in mesh.vertices]
     lines += [f"vt {u:.7g} {1.0 - v:.7g}" for u, v in mesh.uv]
     lines += [f"vn {x:.6g} {y:.6g} {z:.6g}" for x, y, z in mesh.normals]
+    if mtl:
+        lines.append(f"usemtl {MTL_MATERIAL}")
     lines += ["f " + " ".join(f"{i + 1}/{i + 1}/{i + 1}" for i in f) for f in mesh.faces]
     path.write_text("\n".join(lines) + "\n")
 
@@ -511,7 +662,10 @@ TEXTURE_FILES = {
                                  "for DirectX engines invert the green channel"},
     "mask.png": {"content": "object texels (255) with a surface in mesh.obj", "colorspace": "linear",
                  "bits": 8},
-    "mesh.obj": {"content": "the surface the capture camera saw, UVs = its projection, vertex normals"},
+    "mesh.obj": {"content": "the surface the capture camera saw, UVs = its projection, vertex normals; "
+                            "mtllib mesh.mtl, usemtl " + MTL_MATERIAL},
+    "mesh.mtl": {"content": "the material of mesh.obj: map_Kd base_color.png, map_Ks specular_color.png, "
+                            "map_Pr roughness.png (PBR extension), norm / map_Bump normal.png"},
 }
 
 
@@ -529,7 +683,8 @@ def export_textures(result_dir, out, config: ExportConfig | None = None,
                  "normal.png": tex["normal"], "mask.png": tex["mask"]}
         for name, img in files.items():
             (tmp / name).write_bytes(_png_bytes(img))
-        _write_obj(tmp / "mesh.obj", mesh)
+        _write_obj(tmp / "mesh.obj", mesh, "mesh.mtl")
+        (tmp / "mesh.mtl").write_text(mtl_text(cfg.ior))
         cam = em.camera
         meta = {
             "generator": "mi_svbrdf export --format textures",
