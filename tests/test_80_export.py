@@ -508,3 +508,49 @@ def test16_cli_profile_light_flags(result, tmp_path, capsys):
                      "--profile", "core"]) == 2
     err = capsys.readouterr().err
     assert "--profile" in err and len(err.strip().splitlines()) == 1
+
+
+def _bpy_python():
+    """An interpreter with bpy 5.x (scripts/setup_blender.sh: .tools/venv-blender), or None."""
+    for c in (os.environ.get("MI_SVBRDF_BPY_PYTHON"), str(ROOT / ".tools" / "venv-blender" / "bin" / "python")):
+        if c and Path(c).exists():
+            return c
+    return None
+
+
+BPY_CHECK = r"""
+import json, math, sys
+import bpy
+bpy.ops.wm.read_factory_settings(use_empty=True)
+bpy.ops.import_scene.gltf(filepath=sys.argv[1], export_import_convert_lighting_mode="COMPAT")
+sc = bpy.context.scene
+cams = [o for o in sc.objects if o.type == "CAMERA"]
+lights = [o for o in sc.objects if o.type == "LIGHT"]
+pr = [n for m in bpy.data.materials if m.node_tree for n in m.node_tree.nodes if n.type == "BSDF_PRINCIPLED"]
+print(json.dumps({"version": bpy.app.version_string, "cameras": len(cams), "lights": len(lights),
+                  "light_type": lights[0].data.type if lights else None,
+                  "energy": lights[0].data.energy if lights else None,
+                  "light_at": list(lights[0].matrix_world.translation) if lights else None,
+                  "camera_at": list(cams[0].matrix_world.translation) if cams else None,
+                  "resolution": list(cams[0].data.get("mi_svbrdf_resolution", [])) if cams else None,
+                  "metallic_linked": pr[0].inputs["Metallic"].is_linked}))
+"""
+
+
+@pytest.mark.slow
+def test17_blender5_imports_camera_light_and_core_metallic(result, tmp_path):
+    py = _bpy_python()
+    if py is None:
+        pytest.skip("bpy 5 not installed (optional: scripts/setup_blender.sh)")
+    out = tmp_path / "b.glb"
+    export(result, out, "glb", ExportConfig(profile="core", light=True))
+    r = subprocess.run([py, "-c", BPY_CHECK, str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    info = json.loads(r.stdout.strip().splitlines()[-1])
+    assert info["version"].startswith("5.") and info["cameras"] == 1 and info["lights"] == 1
+    assert info["light_type"] == "POINT" and info["metallic_linked"]
+    intensity = json.loads((result / "lights.json").read_text())["intensity"]
+    assert info["energy"] == pytest.approx(4 * np.pi * intensity, rel=1e-5)      # COMPAT: 4 pi cd
+    assert np.allclose(info["light_at"], info["camera_at"], atol=1e-5)
+    cam = json.loads((result / "summary.json").read_text())["camera"]
+    assert info["resolution"] == [cam["width"], cam["height"]]

@@ -58,6 +58,11 @@ FORMATS = ("glb", "textures", "mitsuba")
 #: metallic-roughness, a per-texel metallic: for viewers and engines without the extension)
 PROFILES = ("specular", "core")
 
+#: weight of the diffuse equation in :func:`core_encoding`'s least squares (the specular's is 1):
+#: chosen on the demo's copper rendered by Blender 5.0 under the camera light (weights 1, 4, 16,
+#: 64: blue-channel ratio 0.80, 0.84, 0.95, 1.23 to our render; BENCHMARKS.md)
+CORE_DIFFUSE_WEIGHT = 16.0
+
 #: F0 of core glTF's dielectric (ior 1.5): what a viewer without KHR_materials_specular shows
 CORE_DIELECTRIC_F0 = 0.04
 
@@ -315,7 +320,8 @@ def _u8(x) -> np.ndarray:
 
 
 def core_encoding(kd: np.ndarray, ks: np.ndarray, f0: float = CORE_DIELECTRIC_F0,
-                  compensate_layering: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                  compensate_layering: bool = False,
+                  diffuse_weight: float = CORE_DIFFUSE_WEIGHT) -> tuple[np.ndarray, np.ndarray]:
     """k_d and k_s (linear RGB ``(..., 3)``) in core glTF's metallic-roughness: ``(base colour
     (..., 3) linear, metallic (...))``.
 
@@ -323,9 +329,11 @@ def core_encoding(kd: np.ndarray, ks: np.ndarray, f0: float = CORE_DIELECTRIC_F0
     diffuse) by ``metallic`` m, so a texel shows diffuse ``(1 − m) · base`` and F0
     ``(1 − m) · f0 + m · base``. Per texel, m runs over the 256 values an 8-bit texture holds;
     for each, the base colour is the least-squares solution (clipped to [0, 1]) of
-    ``(1 − m) · base = k_d`` and ``(1 − m) · f0 + m · base = k_s`` over the three channels, and
-    the m with the least squared error is kept. A grey k_s of 0.04 gives m = 0 and base = k_d
-    exactly; a bright or coloured k_s over a dark k_d (a metal) gives m → 1 and base → k_s.
+    ``(1 − m) · base = k_d`` (weight ``diffuse_weight``) and ``(1 − m) · f0 + m · base = k_s``
+    (weight 1) over the three channels, and the m with the least weighted squared error is kept
+    (a dim diffuse under a bright specular otherwise disappears into the metal). A grey k_s of
+    0.04 gives m = 0 and base = k_d exactly; a bright or coloured k_s over a dark k_d (a metal)
+    gives m → 1 and base → k_s.
     With ``compensate_layering`` the dielectric part's base colour is divided by ``1 − f0``
     (clipped to 1), so that glTF's ``(1 − F)`` on the diffuse gives back k_d at normal incidence.
     """
@@ -342,9 +350,10 @@ def core_encoding(kd: np.ndarray, ks: np.ndarray, f0: float = CORE_DIELECTRIC_F0
     for k in range(256):
         m = k / 255.0
         a_d, a_s, c_s = (1.0 - m) * g, m, (1.0 - m) * f0
-        den = a_d * a_d + a_s * a_s
-        b = np.clip((a_d * kd + a_s * (ks - c_s)) / den, 0.0, 1.0)
-        err = np.sum((a_d * b - kd) ** 2 + (c_s + a_s * b - ks) ** 2, axis=1)
+        w = diffuse_weight
+        den = w * a_d * a_d + a_s * a_s
+        b = np.clip((w * a_d * kd + a_s * (ks - c_s)) / den, 0.0, 1.0)
+        err = np.sum(w * (a_d * b - kd) ** 2 + (c_s + a_s * b - ks) ** 2, axis=1)
         better = err < best_err - 1e-15
         best_err[better], best_m[better], best_b[better] = err[better], m, b[better]
     return best_b.reshape(shape + (3,)), best_m.reshape(shape)
@@ -512,7 +521,8 @@ def gltf_document(mesh: ExportMesh, em: ExportMaps, config: ExportConfig | None 
         yfov = 2.0 * np.arctan(cam.tan_half_fov / cam.aspect)
         cameras = [g.Camera(type=g.PERSPECTIVE, name="capture_camera",
                             perspective=g.Perspective(aspectRatio=float(cam.aspect), yfov=float(yfov),
-                                                      znear=0.01))]
+                                                      znear=0.01),
+                            extras={"mi_svbrdf_resolution": [int(cam.width), int(cam.height)]})]
         nodes.append(g.Node(camera=0, matrix=_camera_matrix(cam), name="capture_camera"))
     nodes.append(g.Node(mesh=0, name="object"))
     doc_ext = {}
