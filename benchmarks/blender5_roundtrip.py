@@ -252,7 +252,6 @@ def main(argv=None):
     ap.add_argument("--samples", type=int, default=16, help="Cycles samples per pixel (default 16)")
     ap.add_argument("--spp", type=int, default=16, help="mi-svbrdf render samples per pixel (default 16)")
     ap.add_argument("--profiles", default=",".join(PROFILES), help="export profiles (default specular,core)")
-    ap.add_argument("--compensate-layering", action="store_true", help="also each profile with --compensate-layering")
     ap.add_argument("--bpy-python", default=None, help="a Python that imports bpy 5.x")
     ap.add_argument("--sheet", default=None, help="also write the comparison sheet here")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
@@ -277,9 +276,8 @@ def main(argv=None):
     report = {"date": common.today(), "machine": common.machine(), "samples": a.samples, "spp": a.spp,
               "bpy_python": py, "results": {}}
     rows = []
-    variants = [(p, False) for p in a.profiles.split(",")]
-    if a.compensate_layering:
-        variants += [(p, True) for p in a.profiles.split(",")]
+    # "+comp": the default export (base colour / (1 - F0)); without: --no-compensate-layering
+    variants = [(p, c) for c in (False, True) for p in a.profiles.split(",")]
     for kind, result in cases:
         r = load_result(result)
         cam = r["summary"]["camera"]

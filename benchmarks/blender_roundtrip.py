@@ -678,7 +678,7 @@ def main(argv=None):
         print(json.dumps(out))
         return out
     common.setup()
-    from mi_svbrdf.io.export import export_glb
+    from mi_svbrdf.io.export import ExportConfig, export_glb
     report = {"date": common.today(), "machine": common.machine(), "res": a.res, "samples": a.samples,
               "results": {}}
     rows = []
@@ -692,7 +692,8 @@ def main(argv=None):
             fam = "constant maps on the dielectric's mesh"
         t_fit = time.perf_counter() - t0
         glb = work / f"{kind}.glb"
-        export_glb(result, glb, overwrite=True)
+        # base colour = k_d, as the Blender 3.4 rows were measured (no (1 - F) layering there)
+        export_glb(result, glb, ExportConfig(compensate_layering=False), overwrite=True)
         lights, cam = pick_lights(result)
         ours, r = our_renders(result, lights)
         bdir = work / f"blender_{kind}"

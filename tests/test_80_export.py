@@ -120,7 +120,7 @@ def test01_glb_mesh_accessors_counts_bounds_and_uvs(result, glb):
     assert np.abs(np.c_[u, v] - uv).max() < 1e-5
 
 
-def test02_textures_decode_to_the_maps_within_8_bit_quantisation(result, glb):
+def test02_textures_decode_to_the_maps_within_8_bit_quantisation(result, glb, tmp_path):
     import pygltflib
     doc = _gltf(glb)
     mat = doc.materials[0]
@@ -138,7 +138,16 @@ def test02_textures_decode_to_the_maps_within_8_bit_quantisation(result, glb):
     assert np.all(base[..., 3][~m] == 0)
     q = base[..., :3][m].astype(np.float64) / 255
     lo, hi = srgb_to_linear(np.clip(q - 0.5 / 255, 0, 1)), srgb_to_linear(np.clip(q + 0.5 / 255, 0, 1))
-    assert _in_interval(np.clip(maps["diffuse"][m], 0, 1), lo, hi)
+    # the default undoes glTF's (1 - F) at normal incidence: base colour = k_d / (1 - k_s)
+    kd = np.clip(maps["diffuse"][m], 0, 1)
+    ks = np.clip(maps["specular"][m], 0, 1)
+    assert _in_interval(np.clip(kd / np.maximum(1 - ks, 1e-3), 0, 1), lo, hi, eps=1e-5)
+    # without the compensation, the base colour is k_d itself
+    plain = tmp_path / "plain.glb"
+    export(result, plain, "glb", ExportConfig(compensate_layering=False))
+    q = _image(_gltf(plain), pbr.baseColorTexture.index)[..., :3][m].astype(np.float64) / 255
+    lo, hi = srgb_to_linear(np.clip(q - 0.5 / 255, 0, 1)), srgb_to_linear(np.clip(q + 0.5 / 255, 0, 1))
+    assert _in_interval(kd, lo, hi)
     # roughness: G = sqrt(alpha); metallic (B) = 0
     g = mr[..., 1][m].astype(np.float64) / 255
     alpha = maps["roughness"][..., 0][m]
@@ -389,9 +398,15 @@ def test11_core_profile_encodes_metal_and_dielectric_texels(two_material_result,
     f0 = (1 - metal[left, None]) * 0.04 + metal[left, None] * rgb[left]
     assert np.abs(f0 - COPPER_KS).max() < 0.03
     assert np.abs((1 - metal[left, None]) * rgb[left] - COPPER_KD).max() < 0.03
-    # the dielectric: metallic 0 and base colour = k_d (F0 0.04 is then core glTF's own)
+    # the dielectric: metallic 0 and base colour = k_d / (1 - 0.04) (glTF's (1 - F) undone at
+    # normal incidence; F0 0.04 is then core glTF's own)
     assert np.all(mr[..., 2][right] == 0)
-    assert np.abs(rgb[right] - PLASTIC_KD).max() < 0.01
+    assert np.abs(rgb[right] - np.asarray(PLASTIC_KD) / 0.96).max() < 0.01
+    plain = tmp_path / "plain.glb"
+    export(two_material_result, plain, "glb", ExportConfig(profile="core", compensate_layering=False))
+    d = _gltf(plain)
+    rgb_plain = _decode_srgb(_image(d, d.materials[0].pbrMetallicRoughness.baseColorTexture.index)[..., :3])
+    assert np.abs(rgb_plain[right] - PLASTIC_KD).max() < 0.01
     # roughness unchanged: G = sqrt(alpha)
     alpha = read_exr(two_material_result / "roughness.exr")[..., 0]
     g = mr[..., 1][m].astype(np.float64) / 255
@@ -478,9 +493,9 @@ def test14_light_node_at_the_camera_and_camera_first(result, glb, tmp_path):
 
 
 @pytest.mark.parametrize("cfg", [ExportConfig(profile="core"), ExportConfig(profile="core", light=True),
-                                 ExportConfig(light=True, compensate_layering=True),
-                                 ExportConfig(profile="core", compensate_layering=True, camera=False)],
-                         ids=["core", "core_light", "specular_light_compensated", "core_compensated_nocam"])
+                                 ExportConfig(light=True, compensate_layering=False),
+                                 ExportConfig(profile="core", compensate_layering=False, camera=False)],
+                         ids=["core", "core_light", "specular_light_plain", "core_plain_nocam"])
 def test15_khronos_validator_every_profile(result, tmp_path, cfg):
     node, lib = _validator()
     if node is None or not lib.is_dir():
@@ -504,6 +519,10 @@ def test16_cli_profile_light_flags(result, tmp_path, capsys):
     d = tmp_path / "d.glb"
     assert cli_main(["export", str(result), "--out", str(d)]) == 0
     assert sorted(_gltf(d).extensionsUsed) == ["KHR_materials_ior", "KHR_materials_specular"]
+    p = tmp_path / "p.glb"
+    assert cli_main(["export", str(result), "--out", str(p), "--no-compensate-layering"]) == 0
+    assert _gltf(p).materials[0].extras["mi_svbrdf"]["baseColor"] == "k_d (sRGB)"
+    assert "1 - k_s" in _gltf(d).materials[0].extras["mi_svbrdf"]["baseColor"]
     assert cli_main(["export", str(result), "--format", "textures", "--out", str(tmp_path / "t"),
                      "--profile", "core"]) == 2
     err = capsys.readouterr().err

@@ -10,8 +10,9 @@ Mesh and UVs
     coordinates, ``(0, 0)`` the top-left corner of the first pixel, so the image-space maps are the
     textures as they are and texel ``(i, j)`` is pixel ``(i, j)``.
 
-Material (glTF metallic-roughness, ``metallicFactor = 0``)
-    * ``baseColorTexture``: ``k_d`` encoded sRGB (8 bit), the object mask in its alpha
+Material, ``specular`` profile (the default: glTF metallic-roughness, ``metallicFactor = 0``)
+    * ``baseColorTexture``: ``k_d / (1 − k_s)`` (see "layering" below; ``k_d`` itself with
+      ``compensate_layering=False``) encoded sRGB (8 bit), the object mask in its alpha
       (``alphaMode = MASK``, cutoff 0.5);
     * ``metallicRoughnessTexture``: G = ``sqrt(alpha)`` (glTF's perceptual roughness; glTF's GGX
       alpha is its square), B = 0 (metallic), R = 255 (unused);
@@ -25,13 +26,30 @@ Material (glTF metallic-roughness, ``metallicFactor = 0``)
       :mod:`mi_svbrdf.io.tangents`), OpenGL convention (+Y up the image); the mesh carries the
       ``NORMAL`` and ``TANGENT`` attributes the texture was made with.
 
+Material, ``core`` profile (metallic-roughness only, no extension)
+    For viewers and engines that read no extension (there the ``specular`` profile is a
+    dielectric with F0 = 0.04 whatever k_s was): a per-texel metallic m (B of
+    ``metallicRoughnessTexture``, ``metallicFactor = 1``) and base colour fitted by
+    :func:`core_encoding` so that the diffuse ``(1 − m) · base`` and the F0
+    ``(1 − m) · 0.04 + m · base`` approximate k_d and k_s: a coloured or bright k_s becomes a
+    metal with base colour ≈ k_s, a k_s of 0.04 a dielectric with base colour = k_d. Roughness and
+    normal texture as in the ``specular`` profile.
+
+Extras
+    The capture camera is the scene's first node (``camera``; its ``extras`` hold the capture's
+    resolution as ``mi_svbrdf_resolution``); ``light`` adds a KHR_lights_punctual point light
+    at the camera with the fitted intensity I in candela (a glTF renderer's pixel is then
+    I · f · cos / d², as ours).
+
 Where glTF's model differs from ours
     glTF layers the diffuse lobe under the Fresnel-weighted specular:
     ``f = (1 − F) · k_d / π + F · D G / (4 n·l n·v)`` (roughly: the spec mixes with the
     largest component of F), while ours adds them with no ``(1 − F)``: ``f = k_d / π + F D G / (4
     n·l n·v)``. A glTF renderer so shows the diffuse darker by about ``k_s`` at normal incidence
     (4 % for a dielectric with k_s = 0.04, up to k_s for a metal-like fit) and more towards
-    grazing. ``k_d``, ``k_s`` above 1 are clipped to 1 (the fit keeps them in [0, 1]).
+    grazing; ``compensate_layering`` (the default) divides the base colour by ``1 − F0`` (clipped
+    to 1), which undoes it exactly where the light is at the camera (v·h = 1). ``k_d``, ``k_s``
+    above 1 are clipped to 1 (the fit keeps them in [0, 1]).
 
 The glTF and texture exports trace rays and so need an active Mitsuba variant; the Mitsuba export
 copies files only.
@@ -101,9 +119,11 @@ class ExportConfig:
     light: bool = False
     """Also write a KHR_lights_punctual point light at the capture camera with the fitted
     intensity (candela = our radiant intensity I: a pixel is I · f · cos / d² in both)."""
-    compensate_layering: bool = False
-    """Divide the dielectric base colour by (1 − F0) (clipped to 1), undoing at normal incidence
-    the (1 − F) that glTF puts on the diffuse and our model does not."""
+    compensate_layering: bool = True
+    """Divide the base colour by (1 − F0) (``specular``: 1 − k_s; ``core``: 1 − 0.04 on the
+    dielectric part; clipped to 1), undoing at normal incidence the (1 − F) that glTF puts on the
+    diffuse and our model does not (measured closer to our render in Blender 5.0 and three.js on
+    the dielectric and constant maps; BENCHMARKS.md). False: base colour = k_d exactly."""
 
 
 @dataclass
