@@ -9,10 +9,10 @@ pixels and a PNG of its on-screen canvas (sRGB output, as a viewer shows it) bac
 server. The render is compared with ``mi-svbrdf render --light <camera origin>`` over the mask
 eroded by one pixel where three.js drew the object: relative L1 and per-channel ratio.
 
-Needs Debian's ``chromium`` and npm's ``three`` in .tools/ (``npm install --prefix .tools
-three@0.187.0``); ``--extension-off`` also renders the specular profile with
-KHR_materials_specular and KHR_materials_ior removed from the file (what a viewer without those
-extensions shows).
+Needs Debian's ``chromium`` and npm's ``three`` (0.187.0) in .tools/: ``scripts/setup_web.sh``.
+Each case is rendered with the ``specular`` and ``core`` profiles, with and without the layering
+compensation, and as ``specular ext. off``: the specular profile with KHR_materials_specular and
+KHR_materials_ior removed from the file (what a viewer without those extensions shows).
 
     nice -n 10 .venv/bin/python benchmarks/web_roundtrip.py --demo DEMO/result
         [--dielectric RESULT] [--out /tmp/web_roundtrip] [--shot docs/web_roundtrip.png] [--json]
@@ -162,7 +162,7 @@ def main(argv=None):
     import common
     from blender5_roundtrip import compare, make_constant, object_pixels, our_render, sheet
     if not (THREE / "build" / "three.module.js").is_file():
-        raise SystemExit(f"{THREE}: missing (npm install --prefix .tools three@0.187.0)")
+        raise SystemExit(f"{THREE}: missing (scripts/setup_web.sh)")
     common.setup()
     from mi_svbrdf.io.export import ExportConfig, export_glb
     from mi_svbrdf.io.result import load_result

@@ -573,3 +573,38 @@ def test17_blender5_imports_camera_light_and_core_metallic(result, tmp_path):
     assert np.allclose(info["light_at"], info["camera_at"], atol=1e-5)
     cam = json.loads((result / "summary.json").read_text())["camera"]
     assert info["resolution"] == [cam["width"], cam["height"]]
+
+
+@pytest.mark.slow
+def test18_threejs_renders_the_glb_from_its_camera_under_its_light(two_material_result, tmp_path):
+    """three.js (npm, .tools/) in headless Chromium (Debian) opens the core .glb on its camera,
+    lit by its light, in our units (benchmarks/web_roundtrip.py measures how close)."""
+    import sys
+    if shutil.which("chromium") is None or not (ROOT / ".tools" / "node_modules" / "three").is_dir():
+        pytest.skip("three.js check not run: needs Debian's chromium and npm's three in .tools/")
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from web_roundtrip import PAGE, THREE, render_in_chromium
+    from blender5_roundtrip import object_pixels
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "index.html").write_text(PAGE)
+    (site / "three").symlink_to(THREE)
+    export(two_material_result, site / "c.glb", "glb", ExportConfig(profile="core", light=True))
+    cam = json.loads((two_material_result / "summary.json").read_text())["camera"]
+    W, H = cam["width"], cam["height"]
+    got = render_in_chromium(site, {"glb": "c.glb", "width": W, "height": H})
+    info = json.loads(got["info"])
+    assert info["lights"] == 1 and info["materials"] == ["MeshStandardMaterial"]
+    px = np.frombuffer(got["pixels"], np.float32).reshape(H, W, 4)[::-1]
+    import mitsuba as mi
+    from mi_svbrdf.cli.fit import relight
+    assert mi.variant() is not None
+    ours = np.asarray(relight(two_material_result, light=np.asarray(cam["origin"]), spp=4))[..., :3]
+    from mi_svbrdf.io.result import load_result
+    sel = object_pixels(load_result(two_material_result)["mask"], px[..., 3])
+    assert sel.sum() > 0.5 * load_result(two_material_result)["mask"].sum()
+    ratio = px[..., :3][sel].sum(0) / ours[sel].sum(0)
+    # measured 1.30 / 1.23 / 1.23 on this 48² fixture (three.js widens highlights by the normal's
+    # screen-space change, large on a coarse mesh; 0.98-1.05 on the 128² dielectric of
+    # BENCHMARKS.md): the bounds catch a wrong camera, a missing light or wrong light units
+    assert np.all((ratio > 0.7) & (ratio < 1.5)), ratio
