@@ -9,7 +9,8 @@ and each export profile (``specular``, the default, and ``core``), the script
    ``COMPAT``: a point light of I candela becomes 4π·I W, our units) and renders it with Cycles on
    the CPU from the glb's camera, under the glb's light: 16 spp, direct light only
    (max bounces 0), Standard view transform, black world, one ray through each pixel centre
-   (Gaussian filter 0.01 px). Two renders: the material as imported, and the same with the
+   (Gaussian filter 0.01 px), for each ``--layering`` (none, rgb, max). Two renders: the
+   material as imported, and the same with the
    Principled BSDF's distribution set to single-scatter GGX (ours);
 3. renders the result with ``mi-svbrdf render --light <camera origin>`` (the fitted intensity);
 4. compares them over the result's mask eroded by one pixel (where Blender's alpha is 1):
@@ -276,8 +277,9 @@ def main(argv=None):
     report = {"date": common.today(), "machine": common.machine(), "samples": a.samples, "spp": a.spp,
               "bpy_python": py, "results": {}}
     rows = []
-    # "+comp": the default export (base colour / (1 - F0)); without: --no-compensate-layering
-    variants = [(p, c) for c in (False, True) for p in a.profiles.split(",")]
+    # (profile, --layering): rgb is the default; on the core profile max = rgb (F0 0.04 is grey)
+    variants = [(p, lay) for p in a.profiles.split(",")
+                for lay in (("none", "rgb", "max") if p == "specular" else ("none", "rgb"))]
     for kind, result in cases:
         r = load_result(result)
         cam = r["summary"]["camera"]
@@ -288,11 +290,11 @@ def main(argv=None):
                  "k_s_mean": r["specular"][m].mean(0).round(4).tolist(),
                  "alpha_mean": round(float(r["roughness"][m][:, 0].mean()), 4), "profiles": {}}
         imgs = [("mi-svbrdf render", ours)]
-        for prof, comp in variants:
-            tag = prof + ("+comp" if comp else "")
-            glb = work / f"{kind.split()[0]}_{tag.replace('+', '_')}.glb"
-            export_glb(result, glb, ExportConfig(profile=prof, light=True, compensate_layering=comp), overwrite=True)
-            bdir = work / f"bpy_{kind.split()[0]}_{tag.replace('+', '_')}"
+        for prof, lay in variants:
+            tag = f"{prof}, {lay}"
+            glb = work / f"{kind.split()[0]}_{prof}_{lay}.glb"
+            export_glb(result, glb, ExportConfig(profile=prof, light=True, layering=lay), overwrite=True)
+            bdir = work / f"bpy_{kind.split()[0]}_{prof}_{lay}"
             info = run_bpy(py, {"glb": str(glb), "samples": a.samples, "width": cam["width"],
                                 "height": cam["height"]}, bdir)
             rec = {"glb": str(glb), "blender": info}

@@ -28,9 +28,10 @@ def body(b5: dict, web: dict) -> str:
         "geometric normals. Each is exported with `--light` (and the camera), rendered from the glb's "
         "camera under the glb's point light, and compared with `mi-svbrdf render --light <camera origin> "
         "--spp 16` over the mask eroded by 1 px where the viewer drew the object: relative L1 Σ|B − M| / ΣM "
-        "over pixels and channels, and per channel ΣB / ΣM. `+comp` is the default export (base colour "
-        "divided by 1 − F0, undoing glTF's (1 − F) on the diffuse at normal incidence); without it, "
-        "`--no-compensate-layering` (base colour = k_d). Targets: rel L1 ≤ 0.08, ratio 0.92–1.08.",
+        "over pixels and channels, and per channel ΣB / ΣM. Each row is `profile, --layering`: how the "
+        "base colour undoes glTF's (1 − F) on the diffuse at normal incidence: `rgb` (the default) divides "
+        "k_d by 1 − F0 per channel, `max` by 1 − the largest channel of F0, `none` writes k_d (on the core "
+        "profile F0 is 0.04 and max = rgb). Targets: rel L1 ≤ 0.08, ratio 0.92–1.08.",
         "",
         f"Blender: `nice -n 10 .venv/bin/python benchmarks/blender5_roundtrip.py --demo /work/h27out/demo/result "
         f"--dielectric /work/h27out/paint_result --out /work/h27out/b5final --sheet docs/blender5_roundtrip.png "
@@ -80,7 +81,7 @@ def body(b5: dict, web: dict) -> str:
 #: the weight overridden by a temporary environment variable (since removed) in
 #: ``blender5_roundtrip.py --demo ... --profiles core``
 WEIGHTS = ("The core profile's diffuse weight (`mi_svbrdf.io.export.CORE_DIFFUSE_WEIGHT`, now 16), chosen "
-           "on the demo's copper in Blender 5.0 (import, `--no-compensate-layering`; measured 2026-12-20 "
+           "on the demo's copper in Blender 5.0 (import, `--layering none`; measured 2026-12-20 "
            "with the weight overridden for the run, an override since removed):\n"
            """
 

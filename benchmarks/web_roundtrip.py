@@ -10,8 +10,8 @@ server. The render is compared with ``mi-svbrdf render --light <camera origin>``
 eroded by one pixel where three.js drew the object: relative L1 and per-channel ratio.
 
 Needs Debian's ``chromium`` and npm's ``three`` (0.187.0) in .tools/: ``scripts/setup_web.sh``.
-Each case is rendered with the ``specular`` and ``core`` profiles, with and without the layering
-compensation, and as ``specular ext. off``: the specular profile with KHR_materials_specular and
+Each case is rendered with the ``specular`` and ``core`` profiles and each ``--layering``,
+and as ``specular ext. off``: the specular profile with KHR_materials_specular and
 KHR_materials_ior removed from the file (what a viewer without those extensions shows).
 
     nice -n 10 .venv/bin/python benchmarks/web_roundtrip.py --demo DEMO/result
@@ -181,8 +181,9 @@ def main(argv=None):
         cases.append(("constant", make_constant(Path(a.dielectric), work)))
     if not cases:
         raise SystemExit("give --demo and/or --dielectric result folders")
-    variants = [("specular", False), ("specular ext. off", False), ("core", False),
-                ("specular", True), ("specular ext. off", True), ("core", True)]
+    # (profile, --layering): rgb is the default; on the core profile max = rgb (F0 0.04 is grey)
+    variants = [("specular", "none"), ("specular", "rgb"), ("specular", "max"), ("specular ext. off", "rgb"),
+                ("core", "none"), ("core", "rgb")]
     report = {"date": common.today(), "machine": common.machine(), "spp": a.spp, "results": {}}
     rows = []
     for kind, result in cases:
@@ -194,11 +195,11 @@ def main(argv=None):
         entry = {"result": str(result), "k_d_mean": r["diffuse"][m].mean(0).round(4).tolist(),
                  "k_s_mean": r["specular"][m].mean(0).round(4).tolist(), "profiles": {}}
         imgs = [("mi-svbrdf render", ours)]
-        for prof, comp in variants:
-            tag = prof + (" +comp" if comp else "")
-            fname = f"{short}_{tag.replace(' ', '_').replace('.', '')}.glb"
+        for prof, lay in variants:
+            tag = f"{prof}, {lay}"
+            fname = f"{short}_{prof.replace(' ', '_').replace('.', '')}_{lay}.glb"
             glb = site / fname
-            cfg = ExportConfig(profile="core" if prof == "core" else "specular", light=True, compensate_layering=comp)
+            cfg = ExportConfig(profile="core" if prof == "core" else "specular", light=True, layering=lay)
             export_glb(result, glb, cfg, overwrite=True)
             if prof == "specular ext. off":
                 strip_specular(glb, glb)
@@ -215,8 +216,8 @@ def main(argv=None):
             png = base64.b64decode(got["canvas"].decode().split(",", 1)[1])
             (work / f"canvas_{fname[:-4]}.png").write_bytes(png)
             entry["profiles"][tag] = rec
-            if not comp or prof == "specular":
-                imgs.append((f"three.js: {tag}", rgb))
+            if lay == "rgb":
+                imgs.append((f"three.js: {prof}", rgb))
         rows.append((kind, imgs))
         report["results"][kind] = entry
     if a.shot:

@@ -144,7 +144,7 @@ def test02_textures_decode_to_the_maps_within_8_bit_quantisation(result, glb, tm
     assert _in_interval(np.clip(kd / np.maximum(1 - ks, 1e-3), 0, 1), lo, hi, eps=1e-5)
     # without the compensation, the base colour is k_d itself
     plain = tmp_path / "plain.glb"
-    export(result, plain, "glb", ExportConfig(compensate_layering=False))
+    export(result, plain, "glb", ExportConfig(layering="none"))
     q = _image(_gltf(plain), pbr.baseColorTexture.index)[..., :3][m].astype(np.float64) / 255
     lo, hi = srgb_to_linear(np.clip(q - 0.5 / 255, 0, 1)), srgb_to_linear(np.clip(q + 0.5 / 255, 0, 1))
     assert _in_interval(kd, lo, hi)
@@ -403,7 +403,7 @@ def test11_core_profile_encodes_metal_and_dielectric_texels(two_material_result,
     assert np.all(mr[..., 2][right] == 0)
     assert np.abs(rgb[right] - np.asarray(PLASTIC_KD) / 0.96).max() < 0.01
     plain = tmp_path / "plain.glb"
-    export(two_material_result, plain, "glb", ExportConfig(profile="core", compensate_layering=False))
+    export(two_material_result, plain, "glb", ExportConfig(profile="core", layering="none"))
     d = _gltf(plain)
     rgb_plain = _decode_srgb(_image(d, d.materials[0].pbrMetallicRoughness.baseColorTexture.index)[..., :3])
     assert np.abs(rgb_plain[right] - PLASTIC_KD).max() < 0.01
@@ -493,9 +493,9 @@ def test14_light_node_at_the_camera_and_camera_first(result, glb, tmp_path):
 
 
 @pytest.mark.parametrize("cfg", [ExportConfig(profile="core"), ExportConfig(profile="core", light=True),
-                                 ExportConfig(light=True, compensate_layering=False),
-                                 ExportConfig(profile="core", compensate_layering=False, camera=False)],
-                         ids=["core", "core_light", "specular_light_plain", "core_plain_nocam"])
+                                 ExportConfig(light=True, layering="max"),
+                                 ExportConfig(profile="core", layering="none", camera=False)],
+                         ids=["core", "core_light", "specular_light_max", "core_plain_nocam"])
 def test15_khronos_validator_every_profile(result, tmp_path, cfg):
     node, lib = _validator()
     if node is None or not lib.is_dir():
@@ -520,9 +520,19 @@ def test16_cli_profile_light_flags(result, tmp_path, capsys):
     assert cli_main(["export", str(result), "--out", str(d)]) == 0
     assert sorted(_gltf(d).extensionsUsed) == ["KHR_materials_ior", "KHR_materials_specular"]
     p = tmp_path / "p.glb"
-    assert cli_main(["export", str(result), "--out", str(p), "--no-compensate-layering"]) == 0
+    assert cli_main(["export", str(result), "--out", str(p), "--layering", "none"]) == 0
     assert _gltf(p).materials[0].extras["mi_svbrdf"]["baseColor"] == "k_d (sRGB)"
-    assert "1 - k_s" in _gltf(d).materials[0].extras["mi_svbrdf"]["baseColor"]
+    assert "(1 - k_s) per channel" in _gltf(d).materials[0].extras["mi_svbrdf"]["baseColor"]
+    # --layering max: k_d / (1 - max(k_s)), one factor for the three channels
+    x = tmp_path / "x.glb"
+    assert cli_main(["export", str(result), "--out", str(x), "--layering", "max"]) == 0
+    doc = _gltf(x)
+    img = _image(doc, doc.materials[0].pbrMetallicRoughness.baseColorTexture.index)
+    base, m = _decode_srgb(img[..., :3]), img[..., 3] == 255
+    kd = np.clip(read_exr(result / "diffuse.exr")[m], 0, 1)
+    ks = np.clip(read_exr(result / "specular.exr")[m], 0, 1)
+    want = np.clip(kd / (1 - ks.max(axis=1, keepdims=True)), 0, 1)
+    assert np.abs(base[m] - want).max() < 0.02
     assert cli_main(["export", str(result), "--format", "textures", "--out", str(tmp_path / "t"),
                      "--profile", "core"]) == 2
     err = capsys.readouterr().err

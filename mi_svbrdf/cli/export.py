@@ -24,9 +24,10 @@ def cmd_export(sub):
     p.add_argument("--light", action="store_true",
                    help="glb: add a KHR_lights_punctual point light at the capture camera with the fitted "
                         "intensity (candela)")
-    p.add_argument("--no-compensate-layering", action="store_true",
-                   help="glb: base colour = k_d exactly (default: k_d / (1 - F0), undoing glTF's (1 - F) "
-                        "on the diffuse at normal incidence)")
+    p.add_argument("--layering", default="rgb", choices=("rgb", "max", "none"),
+                   help="glb: how the base colour undoes glTF's (1 - F) on the diffuse at normal incidence: "
+                        "rgb (default): k_d / (1 - F0) per channel, as three.js layers; max: k_d / (1 - the "
+                        "largest channel of F0), as Blender 5 / Cycles layers; none: k_d itself")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")
     p.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant (default llvm_ad_rgb)")
 
@@ -43,10 +44,10 @@ def cmd_export(sub):
             check_glb_output(out, res, a.overwrite)
         else:
             guard.check_output(out, inputs=[res], overwrite=a.overwrite, command="export")
-        if a.format != "glb" and (a.profile != "specular" or a.light or a.no_compensate_layering):
-            raise ValueError("--profile, --light and --no-compensate-layering apply to --format glb only")
+        if a.format != "glb" and (a.profile != "specular" or a.light or a.layering != "rgb"):
+            raise ValueError("--profile, --light and --layering apply to --format glb only")
         cfg = ExportConfig(ior=a.ior, camera=not a.no_camera, profile=a.profile, light=a.light,
-                           compensate_layering=not a.no_compensate_layering)
+                           layering=a.layering)
         if a.format != "mitsuba":
             from .common import set_variant
             set_variant(a.variant)

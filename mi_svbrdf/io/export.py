@@ -11,9 +11,9 @@ Mesh and UVs
     textures as they are and texel ``(i, j)`` is pixel ``(i, j)``.
 
 Material, ``specular`` profile (the default: glTF metallic-roughness, ``metallicFactor = 0``)
-    * ``baseColorTexture``: ``k_d / (1 − k_s)`` (see "layering" below; ``k_d`` itself with
-      ``compensate_layering=False``) encoded sRGB (8 bit), the object mask in its alpha
-      (``alphaMode = MASK``, cutoff 0.5);
+    * ``baseColorTexture``: ``k_d / (1 − k_s)`` (see "layering" below; ``k_d / (1 − max k_s)``
+      with ``layering="max"``, ``k_d`` itself with ``layering="none"``) encoded sRGB (8 bit), the
+      object mask in its alpha (``alphaMode = MASK``, cutoff 0.5);
     * ``metallicRoughnessTexture``: G = ``sqrt(alpha)`` (glTF's perceptual roughness; glTF's GGX
       alpha is its square), B = 0 (metallic), R = 255 (unused);
     * ``KHR_materials_ior``: ``ior`` (1.5 by default), and ``KHR_materials_specular``:
@@ -47,8 +47,10 @@ Where glTF's model differs from ours
     largest component of F), while ours adds them with no ``(1 − F)``: ``f = k_d / π + F D G / (4
     n·l n·v)``. A glTF renderer so shows the diffuse darker by about ``k_s`` at normal incidence
     (4 % for a dielectric with k_s = 0.04, up to k_s for a metal-like fit) and more towards
-    grazing; ``compensate_layering`` (the default) divides the base colour by ``1 − F0`` (clipped
-    to 1), which undoes it exactly where the light is at the camera (v·h = 1). ``k_d``, ``k_s``
+    grazing. ``layering`` (see :data:`LAYERINGS`) divides the base colour by ``1 − F0`` (clipped
+    to 1), which undoes it at normal incidence (v·h = 1, exact for a light at the camera):
+    channel by channel (``rgb``, the default: three.js's ``(1 − F)``) or by the largest channel of
+    F0 (``max``: what Blender 5.0 / Cycles does, measured). ``k_d``, ``k_s``
     above 1 are clipped to 1 (the fit keeps them in [0, 1]).
 
 The glTF and texture exports trace rays and so need an active Mitsuba variant; the Mitsuba export
@@ -75,6 +77,9 @@ FORMATS = ("glb", "textures", "mitsuba")
 #: in viewers that read the extension) and ``core`` (k_d and k_s encoded into core glTF's
 #: metallic-roughness, a per-texel metallic: for viewers and engines without the extension)
 PROFILES = ("specular", "core")
+
+#: how the base colour compensates glTF's (1 − F) on the diffuse (:attr:`ExportConfig.layering`)
+LAYERINGS = ("rgb", "max", "none")
 
 #: weight of the diffuse equation in :func:`core_encoding`'s least squares (the specular's is 1):
 #: chosen on the demo's copper rendered by Blender 5.0 under the camera light (weights 1, 4, 16,
@@ -119,11 +124,12 @@ class ExportConfig:
     light: bool = False
     """Also write a KHR_lights_punctual point light at the capture camera with the fitted
     intensity (candela = our radiant intensity I: a pixel is I · f · cos / d² in both)."""
-    compensate_layering: bool = True
-    """Divide the base colour by (1 − F0) (``specular``: 1 − k_s; ``core``: 1 − 0.04 on the
-    dielectric part; clipped to 1), undoing at normal incidence the (1 − F) that glTF puts on the
-    diffuse and our model does not (measured closer to our render in Blender 5.0 and three.js on
-    the dielectric and constant maps; BENCHMARKS.md). False: base colour = k_d exactly."""
+    layering: str = "rgb"
+    """How the base colour undoes, at normal incidence, the (1 − F) that glTF puts on the diffuse
+    and our model does not (one of :data:`LAYERINGS`): ``rgb`` divides by 1 − F0 channel by
+    channel (three.js), ``max`` by 1 − the largest channel of F0 (Blender 5.0 / Cycles), ``none``
+    writes k_d itself. F0 is k_s (``specular`` profile) or 0.04 (the ``core`` profile's dielectric
+    part, where ``rgb`` and ``max`` agree); clipped to 1. Measured in BENCHMARKS.md."""
 
 
 @dataclass
@@ -221,6 +227,8 @@ def build_export(result_dir, config: ExportConfig | None = None):
         raise ValueError(f"ExportConfig.ior must be > 1, got {cfg.ior}")
     if cfg.pad < 0:
         raise ValueError(f"ExportConfig.pad must be >= 0, got {cfg.pad}")
+    if cfg.layering not in LAYERINGS:
+        raise ValueError(f"ExportConfig.layering must be one of {', '.join(LAYERINGS)}, got {cfg.layering!r}")
     if cfg.profile not in PROFILES:
         raise ValueError(f"ExportConfig.profile must be one of {', '.join(PROFILES)}, got {cfg.profile!r}")
     _need_variant()
@@ -386,7 +394,7 @@ def texture_images(em: ExportMaps, config: ExportConfig | None = None) -> dict:
     sqrt(alpha), B = 0), ``specular_color`` (RGB u8: sRGB k_s), ``normal`` (RGB u8: tangent
     space, OpenGL), ``roughness`` (u8: sqrt(alpha)), ``alpha`` (u16: alpha), ``mask`` (u8);
     ``gltf_base_color`` (the .glb's base colour of the ``specular`` profile: ``base_color``, or
-    with ``compensate_layering`` k_d / (1 − k_s)); and with ``profile = "core"``
+    k_d / (1 − k_s) per :attr:`ExportConfig.layering`); and with ``profile = "core"``
     (:func:`core_encoding`): ``core_base_color`` (RGBA u8:
     sRGB base colour, mask alpha), ``core_metallic_roughness`` (RGB u8: G = sqrt(alpha), B =
     metallic), ``metallic`` (u8).
@@ -401,9 +409,11 @@ def texture_images(em: ExportMaps, config: ExportConfig | None = None) -> dict:
     rough = np.sqrt(np.clip(alpha, 0, 1))
     a8 = m.astype(np.uint8) * 255
     mr = np.stack([np.full(m.shape, 255, np.uint8), _u8(rough), np.zeros(m.shape, np.uint8)], -1)
-    kd_spec = kd
-    if cfg.compensate_layering:       # glTF's diffuse is (1 - F) k_d, F -> k_s at normal incidence
+    kd_spec = kd                       # glTF's diffuse is (1 - F) k_d, F -> k_s at normal incidence
+    if cfg.layering == "rgb":
         kd_spec = np.clip(kd / np.maximum(1.0 - ks, 1e-3), 0.0, 1.0)
+    elif cfg.layering == "max":
+        kd_spec = np.clip(kd / np.maximum(1.0 - ks.max(axis=-1, keepdims=True), 1e-3), 0.0, 1.0)
     out = {
         "base_color": np.concatenate([_u8(linear_to_srgb(kd)), a8[..., None]], axis=-1),
         "gltf_base_color": np.concatenate([_u8(linear_to_srgb(kd_spec)), a8[..., None]], axis=-1),
@@ -415,7 +425,7 @@ def texture_images(em: ExportMaps, config: ExportConfig | None = None) -> dict:
         "mask": a8,
     }
     if cfg.profile == "core":
-        base_core, metal = core_encoding(kd, ks, compensate_layering=cfg.compensate_layering)
+        base_core, metal = core_encoding(kd, ks, compensate_layering=cfg.layering != "none")
         mr_core = mr.copy()
         mr_core[..., 2] = _u8(metal)
         out["core_base_color"] = np.concatenate([_u8(linear_to_srgb(base_core)), a8[..., None]], axis=-1)
@@ -498,13 +508,14 @@ def gltf_document(mesh: ExportMesh, em: ExportMaps, config: ExportConfig | None 
     ti = {r: k for k, r in enumerate(names)}
     sampler = g.Sampler(magFilter=g.LINEAR, minFilter=g.LINEAR_MIPMAP_LINEAR,
                         wrapS=g.CLAMP_TO_EDGE, wrapT=g.CLAMP_TO_EDGE)
-    base_note = "k_d (sRGB)" + (", divided by (1 - k_s): glTF's (1 - F) layering undone at normal "
-                                "incidence" if cfg.compensate_layering else "")
+    base_note = "k_d (sRGB)" + {"rgb": ", divided by (1 - k_s) per channel",
+                                "max": ", divided by (1 - max(k_s))", "none": ""}[cfg.layering] + \
+        ("" if cfg.layering == "none" else ": glTF's (1 - F) layering undone at normal incidence")
     if core:
         extensions = {}
         notes = {"profile": "core: metallic-roughness only, no extensions",
                  "baseColor": "least-squares fit of (1 - m) base = k_d and (1 - m) 0.04 + m base = k_s "
-                              "(sRGB)" + (", diffuse part / 0.96" if cfg.compensate_layering else ""),
+                              "(sRGB)" + ("" if cfg.layering == "none" else ", diffuse part / 0.96"),
                  "metallic": "m per texel (B channel)", "roughness": "sqrt(alpha) (G channel)"}
         used = []
     else:
