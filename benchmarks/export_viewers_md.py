@@ -1,7 +1,9 @@
 """Write BENCHMARKS.md's section on the exported .glb in current viewers (issue 27) from the
 reports of ``blender5_roundtrip.py`` and ``web_roundtrip.py`` (their ``--out``/report.json).
 
-    .venv/bin/python benchmarks/export_viewers_md.py BLENDER5_REPORT.json WEB_REPORT.json
+    .venv/bin/python benchmarks/export_viewers_md.py BLENDER5_REPORT.json WEB_REPORT.json [WEB_NGR_REPORT.json]
+
+(the optional third: ``web_roundtrip.py --no-geometry-roughness``, a diagnostic column)
 """
 from __future__ import annotations
 
@@ -18,7 +20,7 @@ def _ratio(r):
     return " / ".join(f"{x:.3f}" for x in r["ratio_rgb"])
 
 
-def body(b5: dict, web: dict) -> str:
+def body(b5: dict, web: dict, ngr: dict | None = None) -> str:
     lines = [
         "Cases: `copper (demo)` is `mi-svbrdf demo --out /work/h27out/demo` (128², the default fit; "
         "mean k_s 0.62 / 0.30 / 0.19, k_d 0.05 / 0.03 / 0.05, α 0.19); `dielectric` is a `paint`-family "
@@ -64,14 +66,24 @@ def body(b5: dict, web: dict) -> str:
         f"— {web['date']}, {MACHINE}, three.js r{w['three']} (npm) GLTFLoader in Debian's Chromium (headless, "
         "--disable-gpu: SwiftShader WebGL), float render target, no tone mapping, no antialiasing, served on "
         "127.0.0.1. `specular ext. off`: the specular profile with KHR_materials_specular and "
-        "KHR_materials_ior removed from the file (a viewer that reads no extension).",
+        "KHR_materials_ior removed from the file (a viewer that reads no extension)."
+        + ("" if ngr is None else " Diagnostic columns: `nice -n 10 .venv/bin/python benchmarks/web_roundtrip.py "
+           "--demo /work/h27out/demo/result --dielectric /work/h27out/paint_result --out /work/h27out/webngr "
+           f"--no-geometry-roughness` ({ngr['date']}, same machine), "
+           "three.js's `material.roughness += geometryRoughness` (specular anti-aliasing from the "
+           "screen-space change of the geometric normal) removed from its shader."),
         "",
-        "| case | profile | three.js rel L1 | ratio R / G / B | material |",
-        "| --- | --- | --- | --- | --- |",
+        "| case | profile | three.js rel L1 | ratio R / G / B | material |"
+        + ("" if ngr is None else " without geometryRoughness: rel L1 | ratio R / G / B |"),
+        "| --- | --- | --- | --- | --- |" + ("" if ngr is None else " --- | --- |"),
     ]
     for kind, e in web["results"].items():
         for tag, rec in e["profiles"].items():
-            lines.append(f"| {kind} | {tag} | {rec['rel_l1']:.3f} | {_ratio(rec)} | {rec['materials'][0]} |")
+            row = f"| {kind} | {tag} | {rec['rel_l1']:.3f} | {_ratio(rec)} | {rec['materials'][0]} |"
+            if ngr is not None:
+                r2 = ngr["results"][kind]["profiles"][tag]
+                row += f" {r2['rel_l1']:.3f} | {_ratio(r2)} |"
+            lines.append(row)
     lines += ["", WEIGHTS]
     return "\n".join(lines) + "\n"
 
@@ -96,9 +108,10 @@ WEIGHTS = ("The core profile's diffuse weight (`mi_svbrdf.io.export.CORE_DIFFUSE
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
     b5, web = (json.loads(Path(p).read_text()) for p in argv[:2])
+    ngr = json.loads(Path(argv[2]).read_text()) if len(argv) > 2 else None
     sys.path.insert(0, os.path.dirname(__file__))
     import common
-    common.update_benchmarks_md(SECTION, body(b5, web))
+    common.update_benchmarks_md(SECTION, body(b5, web, ngr))
 
 
 if __name__ == "__main__":

@@ -42,6 +42,10 @@ PAGE = """<!doctype html><html><head><meta charset="utf-8"><style>body{margin:0;
 import * as THREE from "three";
 import { GLTFLoader } from "three/addons/loaders/GLTFLoader.js";
 const job = await (await fetch("job.json")).json();
+if (job.no_geometry_roughness) {   // diagnostic: three.js's specular anti-aliasing off
+  THREE.ShaderChunk.lights_physical_fragment = THREE.ShaderChunk.lights_physical_fragment.replace(
+    "material.roughness += geometryRoughness;", "");
+}
 const post = (name, body) => fetch("/post/" + name, {method: "POST", body});
 try {
   const gltf = await new GLTFLoader().loadAsync(job.glb);
@@ -154,6 +158,8 @@ def main(argv=None):
     ap.add_argument("--out", default="/tmp/web_roundtrip", help="work folder (kept)")
     ap.add_argument("--spp", type=int, default=16, help="mi-svbrdf render samples per pixel (default 16)")
     ap.add_argument("--shot", default=None, help="write a sheet of the canvases here (e.g. docs/web_roundtrip.png)")
+    ap.add_argument("--no-geometry-roughness", action="store_true",
+                    help="diagnostic: remove three.js's 'roughness += geometryRoughness' (specular anti-aliasing)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     a = ap.parse_args(argv)
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
@@ -184,7 +190,8 @@ def main(argv=None):
     # (profile, --layering): rgb is the default; on the core profile max = rgb (F0 0.04 is grey)
     variants = [("specular", "none"), ("specular", "rgb"), ("specular", "max"), ("specular ext. off", "rgb"),
                 ("core", "none"), ("core", "rgb")]
-    report = {"date": common.today(), "machine": common.machine(), "spp": a.spp, "results": {}}
+    report = {"date": common.today(), "machine": common.machine(), "spp": a.spp,
+              "no_geometry_roughness": a.no_geometry_roughness, "results": {}}
     rows = []
     for kind, result in cases:
         r = load_result(result)
@@ -203,7 +210,8 @@ def main(argv=None):
             export_glb(result, glb, cfg, overwrite=True)
             if prof == "specular ext. off":
                 strip_specular(glb, glb)
-            got = render_in_chromium(site, {"glb": fname, "width": cam["width"], "height": cam["height"]})
+            got = render_in_chromium(site, {"glb": fname, "width": cam["width"], "height": cam["height"],
+                                            "no_geometry_roughness": a.no_geometry_roughness})
             W, H = cam["width"], cam["height"]
             px = np.frombuffer(got["pixels"], np.float32).reshape(H, W, 4)[::-1]
             rgb, al = px[..., :3], px[..., 3]
