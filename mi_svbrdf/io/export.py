@@ -116,7 +116,7 @@ class ExportConfig:
     distance, so that texture filtering at the silhouette does not blend in black."""
     camera: bool = True
     """Also write the capture camera as a glTF camera node (looking at the object as captured);
-    it is the first node of the scene, the view a viewer that picks the first camera opens on."""
+    it is glTF's camera 0 and the scene's first node."""
     profile: str = "specular"
     """Material encoding of the .glb (one of :data:`PROFILES`): ``specular`` writes k_s through
     KHR_materials_specular (metallic 0); ``core`` encodes k_d and k_s into metallic-roughness
@@ -544,7 +544,7 @@ def gltf_document(mesh: ExportMesh, em: ExportMaps, config: ExportConfig | None 
     prim = g.Primitive(attributes=g.Attributes(POSITION=i_pos, NORMAL=i_nrm, TANGENT=i_tan,
                                                TEXCOORD_0=i_uv),
                        indices=i_idx, material=0, mode=g.TRIANGLES)
-    # the camera first: viewers that open on a glTF camera take the scene's first one
+    # the camera first: glTF's camera 0 and the scene's first node (the web check opens on it)
     nodes = []
     cameras = []
     cam = em.camera
@@ -646,7 +646,7 @@ MTL_MATERIAL = "mi_svbrdf"
 
 def mtl_text(ior: float = 1.5) -> str:
     """``mesh.mtl``: the texture set's maps under the keys of the Wavefront MTL format and of its
-    PBR extension (Pr, Pm, map_Pr, norm: read by Blender's OBJ importer and others). The MTL
+    PBR extension (Pr, Pm, map_Pr, norm; Blender 5.0's OBJ importer links map_Pr). The MTL
     model has no Schlick F0: ``map_Ks`` names k_s (= F0), which importers read as a specular
     colour; roughness is the perceptual one (sqrt(alpha)), as in glTF and Blender."""
     return "\n".join([
