@@ -47,10 +47,34 @@ PROFILES = ("specular", "core")
 
 
 # ============================================================================ inside bpy
+def bpy_obj(job: dict, out_dir: Path):
+    """Import the texture set's mesh.obj (its mesh.mtl) with Blender's OBJ importer and record
+    which image feeds which Principled input, and in which colour space."""
+    import bpy
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.wm.obj_import(filepath=job["obj"])
+    out = {"blender": bpy.app.version_string, "materials": {}}
+    for m in bpy.data.materials:
+        if not m.node_tree:
+            continue
+        pr = [n for n in m.node_tree.nodes if n.type == "BSDF_PRINCIPLED"]
+        links = {}
+        for link in m.node_tree.links:
+            if pr and (link.to_node == pr[0] or link.to_node.type == "NORMAL_MAP"):
+                src = link.from_node
+                img = getattr(src, "image", None)
+                links[f"{link.to_node.type}.{link.to_socket.name}"] = (
+                    [img.name, img.colorspace_settings.name] if img is not None else [src.type, None])
+        out["materials"][m.name] = links
+    (out_dir / "blender_info.json").write_text(json.dumps(out, indent=1))
+
+
 def bpy_main(job_path: str):
     import bpy
     job = json.loads(Path(job_path).read_text())
     out_dir = Path(job["out_dir"])
+    if "obj" in job:
+        return bpy_obj(job, out_dir)
     info = {"blender": bpy.app.version_string}
     # what a user gets with the importer's defaults (lighting mode SPEC)
     bpy.ops.wm.read_factory_settings(use_empty=True)
@@ -307,6 +331,11 @@ def main(argv=None):
             entry["profiles"][tag] = rec
         rows.append((kind, imgs))
         report["results"][kind] = entry
+    # the texture set's mesh.obj + mesh.mtl through Blender's OBJ importer (first case)
+    from mi_svbrdf.io.export import export_textures
+    tex = work / "texture_set"
+    export_textures(cases[0][1], tex, overwrite=True)
+    report["obj_import"] = run_bpy(py, {"obj": str(tex / "mesh.obj")}, work / "bpy_obj")
     if a.sheet:
         sheet(work / "sheet.png", rows, "exported .glb (with --light) imported by Blender 5.0 (bpy), Cycles, "
               "beside mi-svbrdf render, light at the camera")

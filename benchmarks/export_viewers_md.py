@@ -59,6 +59,12 @@ def body(b5: dict, web: dict, ngr: dict | None = None) -> str:
               f"(I / 683 · 4π; COMPAT gives {first['light']['energy_W']:.2f} W = 4π · I). The script sets the "
               "camera, the resolution (the camera's `mi_svbrdf_resolution` extras), Standard and a black world.",
               ""]
+    if "obj_import" in b5:
+        links = next(iter(b5["obj_import"]["materials"].values()))
+        lines += ["Blender " + b5["obj_import"]["blender"] + "'s OBJ importer on the copper's texture set "
+                  "(`mesh.obj` with `mesh.mtl`), what feeds the Principled BSDF: "
+                  + "; ".join(f"{k} ← {v[0]}" + (f" ({v[1]})" if v[1] else "")
+                              for k, v in links.items()) + ".", ""]
     w = next(iter(next(iter(web["results"].values()))["profiles"].values()))
     lines += [
         f"three.js: `nice -n 10 .venv/bin/python benchmarks/web_roundtrip.py --demo /work/h27out/demo/result "
