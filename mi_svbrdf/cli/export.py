@@ -17,6 +17,17 @@ def cmd_export(sub):
     p.add_argument("--ior", type=float, default=1.5,
                    help="ior written in KHR_materials_ior; the specular factors keep F0 = k_s (default 1.5)")
     p.add_argument("--no-camera", action="store_true", help="glb: leave out the capture camera node")
+    p.add_argument("--profile", default="specular", choices=("specular", "core"),
+                   help="glb material: specular (default): k_s in KHR_materials_specular, exact where "
+                        "the extension is read; core: k_d and k_s encoded into metallic-roughness with a "
+                        "per-texel metallic, for viewers and engines without glTF extensions")
+    p.add_argument("--light", action="store_true",
+                   help="glb: add a KHR_lights_punctual point light at the capture camera with the fitted "
+                        "intensity (candela)")
+    p.add_argument("--layering", default="rgb", choices=("rgb", "max", "none"),
+                   help="glb: how the base colour undoes glTF's (1 - F) on the diffuse at normal incidence: "
+                        "rgb (default): k_d / (1 - F0) per channel, as three.js layers; max: k_d / (1 - the "
+                        "largest channel of F0), as Blender 5 / Cycles layers; none: k_d itself")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")
     p.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant (default llvm_ad_rgb)")
 
@@ -33,7 +44,10 @@ def cmd_export(sub):
             check_glb_output(out, res, a.overwrite)
         else:
             guard.check_output(out, inputs=[res], overwrite=a.overwrite, command="export")
-        cfg = ExportConfig(ior=a.ior, camera=not a.no_camera)
+        if a.format != "glb" and (a.profile != "specular" or a.light or a.layering != "rgb"):
+            raise ValueError("--profile, --light and --layering apply to --format glb only")
+        cfg = ExportConfig(ior=a.ior, camera=not a.no_camera, profile=a.profile, light=a.light,
+                           layering=a.layering)
         if a.format != "mitsuba":
             from .common import set_variant
             set_variant(a.variant)
