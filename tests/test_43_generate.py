@@ -192,3 +192,46 @@ def test09_png_and_video_outputs(tmp_path, scan_dir):
     assert len(vid.extra["video_lights"]) == 12
     fr = vid.load_frames([0, 11])
     assert fr.shape == (2, RES, RES, 3) and fr.max() > 0.1
+
+
+#: Path-traced against deferred frames of the same wild object (64², 16 spp): the mean over the
+#: object agreed within 1-2% on 2026-12-20 (1.011, 1.002, 1.022); the path tracer adds
+#: inter-reflections, so it may only be brighter, by a little.
+PATH_OVER_DEFERRED = (0.97, 1.08)
+
+
+@pytest.mark.slow
+def test10_wild_materials_and_objects(tmp_path, variant):
+    from mi_svbrdf.evaluation.wild import WildEvalConfig, run_wild
+    from mi_svbrdf.synth import wild as W
+    glossy, metal = W.wild_material("glossy:1", 64), W.wild_material("metal:3", 64)
+    assert 0.03 - 1e-6 <= glossy.roughness.min() and glossy.roughness.max() <= 0.1 + 1e-6
+    assert glossy.roughness.std() > 0.01 and abs(np.corrcoef(glossy.roughness.ravel(),
+                                                            glossy.diffuse.mean(-1).ravel())[0, 1]) < 0.5
+    assert np.allclose(metal.diffuse, 0.02) and (metal.specular.max(-1) > 0.4).all()
+    with pytest.raises(ValueError, match="wild material"):
+        W.wild_material("plastic:1", 64)
+    # a path-traced object: written, loadable, and as bright as the deferred render
+    spec = next(s for s in W.WILD if s.path_traced)
+    obj, cfg = W.make_wild_object(spec, 64)
+    lights = P.lights_train(obj.gb.camera, cfg.protocol)[[0, 12]]
+    a = G.render(obj, lights, config=cfg)
+    b = W.path_trace(obj, lights, spp=16)
+    ratio = b[:, obj.gb.mask].mean() / a[:, obj.gb.mask].mean()
+    assert PATH_OVER_DEFERRED[0] < ratio < PATH_OVER_DEFERRED[1], ratio
+    folder = W.generate_wild_object(W.WILD[0], tmp_path / "data" / W.WILD[0].name, 32)
+    scan = load_scan(folder / G.UNIFORM)
+    assert len(scan.frames) == 25 and scan.camera.fov_deg == W.CAPTURES[W.WILD[0].capture].fov_deg
+    # the evaluation: a cell is computed once, then reused while its key holds
+    cfg = WildEvalConfig(data=str(tmp_path / "data"), out=str(tmp_path / "eval"), res=32, iters=(0, 5),
+                         objects=(0,), cells=("Opt_2_plain",), progress=False)
+    first = run_wild(cfg)
+    cell = tmp_path / "eval" / "runs" / W.WILD[0].name / "Opt_2_plain.json"
+    stamp = cell.stat().st_mtime_ns
+    again = run_wild(cfg)
+    assert cell.stat().st_mtime_ns == stamp and again["rows"] == first["rows"]
+    row = first["rows"]["Opt_2_plain"][W.WILD[0].name]
+    assert row["nrm"] is not None and row["light"] is not None
+    json.loads((tmp_path / "eval" / "wild.json").read_text())
+    with pytest.raises(ValueError, match="cells"):
+        WildEvalConfig(cells=("Opt_9",))
