@@ -453,5 +453,11 @@ def test14_held_back_frames_decide_between_the_search_and_the_plain_start():
     for res in (plain_wins, search_wins):
         assert res.mean_roughness < 0.1, res.summary()
     assert plain_wins.summary()["held_back"]["frames"] == [2, 6, 10, 14, 18, 22]
+    # a tie within the per-frame noise keeps the search; a consistent gain switches
+    from mi_svbrdf.fit.specular_search import paired_gain
+    gain, noise = paired_gain([0.101, 0.099, 0.103, 0.097], [0.1, 0.1, 0.1, 0.1])
+    assert abs(gain) <= 2.0 * noise
+    gain, noise = paired_gain([0.12, 0.13, 0.125, 0.118], [0.1, 0.1, 0.101, 0.099])
+    assert gain > 2.0 * noise
     with pytest.raises(ValueError, match="held_back"):
         search_specular(problem, sharp, lights, 5.0, replace(cfg, held_back=1), known_lights=True)

@@ -79,8 +79,14 @@ class SpecularSearchConfig:
     the probes and the polishes and decides between the best probe and the plain start (the
     initializer's constant k_s and α, polished the same way): each is scored on the held-back
     frames, with their lights searched for its maps (:func:`mi_svbrdf.fit.lights.search_lights`),
-    and the lower held-back loss is kept. So the search never returns a start the data likes
-    less than the one it replaces. 0: no frames held back, the best probe is always kept."""
+    and the plain start is kept when the data prefers it clearly (:attr:`held_back_z`). So the
+    search never returns a start the data likes less than the one it replaces. 0: no frames
+    held back, the best probe is always kept."""
+    held_back_z: float = 2.0
+    """The plain start replaces the search's pick only when its held-back loss is lower by more
+    than this many standard errors of the per-frame differences (a paired test over the
+    held-back frames), so that a tie, where the held-back lights' own error decides, keeps the
+    search."""
     polish: int = 1000
     """Further refinement iterations of the best probe alone, from where it ended (its maps,
     normals and lights), before its start is returned (the fit caps it at its longest stage).
@@ -150,6 +156,8 @@ def search_specular(problem, maps, lights, intensity: float,
                          f"with regions, iterations >= 1; got {cfg.metal_regions} / {cfg.metal_iterations}")
     if not 0.0 <= cfg.metal_diffuse < 1.0:
         raise ValueError(f"SpecularSearchConfig.metal_diffuse: expected a fraction in [0, 1), got {cfg.metal_diffuse}")
+    if not cfg.held_back_z >= 0:
+        raise ValueError(f"SpecularSearchConfig.held_back_z: expected >= 0, got {cfg.held_back_z}")
     if cfg.held_back < 0 or cfg.held_back == 1:
         raise ValueError(f"SpecularSearchConfig.held_back: expected 0 or a step >= 2, got {cfg.held_back}")
     P = problem.renderer.P
@@ -182,11 +190,14 @@ def search_specular(problem, maps, lights, intensity: float,
         plain_I = intensity
         if cfg.polish > 0:
             plain, _, plain_I, _ = refine(train, maps, lights, polish, progress=False, intensity=intensity)
-        s_search = held_back_loss(problem, held, m, best_I, known_lights, lights)
-        s_plain = held_back_loss(problem, held, plain, plain_I, known_lights, lights)
-        decision = {"frames": [int(i) for i in held], "search": round(s_search, 6), "plain": round(s_plain, 6),
-                    "kept": "search" if s_search <= s_plain else "plain"}
-        if s_plain < s_search:
+        f_search = held_back_loss(problem, held, m, best_I, known_lights, lights)
+        f_plain = held_back_loss(problem, held, plain, plain_I, known_lights, lights)
+        gain, noise = paired_gain(f_search, f_plain)
+        keep_plain = gain > cfg.held_back_z * noise
+        decision = {"frames": [int(i) for i in held], "search": round(float(np.mean(f_search)), 6),
+                    "plain": round(float(np.mean(f_plain)), 6), "gain": round(gain, 6), "noise": round(noise, 6),
+                    "kept": "plain" if keep_plain else "search"}
+        if keep_plain:
             m = plain
     metal = []
     if cfg.metal_regions > 0:
@@ -225,9 +236,17 @@ def with_frames_held_back(problem, held):
     return replace(problem, target=target)
 
 
-def held_back_loss(problem, held, maps, intensity: float, known_lights: bool, lights) -> float:
-    """The fit's loss on the frames ``held`` under ``maps``: their lights are searched for these
-    maps (the paper's light search), or taken from ``lights`` when the lights are known."""
+def paired_gain(search, plain) -> tuple:
+    """``(mean of search − plain, its standard error)`` over the paired per-frame losses."""
+    d = np.asarray(search, np.float64) - np.asarray(plain, np.float64)
+    se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("inf")
+    return float(d.mean()), se
+
+
+def held_back_loss(problem, held, maps, intensity: float, known_lights: bool, lights) -> np.ndarray:
+    """The fit's loss on each of the frames ``held`` under ``maps`` (an array, one per frame):
+    their lights are searched for these maps (the paper's light search), or taken from
+    ``lights`` when the lights are known."""
     import drjit as dr
     from .lights import LightSearchConfig, search_lights
     r = problem.renderer
@@ -238,11 +257,13 @@ def held_back_loss(problem, held, maps, intensity: float, known_lights: bool, li
         img = {k: v for k, v in maps.to_images(problem.gbuffer).items()}
         lh = search_lights(problem.scene, problem.camera, images, img, float(intensity),
                            LightSearchConfig()).lights
-    target = r.make_target(images)
+    out = []
     with dr.suspend_grad():
-        vis = problem.visibility(lh, per_light=False)
-        value = r.shade(maps, lh, float(intensity), vis)
-        return float(r.loss(value, target)[0])
+        for i in range(len(held)):
+            target = r.make_target(images[i:i + 1])
+            vis = problem.visibility(lh[i:i + 1], per_light=False)
+            out.append(float(r.loss(r.shade(maps, lh[i:i + 1], float(intensity), vis), target)[0]))
+    return np.asarray(out)
 
 
 def _score(losses: list, last: int) -> float:
