@@ -90,17 +90,33 @@ def threads_arg(p, default=0, help="Dr.Jit/torch threads (0: all cores)"):
     number_arg(p, "--threads", lo=0, hi=MAX_THREADS, default=default, help=help)
 
 
-def check_image_out(out, inputs=()):
-    """Refuse an output image that is an input, a folder, or has an unknown suffix."""
+def check_image_out(out, inputs=(), overwrite: bool = False, command: str = "", flag: str = "--out"):
+    """The output guard for an image (:func:`mi_svbrdf.io.exr.check_image_output`): .exr or
+    .png, never an input, never inside another command's output folder, an existing file
+    replaced only with ``--overwrite`` and only when mi-svbrdf wrote it."""
+    from ..io.exr import check_image_output
+    return check_image_output(out, inputs=inputs, overwrite=overwrite, flag=flag, command=command)
+
+
+def scene_files(path) -> list:
+    """Every file a scene XML names (``<string value=...>`` resolved against the XML's folder,
+    ``<include>`` files too) that exists: the inputs a render of the scene reads."""
+    import xml.etree.ElementTree as ET
     from pathlib import Path
-    out = Path(out)
-    if out.suffix.lower() not in (".exr", ".png"):
-        raise ValueError(f"--out {out}: the image must end in .exr or .png")
-    if out.is_dir():
-        raise ValueError(f"--out {out}: is a folder; name an image file")
-    for i in inputs:
-        if i is not None and Path(os.path.realpath(i)) == Path(os.path.realpath(out)):
-            raise ValueError(f"--out {out}: is the input {i}; name another file")
+    path = Path(path)
+    try:
+        root = ET.parse(path).getroot()
+    except (ET.ParseError, OSError):
+        return []
+    found = []
+    for el in root.iter():
+        v = el.get("filename") if el.tag == "include" else (el.get("value") if el.tag == "string" else None)
+        if not v or "$" in v:
+            continue
+        p = Path(v) if os.path.isabs(v) else path.parent / v
+        if p.is_file():
+            found.append(p)
+    return found
 
 
 def load_scene_file(mi, path, **params):
@@ -125,3 +141,34 @@ def setup(args):
         dr.set_thread_count(args.threads)
         torch.set_num_threads(args.threads)
     return mi
+
+
+#: Options that name what a command writes: each is locked for the whole run.
+OUTPUT_OPTIONS = ("out", "log_dir", "maps_out", "hist")
+
+
+def lock_outputs(args, stack):
+    """Hold the lock (:mod:`mi_svbrdf.io.lock`) of every output ``args`` names, in ``stack``
+    (a :class:`contextlib.ExitStack`), for the whole command: a second writer into the same
+    output is refused at once, naming the running one. An output the guard will refuse anyway
+    (an empty name, a missing or read-only folder, a name too long) is left to the guard's
+    message."""
+    from pathlib import Path
+    from ..io import guard, lock
+    for key in OUTPUT_OPTIONS:
+        val = getattr(args, key, None)
+        if not isinstance(val, str) or not val.strip():
+            continue
+        out = Path(val)
+        if out.name in ("", ".", "..") or not out.parent.is_dir():
+            continue
+        if len(os.fsencode(out.name)) + guard.DERIVED_EXTRA > guard.name_max(out.parent):
+            continue
+        if not os.access(out.parent, os.W_OK | os.X_OK):
+            continue
+        try:
+            stack.enter_context(lock.hold(out, command=getattr(args, "command", "")))
+        except lock.LockError:
+            raise
+        except OSError:
+            continue

@@ -138,23 +138,13 @@ def prepare_state(scan, out, config, resume=False, restart=False, overwrite=Fals
 
 
 def check_fit_inputs(scan, config, out, resume=False, restart=False, overwrite=False):
-    """Every check a fit makes before its long work, without fitting or writing anything:
-    the frames (NaN, negative, black, saturated; sizes), the collocated image, mask, depth and
-    mesh, ``--known-lights``, ``--init``, and the checkpoints ``--resume`` would use. Returns the
-    prepared :class:`~mi_svbrdf.fit.pipeline.FitInputs`."""
-    from ..fit.pipeline import prepare_inputs
-    from ..io.scan import ScanError
-    inputs = prepare_inputs(scan, config)
-    if inputs.collocated.shape != inputs.frames.shape[1:]:
-        raise ScanError(f"collocated image: size {inputs.collocated.shape[:2]} does not match the "
-                        f"frames' {inputs.frames.shape[1:3]}")
-    scan.load_depth()
-    if scan.mesh is not None:
-        scan.load_mesh()
-    if config.init not in ("auto", "geometry", "learned", "image"):
-        raise ValueError(f"--init {config.init!r}: unknown initializer (auto, geometry, learned, image)")
-    if config.init == "geometry" and scan.mesh is None and scan.depth is None:
-        raise ScanError(f"{scan.json_path}: --init geometry needs a 'mesh' or 'depth' in the scan")
+    """Every check a fit makes before its long work, without fitting or writing anything, in
+    the fit's order (:func:`mi_svbrdf.fit.pipeline.preflight`: the frames, the collocated image,
+    mask, depth and mesh, ``--known-lights``, ``--init``, the prior and initializer weights), then
+    the checkpoints ``--resume`` would use. Returns the prepared
+    :class:`~mi_svbrdf.fit.pipeline.FitInputs`."""
+    from ..fit.pipeline import preflight
+    inputs, _ = preflight(scan, config)
     check_checkpoints(scan, config, out, resume, restart, overwrite)
     return inputs
 
@@ -171,12 +161,18 @@ def run_fit(scan_path, out, config, overwrite=False, resume=False, progress=True
     Once the fit is done, its result is written whatever happens to the optional extras (the
     errors against ground truth are skipped with a warning if they fail).
     """
+    from ..io import lock
+    out = Path(out)
+    with lock.hold(out, command=command):      # one writer per output and checkpoint folder
+        return _run_fit(scan_path, out, config, overwrite, resume, progress, quiet, restart, command)
+
+
+def _run_fit(scan_path, out, config, overwrite, resume, progress, quiet, restart, command):
     from .. import interrupts
     from ..fit.pipeline import fit_scan
     from ..io import guard
     from ..io.result import write_result
     from ..io.scan import load_scan
-    out = Path(out)
     scan = load_scan(scan_path)
     guard.check_output(out, inputs=scan_inputs(scan), overwrite=overwrite, resume=resume, command=command,
                        recognise=is_legacy_result)
@@ -282,6 +278,8 @@ def cmd_render(sub):
     p.add_argument("--envmap", default=None, help="environment map (EXR/HDR) instead of a point light")
     number_arg(p, "--spp", lo=1, hi=1 << 16, default=64, help="samples per pixel")
     p.add_argument("--out", required=True, help="output image (.png or .exr)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --out image (only one that mi-svbrdf wrote)")
     p.add_argument("--variant", default="llvm_ad_rgb")
 
     def run(a):
@@ -296,9 +294,7 @@ def cmd_render(sub):
         if a.envmap:
             check_envmap(a.envmap)
         out = Path(a.out)
-        check_image_out(out, inputs=[res / f"{k}.exr" for k in ("diffuse", "specular", "roughness",
-                                                                "normal", "base_normal", "detail_normal")]
-                        + [a.envmap])
+        check_image_out(out, inputs=[res, a.envmap], overwrite=a.overwrite, command="render")
         check_result_files(res)
         setup(a)
         img = relight(res, light=light, envmap=a.envmap, intensity=a.intensity, spp=a.spp)

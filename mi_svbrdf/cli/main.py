@@ -26,15 +26,19 @@ def _cmd_render_scene(sub):
     number_arg(p, "--spp", lo=1, hi=1 << 16, default=64, help="samples per pixel")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", type=param_type,
                    help="override an XML <default> (repeatable)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --out image (only one that mi-svbrdf wrote)")
     _variant_arg(p)
 
     def run(a):
         from pathlib import Path
+        from .common import scene_files
         scene_file = Path(a.scene)
         if not scene_file.is_file():
             raise FileNotFoundError(f"{scene_file}: scene file not found")
         out = Path(a.out)
-        check_image_out(out, inputs=[scene_file])
+        check_image_out(out, inputs=[scene_file, *scene_files(scene_file)], overwrite=a.overwrite,
+                        command="render-scene")
         mi = set_variant(a.variant)
         from mi_svbrdf.io.exr import write_exr, write_png
         scene = load_scene_file(mi, scene_file, **dict(a.param))
@@ -64,6 +68,8 @@ def _cmd_materials(sub):
     p.add_argument("--maps-out", default=None, help="folder for one sub-folder of EXR maps per material")
     p.add_argument("--hist", default=None, metavar="PNG",
                    help="histograms of per-pixel alpha, k_s, k_d luminance and the metal fraction over the set")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace existing outputs (only ones that mi-svbrdf wrote)")
 
     def run(a):
         from pathlib import Path
@@ -75,9 +81,26 @@ def _cmd_materials(sub):
             raise ValueError(f"--count must be >= 1, got {a.count}")
         if a.out is None and a.maps_out is None and a.hist is None:
             raise ValueError("give --out (contact sheet), --maps-out (map folders) and/or --hist (histograms)")
+        from mi_svbrdf.io import guard
+        from mi_svbrdf.io.exr import check_image_output
         for flag, val in (("--out", a.out), ("--hist", a.hist)):
             if val is not None and Path(val).suffix.lower() != ".png":
                 raise ValueError(f"{flag} {val!r}: expected a .png file")
+            if val is not None:
+                check_image_output(val, overwrite=a.overwrite, flag=flag, command="materials",
+                                   suffixes=(".png",))
+        if a.out is not None and a.hist is not None and os.path.realpath(a.out) == os.path.realpath(a.hist):
+            raise ValueError(f"--out and --hist name the same file {a.out}")
+        if a.maps_out is not None:
+            guard.check_output(a.maps_out, command="materials", into=True, overwrite=a.overwrite,
+                               flag="--maps-out")
+            if (Path(a.maps_out).is_dir() and not a.overwrite
+                    and any(p.name != guard.MARKER for p in Path(a.maps_out).iterdir())):
+                raise guard.OutputError(f"--maps-out {a.maps_out}: already holds material folders; pass "
+                                        "--overwrite to replace them, or name a new folder")
+            for inp in (a.out, a.hist):
+                if inp is not None and os.path.realpath(inp).startswith(os.path.realpath(a.maps_out) + os.sep):
+                    raise ValueError(f"{inp}: is inside --maps-out {a.maps_out}; write it somewhere else")
         if a.generator == "families":
             check_family(a.family, "--family")
             if a.exclude or a.require:
@@ -102,6 +125,10 @@ def _cmd_materials(sub):
             return generate_material(seed, a.res, a.family)
 
         mats, sampler = [], MapSampler()
+        if a.maps_out:
+            guard.make_dir(a.maps_out)
+            if not (Path(a.maps_out) / guard.MARKER).is_file():
+                guard.write_marker(a.maps_out, "materials")
         for i in tqdm(range(a.count), desc="materials", disable=a.count < 32):
             m = draw(a.seed + i)
             if a.maps_out:
@@ -380,7 +407,11 @@ def main(argv=None) -> int:
             args = build_parser().parse_args(argv)
         except SystemExit as e:             # argparse: bad flag (2) or --help (0)
             return int(e.code or 0) if not isinstance(e.code, str) else 2
-        rc = args.func(args)
+        import contextlib
+        from .common import lock_outputs
+        with contextlib.ExitStack() as stack:
+            lock_outputs(args, stack)       # one writer per output, for the whole run
+            rc = args.func(args)
     except SystemExit:
         raise
     except KeyboardInterrupt as e:

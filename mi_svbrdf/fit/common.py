@@ -116,8 +116,30 @@ def progress_bar(total: int, desc: str, enabled: bool = True, initial: int = 0):
                     leave=True, mininterval=0.5)
 
 
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used (truncated, foreign, or of another fit); the message names
+    the file and the fix."""
+
+
+def _owner(folder: Path) -> str:
+    """Digest of the fingerprint (:mod:`mi_svbrdf.io.fingerprint`) in ``folder``: which scan and
+    settings its checkpoints belong to ("" when there is none)."""
+    import hashlib
+    import json
+    from ..io import fingerprint
+    fp = fingerprint.load(folder)
+    if fp is None:
+        return ""
+    return hashlib.sha256(json.dumps(fp, sort_keys=True).encode()).hexdigest()[:32]
+
+
 class Checkpoint:
-    """Atomic ``.npz`` checkpoints of a stage: arrays plus the iteration reached."""
+    """Atomic ``.npz`` checkpoints of a stage: arrays plus the iteration reached.
+
+    Each file records its owner, the digest of the fingerprint (scan files and settings) beside
+    it, and :meth:`load` refuses a file of another owner: a checkpoint of another scan or config
+    is never reused, whatever the timing. A truncated or foreign file is refused with its path
+    and the fix (:class:`CheckpointError`)."""
 
     def __init__(self, path: Path | None):
         self.path = Path(path) if path is not None else None
@@ -126,17 +148,31 @@ class Checkpoint:
         if self.path is None:
             return
         from ..io.atomic import atomic_write
+        owner = _owner(self.path.parent)
         atomic_write(self.path, lambda tmp: np.savez(
             tmp, __iteration__=np.int64(iteration), __losses__=np.asarray(losses, np.float64),
-            **{k: np.asarray(v) for k, v in arrays.items()}))
+            __owner__=np.asarray(owner), **{k: np.asarray(v) for k, v in arrays.items()}))
 
     def load(self):
         """(iteration, arrays, losses) or None when there is no checkpoint."""
         if self.path is None or not self.path.is_file():
             return None
-        with np.load(self.path) as f:
-            arrays = {k: f[k] for k in f.files if not k.startswith("__")}
-            return int(f["__iteration__"]), arrays, list(f["__losses__"])
+        fix = "pass --restart to start over (or delete the file)"
+        try:
+            with np.load(self.path, allow_pickle=False) as f:
+                arrays = {k: f[k] for k in f.files if not k.startswith("__")}
+                out = int(f["__iteration__"]), arrays, list(f["__losses__"])
+                owner = str(f["__owner__"]) if "__owner__" in f.files else None
+        except (OSError, ValueError, KeyError, EOFError, TypeError) as e:
+            raise CheckpointError(f"{self.path}: not a readable mi_svbrdf checkpoint (truncated or foreign: "
+                                  f"{type(e).__name__}); {fix}") from None
+        except Exception as e:  # noqa: BLE001 - zipfile.BadZipFile and the like: name the file
+            raise CheckpointError(f"{self.path}: not a mi_svbrdf checkpoint ({type(e).__name__}); {fix}") from None
+        mine = _owner(self.path.parent)
+        if owner is not None and mine and owner != mine:
+            raise CheckpointError(f"{self.path}: a checkpoint of another fit (another scan or other settings "
+                                  f"than the fingerprint beside it); {fix}")
+        return out
 
 
 def run_loop(rec: StageRecord, cfg: StageConfig, start: int, step, lights, refresh_shadows=None,

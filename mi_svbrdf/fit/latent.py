@@ -121,7 +121,11 @@ def _latent_stage(problem, model, maps_img, lights, cfg: LatentConfig, progress,
             L.copy_(torch.from_numpy(arrays["lights"]))
             I.copy_(torch.from_numpy(arrays["intensity"]))
         import io
-        opt.load_state_dict(torch.load(io.BytesIO(arrays["opt"].tobytes()), weights_only=True))
+        try:
+            opt.load_state_dict(torch.load(io.BytesIO(arrays["opt"].tobytes()), weights_only=True))
+        except Exception as e:  # noqa: BLE001 - a foreign or corrupt optimiser state: name the file
+            raise ValueError(f"{checkpoint.path}: not a mi_svbrdf checkpoint (its optimiser state: "
+                             f"{type(e).__name__}); pass --restart to start over") from None
     fixed = None if problem.fixed_lights is None else torch.from_numpy(np.asarray(problem.fixed_lights, bool))
     vis = VisibilityHolder(problem.visibility(L.detach().numpy()))
     render_loss = make_render_loss(problem.renderer, problem.target, vis)

@@ -18,7 +18,7 @@ from ..imaging import SATURATION_LINEAR, area_downsample
 from ..io.scan import Scan, ScanError
 from ..keyframes import KeyframeConfig
 from ..render import Camera, SVBRDFMaps, load_geometry, trace_gbuffer
-from .common import Checkpoint, StageRecord
+from .common import Checkpoint, CheckpointError, StageRecord
 from .latent import LatentConfig
 from .lights import LightSearchConfig
 from .refine import ClassicConfig, RefineConfig
@@ -152,6 +152,70 @@ def _check_frames(frames: np.ndarray, files: list, saturation: float):
             raise ScanError(f"frame {files[i]}: is saturated everywhere")
 
 
+def _check_images(scan: Scan, col, mask):
+    """The collocated image is finite and not black; the mask (when the scan has one) holds
+    object pixels; the depth (when the scan has one) is finite."""
+    if not np.isfinite(col).all():
+        n = int((~np.isfinite(col)).any(-1).sum())
+        raise ScanError(f"collocated image {scan.collocated}: {n} pixels are NaN or inf")
+    if float(np.max(col)) <= 1e-6:
+        raise ScanError(f"collocated image {scan.collocated}: is all black")
+    if mask is not None and not np.asarray(mask).any():
+        raise ScanError(f"mask {scan.mask}: is empty (no object pixel)")
+    depth = scan.load_depth()
+    if depth is not None and not np.isfinite(depth).all():
+        n = int((~np.isfinite(depth)).sum())
+        raise ScanError(f"depth {scan.depth}: {n} pixels are NaN or inf")
+
+
+def resolve_init(scan: Scan, config: FitConfig) -> str:
+    """The initializer a fit of ``scan`` runs (``auto`` resolved)."""
+    has_geo = scan.mesh is not None or scan.depth is not None
+    return ("geometry" if has_geo else "learned") if config.init == "auto" else config.init
+
+
+def load_weights(scan: Scan, config: FitConfig, method: str = "latent") -> dict:
+    """Load every network the fit will use, before its first stage (and in ``fit --check``):
+    the prior (``config.prior``) when the latent stage runs, the learned initializer's weights
+    when it initialises. Returns ``{"prior": model or None}``; an unreadable file is refused
+    naming it."""
+    out = {"prior": None}
+    if resolve_init(scan, config) == "learned":
+        from ..initializers.learned.initializer import get_model
+        from ..initializers.learned.model import DEFAULT_WEIGHTS
+        try:
+            get_model(None)
+        except (FileNotFoundError, ValueError):
+            raise
+        except Exception as e:  # noqa: BLE001 - truncated or foreign weights: name the file
+            raise ValueError(f"{DEFAULT_WEIGHTS}: not a readable mi_svbrdf checkpoint of the learned "
+                             f"initializer ({type(e).__name__}); reinstall the package or retrain it") from None
+    if method == "latent" and config.latent.iterations > 0:
+        from ..prior.autoencoder import load_prior
+        if config.prior is not None and not Path(config.prior).is_file():
+            raise FileNotFoundError(f"--prior {config.prior}: file not found")
+        out["prior"] = load_prior(config.prior)
+    return out
+
+
+def preflight(scan: Scan, config: FitConfig, method: str = "latent"):
+    """Every check a fit makes before its long work, in the fit's order: the frames (NaN,
+    negative, black, saturated; sizes), the collocated image, mask and depth, the mesh, the
+    initializer, and the weights it loads. ``fit_scan`` runs it first; ``fit --check`` runs it
+    alone. Returns ``(FitInputs, weights)``."""
+    inputs = prepare_inputs(scan, config)
+    if config.collocated_frame and inputs.collocated.shape != inputs.frames.shape[1:]:
+        raise ScanError(f"collocated image: size {inputs.collocated.shape[:2]} does not match the "
+                        f"frames' {inputs.frames.shape[1:3]}")
+    if scan.mesh is not None:
+        scan.load_mesh()
+    if config.init not in ("auto", "geometry", "learned", "image"):
+        raise ValueError(f"--init {config.init!r}: unknown initializer (auto, geometry, learned, image)")
+    if config.init == "geometry" and scan.mesh is None and scan.depth is None:
+        raise ScanError(f"{scan.json_path}: --init geometry needs a 'mesh' or 'depth' in the scan")
+    return inputs, load_weights(scan, config, method)
+
+
 def prepare_inputs(scan: Scan, config: FitConfig) -> FitInputs:
     """Pick the frames (key frames when ``config.frames`` is set), load and downsample them.
 
@@ -187,6 +251,7 @@ def prepare_inputs(scan: Scan, config: FitConfig) -> FitInputs:
         raise ScanError(f"{scan.json_path}: --known-lights needs a 'light' for every frame")
     col = scan.load_collocated()
     mask = scan.load_mask()
+    _check_images(scan, col, mask)
     factor = 1
     cam = scan.camera
     if config.resolution is not None and config.resolution < cam.width:
@@ -291,15 +356,19 @@ def _load_stage(state_dir, name):
     _, a, _ = ck
     T = {"diffuse": mi.Color3f, "specular": mi.Color3f, "roughness": mi.Float,
          "detail_normal": mi.Vector3f, "base_normal": mi.Vector3f}
-    maps = SVBRDFMaps(**{k: T[k](a[f"map_{k}"]) for k in T})
-    rec = None
-    if "losses" in a:
-        rec = StageRecord(name, list(a["losses"]), list(a["rec_lights"]), float(a["seconds"]),
-                          len(a["losses"]))
-        if "blend" in a:
-            import json
-            rec.blend, rec.sharing = a["blend"], json.loads(a["sharing"].tobytes().decode())
-    return maps, a["lights"], float(a["intensity"]), rec
+    try:
+        maps = SVBRDFMaps(**{k: T[k](a[f"map_{k}"]) for k in T})
+        rec = None
+        if "losses" in a:
+            rec = StageRecord(name, list(a["losses"]), list(a["rec_lights"]), float(a["seconds"]),
+                              len(a["losses"]))
+            if "blend" in a:
+                import json
+                rec.blend, rec.sharing = a["blend"], json.loads(a["sharing"].tobytes().decode())
+        return maps, a["lights"], float(a["intensity"]), rec
+    except (KeyError, ValueError, TypeError, RuntimeError) as e:
+        raise CheckpointError(f"{Path(state_dir) / f'stage_{name}.npz'}: not a mi_svbrdf checkpoint of this "
+                              f"stage ({type(e).__name__}: {e}); pass --restart to start over") from None
 
 
 def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
@@ -316,7 +385,7 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
         raise ValueError(f"method must be 'latent' or 'classic', got {method!r}")
     seconds = {}
     t = time.time()
-    inputs = prepare_inputs(scan, cfg)
+    inputs, weights = preflight(scan, cfg, method)     # every check and every network, first
     seconds["load"] = time.time() - t
     t = time.time()
     scene, init, geometry = initialise(inputs, cfg)
@@ -395,8 +464,7 @@ def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
             from .latent import latent_stage
 
             def run_latent(c, checkpoint):
-                from ..prior.autoencoder import load_prior
-                return latent_stage(problem, load_prior(cfg.prior), start_maps, lights, c, progress, checkpoint)[:4]
+                return latent_stage(problem, weights["prior"], start_maps, lights, c, progress, checkpoint)[:4]
             stage("latent", run_latent, cfg.latent)
         if cfg.refine.iterations > 0:
             stage("refine", lambda c, checkpoint: refine(problem, maps, lights, c, progress, checkpoint,

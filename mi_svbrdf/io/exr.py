@@ -2,9 +2,17 @@
 
 All arrays are ``(H, W, C)`` numpy arrays; EXR maps are float32, 3 channels unless stated.
 Errors name the file.
+
+Finite or refused: :func:`write_exr` and :func:`write_png` refuse an array holding NaN or Inf
+(:func:`check_finite`, naming the file and the count of bad pixels) instead of writing it as
+data. Every image they write carries the tool's mark (:data:`IMAGE_KEY`: an EXR header attribute,
+a PNG ``tEXt`` chunk), so that :func:`is_tool_image` tells an image this tool wrote, which
+``--overwrite`` may replace, from a user's file, which is never replaced.
 """
 from __future__ import annotations
 
+import struct
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -58,15 +66,38 @@ def _as_rgb(arr) -> np.ndarray:
     return a
 
 
-def write_exr(path, arr) -> Path:
-    """Write ``arr`` ((H, W), (H, W, 1) or (H, W, 3)) as a float32 RGB EXR, atomically."""
+#: Key of the EXR header attribute and of the PNG text chunk that mark an image as this tool's.
+IMAGE_KEY = "mi_svbrdf"
+
+
+def check_finite(path, arr, what: str = "image") -> np.ndarray:
+    """Raise :class:`ImageError` naming ``path`` and the count of bad pixels when ``arr`` holds
+    NaN or Inf (nothing non-finite is ever written as data)."""
+    a = np.asarray(arr)
+    if a.dtype.kind == "f" and not np.isfinite(a).all():
+        bad = ~np.isfinite(a)
+        n = int(bad.reshape(bad.shape[0], bad.shape[1], -1).any(-1).sum()) if a.ndim >= 2 else int(bad.sum())
+        total = int(np.prod(a.shape[:2])) if a.ndim >= 2 else a.size
+        raise ImageError(f"{path}: refused to write the {what}: {n} of {total} pixels are NaN or Inf "
+                         "(a failed computation upstream; nothing was written)")
+    return a
+
+
+def write_exr(path, arr, finite: bool = True) -> Path:
+    """Write ``arr`` ((H, W), (H, W, 1) or (H, W, 3)) as a float32 RGB EXR, atomically.
+
+    NaN or Inf are refused (:func:`check_finite`) unless ``finite=False`` (tests that make bad
+    scans on purpose). The header carries :data:`IMAGE_KEY`."""
     import OpenEXR
     path = Path(path)
     a = _as_rgb(arr)
     if a.ndim != 3 or a.shape[-1] != 3:
         raise ImageError(f"{path}: cannot write array of shape {a.shape} as RGB EXR")
+    if finite:
+        check_finite(path, a)
     def write(tmp):
-        hdr = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+        hdr = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage,
+               IMAGE_KEY: "written by mi_svbrdf"}
         with OpenEXR.File(hdr, {"RGB": np.ascontiguousarray(a)}) as f:
             f.write(str(tmp))
     return atomic_write(path, write)
@@ -103,12 +134,77 @@ def read_image(path, linearize_ldr: bool = True) -> np.ndarray:
 
 
 def write_png(path, arr, srgb: bool = True) -> Path:
-    """Write a float image in [0, 1] as an 8-bit PNG (sRGB-encoded by default), atomically."""
+    """Write a float image in [0, 1] as an 8-bit PNG (sRGB-encoded by default), atomically.
+    NaN or Inf are refused (:func:`check_finite`); the file carries :data:`IMAGE_KEY`."""
     path = Path(path)
     a = _as_rgb(arr)
+    check_finite(path, a)
     a = linear_to_srgb(a) if srgb else np.clip(a, 0, 1)
     u8 = np.round(a[..., :3] * 255.0).astype(np.uint8)[..., ::-1]
     return atomic_write(path, lambda tmp: _imwrite(tmp, u8, path))
+
+
+# ------------------------------------------------------------------------------ the tool's mark
+def png_with_text(data: bytes, key: str = IMAGE_KEY, text: str = "written by mi_svbrdf") -> bytes:
+    """PNG bytes ``data`` with a ``tEXt`` chunk ``key: text`` after the header chunk."""
+    if data[:8] != b"\x89PNG\r\n\x1a\n":
+        return data
+    n = struct.unpack(">I", data[8:12])[0]
+    end = 8 + 12 + n                                   # signature + the IHDR chunk
+    body = key.encode("latin-1") + b"\0" + text.encode("latin-1")
+    chunk = struct.pack(">I", len(body)) + b"tEXt" + body + struct.pack(">I", zlib.crc32(b"tEXt" + body))
+    return data[:end] + chunk + data[end:]
+
+
+def png_text(path) -> dict:
+    """The ``tEXt`` chunks of a PNG file (before its image data), ``{}`` when unreadable."""
+    out = {}
+    try:
+        with open(path, "rb") as f:
+            if f.read(8) != b"\x89PNG\r\n\x1a\n":
+                return {}
+            while True:
+                head = f.read(8)
+                if len(head) < 8:
+                    break
+                n, kind = struct.unpack(">I", head[:4])[0], head[4:]
+                if kind in (b"IDAT", b"IEND") or n > 1 << 20:
+                    break
+                body = f.read(n)
+                f.read(4)
+                if kind == b"tEXt" and b"\0" in body:
+                    k, v = body.split(b"\0", 1)
+                    out[k.decode("latin-1")] = v.decode("latin-1")
+    except OSError:
+        return {}
+    return out
+
+
+def is_tool_image(path) -> bool:
+    """True when the image file ``path`` was written by this tool (its :data:`IMAGE_KEY`)."""
+    p = Path(path)
+    if not p.is_file():
+        return False
+    if p.suffix.lower() == ".png":
+        return IMAGE_KEY in png_text(p)
+    if p.suffix.lower() == ".exr":
+        try:
+            import OpenEXR
+            with OpenEXR.File(str(p), header_only=True) as f:
+                return IMAGE_KEY in f.header()
+        except Exception:  # noqa: BLE001 - any unreadable file is not ours
+            return False
+    return False
+
+
+def check_image_output(out, inputs=(), overwrite: bool = False, flag: str = "--out",
+                       command: str = "", suffixes=(".exr", ".png")) -> Path:
+    """The output guard (:func:`mi_svbrdf.io.guard.check_output_file`) for one image: not an
+    input, not inside another command's output folder, an existing file replaced only with
+    ``overwrite`` and only when this tool wrote it (:func:`is_tool_image`)."""
+    from . import guard
+    return guard.check_output_file(out, inputs=inputs, flag=flag, suffixes=suffixes, overwrite=overwrite,
+                                   mine=is_tool_image, command=command)
 
 
 def read_mask(path) -> np.ndarray:
@@ -127,5 +223,12 @@ def write_mask(path, mask) -> Path:
 
 def _imwrite(tmp, img, path):
     import cv2
+    tmp = Path(tmp)
+    if tmp.suffix.lower() == ".png":
+        ok, buf = cv2.imencode(".png", img)
+        if not ok:
+            raise ImageError(f"{path}: could not write image")
+        tmp.write_bytes(png_with_text(buf.tobytes()))
+        return
     if not cv2.imwrite(str(tmp), img):
         raise ImageError(f"{path}: could not write image")

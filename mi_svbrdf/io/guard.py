@@ -184,10 +184,68 @@ def is_tool_output(folder) -> bool:
     return Path(folder).is_dir() and read_marker(folder) is not None
 
 
+# ---------------------------------------------------------------------- names and nesting
+#: Characters the longest name derived from an output's adds to it (``.OUT.tmp-XXXXXXXX``).
+DERIVED_EXTRA = 14
+
+
+def name_max(folder) -> int:
+    """The file system's limit on one name in ``folder`` (its nearest existing ancestor)."""
+    d = _real(folder)
+    while not d.exists() and d != d.parent:
+        d = d.parent
+    try:
+        return int(os.pathconf(d, "PC_NAME_MAX"))
+    except (OSError, ValueError):
+        return 255
+
+
+def check_name_length(out, flag: str = "--out", extra: int = DERIVED_EXTRA) -> Path:
+    """Refuse an output whose name, or the temporary and staging names derived from it
+    (``.OUT.tmp-XXXXXXXX``, ``.OUT.partial``, ``.OUT.lock``), would pass the file system's name
+    limit, before any work (not after a whole fit)."""
+    out = Path(out)
+    n, limit = len(os.fsencode(out.name)), name_max(out.parent)
+    if n + extra > limit:
+        raise OutputError(f"{flag} {out}: the name is {n} bytes long; with the temporary names beside "
+                          f"it that pass this file system's limit of {limit} bytes: use at most "
+                          f"{limit - extra}")
+    return out
+
+
+def enclosing_output(path) -> tuple:
+    """``(folder, marker)`` of the nearest folder above ``path`` that this tool wrote (it holds
+    :data:`MARKER`), or ``(None, None)``."""
+    real = _real(path)
+    for d in real.parents:
+        m = read_marker(d) if (d / MARKER).is_file() else None
+        if m is not None:
+            return d, m
+    return None, None
+
+
+def check_not_inside_output(out, command: str = "", flag: str = "--out") -> Path:
+    """Refuse an output inside a folder that another command wrote (a fit result, a scan, an
+    export ...): that command replaces its folder whole, and its readers trust every file in it.
+    A command may write inside its own kind of folder (``demo`` its result, ``fit-batch`` its
+    results)."""
+    folder, marker = enclosing_output(out)
+    if folder is not None and (not command or marker.get("command") != command):
+        raise OutputError(f"{flag} {out}: is inside {folder}, the output of '{marker.get('command')}'; "
+                          "write somewhere else (a command's output folder is never written into)")
+    return Path(out)
+
+
 # ---------------------------------------------------------------------- the check
-def check_output_file(out, inputs=(), flag: str = "--out", suffixes=None) -> Path:
+def check_output_file(out, inputs=(), flag: str = "--out", suffixes=None, overwrite: bool = False,
+                      mine=None, command: str = "") -> Path:
     """Check a single output *file* (weights, an image) before any long work: not a folder,
-    not an input, an allowed suffix, a writable folder. Replacing an existing file is the
+    not an input, not inside another command's output folder, an allowed suffix, a writable
+    folder, a name the file system takes.
+
+    ``mine``: ``path -> bool``, True when this tool wrote the file (a PNG text chunk, an EXR
+    header attribute: :func:`mi_svbrdf.io.exr.is_tool_image`). With it, an existing file is
+    replaced only with ``overwrite`` and only when ``mine`` says so. Without it, replacing is the
     command's documented job (training writes its weights), so it is allowed."""
     out = Path(out)
     if not str(out).strip():
@@ -199,7 +257,20 @@ def check_output_file(out, inputs=(), flag: str = "--out", suffixes=None) -> Pat
     real = _real(out)
     for inp in inputs:
         if inp is not None and _overlaps(real, _real(inp)):
-            raise OutputError(f"{flag} {out}: is the input {inp}; name another file")
+            raise OutputError(f"{flag} {out}: is the input {inp}; name another file (an input is never "
+                              "replaced)")
+    if mine is not None:
+        check_not_inside_output(out, command, flag)
+        if out.is_symlink() and not out.exists():
+            raise OutputError(f"{flag} {out}: is a broken symbolic link; remove it or name another file")
+        if out.exists():
+            if not mine(out):
+                raise OutputError(f"{flag} {out}: exists and was not written by mi-svbrdf; it is never "
+                                  "replaced, even with --overwrite: name a new file")
+            if not overwrite:
+                raise OutputError(f"{flag} {out}: already exists; pass --overwrite to replace it, or name "
+                                  "a new file")
+    check_name_length(out, flag, extra=10)
     parent = real.parent
     while not parent.exists() and parent != parent.parent:
         parent = parent.parent
@@ -278,6 +349,8 @@ def check_output(out, inputs=(), overwrite: bool = False, resume: bool = False,
                               "else (the input is never replaced)")
     if out.is_symlink() and not out.exists():
         raise OutputError(f"{flag} {raw}: is a broken symbolic link; remove it or name another folder")
+    check_not_inside_output(out, command, flag)
+    check_name_length(out, flag)
     if out.exists():
         if not out.is_dir():
             raise OutputError(f"{flag} {raw}: is a file, not a folder; name a folder "

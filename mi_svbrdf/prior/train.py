@@ -380,7 +380,13 @@ def _train_prior(cfg: TrainConfig) -> dict:
         if not state_path.is_file():
             raise FileNotFoundError(f"resume: no training state at {state_path} (train without --resume "
                                     f"first, with the same --log-dir)")
-        saved = torch.load(state_path, map_location="cpu", weights_only=True)
+        try:
+            saved = torch.load(state_path, map_location="cpu", weights_only=True)
+            if not isinstance(saved, dict) or "config" not in saved:
+                raise KeyError("config")
+        except Exception as e:  # noqa: BLE001 - truncated or foreign: name the file and the fix
+            raise ValueError(f"{state_path}: not a readable mi_svbrdf training state ({type(e).__name__}); "
+                             "delete it to train from the start, or name another --log-dir") from None
         _check_resume(cfg_dict, saved["config"], state_path)
     elif state_path.is_file():
         raise FileExistsError(f"{state_path} exists: pass --resume to continue that run, or choose "

@@ -699,4 +699,5 @@ def write_histograms(sampler: MapSampler, path, title: str = "") -> Path:
     axs[3].set_title("fraction of materials")
     fig.suptitle(title or f"{st['count']} materials")
     fig.tight_layout()
-    return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
+    from mi_svbrdf.io.exr import IMAGE_KEY
+    return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", metadata={IMAGE_KEY: "written by mi_svbrdf"}))
