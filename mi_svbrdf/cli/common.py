@@ -119,8 +119,29 @@ def scene_files(path) -> list:
     return found
 
 
+def scene_defaults(path) -> dict:
+    """The ``<default name=... value=...>`` entries of a scene XML (``{}`` when unreadable)."""
+    import xml.etree.ElementTree as ET
+    try:
+        root = ET.parse(path).getroot()
+    except (ET.ParseError, OSError):
+        return {}
+    return {el.get("name"): el.get("value") for el in root.findall("default") if el.get("name")}
+
+
 def load_scene_file(mi, path, **params):
-    """``mi.load_file`` whose errors name the file (Mitsuba's parser message, first lines)."""
+    """``mi.load_file`` whose errors name the file (Mitsuba's parser message, first lines).
+
+    A result's ``scene.xml`` of a non-square camera names its film height ``res_h``: with
+    ``res`` given and ``res_h`` not, the height follows ``res`` keeping the aspect ratio."""
+    if "res" in params and "res_h" not in params:
+        d = scene_defaults(path)
+        try:
+            w, h, r = int(d["res"]), int(d["res_h"]), int(params["res"])
+        except (KeyError, TypeError, ValueError):
+            pass
+        else:
+            params["res_h"] = str(max(1, round(r * h / w)))
     try:
         return mi.load_file(str(path), **params)
     except Exception as e:

@@ -256,8 +256,9 @@ def check_output_file(out, inputs=(), flag: str = "--out", suffixes=None, overwr
         raise OutputError(f"{flag} {out}: is a folder; name a file")
     real = _real(out)
     for inp in inputs:
-        if inp is not None and _overlaps(real, _real(inp)):
-            raise OutputError(f"{flag} {out}: is the input {inp}; name another file (an input is never "
+        how = _overlaps(real, _real(inp)) if inp is not None else None
+        if how:
+            raise OutputError(f"{flag} {out}: {how} the input {inp}; name another file (an input is never "
                               "replaced)")
     if mine is not None:
         check_not_inside_output(out, command, flag)

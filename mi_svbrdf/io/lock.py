@@ -155,19 +155,3 @@ def hold(out, command: str = "", flag: str = "--out", quiet: bool = False):
         yield lock_path(out)
     finally:
         release(token)
-
-
-def check_free(out, flag: str = "--out"):
-    """Refuse (:class:`LockError`) when another process holds the lock of ``out``; takes and
-    releases it at once, writing nothing when the folder beside ``out`` does not exist yet
-    (``fit --check``)."""
-    if not Path(out).parent.is_dir():
-        return
-    existed = lock_path(out).exists()
-    token = acquire(out, flag=flag, quiet=True, record=False)
-    if existed and _HELD[token][1] == 1:
-        # a dead process's lock file: left to the real run (which says so), nothing taken over
-        fd, _, _path = _HELD.pop(token)
-        os.close(fd)
-        return
-    release(token)

@@ -53,9 +53,14 @@ def scene_xml(camera, intensity: float, light, maps_dir: str = ".", mesh: str = 
     o, t, u = camera.origin, camera.target, camera.up
     f = lambda v: ",".join(f"{x:.6g}" for x in v)
     m = lambda name: f"{maps_dir}/{name}.exr" if maps_dir != "." else f"{name}.exr"
+    # the film follows "res" on both sides: the same value when square; otherwise "res_h" is the
+    # height, which `mi-svbrdf render-scene --param res=N` sets to keep the aspect ratio
+    square = camera.width == camera.height
+    height = "$res" if square else "$res_h"
+    res_h = "" if square else f'\n    <default name="res_h" value="{camera.height}"/>'
     return f"""<scene version="3.0.0">
     <!-- mi_svbrdf fit result. Load with mi_svbrdf.register(); mi.load_file("scene.xml", lx=..., ...) -->
-    <default name="res" value="{camera.width}"/>
+    <default name="res" value="{camera.width}"/>{res_h}
     <default name="spp" value="64"/>
     <default name="lx" value="{light[0]:.6g}"/>
     <default name="ly" value="{light[1]:.6g}"/>
@@ -68,7 +73,7 @@ def scene_xml(camera, intensity: float, light, maps_dir: str = ".", mesh: str = 
         <transform name="to_world"><lookat origin="{f(o)}" target="{f(t)}" up="{f(u)}"/></transform>
         <film type="hdrfilm">
             <integer name="width" value="$res"/>
-            <integer name="height" value="{camera.height}"/>
+            <integer name="height" value="{height}"/>
             <rfilter type="box"/>
         </film>
         <sampler type="independent"><integer name="sample_count" value="$spp"/></sampler>
