@@ -6,7 +6,7 @@ from pathlib import Path
 
 from ..evaluation.table1 import (EvalConfig, failed_markdown, init_rows, init_rows_markdown, run_evaluation,
                                  table_markdown)
-from ..io.atomic import write_text
+from ..io.atomic import json_text, write_text
 from .common import setup, threads_arg
 
 
@@ -74,7 +74,7 @@ def cmd_evaluate(sub):
             rows = init_rows(cfg)
             out = Path(cfg.out)
             out.mkdir(parents=True, exist_ok=True)
-            write_text(out / "init_rows.json", json.dumps(rows, indent=1, default=float))
+            write_text(out / "init_rows.json", json_text(rows, indent=1, default=float))
             write_text(out / "init_rows.md", init_rows_markdown(rows))
             print(init_rows_markdown(rows))
             print(f"wrote {cfg.out}/init_rows.md, init_rows.json")

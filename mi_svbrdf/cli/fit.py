@@ -213,8 +213,9 @@ def _run_fit(scan_path, out, config, overwrite, resume, progress, quiet, restart
         total = sum(res.seconds.values())
         print(f"wrote {out} ({total:.1f} s: " + ", ".join(f"{k} {v:.1f} s" for k, v in res.seconds.items()) + ")")
         if extra.get("errors"):
-            print("errors vs ground truth: " + json.dumps({k: (round(v, 4) if v is not None else None)
-                                                           for k, v in extra["errors"].items()}))
+            from ..io.atomic import json_text
+            print("errors vs ground truth: " + json_text({k: (round(v, 4) if v is not None else None)
+                                                         for k, v in extra["errors"].items()}))
     return res, out
 
 

@@ -50,7 +50,8 @@ def main(argv=None) -> int:
               f"nrm {m['nrm']:.2f}  ({m['seconds']:.2f} s/object)")
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(json.dumps(res, indent=1) + "\n")
+        from ..io.atomic import write_json
+        write_json(a.out, res)
     print(json.dumps(res["mean"]))
     return 0
 

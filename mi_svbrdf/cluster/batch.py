@@ -19,6 +19,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..io.atomic import json_text
 from .executor import Executor, InProcessExecutor, Shared, Task
 from .folders import WRITTEN, Finish, local_scan, pack_scan, scratch_folder, write_folder, write_in_worker
 from .worker import run_unit
@@ -186,6 +187,6 @@ def fit_batch(scans, out, config, executor: Executor | None = None, variant: str
 
 def _write_report(path: Path, report: BatchReport, config):
     tmp = path.with_name(f".{path.name}.{os.getpid()}")
-    tmp.write_text(json.dumps({"rows": report.rows, "seconds": round(report.seconds, 3),
+    tmp.write_text(json_text({"rows": report.rows, "seconds": round(report.seconds, 3),
                                "config": settings_of(config)}, indent=1))
     os.replace(tmp, path)

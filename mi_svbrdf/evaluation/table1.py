@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io.atomic import atomic_write, write_text
+from ..io.atomic import atomic_write, json_text, write_text
 
 #: The paper's Table 1 (25 images).
 PAPER_TABLE1 = {
@@ -223,7 +223,7 @@ def _store_cell(cache: Path, out: dict):
     maps = out.pop("maps", None)
     if maps is not None:
         atomic_write(cache.with_suffix(".npz"), lambda tmp: np.savez_compressed(tmp, **maps))
-    write_text(cache, json.dumps(out, indent=1, default=float))
+    write_text(cache, json_text(out, indent=1, default=float))
 
 
 def _compute_cell(scan_dir, spec, fc, mode, method, progress, keep_maps) -> dict:
@@ -383,7 +383,7 @@ def run_evaluation(cfg: EvalConfig, executor=None, variant: str | None = None, t
     result = {"rows": rows, "paper": PAPER_TABLE1, "objects": [f.name for f in folders],
               "per_object": {r: per[r] for r in ROWS}, "fig8": fig8, "config": asdict(cfg),
               "failed": failed, "seconds": time.time() - t0}
-    write_text(out / "table1.json", json.dumps(result, indent=1, default=float))
+    write_text(out / "table1.json", json_text(result, indent=1, default=float))
     write_text(out / "table1.md", table_markdown(rows) + failed_markdown(failed))
     if curves:
         plot_fig6(curves, out / "fig6.png")

@@ -55,3 +55,33 @@ def swap_in_dir(tmp, out) -> Path:
     else:
         os.replace(tmp, out)
     return out
+
+
+def json_safe(obj):
+    """``obj`` with every NaN or Inf number replaced by None (JSON ``null``): a metric that
+    could not be computed is ``null``, never ``NaN`` (which is not JSON). numpy scalars and
+    arrays become Python numbers and lists."""
+    import math
+    import numpy as np
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def json_text(obj, default=None, **kw) -> str:
+    """``json.dumps`` of :func:`json_safe` ``(obj)``: always valid JSON (``allow_nan=False``)."""
+    import json
+    return json.dumps(json_safe(obj), allow_nan=False, default=default, **kw)
+
+
+def write_json(path, obj, indent: int | None = 1, default=None) -> Path:
+    """Write ``obj`` as JSON to ``path`` atomically (NaN and Inf written as ``null``)."""
+    return write_text(path, json_text(obj, default=default, indent=indent) + "\n")

@@ -131,6 +131,7 @@ def _load(result_dir):
         res = load_result(result_dir)
     except ImageError as e:
         raise ExportError(str(e)) from None
+    check_finite_maps(result_dir, res)
     cam = res["summary"].get("camera")
     if not cam:
         raise ExportError(f"{result_dir / 'summary.json'}: no 'camera' entry (not a fit result?)")
@@ -144,6 +145,21 @@ def _load(result_dir):
     except GeometryError as e:
         raise ExportError(str(e)) from None
     return res, camera, v.astype(np.float64), f.astype(np.int64)
+
+
+def check_finite_maps(result_dir, maps: dict):
+    """Refuse (:class:`ExportError`) a result whose maps hold NaN or Inf, naming the first such
+    map and its count of bad texels: an export never turns them into black or white texels."""
+    from .result import MAP_FILES
+    for k in MAP_FILES:
+        if k not in maps:
+            continue
+        a = np.asarray(maps[k])
+        bad = ~np.isfinite(a)
+        if bad.any():
+            n = int(bad.reshape(a.shape[0], a.shape[1], -1).any(-1).sum())
+            raise ExportError(f"{Path(result_dir) / (k + '.exr')}: {n} texels are NaN or Inf; refusing to "
+                              "export them (refit the scan: fit --overwrite)")
 
 
 def _trace(vertices, faces, origin, directions):
@@ -573,6 +589,10 @@ def export_mitsuba(result_dir, out, overwrite: bool = False) -> dict:
     if missing:
         raise ExportError(f"{result_dir}: missing {', '.join(missing)}")
     out = _check_folder_out(out, result_dir, overwrite)
+    from .exr import read_exr
+    from .result import MAP_FILES
+    check_finite_maps(result_dir, {k: read_exr(result_dir / f"{k}.exr") for k in MAP_FILES
+                                   if f"{k}.exr" in MITSUBA_FILES})
     tmp = guard.staging_dir(out)
     try:
         for f in MITSUBA_FILES:

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from . import guard
+from .atomic import json_text
 from .exr import linear_to_srgb, swap_in_dir, write_exr, write_mask, write_png
 
 MAP_FILES = ("diffuse", "specular", "roughness", "normal", "base_normal", "detail_normal")
@@ -232,7 +233,10 @@ def write_result(result, out, overwrite: bool = False, renders=None, relit=None,
         lights = {"positions": np.asarray(result.lights).tolist(), "intensity": result.intensity,
                   "frames": list(result.frame_files), "frame_indices": list(map(int, result.frame_indices)),
                   "initial_positions": np.asarray(result.lights_init).tolist()}
-        (tmp / "lights.json").write_text(json.dumps(lights, indent=1))
+        if not (np.isfinite(np.asarray(result.lights, np.float64)).all() and np.isfinite(result.intensity)):
+            raise ValueError(f"{out}: refused to write lights.json: the fitted lights or intensity are "
+                             "NaN or Inf (nothing was written)")
+        (tmp / "lights.json").write_text(json_text(lights, indent=1))
         from ..emitters import FlashlightRig
         rig = FlashlightRig(np.asarray(result.lights), result.intensity)
         (tmp / "lights.xml").write_text('<scene version="3.0.0">\n' + rig.to_xml() + "\n</scene>\n")
@@ -263,7 +267,7 @@ def write_result(result, out, overwrite: bool = False, renders=None, relit=None,
             "config": result.config,
         }
         summary.update(extra_summary or {})
-        (tmp / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+        (tmp / "summary.json").write_text(json_text(summary, indent=1, default=str))
         guard.write_marker(tmp, command, marker_info)
         swap_in_dir(tmp, out)
     finally:
