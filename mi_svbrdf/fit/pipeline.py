@@ -155,11 +155,12 @@ def _check_frames(frames: np.ndarray, files: list, saturation: float):
 def _check_images(scan: Scan, col, mask):
     """The collocated image is finite and not black; the mask (when the scan has one) holds
     object pixels; the depth (when the scan has one) is finite."""
+    name = getattr(scan.collocated, "file", scan.collocated)
     if not np.isfinite(col).all():
         n = int((~np.isfinite(col)).any(-1).sum())
-        raise ScanError(f"collocated image {scan.collocated}: {n} pixels are NaN or inf")
+        raise ScanError(f"collocated image {name}: {n} pixels are NaN or inf")
     if float(np.max(col)) <= 1e-6:
-        raise ScanError(f"collocated image {scan.collocated}: is all black")
+        raise ScanError(f"collocated image {name}: is all black")
     if mask is not None and not np.asarray(mask).any():
         raise ScanError(f"mask {scan.mask}: is empty (no object pixel)")
     depth = scan.load_depth()

@@ -207,8 +207,8 @@ def check_name_length(out, flag: str = "--out", extra: int = DERIVED_EXTRA) -> P
     out = Path(out)
     n, limit = len(os.fsencode(out.name)), name_max(out.parent)
     if n + extra > limit:
-        raise OutputError(f"{flag} {out}: the name is {n} bytes long; with the temporary names beside "
-                          f"it that pass this file system's limit of {limit} bytes: use at most "
+        raise OutputError(f"{flag} {out}: the name is {n} bytes long; the temporary names beside it "
+                          f"would pass this file system's limit of {limit} bytes: use at most "
                           f"{limit - extra}")
     return out
 

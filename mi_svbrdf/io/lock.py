@@ -120,7 +120,7 @@ def acquire(out, command: str = "", flag: str = "--out", quiet: bool = False, re
             prev = None
         print(f"note: took over the lock of {_describe(prev if isinstance(prev, dict) else None)} "
               f"on {out}: that process is no longer running", file=sys.stderr)
-    line = shlex.join(sys.argv)
+    line = shlex.join(["mi-svbrdf", *sys.argv[1:]] if command else sys.argv)
     info = {"pid": os.getpid(), "command": line if len(line) <= 300 else line[:297] + "...",
             "tool_command": command, "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     os.ftruncate(fd, 0)

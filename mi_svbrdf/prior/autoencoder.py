@@ -399,7 +399,8 @@ def load_checkpoint(path=None) -> dict:
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - report any unpickling failure with the file name
-        raise ValueError(f"{path}: not a readable prior checkpoint ({e})") from e
+        raise ValueError(f"{path}: not a readable mi_svbrdf prior checkpoint (truncated or foreign: "
+                         f"{type(e).__name__}); name another --prior or retrain it") from None
     for key in ("config", "state_dict"):
         if not isinstance(ck, dict) or key not in ck:
             raise ValueError(f"{path}: not a prior checkpoint (missing key {key!r})")
