@@ -63,7 +63,8 @@ def cmd_evaluate(sub):
             if bad:
                 raise ValueError(f"--objects {a.objects!r}: the set {a.set!r} has objects 0..{n - 1}, got {bad[0]}")
         cfg = EvalConfig.quick(**kw) if a.quick else EvalConfig(**kw)
-        guard.check_output(cfg.data, command="evaluate", into=True, recognise=is_set_folder, flag="--data")
+        guard.check_output(cfg.data, command="evaluate", into=True, recognise=is_set_folder, flag="--data",
+                           commands=("generate", "evaluate"))
         guard.check_output(cfg.out, inputs=[cfg.data], command="evaluate", into=True,
                            recognise=_is_eval_folder)
         guard.make_dir(cfg.out)

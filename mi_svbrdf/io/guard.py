@@ -304,7 +304,7 @@ def _overlaps(a: Path, b: Path) -> str | None:
 
 def check_output(out, inputs=(), overwrite: bool = False, resume: bool = False,
                  command: str = "", into: bool = False, flag: str = "--out",
-                 recognise=None) -> Path:
+                 recognise=None, commands=None) -> Path:
     """Check that ``out`` may be written; call it before any long work. Returns ``Path(out)``.
 
     Args:
@@ -324,6 +324,10 @@ def check_output(out, inputs=(), overwrite: bool = False, resume: bool = False,
             folder for ``generate``; for ``fit``, a folder holding nothing but a result's files:
             :func:`mi_svbrdf.io.result.is_legacy_result`). Keep it strict: one unknown file
             must make it False.
+        commands: the commands whose existing output this one may add to or replace
+            (default: ``command`` itself). A folder another command wrote is never written
+            into or replaced: ``demo --out`` a fit result, ``fit-batch --out`` a result,
+            ``fit --out`` an export are refused.
 
     Raises:
         OutputError: the output may not be written; the message says why and what to do.
@@ -357,7 +361,12 @@ def check_output(out, inputs=(), overwrite: bool = False, resume: bool = False,
             raise OutputError(f"{flag} {raw}: is a file, not a folder; name a folder "
                               "(an existing file is never replaced)")
         known = recognise is not None and recognise(out)
-        mine = is_tool_output(out) or (known and not into)
+        marker = read_marker(out)
+        accept = tuple(commands) if commands else ((command,) if command else ())
+        if marker is not None and accept and marker.get("command") not in accept:
+            raise OutputError(f"{flag} {raw}: is the output of '{marker.get('command')}'; "
+                              f"'{command}' never writes into or replaces it: name a new folder")
+        mine = marker is not None or (known and not into)
         empty = not any(out.iterdir())
         if into:
             if not (mine or empty or known):
