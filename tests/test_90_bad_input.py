@@ -412,7 +412,7 @@ def _mutate_frame(scan, rng):
     kind = int(rng.integers(6))
     if kind == 0:
         img[rng.integers(RES), rng.integers(RES)] = np.nan
-        write_exr(f, img)
+        write_exr(f, img, finite=False)          # a bad scan on purpose
     elif kind == 1:
         y, x = rng.integers(RES - 4, size=2)
         img[y:y + 4, x:x + 4] = -float(rng.uniform(0.002, 1.0))
@@ -499,3 +499,242 @@ def test15_a_swallowed_or_deferred_ctrl_c_is_raised_at_the_next_check():
         signal.signal(signal.SIGINT, old)
         interrupts.install()
         signal.signal(signal.SIGINT, old)
+
+
+# ---------------------------------------------------------------------- one writer per output (issue 23)
+HOLD = """
+import sys, time
+from mi_svbrdf.io import lock
+lock.acquire(sys.argv[1], command="fit")
+print("held", flush=True)
+time.sleep(120)
+"""
+
+
+def _holder(out):
+    """A process that holds the lock of ``out`` (as a running fit does) until killed."""
+    p = subprocess.Popen([sys.executable, "-c", HOLD, str(out)], stdout=subprocess.PIPE, text=True,
+                         env=dict(os.environ, OMP_WAIT_POLICY="PASSIVE"))
+    assert p.stdout.readline().strip() == "held"
+    return p
+
+
+def test16_a_second_writer_is_refused_and_a_stale_lock_taken_over(scan, tmp_path):
+    out = tmp_path / "r"
+    state = tmp_path / ".r.partial"
+    state.mkdir()
+    (state / "fingerprint.json").write_text("{}")              # the running fit's checkpoints
+    (state / "stage_lights.npz").write_bytes(b"the holder's")
+    kept = tree(state)
+    p = _holder(out)
+    try:
+        for extra in ([], ["--restart"], ["--resume"], ["--overwrite", "--restart"], ["--check"]):
+            r = cli("fit", scan, "--out", out, "--iters", ITERS, "--quiet", *extra)
+            line = one_line(refused(r, str(out), f"pid {p.pid}", "being written"))
+            assert "--resume" not in line                          # never the hint that deletes it
+        assert tree(state) == kept and not out.exists()           # --restart deleted nothing
+        refused(cli("demo", "--out", out), f"pid {p.pid}")
+        refused(cli("render", scan, "--light", "0,0,2", "--out", out), f"pid {p.pid}")
+    finally:
+        p.kill()
+        p.wait()
+    assert (tmp_path / ".r.lock").is_file()                        # a kill -9 leaves the file
+    shutil.rmtree(state)
+    r = cli("fit", scan, "--out", out, "--iters", ITERS, "--check")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "took over the lock" in r.stderr and str(p.pid) in r.stderr
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["scan"]   # the lock is gone with its run
+
+
+@pytest.mark.slow
+def test17_two_concurrent_fits_of_two_scans_into_one_out(scan, scan_src, tmp_path):
+    other = tmp_path / "other"
+    from mi_svbrdf.synth.generate import generate_scan
+    generate_scan(1, other, res=RES)
+    out = tmp_path / "r"
+    p = start("fit", scan, "--out", out, "--iters", "3000,0", "--quiet", "--threads", "1")
+    try:
+        _wait_for(tmp_path / ".r.partial" / "fingerprint.json", p)
+        r = cli("fit", other, "--out", out, "--iters", "3000,0", "--quiet", "--threads", "1")
+        one_line(refused(r, f"pid {p.pid}", str(out)))
+        r = cli("fit", other, "--out", out, "--iters", "3000,0", "--restart")
+        refused(r, f"pid {p.pid}")
+        assert (tmp_path / ".r.partial" / "fingerprint.json").is_file()
+    finally:
+        p.send_signal(signal.SIGINT)
+        p.communicate(timeout=120)
+    assert p.returncode == 130
+
+
+def _state_for(scan, out, iters=ITERS):
+    """The checkpoint folder a ``fit SCAN --out OUT --iters ITERS`` run would make (its fingerprint)."""
+    from mi_svbrdf.cli.fit import build_fit_config, prepare_state
+    from mi_svbrdf.cli.main import build_parser
+    from mi_svbrdf.io.scan import load_scan
+    a = build_parser().parse_args(["fit", str(scan), "--out", str(out), "--iters", iters])
+    return prepare_state(load_scan(scan), out, build_fit_config(a))
+
+
+def test18_corrupt_or_foreign_state_files_are_refused_with_their_path(scan, tmp_path):
+    out = tmp_path / "r"
+    state = _state_for(scan, out)
+    ck = state / "stage_lights.npz"
+    base = ["fit", scan, "--out", out, "--iters", ITERS, "--quiet", "--threads", "1", "--resume"]
+    ck.write_bytes(b"PK\x03\x04 truncated")                       # a truncated zip
+    line = one_line(refused(cli(*base), str(ck), "--restart"))
+    assert "internal error" not in line and "not a" in line
+    np.savez(tmp_path / "foreign.npz", weights=np.zeros(3))      # somebody else's npz
+    shutil.copy(tmp_path / "foreign.npz", ck)
+    one_line(refused(cli(*base), str(ck), "--restart"))
+    from mi_svbrdf.fit.common import Checkpoint
+    ours = Checkpoint(ck)                                         # a checkpoint of another fit
+    ours.save(0, {"lights": np.zeros((3, 3))}, [])
+    d = np.load(ck)
+    np.savez(ck, **{k: d[k] for k in d.files if k != "__owner__"}, __owner__=np.asarray("0" * 32))
+    one_line(refused(cli(*base), str(ck), "another fit", "--restart"))
+    assert not out.exists()
+    # a training state
+    log = tmp_path / "log"
+    log.mkdir()
+    from mi_svbrdf.io.guard import write_marker
+    write_marker(log, "train-prior")
+    (log / "train_state.pt").write_bytes(b"\x80\x04 not a torch file")
+    r = cli("train-prior", "--resume", "--log-dir", log, "--out", tmp_path / "p.pt", "--minutes", "0.01",
+            "--no-progress")
+    one_line(refused(r, str(log / "train_state.pt")))
+    assert not (tmp_path / "p.pt").exists()
+
+
+def _nan_at(path):
+    img = read_exr(path)
+    img[5, 5] = np.nan
+    write_exr(path, img, finite=False)
+
+
+@pytest.mark.parametrize("case,named", [
+    ("collocated_nan", "collocated.exr"),
+    ("mask_empty", "mask.png"),
+    ("depth_nan", "depth.exr"),
+    ("prior_missing", "missing.pt"),
+    ("prior_truncated", "trunc.pt"),
+    ("out_name_too_long", "--out"),
+])
+def test19_check_refuses_every_case_the_fit_refuses(scan, tmp_path, case, named):
+    out, extra = tmp_path / "r", []
+    if case == "collocated_nan":
+        _nan_at(scan / "collocated.exr")
+    elif case == "mask_empty":
+        from mi_svbrdf.io.exr import write_mask
+        write_mask(scan / "gt" / "mask.png", np.zeros((RES, RES), bool))
+    elif case == "depth_nan":
+        _nan_at(scan / "gt" / "depth.exr")
+    elif case == "prior_missing":
+        extra = ["--prior", tmp_path / "missing.pt"]
+    elif case == "prior_truncated":
+        from mi_svbrdf.prior.autoencoder import DEFAULT_WEIGHTS
+        (tmp_path / "trunc.pt").write_bytes(Path(DEFAULT_WEIGHTS).read_bytes()[:1000])
+        extra = ["--prior", tmp_path / "trunc.pt"]
+    else:
+        out = tmp_path / ("x" * 245)
+    before = sorted(p.name for p in tmp_path.iterdir())
+    check = one_line(refused(cli("fit", scan, "--out", out, "--iters", ITERS, "--check", *extra), named))
+    fit = one_line(refused(cli("fit", scan, "--out", out, "--iters", ITERS, "--quiet", "--threads", "1",
+                               *extra), named))
+    assert check == fit                                # the same check, the same refusal
+    assert sorted(p.name for p in tmp_path.iterdir()) == before      # nothing written, no leftovers
+
+
+# ---------------------------------------------------------------------- one output policy (issue 23)
+def test20_no_command_writes_onto_an_input_a_user_file_or_another_output(result_src, scan, tmp_path):
+    res = tmp_path / "result"
+    shutil.copytree(result_src, res)
+    before = tree(res)
+    for target in ("mask.png", "confidence.exr", "renders/000.png", "new.png"):
+        r = cli("render", res, "--light", "0,0,2", "--spp", "1", "--out", res / target, "--overwrite")
+        one_line(refused(r, str(res / target)))
+    # a user's scene: the textures it reads are its inputs
+    user = tmp_path / "user"
+    (user / "textures").mkdir(parents=True)
+    for f in ("diffuse", "specular", "roughness", "detail_normal", "base_normal"):
+        shutil.copy(res / f"{f}.exr", user / "textures" / f"{f}.exr")
+    shutil.copy(res / "object.ply", user / "object.ply")
+    xml = (res / "scene.xml").read_text()
+    for f in ("diffuse", "specular", "roughness", "detail_normal", "base_normal"):
+        xml = xml.replace(f'value="{f}.exr"', f'value="textures/{f}.exr"')
+    (user / "scene.xml").write_text(xml)
+    ub = tree(user)
+    r = cli("render-scene", user / "scene.xml", "--spp", "1", "--out", user / "textures" / "diffuse.exr",
+            "--overwrite")
+    one_line(refused(r, "textures/diffuse.exr", "input"))
+    # an existing file: never replaced when it is the user's; ours only with --overwrite
+    (user / "photo.png").write_bytes(b"my photo")
+    ub = tree(user)
+    r = cli("render", res, "--light", "0,0,2", "--spp", "1", "--out", user / "photo.png", "--overwrite")
+    one_line(refused(r, "photo.png", "not written by mi-svbrdf"))
+    img = tmp_path / "img.png"
+    assert cli("render", res, "--light", "0,0,2", "--spp", "1", "--out", img).returncode == 0
+    refused(cli("render", res, "--light", "0,0,2", "--spp", "1", "--out", img), "--overwrite")
+    r = cli("render", res, "--light", "0,0,2", "--spp", "1", "--out", img, "--overwrite")
+    assert r.returncode == 0, r.stderr[-2000:]
+    r = cli("materials", "--count", "1", "--res", "16", "--out", user / "photo.png", "--overwrite")
+    one_line(refused(r, "photo.png"))
+    # another command's output folder is never written into or replaced
+    r = cli("materials", "--count", "1", "--res", "16", "--maps-out", scan / "frames")
+    one_line(refused(r, "--maps-out"))
+    one_line(refused(cli("demo", "--out", res, "--iters", ITERS), str(res)))
+    one_line(refused(cli("fit-batch", scan, "--out", res, "--iters", ITERS), str(res)))
+    one_line(refused(cli("generate", "--set", "mini", "--only", "1", "--res", "16", "--out", res), str(res)))
+    assert tree(res) == before and tree(user) == ub
+
+
+def test21_export_refuses_a_result_with_non_finite_maps(result_src, tmp_path):
+    res = tmp_path / "result"
+    shutil.copytree(result_src, res)
+    spec = read_exr(res / "specular.exr")
+    spec[3:5, 3:6] = np.nan                    # 6 texels
+    spec[10, 10, 1] = np.inf                   # and one more
+    write_exr(res / "specular.exr", spec, finite=False)
+    for fmt, out in (("glb", tmp_path / "a.glb"), ("textures", tmp_path / "tex"), ("mitsuba", tmp_path / "mi")):
+        r = cli("export", res, "--format", fmt, "--out", out)
+        line = one_line(refused(r, "specular.exr", "7 texels", "NaN"))
+        assert line.startswith("error:") and not out.exists()
+    # and nothing non-finite is written as an image in the first place
+    from mi_svbrdf.io.exr import ImageError
+    with pytest.raises(ImageError, match="1 of 1024 pixels"):
+        write_png(tmp_path / "x.png", np.where(np.arange(RES * RES).reshape(RES, RES, 1) == 7, np.nan, 0.5))
+    assert not (tmp_path / "x.png").exists()
+
+
+@pytest.mark.slow
+def test22_a_metric_that_cannot_be_computed_is_null_in_valid_json(scan, tmp_path):
+    _nan_at(scan / "test" / "000.exr")
+    out = tmp_path / "r"
+    r = cli("fit", scan, "--out", out, "--iters", ITERS, "--quiet", "--threads", "1")
+    assert r.returncode == 0, r.stderr[-2000:]
+    text = (out / "summary.json").read_text()
+
+    def no_constant(name):
+        raise AssertionError(f"summary.json holds {name}, which is not JSON")
+    s = json.loads(text, parse_constant=no_constant)
+    assert s["errors"]["render"] is None
+    assert s["errors"]["diff"] is not None and np.isfinite(s["errors"]["diff"])
+
+
+def test23_scene_xml_follows_res_on_both_sides(result_src, tmp_path):
+    out = tmp_path / "a.exr"
+    r = cli("render-scene", result_src / "scene.xml", "--spp", "1", "--param", "res=64", "--out", out)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert read_exr(out).shape == (64, 64, 3)
+    # a non-square camera keeps its aspect ratio
+    from mi_svbrdf.io.result import scene_xml
+    from mi_svbrdf.render.camera import Camera
+    cam = Camera(**json.loads((result_src / "summary.json").read_text())["camera"]).scaled(RES, RES // 2)
+    d = tmp_path / "wide"
+    d.mkdir()
+    for f in result_src.iterdir():
+        if f.suffix in (".exr", ".ply"):
+            shutil.copy(f, d / f.name)
+    (d / "scene.xml").write_text(scene_xml(cam, 1.0, [0, 0, 2]))
+    r = cli("render-scene", d / "scene.xml", "--spp", "1", "--param", "res=64", "--out", tmp_path / "b.exr")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert read_exr(tmp_path / "b.exr").shape == (32, 64, 3)
