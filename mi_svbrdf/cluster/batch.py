@@ -134,6 +134,7 @@ def fit_batch(scans, out, config, executor: Executor | None = None, variant: str
     names = result_names(scans)
     inputs = [p for scan in loaded for p in scan_inputs(scan)]
     out = guard.check_output(out, inputs=inputs, command="fit-batch", into=True)
+    earlier = _earlier_rows(out / REPORT)
     rows, tasks, fps = [], [], {}
     for scan, s, name in zip(loaded, scans, names):
         dest = out / name
@@ -146,6 +147,8 @@ def fit_batch(scans, out, config, executor: Executor | None = None, variant: str
             guard.check_output(dest, inputs=inputs, overwrite=True, command="fit-batch")
         rows.append({"scan": str(s), "result": str(dest), "status": "skipped" if state == "done" else "pending",
                      "seconds": None, "error": None})
+        if str(dest) in earlier:          # a rerun keeps what the earlier runs of this unit did
+            rows[-1]["earlier"] = earlier[str(dest)]
         if state != "done":
             if executor.ships_files:      # the scan travels to the worker, the result back
                 fn, arg = unit, Shared(lambda p=scan.root: pack_scan(p))
@@ -183,6 +186,24 @@ def fit_batch(scans, out, config, executor: Executor | None = None, variant: str
         report.seconds = time.time() - t0
         _write_report(out / REPORT, report, config)
     return report
+
+
+def _earlier_rows(path: Path) -> dict:
+    """``{result: [earlier runs' rows]}`` of an existing ``batch.json`` (``{}`` when there is none
+    or it is unreadable): a rerun appends to them instead of losing the first run's timings."""
+    try:
+        rows = json.loads(path.read_text()).get("rows", [])
+    except (OSError, ValueError, AttributeError):
+        return {}
+    out = {}
+    for r in rows if isinstance(rows, list) else []:
+        if not isinstance(r, dict) or "result" not in r:
+            continue
+        runs = list(r.get("earlier", []))
+        if r.get("status") not in ("skipped", "pending"):
+            runs.append({k: r.get(k) for k in ("status", "seconds", "error")})
+        out[str(r["result"])] = runs
+    return out
 
 
 def _write_report(path: Path, report: BatchReport, config):

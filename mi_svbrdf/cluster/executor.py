@@ -292,7 +292,10 @@ class RayExecutor(Executor):
                           object_store_memory=object_store_memory)
             else:
                 kw["address"] = address
-            ray.init(**kw)
+            try:
+                ray.init(**kw)
+            except Exception as e:  # noqa: BLE001 - Ray raises many kinds: one line saying what to set
+                raise ClusterError(connect_error(address, e)) from None
             self._started = True
         self._remote = ray.remote(_call_remote)
 
@@ -376,6 +379,25 @@ class RayExecutor(Executor):
         if self._started:
             self.ray.shutdown()
             self._started = False
+
+
+class ClusterError(ConnectionError):
+    """The driver cannot join the Ray cluster; the message says what to set."""
+
+
+def connect_error(address, e: BaseException) -> str:
+    """One line for a failed ``ray.init``: the address, Ray's first line, and the fix (token
+    authentication, which ``ray start`` of Ray 2.60 turns on; ``ray[client]`` for ``ray://``)."""
+    first = next((x.strip() for x in str(e).splitlines() if x.strip()), type(e).__name__)
+    if len(first) > 200:
+        first = first[:197] + "..."
+    where = address or "local"
+    hint = ("if the cluster uses token authentication, set RAY_AUTH_MODE=token and give this machine "
+            "the cluster's token (the file ~/.ray/auth_token copied from the head node, or "
+            "RAY_AUTH_TOKEN_PATH=FILE), the same on every node, then retry")
+    if str(where).startswith("ray://") and ("client" in str(e).lower() or isinstance(e, ImportError)):
+        hint = "ray:// needs Ray's client: pip install 'mi_svbrdf[cluster]' (ray[client]); " + hint
+    return f"--ray {where}: cannot join the Ray cluster ({type(e).__name__}: {first}); {hint}"
 
 
 def make_executor(ray_address: str | None | bool = False, **kw) -> Executor:
