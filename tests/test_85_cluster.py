@@ -186,6 +186,11 @@ def test03_interrupted_batch_resumes_with_only_the_missing_units(scans, in_proce
                     unit=functools.partial(counting, calls))
     assert calls == ["s1", "s2"]
     assert [r["status"] for r in rep.rows] == ["skipped", "fitted", "fitted"]
+    # the rerun keeps the first run's rows (issue 23): s0's timing is not lost to "skipped"
+    saved = {Path(r["result"]).name: r for r in json.loads((out / "batch.json").read_text())["rows"]}
+    assert saved["s0"]["status"] == "skipped" and saved["s0"]["earlier"][-1]["status"] == "fitted"
+    assert saved["s0"]["earlier"][-1]["seconds"] > 0
+    assert [e["status"] for e in saved["s1"]["earlier"]] == ["not run"]
     for s in ("s0", "s1", "s2"):
         assert maps_equal(out / s, in_process / s) == [], s
     # other settings: an error before any work, unless overwrite
@@ -194,6 +199,16 @@ def test03_interrupted_batch_resumes_with_only_the_missing_units(scans, in_proce
         fit_batch(scans, out, other, InProcessExecutor(), threads=1, progress=False,
                   unit=functools.partial(counting, calls))
     assert calls == ["s1", "s2"]
+
+
+def test03b_a_failed_connection_is_one_line_saying_what_to_set():
+    from mi_svbrdf.cluster.executor import ClusterError, connect_error
+    msg = connect_error("10.0.0.1:6379", RuntimeError("Failed to connect to GCS\n  at ...\n  more"))
+    assert "\n" not in msg and msg.startswith("--ray 10.0.0.1:6379: cannot join")
+    assert "RAY_AUTH_MODE=token" in msg and "auth_token" in msg and "Failed to connect to GCS" in msg
+    msg = connect_error("ray://head:10001", ImportError("ray.client needs grpcio"))
+    assert "ray[client]" in msg and "RAY_AUTH_MODE=token" in msg
+    assert issubclass(ClusterError, OSError)              # the CLI's exit 2, one line
 
 
 def test04_local_ray_evaluate_equals_in_process_bit_for_bit(objects, tmp_path, local_ray):

@@ -172,8 +172,8 @@ def lock_outputs(args, stack):
     """Hold the lock (:mod:`mi_svbrdf.io.lock`) of every output ``args`` names, in ``stack``
     (a :class:`contextlib.ExitStack`), for the whole command: a second writer into the same
     output is refused at once, naming the running one. An output the guard will refuse anyway
-    (an empty name, a missing or read-only folder, a name too long) is left to the guard's
-    message."""
+    (an empty name, a missing or read-only folder, a name too long, a place inside another
+    command's output) is left to the guard's message, and no lock file is made there."""
     from pathlib import Path
     from ..io import guard, lock
     for key in OUTPUT_OPTIONS:
@@ -187,6 +187,9 @@ def lock_outputs(args, stack):
             continue
         if not os.access(out.parent, os.W_OK | os.X_OK):
             continue
+        folder, marker = guard.enclosing_output(out)
+        if folder is not None and marker.get("command") != getattr(args, "command", ""):
+            continue                    # inside another command's output: the guard refuses it
         try:
             stack.enter_context(lock.hold(out, command=getattr(args, "command", "")))
         except lock.LockError:

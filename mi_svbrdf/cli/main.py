@@ -208,7 +208,7 @@ def _cmd_train_prior(sub):
                     raise ValueError(f"--exclude-component {c!r} is not one of {', '.join(COMPONENTS)}")
             if a.generator == "families":
                 raise ValueError("--exclude-component needs --generator composed or mix")
-        guard.check_output_file(a.out, suffixes=(".pt",))
+        guard.check_output_file(a.out, suffixes=(".pt",), command="train-prior")
         guard.check_output(a.log_dir, command="train-prior", into=True, recognise=guard.is_log_folder,
                            flag="--log-dir")
         guard.make_dir(a.log_dir)

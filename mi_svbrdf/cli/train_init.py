@@ -27,7 +27,7 @@ def add_train_init(sub):
         from mi_svbrdf.initializers.learned.model import DEFAULT_WEIGHTS
         from mi_svbrdf.initializers.learned.train import InitTrainConfig, ensure_cache, train_init
         from mi_svbrdf.io import guard
-        guard.check_output_file(a.out or str(DEFAULT_WEIGHTS), suffixes=(".pt",))
+        guard.check_output_file(a.out or str(DEFAULT_WEIGHTS), suffixes=(".pt",), command="train-init")
         guard.check_output(a.log_dir, command="train-init", into=True, recognise=guard.is_log_folder,
                            flag="--log-dir")
         guard.make_dir(a.log_dir)

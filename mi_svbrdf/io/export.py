@@ -471,6 +471,8 @@ def check_glb_output(out, result_dir, overwrite: bool = False, flag: str = "--ou
                                 "somewhere else (a result folder is replaced whole by fit --overwrite)")
     if out.is_symlink() and not out.exists():
         raise guard.OutputError(f"{flag} {out}: is a broken symbolic link; remove it or name another file")
+    guard.check_not_inside_output(out, "export", flag)
+    guard.check_name_length(out, flag, extra=10)
     if out.exists():
         gen = glb_generator(out)
         if gen is None or not gen.startswith(GENERATOR):

@@ -260,8 +260,8 @@ def check_output_file(out, inputs=(), flag: str = "--out", suffixes=None, overwr
         if how:
             raise OutputError(f"{flag} {out}: {how} the input {inp}; name another file (an input is never "
                               "replaced)")
+    check_not_inside_output(out, command, flag)
     if mine is not None:
-        check_not_inside_output(out, command, flag)
         if out.is_symlink() and not out.exists():
             raise OutputError(f"{flag} {out}: is a broken symbolic link; remove it or name another file")
         if out.exists():
