@@ -397,7 +397,10 @@ def load_checkpoint(path=None) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"prior weights not found: {path}")
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
+        import warnings
+        with warnings.catch_warnings():         # a foreign file: our one line, not torch's warnings
+            warnings.simplefilter("ignore")
+            ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - report any unpickling failure with the file name
         raise ValueError(f"{path}: not a readable mi_svbrdf prior checkpoint (truncated or foreign: "
                          f"{type(e).__name__}); name another --prior or retrain it") from None

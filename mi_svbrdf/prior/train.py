@@ -381,7 +381,10 @@ def _train_prior(cfg: TrainConfig) -> dict:
             raise FileNotFoundError(f"resume: no training state at {state_path} (train without --resume "
                                     f"first, with the same --log-dir)")
         try:
-            saved = torch.load(state_path, map_location="cpu", weights_only=True)
+            import warnings
+            with warnings.catch_warnings():     # a foreign file: our one line, not torch's warnings
+                warnings.simplefilter("ignore")
+                saved = torch.load(state_path, map_location="cpu", weights_only=True)
             if not isinstance(saved, dict) or "config" not in saved:
                 raise KeyError("config")
         except Exception as e:  # noqa: BLE001 - truncated or foreign: name the file and the fix
