@@ -707,7 +707,8 @@ def test21_export_refuses_a_result_with_non_finite_maps(result_src, tmp_path):
 
 @pytest.mark.slow
 def test22_a_metric_that_cannot_be_computed_is_null_in_valid_json(scan, tmp_path):
-    _nan_at(scan / "test" / "000.exr")
+    for f in sorted((scan / "test").glob("*.exr")):     # every test frame NaN: no render error
+        write_exr(f, np.full((RES, RES, 3), np.nan, np.float32), finite=False)
     out = tmp_path / "r"
     r = cli("fit", scan, "--out", out, "--iters", ITERS, "--quiet", "--threads", "1")
     assert r.returncode == 0, r.stderr[-2000:]
