@@ -652,6 +652,10 @@ def test20_no_command_writes_onto_an_input_a_user_file_or_another_output(result_
     for target in ("mask.png", "confidence.exr", "renders/000.png", "new.png"):
         r = cli("render", res, "--light", "0,0,2", "--spp", "1", "--out", res / target, "--overwrite")
         one_line(refused(r, str(res / target)))
+    sb = tree(scan)                            # a scan is another command's output, not render's
+    r = cli("render", res, "--light", "0,0,2", "--spp", "1", "--out", scan / "frames" / "new.png")
+    one_line(refused(r, "frames/new.png", "the output of 'generate'"))
+    assert tree(scan) == sb
     # a user's scene: the textures it reads are its inputs
     user = tmp_path / "user"
     (user / "textures").mkdir(parents=True)
