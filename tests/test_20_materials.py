@@ -103,7 +103,7 @@ def test08_cli_sheet_and_maps(tmp_path):
     img = cv2.imread(str(sheet))
     assert img is not None and img.shape[0] >= 3 * 96 and img.shape[1] >= 5 * 96
     assert img.std() > 10
-    subs = sorted(p for p in maps.iterdir())
+    subs = sorted(p for p in maps.iterdir() if p.is_dir())        # (and the .mi_svbrdf.json marker)
     assert len(subs) == 3
     for i, sub in enumerate(subs):
         m = generate_material(40 + i, 32)
