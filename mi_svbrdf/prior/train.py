@@ -26,7 +26,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from mi_svbrdf.io.atomic import atomic_write
+from mi_svbrdf.io.atomic import atomic_write, json_text
 from mi_svbrdf.training import LRSchedule
 from mi_svbrdf.prior.autoencoder import (V2_CONFIG, AEConfig, SVBRDFAutoencoder, inverse_activate,
                                          material_to_tensor, save_prior, tensor_to_maps)
@@ -493,5 +493,5 @@ def _train_prior(cfg: TrainConfig) -> dict:
                "params": sum(p.numel() for p in model.parameters()), "config": cfg_dict,
                "resumed": saved is not None}
     atomic_write(log_dir / "history.json", lambda tmp: Path(tmp).write_text(
-        json.dumps({"summary": summary, "history": history}, indent=1, default=list)))
+        json_text({"summary": summary, "history": history}, indent=1, default=list)))
     return summary
