@@ -23,12 +23,20 @@ The rules (README, "Bad input"):
 * ``into=True`` is for commands that add to a folder of their own (``generate`` adds objects to
   a set folder, ``evaluate`` fills its output folder): an existing folder is accepted when it is
   empty or holds the marker;
+* a folder whose marker names another command is never written into or replaced, and no output
+  (folder or file) may sit inside another command's output folder (:func:`check_not_inside_output`);
+* a single output file (an image, weights: :func:`check_output_file`) follows the same rules; an
+  existing image is replaced only with ``overwrite`` and only when this tool wrote it (its mark:
+  :func:`mi_svbrdf.io.exr.is_tool_image`);
+* the output's name, with the temporary and staging names derived from it, fits the file
+  system's name limit (:func:`check_name_length`), checked before any work;
 * leftovers of dead runs into the same output (``.OUT.tmp-*``, ``.OUT.old-*``, and the
   ``.OUT.partial`` checkpoints unless the run resumes from them) are removed by
   :func:`clean_leftovers`.
 
 Folders and files are created with the permissions the user's umask allows, as ``mkdir`` and
-``cp`` do (:func:`make_dir`, :func:`honour_umask`).
+``cp`` do (:func:`make_dir`, :func:`honour_umask`). One writer per output is the job of
+:mod:`mi_svbrdf.io.lock` (the CLI holds the lock of every output for the whole command).
 """
 from __future__ import annotations
 
