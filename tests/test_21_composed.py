@@ -137,13 +137,13 @@ def test07_cli(tmp_path):
     for p in (sheet, hist):
         img = cv2.imread(str(p))
         assert img is not None and img.std() > 10, p
-    subs = sorted(maps.iterdir())
+    subs = sorted(p for p in maps.iterdir() if p.is_dir())         # (and the .mi_svbrdf.json marker)
     assert len(subs) == 3 and all("weave" in s.name and "wear" not in s.name for s in subs)
     m = generate_composed(5, 32, exclude=("wear",), require="weave")
     np.testing.assert_allclose(read_exr(subs[0] / "diffuse.exr"), m.diffuse, atol=1e-6)
     assert main(["materials", "--generator", "mix", "--count", "4", "--res", "32", "--composed-fraction", "0",
                  "--maps-out", str(tmp_path / "mix"), "--hist", str(tmp_path / "mix.png")]) == 0
-    assert not any("c-" in s.name for s in (tmp_path / "mix").iterdir())   # only the old families
+    assert not any("c-" in s.name for s in (tmp_path / "mix").iterdir() if s.is_dir())   # only the old families
     assert (tmp_path / "mix.png").is_file()
 
 
