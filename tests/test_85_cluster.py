@@ -257,6 +257,9 @@ def test05_dead_worker_is_retried_and_a_failing_unit_does_not_stop_the_others(sc
     assert not (out / "s2").exists()
     saved = json.loads((out / "batch.json").read_text())
     assert [r["status"] for r in saved["rows"]] == ["fitted", "fitted", "failed"]
+    # the retry is on record (issue 23): s0's worker died once, the others never
+    assert [r["retries"] for r in saved["rows"]] == [1, 0, 0]
+    assert "retried 1x" in rep.table()
     # a unit past the per-task timeout is cancelled and reported; the other one completes
     with RayExecutor(timeout=3.0) as ex:
         outs = ex.run([Task("slow", sleep_for, (60.0,)), Task("quick", sleep_for, (0.1,))], progress=False)

@@ -99,7 +99,10 @@ class BatchReport:
         lines = [f"{'result':{w}s}  {'status':8s} {'seconds':>8s}  error"]
         for r in self.rows:
             sec = f"{r['seconds']:8.1f}" if r["seconds"] is not None else f"{'-':>8s}"
-            lines.append(f"{Path(r['result']).name:{w}s}  {r['status']:8s} {sec}  {r['error'] or ''}")
+            note = r["error"] or ""
+            if r.get("retries"):              # a node or worker died: the unit ran again
+                note = f"retried {r['retries']}x after a dead worker" + (f"; {note}" if note else "")
+            lines.append(f"{Path(r['result']).name:{w}s}  {r['status']:8s} {sec}  {note}")
         return "\n".join(lines)
 
 
@@ -146,7 +149,7 @@ def fit_batch(scans, out, config, executor: Executor | None = None, variant: str
                                       "--overwrite to replace it, or choose another --out")
             guard.check_output(dest, inputs=inputs, overwrite=True, command="fit-batch")
         rows.append({"scan": str(s), "result": str(dest), "status": "skipped" if state == "done" else "pending",
-                     "seconds": None, "error": None})
+                     "seconds": None, "error": None, "retries": 0})
         if str(dest) in earlier:          # a rerun keeps what the earlier runs of this unit did
             rows[-1]["earlier"] = earlier[str(dest)]
         if state != "done":
@@ -167,6 +170,7 @@ def fit_batch(scans, out, config, executor: Executor | None = None, variant: str
     def store(task, outcome):
         row = by_name[task.key]
         row["seconds"] = round(outcome.seconds, 3)
+        row["retries"] = int(getattr(outcome, "retries", 0))
         if outcome.ok:
             if WRITTEN not in outcome.value:
                 scan_dir = str(Path(by_name[task.key]["scan"]).resolve())
@@ -201,7 +205,7 @@ def _earlier_rows(path: Path) -> dict:
             continue
         runs = list(r.get("earlier", []))
         if r.get("status") not in ("skipped", "pending"):
-            runs.append({k: r.get(k) for k in ("status", "seconds", "error")})
+            runs.append({k: r.get(k) for k in ("status", "seconds", "error", "retries")})
         out[str(r["result"])] = runs
     return out
 

@@ -80,6 +80,8 @@ class Outcome:
     """Traceback (or Ray's error text) of a failure."""
     seconds: float = 0.0
     """Wall time from submission to completion, as seen by the driver."""
+    retries: int = 0
+    """Times the task was started again after its worker process died (Ray's retries)."""
 
 
 class Shared:
@@ -258,6 +260,27 @@ def _call_remote(fn, kwargs, *args):
     return fn(*args, **kwargs)
 
 
+def _call_counted(attempts, key, fn, kwargs, *args):
+    """:func:`_call_remote`, first telling the ``attempts`` actor that an attempt of ``key``
+    started (a retry after a dead worker runs this again)."""
+    import ray
+    ray.get(attempts.start.remote(key))
+    return fn(*args, **kwargs)
+
+
+class _Attempts:
+    """A Ray actor counting the attempts of each task (the driver's record of retries)."""
+
+    def __init__(self):
+        self.counts = {}
+
+    def start(self, key):
+        self.counts[key] = self.counts.get(key, 0) + 1
+
+    def get(self, key):
+        return self.counts.get(key, 0)
+
+
 class RayExecutor(Executor):
     """Run the tasks as Ray tasks.
 
@@ -297,7 +320,8 @@ class RayExecutor(Executor):
             except Exception as e:  # noqa: BLE001 - Ray raises many kinds: one line saying what to set
                 raise ClusterError(connect_error(address, e)) from None
             self._started = True
-        self._remote = ray.remote(_call_remote)
+        self._remote = ray.remote(_call_counted)
+        self._attempts = None
 
     def capacity(self, task: Task) -> int:
         """How many tasks shaped like ``task`` the cluster runs at once."""
@@ -314,7 +338,15 @@ class RayExecutor(Executor):
         args = tuple(a.resolve(self.ray.put) if isinstance(a, Shared) else a for a in task.args)
         opts = dict(num_cpus=task.num_cpus, num_gpus=task.num_gpus, max_retries=self.max_retries,
                     retry_exceptions=False)
-        return self._remote.options(**opts).remote(task.fn, task.kwargs, *args)
+        if self._attempts is None:      # takes no CPU: never a unit's slot
+            self._attempts = self.ray.remote(_Attempts).options(num_cpus=0).remote()
+        return self._remote.options(**opts).remote(self._attempts, task.key, task.fn, task.kwargs, *args)
+
+    def _retries(self, key) -> int:
+        try:
+            return max(0, int(self.ray.get(self._attempts.get.remote(key), timeout=30)) - 1)
+        except Exception:  # noqa: BLE001 - the record is informative: never fail a unit over it
+            return 0
 
     def run(self, tasks, on_done=None, progress=True, desc="units", keep_values=True):
         ray = self.ray
@@ -349,6 +381,7 @@ class RayExecutor(Executor):
                         err = cause if isinstance(cause, BaseException) else e
                         out = Outcome(tasks[i].key, False, None, _one_line(err), str(e))
                     out.seconds = now - t0
+                    out.retries = self._retries(tasks[i].key)
                     finished.append((i, out))
                 if self.timeout:
                     for ref, (i, t0) in list(running.items()):
