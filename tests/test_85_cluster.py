@@ -186,6 +186,11 @@ def test03_interrupted_batch_resumes_with_only_the_missing_units(scans, in_proce
                     unit=functools.partial(counting, calls))
     assert calls == ["s1", "s2"]
     assert [r["status"] for r in rep.rows] == ["skipped", "fitted", "fitted"]
+    # the rerun keeps the first run's rows (issue 23): s0's timing is not lost to "skipped"
+    saved = {Path(r["result"]).name: r for r in json.loads((out / "batch.json").read_text())["rows"]}
+    assert saved["s0"]["status"] == "skipped" and saved["s0"]["earlier"][-1]["status"] == "fitted"
+    assert saved["s0"]["earlier"][-1]["seconds"] > 0
+    assert [e["status"] for e in saved["s1"]["earlier"]] == ["not run"]
     for s in ("s0", "s1", "s2"):
         assert maps_equal(out / s, in_process / s) == [], s
     # other settings: an error before any work, unless overwrite
@@ -194,6 +199,16 @@ def test03_interrupted_batch_resumes_with_only_the_missing_units(scans, in_proce
         fit_batch(scans, out, other, InProcessExecutor(), threads=1, progress=False,
                   unit=functools.partial(counting, calls))
     assert calls == ["s1", "s2"]
+
+
+def test03b_a_failed_connection_is_one_line_saying_what_to_set():
+    from mi_svbrdf.cluster.executor import ClusterError, connect_error
+    msg = connect_error("10.0.0.1:6379", RuntimeError("Failed to connect to GCS\n  at ...\n  more"))
+    assert "\n" not in msg and msg.startswith("--ray 10.0.0.1:6379: cannot join")
+    assert "RAY_AUTH_MODE=token" in msg and "auth_token" in msg and "Failed to connect to GCS" in msg
+    msg = connect_error("ray://head:10001", ImportError("ray.client needs grpcio"))
+    assert "ray[client]" in msg and "RAY_AUTH_MODE=token" in msg
+    assert issubclass(ClusterError, OSError)              # the CLI's exit 2, one line
 
 
 def test04_local_ray_evaluate_equals_in_process_bit_for_bit(objects, tmp_path, local_ray):
@@ -242,6 +257,9 @@ def test05_dead_worker_is_retried_and_a_failing_unit_does_not_stop_the_others(sc
     assert not (out / "s2").exists()
     saved = json.loads((out / "batch.json").read_text())
     assert [r["status"] for r in saved["rows"]] == ["fitted", "fitted", "failed"]
+    # the retry is on record (issue 23): s0's worker died once, the others never
+    assert [r["retries"] for r in saved["rows"]] == [1, 0, 0]
+    assert "retried 1x" in rep.table()
     # a unit past the per-task timeout is cancelled and reported; the other one completes
     with RayExecutor(timeout=3.0) as ex:
         outs = ex.run([Task("slow", sleep_for, (60.0,)), Task("quick", sleep_for, (0.1,))], progress=False)

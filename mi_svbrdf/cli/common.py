@@ -90,21 +90,58 @@ def threads_arg(p, default=0, help="Dr.Jit/torch threads (0: all cores)"):
     number_arg(p, "--threads", lo=0, hi=MAX_THREADS, default=default, help=help)
 
 
-def check_image_out(out, inputs=()):
-    """Refuse an output image that is an input, a folder, or has an unknown suffix."""
+def check_image_out(out, inputs=(), overwrite: bool = False, command: str = "", flag: str = "--out"):
+    """The output guard for an image (:func:`mi_svbrdf.io.exr.check_image_output`): .exr or
+    .png, never an input, never inside another command's output folder, an existing file
+    replaced only with ``--overwrite`` and only when mi-svbrdf wrote it."""
+    from ..io.exr import check_image_output
+    return check_image_output(out, inputs=inputs, overwrite=overwrite, flag=flag, command=command)
+
+
+def scene_files(path) -> list:
+    """Every file a scene XML names (``<string value=...>`` resolved against the XML's folder,
+    ``<include>`` files too) that exists: the inputs a render of the scene reads."""
+    import xml.etree.ElementTree as ET
     from pathlib import Path
-    out = Path(out)
-    if out.suffix.lower() not in (".exr", ".png"):
-        raise ValueError(f"--out {out}: the image must end in .exr or .png")
-    if out.is_dir():
-        raise ValueError(f"--out {out}: is a folder; name an image file")
-    for i in inputs:
-        if i is not None and Path(os.path.realpath(i)) == Path(os.path.realpath(out)):
-            raise ValueError(f"--out {out}: is the input {i}; name another file")
+    path = Path(path)
+    try:
+        root = ET.parse(path).getroot()
+    except (ET.ParseError, OSError):
+        return []
+    found = []
+    for el in root.iter():
+        v = el.get("filename") if el.tag == "include" else (el.get("value") if el.tag == "string" else None)
+        if not v or "$" in v:
+            continue
+        p = Path(v) if os.path.isabs(v) else path.parent / v
+        if p.is_file():
+            found.append(p)
+    return found
+
+
+def scene_defaults(path) -> dict:
+    """The ``<default name=... value=...>`` entries of a scene XML (``{}`` when unreadable)."""
+    import xml.etree.ElementTree as ET
+    try:
+        root = ET.parse(path).getroot()
+    except (ET.ParseError, OSError):
+        return {}
+    return {el.get("name"): el.get("value") for el in root.findall("default") if el.get("name")}
 
 
 def load_scene_file(mi, path, **params):
-    """``mi.load_file`` whose errors name the file (Mitsuba's parser message, first lines)."""
+    """``mi.load_file`` whose errors name the file (Mitsuba's parser message, first lines).
+
+    A result's ``scene.xml`` of a non-square camera names its film height ``res_h``: with
+    ``res`` given and ``res_h`` not, the height follows ``res`` keeping the aspect ratio."""
+    if "res" in params and "res_h" not in params:
+        d = scene_defaults(path)
+        try:
+            w, h, r = int(d["res"]), int(d["res_h"]), int(params["res"])
+        except (KeyError, TypeError, ValueError):
+            pass
+        else:
+            params["res_h"] = str(max(1, round(r * h / w)))
     try:
         return mi.load_file(str(path), **params)
     except Exception as e:
@@ -125,3 +162,37 @@ def setup(args):
         dr.set_thread_count(args.threads)
         torch.set_num_threads(args.threads)
     return mi
+
+
+#: Options that name what a command writes: each is locked for the whole run.
+OUTPUT_OPTIONS = ("out", "log_dir", "maps_out", "hist")
+
+
+def lock_outputs(args, stack):
+    """Hold the lock (:mod:`mi_svbrdf.io.lock`) of every output ``args`` names, in ``stack``
+    (a :class:`contextlib.ExitStack`), for the whole command: a second writer into the same
+    output is refused at once, naming the running one. An output the guard will refuse anyway
+    (an empty name, a missing or read-only folder, a name too long, a place inside another
+    command's output) is left to the guard's message, and no lock file is made there."""
+    from pathlib import Path
+    from ..io import guard, lock
+    for key in OUTPUT_OPTIONS:
+        val = getattr(args, key, None)
+        if not isinstance(val, str) or not val.strip():
+            continue
+        out = Path(val)
+        if out.name in ("", ".", "..") or not out.parent.is_dir():
+            continue
+        if len(os.fsencode(out.name)) + guard.DERIVED_EXTRA > guard.name_max(out.parent):
+            continue
+        if not os.access(out.parent, os.W_OK | os.X_OK):
+            continue
+        folder, marker = guard.enclosing_output(out)
+        if folder is not None and marker.get("command") != getattr(args, "command", ""):
+            continue                    # inside another command's output: the guard refuses it
+        try:
+            stack.enter_context(lock.hold(out, command=getattr(args, "command", "")))
+        except lock.LockError:
+            raise
+        except OSError:
+            continue

@@ -6,7 +6,7 @@ from pathlib import Path
 
 from ..evaluation.table1 import (EvalConfig, failed_markdown, init_rows, init_rows_markdown, run_evaluation,
                                  table_markdown)
-from ..io.atomic import write_text
+from ..io.atomic import json_text, write_text
 from .common import setup, threads_arg
 
 
@@ -69,7 +69,8 @@ def cmd_evaluate(sub):
             if bad:
                 raise ValueError(f"--objects {a.objects!r}: the set {a.set!r} has objects 0..{n - 1}, got {bad[0]}")
         cfg = EvalConfig.quick(**kw) if a.quick else EvalConfig(**kw)
-        guard.check_output(cfg.data, command="evaluate", into=True, recognise=is_set_folder, flag="--data")
+        guard.check_output(cfg.data, command="evaluate", into=True, recognise=is_set_folder, flag="--data",
+                           commands=("generate", "evaluate"))
         guard.check_output(cfg.out, inputs=[cfg.data], command="evaluate", into=True,
                            recognise=_is_eval_folder)
         guard.make_dir(cfg.out)
@@ -80,7 +81,7 @@ def cmd_evaluate(sub):
             rows = init_rows(cfg)
             out = Path(cfg.out)
             out.mkdir(parents=True, exist_ok=True)
-            write_text(out / "init_rows.json", json.dumps(rows, indent=1, default=float))
+            write_text(out / "init_rows.json", json_text(rows, indent=1, default=float))
             write_text(out / "init_rows.md", init_rows_markdown(rows))
             print(init_rows_markdown(rows))
             print(f"wrote {cfg.out}/init_rows.md, init_rows.json")

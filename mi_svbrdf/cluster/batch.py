@@ -19,6 +19,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..io.atomic import json_text
 from .executor import Executor, InProcessExecutor, Shared, Task
 from .folders import WRITTEN, Finish, local_scan, pack_scan, scratch_folder, write_folder, write_in_worker
 from .worker import run_unit
@@ -98,7 +99,10 @@ class BatchReport:
         lines = [f"{'result':{w}s}  {'status':8s} {'seconds':>8s}  error"]
         for r in self.rows:
             sec = f"{r['seconds']:8.1f}" if r["seconds"] is not None else f"{'-':>8s}"
-            lines.append(f"{Path(r['result']).name:{w}s}  {r['status']:8s} {sec}  {r['error'] or ''}")
+            note = r["error"] or ""
+            if r.get("retries"):              # a node or worker died: the unit ran again
+                note = f"retried {r['retries']}x after a dead worker" + (f"; {note}" if note else "")
+            lines.append(f"{Path(r['result']).name:{w}s}  {r['status']:8s} {sec}  {note}")
         return "\n".join(lines)
 
 
@@ -133,6 +137,7 @@ def fit_batch(scans, out, config, executor: Executor | None = None, variant: str
     names = result_names(scans)
     inputs = [p for scan in loaded for p in scan_inputs(scan)]
     out = guard.check_output(out, inputs=inputs, command="fit-batch", into=True)
+    earlier = _earlier_rows(out / REPORT)
     rows, tasks, fps = [], [], {}
     for scan, s, name in zip(loaded, scans, names):
         dest = out / name
@@ -144,7 +149,9 @@ def fit_batch(scans, out, config, executor: Executor | None = None, variant: str
                                       "--overwrite to replace it, or choose another --out")
             guard.check_output(dest, inputs=inputs, overwrite=True, command="fit-batch")
         rows.append({"scan": str(s), "result": str(dest), "status": "skipped" if state == "done" else "pending",
-                     "seconds": None, "error": None})
+                     "seconds": None, "error": None, "retries": 0})
+        if str(dest) in earlier:          # a rerun keeps what the earlier runs of this unit did
+            rows[-1]["earlier"] = earlier[str(dest)]
         if state != "done":
             if executor.ships_files:      # the scan travels to the worker, the result back
                 fn, arg = unit, Shared(lambda p=scan.root: pack_scan(p))
@@ -163,6 +170,7 @@ def fit_batch(scans, out, config, executor: Executor | None = None, variant: str
     def store(task, outcome):
         row = by_name[task.key]
         row["seconds"] = round(outcome.seconds, 3)
+        row["retries"] = int(getattr(outcome, "retries", 0))
         if outcome.ok:
             if WRITTEN not in outcome.value:
                 scan_dir = str(Path(by_name[task.key]["scan"]).resolve())
@@ -184,8 +192,26 @@ def fit_batch(scans, out, config, executor: Executor | None = None, variant: str
     return report
 
 
+def _earlier_rows(path: Path) -> dict:
+    """``{result: [earlier runs' rows]}`` of an existing ``batch.json`` (``{}`` when there is none
+    or it is unreadable): a rerun appends to them instead of losing the first run's timings."""
+    try:
+        rows = json.loads(path.read_text()).get("rows", [])
+    except (OSError, ValueError, AttributeError):
+        return {}
+    out = {}
+    for r in rows if isinstance(rows, list) else []:
+        if not isinstance(r, dict) or "result" not in r:
+            continue
+        runs = list(r.get("earlier", []))
+        if r.get("status") not in ("skipped", "pending"):
+            runs.append({k: r.get(k) for k in ("status", "seconds", "error", "retries")})
+        out[str(r["result"])] = runs
+    return out
+
+
 def _write_report(path: Path, report: BatchReport, config):
     tmp = path.with_name(f".{path.name}.{os.getpid()}")
-    tmp.write_text(json.dumps({"rows": report.rows, "seconds": round(report.seconds, 3),
+    tmp.write_text(json_text({"rows": report.rows, "seconds": round(report.seconds, 3),
                                "config": settings_of(config)}, indent=1))
     os.replace(tmp, path)

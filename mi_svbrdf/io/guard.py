@@ -23,12 +23,20 @@ The rules (README, "Bad input"):
 * ``into=True`` is for commands that add to a folder of their own (``generate`` adds objects to
   a set folder, ``evaluate`` fills its output folder): an existing folder is accepted when it is
   empty or holds the marker;
+* a folder whose marker names another command is never written into or replaced, and no output
+  (folder or file) may sit inside another command's output folder (:func:`check_not_inside_output`);
+* a single output file (an image, weights: :func:`check_output_file`) follows the same rules; an
+  existing image is replaced only with ``overwrite`` and only when this tool wrote it (its mark:
+  :func:`mi_svbrdf.io.exr.is_tool_image`);
+* the output's name, with the temporary and staging names derived from it, fits the file
+  system's name limit (:func:`check_name_length`), checked before any work;
 * leftovers of dead runs into the same output (``.OUT.tmp-*``, ``.OUT.old-*``, and the
   ``.OUT.partial`` checkpoints unless the run resumes from them) are removed by
   :func:`clean_leftovers`.
 
 Folders and files are created with the permissions the user's umask allows, as ``mkdir`` and
-``cp`` do (:func:`make_dir`, :func:`honour_umask`).
+``cp`` do (:func:`make_dir`, :func:`honour_umask`). One writer per output is the job of
+:mod:`mi_svbrdf.io.lock` (the CLI holds the lock of every output for the whole command).
 """
 from __future__ import annotations
 
@@ -184,10 +192,68 @@ def is_tool_output(folder) -> bool:
     return Path(folder).is_dir() and read_marker(folder) is not None
 
 
+# ---------------------------------------------------------------------- names and nesting
+#: Characters the longest name derived from an output's adds to it (``.OUT.tmp-XXXXXXXX``).
+DERIVED_EXTRA = 14
+
+
+def name_max(folder) -> int:
+    """The file system's limit on one name in ``folder`` (its nearest existing ancestor)."""
+    d = _real(folder)
+    while not d.exists() and d != d.parent:
+        d = d.parent
+    try:
+        return int(os.pathconf(d, "PC_NAME_MAX"))
+    except (OSError, ValueError):
+        return 255
+
+
+def check_name_length(out, flag: str = "--out", extra: int = DERIVED_EXTRA) -> Path:
+    """Refuse an output whose name, or the temporary and staging names derived from it
+    (``.OUT.tmp-XXXXXXXX``, ``.OUT.partial``, ``.OUT.lock``), would pass the file system's name
+    limit, before any work (not after a whole fit)."""
+    out = Path(out)
+    n, limit = len(os.fsencode(out.name)), name_max(out.parent)
+    if n + extra > limit:
+        raise OutputError(f"{flag} {out}: the name is {n} bytes long; the temporary names beside it "
+                          f"would pass this file system's limit of {limit} bytes: use at most "
+                          f"{limit - extra}")
+    return out
+
+
+def enclosing_output(path) -> tuple:
+    """``(folder, marker)`` of the nearest folder above ``path`` that this tool wrote (it holds
+    :data:`MARKER`), or ``(None, None)``."""
+    real = _real(path)
+    for d in real.parents:
+        m = read_marker(d) if (d / MARKER).is_file() else None
+        if m is not None:
+            return d, m
+    return None, None
+
+
+def check_not_inside_output(out, command: str = "", flag: str = "--out") -> Path:
+    """Refuse an output inside a folder that another command wrote (a fit result, a scan, an
+    export ...): that command replaces its folder whole, and its readers trust every file in it.
+    A command may write inside its own kind of folder (``demo`` its result, ``fit-batch`` its
+    results)."""
+    folder, marker = enclosing_output(out)
+    if folder is not None and (not command or marker.get("command") != command):
+        raise OutputError(f"{flag} {out}: is inside {folder}, the output of '{marker.get('command')}'; "
+                          "write somewhere else (a command's output folder is never written into)")
+    return Path(out)
+
+
 # ---------------------------------------------------------------------- the check
-def check_output_file(out, inputs=(), flag: str = "--out", suffixes=None) -> Path:
+def check_output_file(out, inputs=(), flag: str = "--out", suffixes=None, overwrite: bool = False,
+                      mine=None, command: str = "") -> Path:
     """Check a single output *file* (weights, an image) before any long work: not a folder,
-    not an input, an allowed suffix, a writable folder. Replacing an existing file is the
+    not an input, not inside another command's output folder, an allowed suffix, a writable
+    folder, a name the file system takes.
+
+    ``mine``: ``path -> bool``, True when this tool wrote the file (a PNG text chunk, an EXR
+    header attribute: :func:`mi_svbrdf.io.exr.is_tool_image`). With it, an existing file is
+    replaced only with ``overwrite`` and only when ``mine`` says so. Without it, replacing is the
     command's documented job (training writes its weights), so it is allowed."""
     out = Path(out)
     if not str(out).strip():
@@ -198,8 +264,22 @@ def check_output_file(out, inputs=(), flag: str = "--out", suffixes=None) -> Pat
         raise OutputError(f"{flag} {out}: is a folder; name a file")
     real = _real(out)
     for inp in inputs:
-        if inp is not None and _overlaps(real, _real(inp)):
-            raise OutputError(f"{flag} {out}: is the input {inp}; name another file")
+        how = _overlaps(real, _real(inp)) if inp is not None else None
+        if how:
+            raise OutputError(f"{flag} {out}: {how} the input {inp}; name another file (an input is never "
+                              "replaced)")
+    check_not_inside_output(out, command, flag)
+    if mine is not None:
+        if out.is_symlink() and not out.exists():
+            raise OutputError(f"{flag} {out}: is a broken symbolic link; remove it or name another file")
+        if out.exists():
+            if not mine(out):
+                raise OutputError(f"{flag} {out}: exists and was not written by mi-svbrdf; it is never "
+                                  "replaced, even with --overwrite: name a new file")
+            if not overwrite:
+                raise OutputError(f"{flag} {out}: already exists; pass --overwrite to replace it, or name "
+                                  "a new file")
+    check_name_length(out, flag, extra=10)
     parent = real.parent
     while not parent.exists() and parent != parent.parent:
         parent = parent.parent
@@ -232,7 +312,7 @@ def _overlaps(a: Path, b: Path) -> str | None:
 
 def check_output(out, inputs=(), overwrite: bool = False, resume: bool = False,
                  command: str = "", into: bool = False, flag: str = "--out",
-                 recognise=None) -> Path:
+                 recognise=None, commands=None) -> Path:
     """Check that ``out`` may be written; call it before any long work. Returns ``Path(out)``.
 
     Args:
@@ -252,6 +332,10 @@ def check_output(out, inputs=(), overwrite: bool = False, resume: bool = False,
             folder for ``generate``; for ``fit``, a folder holding nothing but a result's files:
             :func:`mi_svbrdf.io.result.is_legacy_result`). Keep it strict: one unknown file
             must make it False.
+        commands: the commands whose existing output this one may add to or replace
+            (default: ``command`` itself). A folder another command wrote is never written
+            into or replaced: ``demo --out`` a fit result, ``fit-batch --out`` a result,
+            ``fit --out`` an export are refused.
 
     Raises:
         OutputError: the output may not be written; the message says why and what to do.
@@ -278,12 +362,19 @@ def check_output(out, inputs=(), overwrite: bool = False, resume: bool = False,
                               "else (the input is never replaced)")
     if out.is_symlink() and not out.exists():
         raise OutputError(f"{flag} {raw}: is a broken symbolic link; remove it or name another folder")
+    check_not_inside_output(out, command, flag)
+    check_name_length(out, flag)
     if out.exists():
         if not out.is_dir():
             raise OutputError(f"{flag} {raw}: is a file, not a folder; name a folder "
                               "(an existing file is never replaced)")
         known = recognise is not None and recognise(out)
-        mine = is_tool_output(out) or (known and not into)
+        marker = read_marker(out)
+        accept = tuple(commands) if commands else ((command,) if command else ())
+        if marker is not None and accept and marker.get("command") not in accept:
+            raise OutputError(f"{flag} {raw}: is the output of '{marker.get('command')}'; "
+                              f"'{command}' never writes into or replaces it: name a new folder")
+        mine = marker is not None or (known and not into)
         empty = not any(out.iterdir())
         if into:
             if not (mine or empty or known):

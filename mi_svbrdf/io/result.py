@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from . import guard
+from .atomic import json_text
 from .exr import linear_to_srgb, swap_in_dir, write_exr, write_mask, write_png
 
 MAP_FILES = ("diffuse", "specular", "roughness", "normal", "base_normal", "detail_normal")
@@ -53,9 +54,14 @@ def scene_xml(camera, intensity: float, light, maps_dir: str = ".", mesh: str = 
     o, t, u = camera.origin, camera.target, camera.up
     f = lambda v: ",".join(f"{x:.6g}" for x in v)
     m = lambda name: f"{maps_dir}/{name}.exr" if maps_dir != "." else f"{name}.exr"
+    # the film follows "res" on both sides: the same value when square; otherwise "res_h" is the
+    # height, which `mi-svbrdf render-scene --param res=N` sets to keep the aspect ratio
+    square = camera.width == camera.height
+    height = "$res" if square else "$res_h"
+    res_h = "" if square else f'\n    <default name="res_h" value="{camera.height}"/>'
     return f"""<scene version="3.0.0">
     <!-- mi_svbrdf fit result. Load with mi_svbrdf.register(); mi.load_file("scene.xml", lx=..., ...) -->
-    <default name="res" value="{camera.width}"/>
+    <default name="res" value="{camera.width}"/>{res_h}
     <default name="spp" value="64"/>
     <default name="lx" value="{light[0]:.6g}"/>
     <default name="ly" value="{light[1]:.6g}"/>
@@ -68,7 +74,7 @@ def scene_xml(camera, intensity: float, light, maps_dir: str = ".", mesh: str = 
         <transform name="to_world"><lookat origin="{f(o)}" target="{f(t)}" up="{f(u)}"/></transform>
         <film type="hdrfilm">
             <integer name="width" value="$res"/>
-            <integer name="height" value="{camera.height}"/>
+            <integer name="height" value="{height}"/>
             <rfilter type="box"/>
         </film>
         <sampler type="independent"><integer name="sample_count" value="$spp"/></sampler>
@@ -227,7 +233,10 @@ def write_result(result, out, overwrite: bool = False, renders=None, relit=None,
         lights = {"positions": np.asarray(result.lights).tolist(), "intensity": result.intensity,
                   "frames": list(result.frame_files), "frame_indices": list(map(int, result.frame_indices)),
                   "initial_positions": np.asarray(result.lights_init).tolist()}
-        (tmp / "lights.json").write_text(json.dumps(lights, indent=1))
+        if not (np.isfinite(np.asarray(result.lights, np.float64)).all() and np.isfinite(result.intensity)):
+            raise ValueError(f"{out}: refused to write lights.json: the fitted lights or intensity are "
+                             "NaN or Inf (nothing was written)")
+        (tmp / "lights.json").write_text(json_text(lights, indent=1))
         from ..emitters import FlashlightRig
         rig = FlashlightRig(np.asarray(result.lights), result.intensity)
         (tmp / "lights.xml").write_text('<scene version="3.0.0">\n' + rig.to_xml() + "\n</scene>\n")
@@ -258,7 +267,7 @@ def write_result(result, out, overwrite: bool = False, renders=None, relit=None,
             "config": result.config,
         }
         summary.update(extra_summary or {})
-        (tmp / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+        (tmp / "summary.json").write_text(json_text(summary, indent=1, default=str))
         guard.write_marker(tmp, command, marker_info)
         swap_in_dir(tmp, out)
     finally:

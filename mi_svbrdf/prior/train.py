@@ -26,7 +26,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from mi_svbrdf.io.atomic import atomic_write
+from mi_svbrdf.io.atomic import atomic_write, json_text
 from mi_svbrdf.training import LRSchedule
 from mi_svbrdf.prior.autoencoder import (V2_CONFIG, AEConfig, SVBRDFAutoencoder, inverse_activate,
                                          material_to_tensor, save_prior, tensor_to_maps)
@@ -380,7 +380,16 @@ def _train_prior(cfg: TrainConfig) -> dict:
         if not state_path.is_file():
             raise FileNotFoundError(f"resume: no training state at {state_path} (train without --resume "
                                     f"first, with the same --log-dir)")
-        saved = torch.load(state_path, map_location="cpu", weights_only=True)
+        try:
+            import warnings
+            with warnings.catch_warnings():     # a foreign file: our one line, not torch's warnings
+                warnings.simplefilter("ignore")
+                saved = torch.load(state_path, map_location="cpu", weights_only=True)
+            if not isinstance(saved, dict) or "config" not in saved:
+                raise KeyError("config")
+        except Exception as e:  # noqa: BLE001 - truncated or foreign: name the file and the fix
+            raise ValueError(f"{state_path}: not a readable mi_svbrdf training state ({type(e).__name__}); "
+                             "delete it to train from the start, or name another --log-dir") from None
         _check_resume(cfg_dict, saved["config"], state_path)
     elif state_path.is_file():
         raise FileExistsError(f"{state_path} exists: pass --resume to continue that run, or choose "
@@ -484,5 +493,5 @@ def _train_prior(cfg: TrainConfig) -> dict:
                "params": sum(p.numel() for p in model.parameters()), "config": cfg_dict,
                "resumed": saved is not None}
     atomic_write(log_dir / "history.json", lambda tmp: Path(tmp).write_text(
-        json.dumps({"summary": summary, "history": history}, indent=1, default=list)))
+        json_text({"summary": summary, "history": history}, indent=1, default=list)))
     return summary
