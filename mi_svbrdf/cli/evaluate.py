@@ -113,7 +113,7 @@ def _run_wild(a):
                          "shipped prior; --ray, --quick, --init-rows and --prior do not apply")
     cfg = WildEvalConfig(data=a.data or "data/wild", out=a.out if a.out != "eval" else "eval_wild",
                          init=a.init, objects=objects, progress=not a.json)
-    guard.check_output(cfg.data, command="evaluate", into=True, flag="--data")
+    guard.check_output(cfg.data, command="evaluate", into=True, flag="--data", commands=("generate", "evaluate"))
     guard.check_output(cfg.out, inputs=[cfg.data], command="evaluate", into=True)
     guard.make_dir(cfg.out)
     if not (Path(cfg.out) / guard.MARKER).is_file():
