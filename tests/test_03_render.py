@@ -10,6 +10,7 @@ import mitsuba as mi
 
 from mi_svbrdf.bsdfs import svbrdf_from_maps
 from mi_svbrdf.fit.optim import Adam
+from mi_svbrdf.imaging import SaturationRule
 from mi_svbrdf.render import (Camera, DeferredRenderer, GeometryError, MapError, SVBRDFMaps,
                               as_points, load_geometry, trace_gbuffer)
 from mi_svbrdf.render.geometry import mesh_arrays, mitsuba_mesh
@@ -187,7 +188,7 @@ def test05_loss_is_log_l1_and_censors_or_skips_saturated_pixels(rng):
     flat = lambda im: mi.Color3f(np.ascontiguousarray(im.reshape(2, -1, 3)[:, gb.index].reshape(-1, 3).T))
     log_l1 = np.abs(np.log(pred + 0.01) - np.log(target + 0.01))
     # drop: lanes with a saturated channel leave the loss
-    got = float(r.loss(flat(pred), r.make_target(target, saturated="drop"))[0])
+    got = float(r.loss(flat(pred), r.make_target(target, SaturationRule(mode="drop")))[0])
     obj = np.broadcast_to(gb.mask, (2, 16, 16)) & (target.max(-1) < 0.99)
     exp = log_l1[obj].mean()
     assert abs(got - exp) < 1e-5 * exp
@@ -205,8 +206,10 @@ def test05_loss_is_log_l1_and_censors_or_skips_saturated_pixels(rng):
     allobj = np.broadcast_to(gb.mask, (2, 16, 16))
     exp = terms[allobj].mean()
     assert abs(got - exp) < 1e-5 * exp
-    with pytest.raises(ValueError, match="saturated"):
-        r.make_target(target, saturated="keep")
+    with pytest.raises(ValueError, match="mode"):
+        SaturationRule(mode="keep")
+    with pytest.raises(TypeError, match="SaturationRule"):
+        r.make_target(target, 0.99)
 
 
 def test06_smoke_recovery_with_known_lights(rng):
@@ -288,7 +291,7 @@ def test09_fused_loss_grad_matches_reverse_mode_of_shade_and_loss(rng, saturated
     imgs = r.render_images(gt, lights, 5.0)
     imgs[0, 16, 16] = 1.0                     # a saturated pixel: censored (or dropped) in both paths
     imgs[1, 10:14, 10:14, 0] = 1.0            # saturated in one channel only
-    target = r.make_target(np.clip(imgs, 0, 1), saturated=saturated)
+    target = r.make_target(np.clip(imgs, 0, 1), SaturationRule(mode=saturated))
     assert (target.censored is not None) == (saturated == "censor")
     L, I = as_points(lights + 0.03), mi.Float(4.5)
     params = dict(maps.items(), lights=L, intensity=I)

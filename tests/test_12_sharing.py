@@ -10,6 +10,7 @@ from mi_svbrdf.evaluation import metrics
 from mi_svbrdf.evaluation.errors import relight_wide_lights
 from mi_svbrdf.fit.confidence import lobe_coverage, lobe_ratio, material_coverage
 from mi_svbrdf.fit.problem import build_problem
+from mi_svbrdf.imaging import SaturationRule
 from mi_svbrdf.fit.refine import RefineConfig, refine
 from mi_svbrdf.fit.sharing import SharedSpecular, SharingConfig, kmeans, material_features
 from mi_svbrdf.render import Camera, SVBRDFMaps, load_geometry, trace_gbuffer
@@ -59,7 +60,7 @@ def fit_specular(cam, scene, gb, gt, lights, truth, intensity, materials, satura
     from mi_svbrdf.render import DeferredRenderer
     kd, ks_img, a_img = truth
     imgs = np.clip(DeferredRenderer(scene, gb).render_images(gt, lights, intensity), 0, 1)
-    problem = build_problem(scene, cam, imgs, intensity, True, saturated=saturated)
+    problem = build_problem(scene, cam, imgs, intensity, True, saturation=SaturationRule(mode=saturated))
     start = SVBRDFMaps.from_images(gb, kd, np.full_like(ks_img, 0.2), np.full_like(a_img, 0.5))
     cfg = RefineConfig(iterations=iters, optimize_lights=False, sharing=SharingConfig(materials=materials))
     maps, _, _, rec = refine(problem, start, lights, cfg, progress=False)

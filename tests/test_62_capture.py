@@ -14,7 +14,9 @@ from mi_svbrdf.io.capture import (CaptureConfig, CaptureError, prepare_8bit, rea
                                   scan_from_capture, write_h264, write_jpeg)
 from mi_svbrdf.io.exr import srgb_to_linear
 from mi_svbrdf.io.scan import load_scan
-from mi_svbrdf.render.deferred import SATURATION
+from mi_svbrdf.imaging import SaturationRule
+
+SATURATION = SaturationRule().linear
 
 #: The map errors of the video path may be at most this multiple of the linear-EXR path's.
 VIDEO_ERROR_RATIO = 1.5
@@ -274,3 +276,27 @@ def test09_video_path_fits_within_1p5x_of_the_exr_path(tmp_path):
         ratio = VIDEO_SPE_RATIO if k == "spe" else VIDEO_ERROR_RATIO
         assert errs["video"][k] <= ratio * errs["exr"][k], (k, errs)
     assert errs["video"]["spe"] <= VIDEO_SPE_MAX, errs
+
+
+def test10_one_saturation_rule_reaches_every_user():
+    from mi_svbrdf.fit.pipeline import FitConfig
+    from mi_svbrdf.initializers.builtin import ImageInitConfig
+    from mi_svbrdf.initializers.learned.initializer import LearnedInitConfig
+    from mi_svbrdf.io.capture import CaptureConfig
+    from mi_svbrdf.io.video import ExposureCheckConfig, saturation_mask
+    rule = SaturationRule()
+    assert (rule.linear, rule.level_8bit, rule.mode) == (0.99, 0.99, "censor")
+    assert rule.level_8bit_linear == pytest.approx(float(srgb_to_linear(np.float32(0.99))))
+    assert rule.collocated_linear == 0.977
+    assert ImageInitConfig().saturation_level == LearnedInitConfig().saturation_level == 0.977
+    assert CaptureConfig().saturation_level == ExposureCheckConfig().saturation_level == rule.level_8bit
+    cfg = FitConfig(saturation=0.95, saturated="drop")
+    assert cfg.saturation_rule == SaturationRule(linear=0.95, mode="drop")
+    with pytest.raises(ValueError, match="FitConfig.saturated"):
+        FitConfig(saturated="keep")
+    with pytest.raises(ValueError, match="level_8bit"):
+        SaturationRule(level_8bit=1.5)
+    # the video reader's 8-bit test is the capture's
+    u8 = np.arange(256, dtype=np.uint8)[None, :, None].repeat(3, -1)
+    assert (saturation_mask(u8) == rule.clipped_8bit(u8)).all()
+    assert rule.clipped_8bit(u8)[0].tolist() == [v >= 253 for v in range(256)]

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..imaging import SATURATION_LINEAR, area_downsample
+from ..imaging import SaturationRule, area_downsample
 from ..render import Camera, DeferredRenderer, SVBRDFMaps, trace_gbuffer
 
 
@@ -77,7 +77,7 @@ def _grid_offsets(steps, size):
 
 def search_lights(scene, camera: Camera, images: np.ndarray, maps_img: dict, intensity: float,
                   config: LightSearchConfig | None = None, mean_depth: float | None = None,
-                  progress=None) -> LightSearchResult:
+                  progress=None, saturation: SaturationRule | None = None) -> LightSearchResult:
     """Coarse-to-fine search of one light position per frame.
 
     Args:
@@ -89,10 +89,13 @@ def search_lights(scene, camera: Camera, images: np.ndarray, maps_img: dict, int
         intensity: flash intensity.
         mean_depth: d̄; default the mean G-buffer depth.
         progress: optional callable(round, cell) for progress reporting.
+        saturation: the rule; pixels with a channel at or above ``saturation.linear`` are left
+            out of the score (default: :class:`SaturationRule`'s defaults).
     """
     import drjit as dr
     import mitsuba as mi
     cfg = config or LightSearchConfig()
+    rule = saturation or SaturationRule()
     factor = max(1, camera.width // cfg.resolution)
     cam = camera.scaled(camera.width // factor, camera.height // factor)
     imgs = area_downsample(np.asarray(images, np.float32), factor)
@@ -118,7 +121,7 @@ def search_lights(scene, camera: Camera, images: np.ndarray, maps_img: dict, int
     r = DeferredRenderer(scene, gb)
     N, P = imgs.shape[0], gb.count
     obs = imgs.reshape(N, -1, 3)[:, gb.index, :]                       # (N, P, 3)
-    weight = (obs.max(-1) < SATURATION_LINEAR).astype(np.float32)     # unsaturated
+    weight = (obs.max(-1) < rule.linear).astype(np.float32)          # unsaturated
     dbar = float(mean_depth if mean_depth is not None else gb.depth_np()[gb.mask].mean())
     left, up, fwd = camera.axes()
     basis = np.stack([left, up, fwd])                                 # rows

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import interrupts
-from ..imaging import SATURATION_LINEAR, area_downsample
+from ..imaging import SaturationRule, area_downsample
 from ..io.scan import Scan, ScanError
 from ..keyframes import KeyframeConfig
 from ..render import Camera, SVBRDFMaps, load_geometry, trace_gbuffer
@@ -69,12 +69,14 @@ class FitConfig:
     """The search of the starting k_s, α and normals after the light search
     (:mod:`mi_svbrdf.fit.specular_search`; ``iterations=0`` keeps the initializer's). Its probes
     and its polish run at most as many iterations as the longest stage of the fit."""
-    saturation: float = SATURATION_LINEAR
+    saturation: float = SaturationRule.linear
     """A frame channel at or above this (linear) value is saturated: clipped by the camera, so
-    its true value is only known to be at least this (see ``saturated``)."""
-    saturated: str = "censor"
+    its true value is only known to be at least this (see ``saturated``);
+    :attr:`SaturationRule.linear` of :attr:`saturation_rule`."""
+    saturated: str = SaturationRule.mode
     """What the loss does with saturated channels: ``censor`` keeps them as one-sided terms
-    (the prediction is penalised only below the threshold), ``drop`` removes their pixels."""
+    (the prediction is penalised only below the threshold), ``drop`` removes their pixels;
+    :attr:`SaturationRule.mode` of :attr:`saturation_rule`."""
     shadows: str = "auto"
     """Which geometry casts shadows: ``auto`` (the default) traces shadow rays only against
     geometry the scan gives (its mesh or depth map); a surface that an initializer estimated
@@ -91,6 +93,16 @@ class FitConfig:
     def __post_init__(self):
         if self.shadows not in SHADOW_POLICIES:
             raise ValueError(f"FitConfig.shadows: expected one of {SHADOW_POLICIES}, got {self.shadows!r}")
+        try:
+            SaturationRule(linear=self.saturation, mode=self.saturated)
+        except ValueError as e:
+            raise ValueError(f"FitConfig.saturation / FitConfig.saturated: {e}") from None
+
+    @property
+    def saturation_rule(self) -> SaturationRule:
+        """The saturation rule of this fit (:attr:`saturation`, :attr:`saturated`); the loss, the
+        light search, the frame checks and the initializers' saturation mask all use it."""
+        return SaturationRule(linear=self.saturation, mode=self.saturated)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -162,13 +174,13 @@ class FitResult:
 
 
 # ------------------------------------------------------------------------------ inputs
-def _check_frames(frames: np.ndarray, files: list, saturation: float):
+def _check_frames(frames: np.ndarray, files: list, saturation: SaturationRule):
     for i, f in enumerate(frames):
         if not np.isfinite(f).all():
             raise ScanError(f"frame {files[i]}: contains NaN or inf")
         if f.max() <= 1e-6:
             raise ScanError(f"frame {files[i]}: is all black")
-        if (f.max(-1) >= saturation).mean() > 0.98:
+        if (f.max(-1) >= saturation.linear).mean() > 0.98:
             raise ScanError(f"frame {files[i]}: is saturated everywhere")
 
 
@@ -200,7 +212,7 @@ def prepare_inputs(scan: Scan, config: FitConfig) -> FitInputs:
         idx = list(range(n))
         frames = scan.load_frames()
     files = [scan.frames[i].file if scan.frames else f"{scan.video}#{i}" for i in idx]
-    _check_frames(frames, files, config.saturation)
+    _check_frames(frames, files, config.saturation_rule)
     lights = scan.lights()
     lights = lights[idx] if lights is not None else None
     if config.known_lights and lights is None:
@@ -237,7 +249,8 @@ def initialise(inputs: FitInputs, config: FitConfig):
     if name not in INITIALIZERS:
         raise ValueError(f"--init {name!r}: unknown initializer; known: {sorted(INITIALIZERS)}")
     ii = InitInputs(collocated=inputs.collocated, camera=cam, mask=inputs.mask,
-                    intensity=scan.intensity, distance=config.distance)
+                    intensity=scan.intensity, distance=config.distance,
+                    saturated=config.saturation_rule.collocated_mask(inputs.collocated))
     if name == "geometry":
         if not has_geo:
             raise ScanError(f"{scan.json_path}: --init geometry needs a 'mesh' or 'depth' in the scan")
@@ -362,7 +375,7 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
         fixed = np.arange(n_frames + 1) == n_frames
     problem = build_problem(scene, inputs.camera, images, init.intensity,
                             intensity_known=scan.intensity is not None, fixed_lights=fixed,
-                            saturation=cfg.saturation, saturated=cfg.saturated, cast_shadows=shadows)
+                            saturation=cfg.saturation_rule, cast_shadows=shadows)
     gb = problem.gbuffer
     init_maps = initial_maps(gb, init)
     maps0 = problem.maps_from_images(init_maps)
@@ -376,7 +389,8 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
             lights0 = st[1]
         else:
             lights0 = search_lights(scene, inputs.camera, inputs.frames, init_maps, init.intensity,
-                                    replace(cfg.lights, shadows=cfg.lights.shadows and shadows)).lights
+                                    replace(cfg.lights, shadows=cfg.lights.shadows and shadows),
+                                    saturation=cfg.saturation_rule).lights
             _save_stage(state_dir, "lights", gb, maps0, lights0, init.intensity, None)
     seconds["light_search"] = time.time() - t
     interrupts.check()

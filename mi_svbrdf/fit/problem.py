@@ -2,11 +2,12 @@
 renderer every stage shares. Built once per fit; every stage takes it explicitly."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..render import SATURATION, Camera, DeferredRenderer, GBuffer, SVBRDFMaps, as_points, trace_gbuffer
+from ..imaging import SaturationRule
+from ..render import Camera, DeferredRenderer, GBuffer, SVBRDFMaps, as_points, trace_gbuffer
 
 
 @dataclass
@@ -32,6 +33,9 @@ class FitProblem:
     fixed_lights: np.ndarray | None = None
     """``(N,)`` bool: lights every stage keeps where they are, even when it optimises the others
     (the collocated frame's flash, which sits at the camera); None: none."""
+    saturation: SaturationRule = field(default_factory=SaturationRule)
+    """The saturation rule :attr:`target` was built with (stages that build more targets or
+    search lights take it from here)."""
     cast_shadows: bool = True
     """Whether :attr:`scene` casts shadows. False for geometry an initializer estimated (see
     :attr:`FitConfig.shadows`): every light is then visible wherever the surface faces it."""
@@ -64,12 +68,14 @@ class FitProblem:
 
 
 def build_problem(scene, camera: Camera, images: np.ndarray, intensity: float,
-                  intensity_known: bool, fixed_lights=None, saturation: float = SATURATION,
-                  saturated: str = "censor", cast_shadows: bool = True) -> FitProblem:
+                  intensity_known: bool, fixed_lights=None, saturation: SaturationRule | None = None,
+                  cast_shadows: bool = True) -> FitProblem:
     """Trace the G-buffer of ``scene`` and compact ``images`` ((N, H, W, 3) linear);
     ``fixed_lights`` is an optional (N,) bool mask (:attr:`FitProblem.fixed_lights`);
-    ``saturation`` and ``saturated`` go to :meth:`DeferredRenderer.make_target`;
+    ``saturation`` (the rule; default :class:`SaturationRule`'s defaults) goes to
+    :meth:`DeferredRenderer.make_target`;
     ``cast_shadows``: :attr:`FitProblem.cast_shadows`."""
+    rule = SaturationRule() if saturation is None else saturation
     gb = trace_gbuffer(scene, camera)
     r = DeferredRenderer(scene, gb)
     if fixed_lights is not None:
@@ -78,6 +84,6 @@ def build_problem(scene, camera: Camera, images: np.ndarray, intensity: float,
             raise ValueError(f"fixed_lights: expected ({len(images)},) bools, got shape {fixed_lights.shape}")
     return FitProblem(camera=camera, scene=scene, gbuffer=gb, renderer=r,
                       images=np.asarray(images, np.float32),
-                      target=r.make_target(images, saturation, saturated),
+                      target=r.make_target(images, rule), saturation=rule,
                       intensity=float(intensity), intensity_known=bool(intensity_known),
                       fixed_lights=fixed_lights, cast_shadows=bool(cast_shadows))

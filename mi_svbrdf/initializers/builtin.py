@@ -46,7 +46,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..imaging import SATURATION_8BIT_LINEAR, luminance
+from ..imaging import SaturationRule, luminance
 from ..render.camera import Camera
 from ..segment import fill_holes, largest_component, mask_from_collocated  # noqa: F401  (re-exported)
 
@@ -73,9 +73,10 @@ class MaterialInitConfig:
     """Initial constant k_s (all three channels)."""
     roughness: float = 0.4
     """Initial constant GGX α."""
-    saturation_level: float = SATURATION_8BIT_LINEAR
-    """A linear I_col value at or above this in any channel counts as saturated (0.99 of the
-    8-bit sRGB scale); used when the caller passes no saturation mask."""
+    saturation_level: float = SaturationRule().collocated_linear
+    """A linear I_col value at or above this in any channel counts as saturated
+    (:attr:`SaturationRule.collocated_linear`); used when the caller passes no saturation mask
+    (a fit passes its rule's :meth:`SaturationRule.collocated_mask`)."""
     inpaint_saturated: bool = True
     """Fill k_d at saturated pixels (flash highlights clipped to white) from their surroundings
     (``cv2.inpaint``) rather than keeping the clipped value."""

@@ -9,7 +9,7 @@ hand-held flashlight moves; one extra shot is lit by a flash at the camera (``co
 * they stay 8-bit sRGB in the folder (``colorspace: "srgb"``): the scan reader linearises them;
 * **saturation**: a pixel with any channel at or above :attr:`CaptureConfig.saturation_level` of
   the 8-bit scale (0.99: levels 253-255) is written as pure white (255, 255, 255). It reads back as
-  linear 1.0, so the fit's loss threshold (linear 0.99, :data:`mi_svbrdf.render.deferred.SATURATION`)
+  linear 1.0, so the fit's loss threshold (linear 0.99, :attr:`mi_svbrdf.imaging.SaturationRule.linear`)
   excludes exactly the pixels that clipped in the camera. Without this, levels 253 (linear 0.982)
   would stay in the loss, since linear 0.99 is the 8-bit level 254;
 * **exposure lock**: :func:`mi_svbrdf.io.video.check_exposure_locked` runs on small copies of the
@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..imaging import SATURATION_8BIT
+from ..imaging import SaturationRule
 from . import guard
 from .exr import ImageError, linear_to_srgb, srgb_to_linear, swap_in_dir
 from .video import (VIDEO_EXTENSIONS, ExposureCheckConfig, VideoError, check_exposure_locked,
@@ -75,9 +75,10 @@ class CaptureConfig:
     """Keep every ``step``-th frame of the video or folder."""
     max_frames: int | None = None
     """Keep at most this many frames (after ``step``). None: all."""
-    saturation_level: float = SATURATION_8BIT
-    """A pixel with any channel at or above this fraction of the 8-bit scale is saturated; it is
-    written as white so that the fit excludes it (see the module docstring)."""
+    saturation_level: float = SaturationRule.level_8bit
+    """A pixel with any channel at or above this fraction of the 8-bit scale is saturated
+    (:attr:`SaturationRule.level_8bit`); it is written as white so that the fit excludes it (see
+    the module docstring)."""
     mask_threshold: float | None = None
     """Linear-luminance threshold of the collocated image for the mask; None: Otsu's."""
     check_exposure: bool = True
@@ -167,19 +168,15 @@ def read_ldr8(path, what: str = "image") -> np.ndarray:
     return np.ascontiguousarray(img[..., :3][..., ::-1])
 
 
-def saturated_8bit(img: np.ndarray, level: float = SATURATION_8BIT) -> np.ndarray:
-    """``(H, W)`` bool: any channel of the uint8 image at or above ``level`` of 255."""
-    return (np.asarray(img) >= level * 255.0 - 1e-6).any(axis=-1)
-
-
-def prepare_8bit(img: np.ndarray, level: float = SATURATION_8BIT, size: tuple | None = None) -> tuple:
+def prepare_8bit(img: np.ndarray, level: float = SaturationRule.level_8bit, size: tuple | None = None) -> tuple:
     """``(encoded uint8 (H', W', 3), saturated (H', W') bool)`` of one uint8 sRGB image.
 
     With ``size=(width, height)`` the image is resized in linear space (area filter); a resized
-    pixel is saturated when any capture pixel under it was. Saturated pixels become 255.
+    pixel is saturated when any capture pixel under it was (:meth:`SaturationRule.clipped_8bit`
+    with ``level``). Saturated pixels become 255.
     """
     import cv2
-    sat = saturated_8bit(img, level)
+    sat = SaturationRule(level_8bit=level).clipped_8bit(img)
     out = np.asarray(img, np.uint8)
     if size is not None and tuple(size) != (img.shape[1], img.shape[0]):
         lin = srgb_to_linear(img.astype(np.float32) / 255.0)

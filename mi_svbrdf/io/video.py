@@ -6,7 +6,8 @@ that a long capture never sits in memory at full resolution.
 
 Also here:
 
-* :func:`saturation_mask`: pixels where any channel reached 0.99 of the 8-bit scale;
+* :func:`saturation_mask`: pixels where any channel reached the 8-bit level of the saturation
+  rule (:class:`mi_svbrdf.imaging.SaturationRule`);
 * :func:`check_exposure_locked`: warnings when the frame statistics suggest auto-exposure (AE) or
   auto white balance (AWB), see :class:`ExposureCheckConfig` for the tests and their reasoning;
 * :func:`write_video`: an 8-bit sRGB ``.mp4``. H.264 (``avc1``) is used when the OpenCV build can
@@ -28,7 +29,7 @@ from typing import Iterable, Iterator, Sequence
 
 import numpy as np
 
-from ..imaging import SATURATION_8BIT, linear_to_srgb, luminance, srgb_to_linear
+from ..imaging import SaturationRule, linear_to_srgb, luminance, srgb_to_linear
 from .exr import ImageError, read_image
 
 VIDEO_EXTENSIONS = (".mp4", ".mov", ".m4v", ".avi", ".mkv", ".webm")
@@ -202,21 +203,24 @@ def read_photo_folder(folder, linearize: bool = True) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------ saturation
-def saturation_mask(frames, level: float = SATURATION_8BIT, linear: bool = True) -> np.ndarray:
-    """Pixels where any channel reached ``level`` of the 8-bit scale, bool ``(..., H, W)``.
+def saturation_mask(frames, level: float = SaturationRule.level_8bit, linear: bool = True) -> np.ndarray:
+    """Pixels where any channel reached ``level`` of the 8-bit scale, bool ``(..., H, W)``
+    (:attr:`SaturationRule.level_8bit`).
 
-    ``frames`` is ``(..., H, W, 3)``: uint8/uint16 values are compared on their own scale; float
-    values are taken as linear (``linear=True``, as the readers here return them, so the threshold
-    is ``srgb_to_linear(level)`` ≈ 0.977 for 0.99) or as sRGB-encoded in [0, 1].
+    ``frames`` is ``(..., H, W, 3)``: uint8 values are tested with
+    :meth:`SaturationRule.clipped_8bit`, uint16 values on their own scale; float values are taken
+    as linear (``linear=True``, as the readers here return them, so the threshold is
+    :attr:`SaturationRule.level_8bit_linear`, ≈ 0.9774 for 0.99) or as sRGB-encoded in [0, 1].
     """
     a = np.asarray(frames)
     if a.shape[-1] != 3:
         raise ValueError(f"saturation_mask expects (..., H, W, 3) frames, got shape {a.shape}")
+    rule = SaturationRule(level_8bit=level)
     if a.dtype == np.uint8:
-        return (a.astype(np.float32) / 255.0 >= level).any(axis=-1)
+        return rule.clipped_8bit(a)
     if a.dtype == np.uint16:
         return (a.astype(np.float32) / 65535.0 >= level).any(axis=-1)
-    thr = float(srgb_to_linear(np.float32(level))) if linear else float(level)
+    thr = rule.level_8bit_linear if linear else float(level)
     return (a >= thr).any(axis=-1)
 
 
@@ -248,8 +252,9 @@ class ExposureCheckConfig:
     """Frames are downsampled (area filter) so their longer side has this many pixels."""
     dark_floor: float = 0.02
     """Linear luminance below which a pixel is too dark to use (8-bit noise dominates its log)."""
-    saturation_level: float = SATURATION_8BIT
-    """Pixels with a channel at this fraction of the 8-bit scale (in sRGB) are excluded."""
+    saturation_level: float = SaturationRule.level_8bit
+    """Pixels with a channel at this fraction of the 8-bit scale (in sRGB) are excluded
+    (:attr:`SaturationRule.level_8bit`)."""
     min_pixels: int = 50
     """A frame with fewer usable pixels is skipped by the statistics."""
     awb_tolerance: float = 0.03

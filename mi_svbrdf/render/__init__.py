@@ -3,8 +3,8 @@ from .camera import Camera
 from .geometry import GeometryError, load_geometry, depth_to_mesh_arrays, mesh_arrays
 from .gbuffer import GBuffer, trace_gbuffer
 from .maps import MAP_NAMES, MapError, SVBRDFMaps
-from .deferred import SATURATION, DeferredRenderer, Target, render_images, as_points
+from .deferred import DeferredRenderer, Target, render_images, as_points
 
 __all__ = ["Camera", "GeometryError", "load_geometry", "depth_to_mesh_arrays", "mesh_arrays",
            "GBuffer", "trace_gbuffer", "MAP_NAMES", "MapError", "SVBRDFMaps", "DeferredRenderer",
-           "Target", "render_images", "as_points", "SATURATION"]
+           "Target", "render_images", "as_points"]

@@ -22,15 +22,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..imaging import SATURATION_LINEAR
+from ..imaging import SaturationRule
 from ..model import compose_normal, shade_point_light
 from .gbuffer import GBuffer
 from .maps import SVBRDFMaps
 
 #: Offset of shadow-ray origins along the geometric normal, relative to the scene's extent.
 SHADOW_EPS = 1e-4
-#: Target pixels with any channel at or above this value are treated as saturated.
-SATURATION = SATURATION_LINEAR
 #: The ε of the log-L1 loss |log(x + ε) − log(y + ε)|.
 LOG_EPS = 0.01
 
@@ -178,22 +176,23 @@ class DeferredRenderer:
         return self.split_lanes(vis, n) if per_light else vis
 
     # ------------------------------------------------------------------ targets and loss
-    def make_target(self, images, saturation: float = SATURATION, saturated: str = "censor") -> Target:
+    def make_target(self, images, saturation: SaturationRule | None = None) -> Target:
         """Compact observed images ``(N, H, W, 3)`` to lanes.
 
-        A channel at or above ``saturation`` is clipped by the camera: its true value is only
-        known to be at least the threshold. With ``saturated="censor"`` (the default) such a
+        ``saturation`` is the rule (default: :class:`SaturationRule`'s defaults). A channel at
+        or above ``saturation.linear`` is clipped by the camera: its true value is only known to
+        be at least the threshold. With ``mode="censor"`` (the default) such a
         channel stays in the loss as a one-sided term, ``max(0, log(t + ε) − log(x + ε))``: the
         prediction ``x`` is penalised only where it falls below the threshold ``t``, so highlight
         peaks keep informing k_s and α. ``"drop"`` removes every lane with a saturated channel
-        from the loss (the behaviour before censoring).
+        from the loss.
         """
         import drjit as dr
         import mitsuba as mi
-        if saturated not in ("censor", "drop"):
-            raise ValueError(f"saturated: expected 'censor' or 'drop', got {saturated!r}")
-        if not (0.0 < float(saturation) and np.isfinite(saturation)):
-            raise ValueError(f"saturation: expected a positive threshold, got {saturation!r}")
+        rule = SaturationRule() if saturation is None else saturation
+        if not isinstance(rule, SaturationRule):
+            raise TypeError(f"saturation: expected a SaturationRule, got {type(rule).__name__}")
+        saturation, saturated = rule.linear, rule.mode
         imgs = np.asarray(images, dtype=np.float32)
         if imgs.ndim != 4 or imgs.shape[1:3] != self.gb.mask.shape or imgs.shape[-1] != 3:
             raise ValueError(f"images: expected (N, {self.gb.mask.shape[0]}, {self.gb.mask.shape[1]}, 3), "

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mi_svbrdf.imaging import SATURATION_8BIT_LINEAR, luminance
+from mi_svbrdf.imaging import SaturationRule, luminance
 from mi_svbrdf.initializers.builtin import (InitInputs, InitResult, check_collocated, depth_to_positions,
                                             object_mask, register_initializer)
 
@@ -80,8 +80,10 @@ class LearnedInitConfig:
     """Floor of ``n·v`` in the ``shading`` division; below it the network's k_d is kept."""
     calib_min_cos: float = 0.4
     """Only mask pixels with ``n·v`` at least this take part in the calibration."""
-    saturation_level: float = SATURATION_8BIT_LINEAR
-    """A linear I_col value at or above this in any channel counts as saturated."""
+    saturation_level: float = SaturationRule().collocated_linear
+    """A linear I_col value at or above this in any channel counts as saturated
+    (:attr:`SaturationRule.collocated_linear`); used when the caller passes no saturation mask
+    (a fit passes its rule's :meth:`SaturationRule.collocated_mask`)."""
     mask_threshold: float | None = None
     """Mask from I_col (no mask given): linear luminance threshold, None for Otsu."""
     mask_method: str = "otsu_log"
