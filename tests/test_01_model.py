@@ -1,4 +1,5 @@
-"""The reflectance model (mi_svbrdf.model) against the numpy reference and the shared vectors."""
+"""The reflectance model (mi_svbrdf.model) against its numpy twin (mi_svbrdf.model.numpy_ref)
+and the shared vectors."""
 import json
 import os
 
@@ -8,7 +9,7 @@ import pytest
 import mitsuba as mi
 
 from mi_svbrdf.model import compose_normal, local_frame, shade_point_light
-import reference_model as ref
+from mi_svbrdf.model import numpy_ref as ref
 from conftest import SHARED
 
 #: float32 Dr.Jit against the float64 references
@@ -108,3 +109,19 @@ def test05_degenerate_frame_uses_y_fallback():
     assert np.all(np.isfinite(x)) and np.all(np.isfinite(y))
     np.testing.assert_allclose(x, [[0, 1, 0], [0, 1, 0]], atol=1e-7)
     np.testing.assert_allclose(y, [[0, 0, 1], [0, 0, -1]], atol=1e-7)
+
+
+def test06_numpy_collocated_shading_matches_the_model(rng):
+    """The numpy twin's collocated shading (the learned initializer's) is the model with the
+    light at the camera, at unit intensity."""
+    p, cam, _, nb, _, kd, ks, rough = random_config(rng, 4000)
+    cam = np.array([0.0, 0.0, 2.0])
+    got = ref.collocated_shading(nb, p, cam, kd, ks, rough)
+    cams = np.broadcast_to(cam, p.shape)
+    expected = ref.pixel_value(p, cams, cams, nb, kd, ks, rough, 1.0)
+    np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-12)
+    model = np.asarray(shade_point_light(V(p), V(cams), V(cams), V(nb), C(kd), C(ks),
+                                         mi.Float(rough.astype(np.float32)), 1.0)).T
+    big = np.abs(expected) > 1e-6
+    err = np.abs(model - expected)[big] / np.abs(expected[big])
+    assert big.sum() > 2000 and err.max() <= RTOL_RANDOM, f"max relative error {err.max():.3g}"

@@ -11,7 +11,7 @@ from mitsuba.chi2 import BSDFAdapter, ChiSquareTest, SphericalDomain
 import mi_svbrdf
 from mi_svbrdf.bsdfs import svbrdf_from_maps
 from mi_svbrdf.render import Camera
-import reference_model as ref
+from mi_svbrdf.model import numpy_ref as ref
 
 RTOL_EVAL = 1e-4
 ROOT = os.path.join(os.path.dirname(__file__), "..")

@@ -14,7 +14,7 @@ from mi_svbrdf.imaging import SaturationRule
 from mi_svbrdf.render import (Camera, DeferredRenderer, GeometryError, MapError, SVBRDFMaps,
                               as_points, load_geometry, trace_gbuffer)
 from mi_svbrdf.render.geometry import mesh_arrays, mitsuba_mesh
-import reference_model as ref
+from mi_svbrdf.model import numpy_ref as ref
 
 #: mean relative difference of the deferred renderer against mi.render (direct, point emitters)
 MAX_REL_VS_MI_RENDER = 0.01

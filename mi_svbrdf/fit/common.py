@@ -75,12 +75,6 @@ def clamp01(x):
     return dr.clip(x, 0.0, 1.0)
 
 
-def clamp_alpha(x):
-    from ..model import ALPHA_MAX, ALPHA_MIN
-    import drjit as dr
-    return dr.clip(x, ALPHA_MIN, ALPHA_MAX)
-
-
 def clamp_positive(x):
     import drjit as dr
     return dr.maximum(x, 1e-4)

@@ -12,8 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..model import ALPHA_MAX, ALPHA_MIN, clamp_alpha
 from ..render import SVBRDFMaps, as_points
-from .common import (Checkpoint, StageConfig, StageRecord, clamp01, clamp_alpha, clamp_positive, run_loop,
+from .common import (Checkpoint, StageConfig, StageRecord, clamp01, clamp_positive, run_loop,
                      unit, unit_up)
 from .optim import Adam
 from .confidence import own_lobe_coverage
@@ -162,7 +163,6 @@ def refine(problem: FitProblem, maps: SVBRDFMaps, lights: np.ndarray, config: Re
     """Per-pixel refinement. Returns (maps, lights (N, 3), intensity, StageRecord); the record's
     ``sharing`` holds the basis materials when k_s and α are shared."""
     import mitsuba as mi
-    from ..model import ALPHA_MAX, ALPHA_MIN
     cfg = config or RefineConfig()
     I0 = problem.intensity if intensity is None else float(intensity)     # the problem is not changed
     params = dict(maps.items())

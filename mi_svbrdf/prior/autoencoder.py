@@ -26,11 +26,12 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
+from ..model import ALPHA_MAX, ALPHA_MIN
+
 #: Channel layout of a maps tensor: name -> slice.
 MAP_CHANNELS = {"detail_normal": slice(0, 3), "diffuse": slice(3, 6), "roughness": slice(6, 7),
                 "specular": slice(7, 10)}
 N_MAP_CHANNELS = 10
-ALPHA_MIN, ALPHA_MAX = 0.02, 1.0
 #: The shipped weights, loaded by :func:`load_prior` by default (the v1 decoder; see MODEL_CARD.md).
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "prior.pt"
 #: The v2 decoder's weights, trained on the 8 families (faster latent iterations, slightly weaker

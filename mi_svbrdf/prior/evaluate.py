@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mi_svbrdf.prior.autoencoder import ALPHA_MAX, ALPHA_MIN, N_MAP_CHANNELS, maps_to_tensor
+from mi_svbrdf.model import ALPHA_MAX, ALPHA_MIN
+from mi_svbrdf.prior.autoencoder import N_MAP_CHANNELS, maps_to_tensor
 
 METRIC_KEYS = ("diffuse_rmse", "specular_rmse", "roughness_rmse", "normal_deg", "chroma_ratio")
 

@@ -26,13 +26,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..model import ALPHA_MAX, ALPHA_MIN
+
 #: Every single material family the generator knows.
 FAMILIES: tuple[str, ...] = ("fbm", "voronoi", "tiles", "wood", "fabric", "metal", "paint", "rust")
 
 #: Probability that ``generate_material(family=None)`` mixes two families.
 MIX_PROBABILITY = 0.3
-
-ALPHA_MIN, ALPHA_MAX = 0.02, 1.0
 
 
 @dataclass

@@ -34,6 +34,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from mi_svbrdf.imaging import SaturationRule, luminance
+from mi_svbrdf.model import ALPHA_MAX, ALPHA_MIN
+from mi_svbrdf.model.numpy_ref import collocated_shading
 from mi_svbrdf.initializers.builtin import (InitInputs, InitResult, check_collocated, depth_to_positions,
                                             object_mask, register_initializer)
 
@@ -120,21 +122,6 @@ def get_model(weights=None):
     if key not in _MODELS:
         _MODELS[key] = load_model(key)
     return _MODELS[key]
-
-
-def collocated_shading(normals, positions, origin, diffuse, specular, roughness) -> np.ndarray:
-    """Collocated render ``(H, W, 3)`` at unit intensity of maps under the flash at ``origin``."""
-    to_cam = np.asarray(origin, np.float64) - positions
-    d2 = np.maximum((to_cam * to_cam).sum(-1), 1e-12)
-    v = to_cam / np.sqrt(d2)[..., None]
-    c = np.clip((normals * v).sum(-1), 0.0, 1.0)
-    a2 = np.clip(roughness, 0.02, 1.0) ** 2
-    t = c * c * (a2 - 1.0) + 1.0
-    D = a2 / (np.pi * t * t)
-    g1c = 2.0 / (c + np.sqrt(a2 + (1.0 - a2) * c * c))
-    spec = D * g1c * g1c * 0.25 * c
-    val = diffuse * (c / np.pi)[..., None] + specular * spec[..., None]
-    return np.where((c > 0)[..., None], val / d2[..., None], 0.0)
 
 
 def _resize(a: np.ndarray, w: int, h: int, area: bool) -> np.ndarray:
@@ -296,7 +283,7 @@ def init_learned(inputs: InitInputs, config: LearnedInitConfig | None = None) ->
     # ---- materials
     kd = np.clip(out["diffuse"], 0.0, 1.0)
     ks = np.clip(out["specular"], 0.0, 1.0)
-    alpha = np.clip(out["roughness"][..., 0], 0.02, 1.0)
+    alpha = np.clip(out["roughness"][..., 0], ALPHA_MIN, ALPHA_MAX)
     if cfg.detail_transfer and max(info["work_size"]) < max(H, W):
         k = max(H, W) / max(info["work_size"])
         sigma = 0.5 * k
