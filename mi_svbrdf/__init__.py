@@ -13,10 +13,6 @@ from __future__ import annotations
 
 from .version import __version__
 
-from . import moved as _moved
-
-_moved.install()  # old import paths of moved modules (one release)
-
 _registered_variants: set = set()
 
 

@@ -45,15 +45,7 @@ class KeyframeConfig:
     normalization: str = "l2"
     """How a downsampled frame becomes a feature: ``none`` (linear values), ``l2`` (linear, unit
     L2 norm), ``log`` (``log(x + log_eps)``), ``log_mean`` (log, per-frame mean removed) or
-    ``log_l2`` (log, mean removed, unit L2 norm).
-
-    Measured on numpy-rendered spheres (48², 8-bit quantised) under a 20×20 light grid in the
-    camera plane, k = 25, mean over seeds 0-2 of the mean 3D distance of a cluster's lights to
-    their mean, over six scenes (plain, textured + specular, ±0.5 distance jitter, dark, bright with
-    clipping, small object): ``none`` 0.196, ``l2`` 0.195, ``log`` 0.199, ``log_mean`` 0.198,
-    ``log_l2`` 0.203 (a perfect 5×5 split gives ≈ 0.16 without jitter). The differences are small;
-    ``l2`` was best or within 0.006 of the best in every scene, and it is the most robust to
-    clipped highlights, so it is the default."""
+    ``log_l2`` (log, mean removed, unit L2 norm). ``l2`` is the default (docs/defaults.md)."""
     log_eps: float = 0.01
     """Offset inside the log (the same as the fit loss's ``log(x + 0.01)``)."""
     attempts: int = 5

@@ -21,8 +21,7 @@ class StageConfig:
     beta1: float = 0.5
     """Adam β1 (the paper: 0.5)."""
     light_lr_scale: float = 10.0
-    """Factor on ``lr`` for the light positions (measured on the bunny at 128², 1000 refinement
-    iterations from the grid search: light error 0.144 with 1, 0.115 with 10)."""
+    """Factor on ``lr`` for the light positions (docs/defaults.md)."""
     optimize_lights: bool = True
     """Optimise the light positions (False: known lights, Opt_1)."""
     optimize_intensity: bool = False

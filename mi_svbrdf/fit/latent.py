@@ -23,10 +23,8 @@ class LatentConfig(StageConfig):
     iterations: int = 6000
     """Adam iterations (the paper: 6000)."""
     z_lr_scale: float = 5.0
-    """Factor on ``lr`` for z: the shipped auto-encoder's codes have a standard deviation of
-    about 4.9 (measured over 10 held-out materials), so ``lr`` then acts on a unit-scale latent
-    as in the paper; with the plain lr of 1e-3, z moves by less than one std in 1500
-    iterations."""
+    """Factor on ``lr`` for z, so that ``lr`` acts on a latent of about unit scale as in the
+    paper: the shipped auto-encoder's codes are wider than that (docs/defaults.md)."""
     threads: int = 0
     """torch intra-op threads during the stage (0: leave torch's setting); restored afterwards."""
     decode_crop: bool = True

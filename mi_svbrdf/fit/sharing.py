@@ -66,8 +66,7 @@ class SharingConfig:
     mode: str = "replace"
     """``replace``: the basis replaces the starting k_s and α; ``correct``: one log-space
     correction of k_s and α per material on top of the starting maps (the latent stage keeps
-    its spatial structure). See :class:`SharedSpecular`; docs/accuracy.md compares the two
-    (``replace`` was better on 3 of the 4 objects where both were measured)."""
+    its spatial structure). See :class:`SharedSpecular`; docs/accuracy.md compares the two."""
     seed: int = 0
     """Seed of the k-means++ initialisation (fits stay bit-reproducible)."""
     kmeans_iterations: int = 30

@@ -10,8 +10,8 @@ Initializers are pluggable and registered by name in :data:`INITIALIZERS`:
     component) unless one is given; a rough depth is built by *inflating the silhouette*; base
     normals are derived from that depth through the camera; k_d comes from I_col.
 ``learned``
-    (later) a network trained on our synthetic scans (issue 7) registers itself with
-    :func:`register_initializer`.
+    a network trained on synthetic scans (:mod:`mi_svbrdf.initializers.learned`), registered
+    with :func:`register_initializer`.
 
 Every initializer returns an :class:`InitResult` with the maps in the capture camera's image space
 (world-space normals, see the scan format). k_d is I_col divided by the collocated shading of the

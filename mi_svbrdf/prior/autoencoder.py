@@ -37,8 +37,8 @@ DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "prior.pt"
 #: The v2 decoder's weights, trained on the 8 families (faster latent iterations, slightly weaker
 #: reconstructions than the default: MODEL_CARD.md), for ``--prior``.
 V2_WEIGHTS = Path(__file__).resolve().parent / "weights" / "prior_v2.pt"
-#: The first v2 weights, trained on the compositional mix (weaker than :data:`V2_WEIGHTS` on every
-#: set measured; kept so that earlier figures can be reproduced), for ``--prior``.
+#: The v2 decoder's weights trained on the compositional mix (weaker than :data:`V2_WEIGHTS`:
+#: MODEL_CARD.md), for ``--prior``.
 V2_MIX_WEIGHTS = Path(__file__).resolve().parent / "weights" / "prior_v2_mix.pt"
 
 

@@ -73,10 +73,9 @@ def make_render_loss(renderer: DeferredRenderer, target: Target, visibility: Vis
     Per call the maps cross into Dr.Jit with one transposing copy (:func:`maps_to_dr`) and their
     gradient comes back as the transpose of a ``(10, P)`` array (:func:`map_grads_to_rows`): a
     ``(P, 10)`` view with strides ``(1, P)``, which torch's backward through the pixel gather
-    (``index_add_``) takes as it is, without a transposing copy (measured no slower than with a
-    contiguous gradient). A visibility of width N·P is split into per-light arrays once per
-    array, not once per call. Loss and gradients are the values :meth:`DeferredRenderer.loss_grad`
-    returns, bit for bit (``tests/test_31_bridge.py::test05``).
+    (``index_add_``) takes as it is, without a transposing copy. A visibility of width N·P is
+    split into per-light arrays once per array, not once per call. Loss and gradients are the
+    values :meth:`DeferredRenderer.loss_grad` returns, bit for bit (``tests/test_31_bridge.py::test05``).
     """
     import torch
     split = {}                        # the last width-N·P visibility and its per-light split

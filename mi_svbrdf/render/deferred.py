@@ -50,9 +50,8 @@ GRAD_KEYS = ("diffuse", "specular", "roughness", "detail_normal", "base_normal",
 MAP_KEYS = GRAD_KEYS[:5]
 #: The two normals, whose gradients :func:`_loss_grad_kernel` reaches through the composed normal.
 NORMAL_KEYS = ("detail_normal", "base_normal")
-#: Lights per kernel in :meth:`DeferredRenderer.loss_grad`. Measured at 256², 25 lights, 2
-#: cores (fwd + bwd + Adam; first iteration with an empty kernel cache): 25 per kernel 11.5 ms /
-#: 3.6 s, 13 per kernel 11.9 ms / 2.4 s, 5 per kernel 11.9 ms / 0.84 s.
+#: Lights per kernel in :meth:`DeferredRenderer.loss_grad`: fewer lights per kernel compile
+#: faster at about the same time per iteration (docs/defaults.md).
 LIGHTS_PER_KERNEL = 5
 
 
@@ -139,8 +138,7 @@ class DeferredRenderer:
         pix, li = self.lanes(n)
         n_world = compose_normal(maps.base_normal, maps.detail_normal)
         # Reverse mode turns these gathers into scatter-adds, expanded per thread on LLVM (no
-        # atomics). Measured on 2 cores at 256², 25 lights: maps + lights 67.8 ms per iteration
-        # with Expand for the lights, 75.8 ms with Local, 86.3 ms with Direct.
+        # atomics); Expand is the fastest of the reduce modes here (docs/defaults.md).
         g = lambda T, a: dr.gather(T, a, pix, mode=dr.ReduceMode.Expand)
         value = shade_point_light(
             g(mi.Point3f, self.gb.positions), self.camera_origin,

@@ -1,4 +1,4 @@
-"""The learned single-image initializer (issue 7; the role of Li et al. 2018 in the paper).
+"""The learned single-image initializer (the role of Li et al. 2018 in the paper).
 
 - :mod:`.model`: the U-Net :class:`~.model.InitNet`, its input preparation and weight I/O;
 - :mod:`.data`: training samples (synthetic collocated renders with ground truth) and their cache;

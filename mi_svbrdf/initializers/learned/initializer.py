@@ -61,7 +61,7 @@ class LearnedInitConfig:
     """Average the outputs over the four mirror flips of the input (4x the network time)."""
     detail_transfer: bool = False
     """Restore the image's high frequencies in k_d when ``work_res`` is below the image size
-    (measured on the 256² benchmark: no gain, k_d RMSE 0.1752 with it, 0.1730 without)."""
+    (off by default: docs/defaults.md)."""
     detail_clamp: tuple = (0.5, 2.0)
     """Range of the detail ratio ``I_col / blur(I_col)``."""
     calibrate: str = "diffuse"
