@@ -1,4 +1,6 @@
-"""The package's import graph: no cycles, no private names taken from another module.
+"""The package's import graph: no cycles, no private names taken from another module, imports
+that point down the layers of :data:`LAYERS` only, and no import of the CLI from the library or
+the benchmarks.
 
 The graph is read from the source with ``ast`` (nothing is imported), and it counts every import
 statement, also the lazy ones inside functions: a lazy import still ties the two modules
@@ -20,6 +22,33 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(os.environ.get("MI_SVBRDF_IMPORT_ROOT", Path(__file__).resolve().parents[1] / "mi_svbrdf"))
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+#: The package's layers, lowest first, as module names relative to the package (the longest
+#: matching prefix places a module; ``""`` is the package's ``__init__``; ``"=name"`` is the
+#: module ``name`` alone, not what lies below it: a package whose ``__init__`` imports nothing).
+#: A module may import its own layer and the layers below it, never one above.
+LAYERS = [
+    ("leaf utilities", ["version", "imaging", "interrupts", "threads", "training", "segment",
+                        "io", "io.atomic", "io.exr", "io.fingerprint", "io.guard", "io.tangents",
+                        "io.video", "=evaluation", "evaluation.metrics", "cluster", "cluster.executor"]),
+    ("model", ["model"]),
+    ("render", ["render", "emitters", "bsdfs", ""]),
+    ("scan input and output", ["io.scan", "io.capture", "io.result", "io.export", "keyframes"]),
+    ("scale-out infrastructure", ["cluster.folders", "cluster.worker"]),
+    ("synthetic data", ["synth"]),
+    ("estimation", ["fit", "prior", "initializers"]),
+    ("evaluation and batch fits", ["evaluation", "cluster.batch"]),
+    ("command line", ["cli"]),
+]
+
+#: Benchmarks that still import the CLI, as ``file: module``, until what they use moves into the
+#: library. A new one fails :func:`test07_benchmarks_do_not_import_the_cli`.
+BENCHMARK_CLI_IMPORTS = {
+    "bench_cluster.py: mi_svbrdf.cli.fit",      # parse_iters
+    "bench_fit.py: mi_svbrdf.cli.fit",          # parse_iters
+    "blender_roundtrip.py: mi_svbrdf.cli.fit",  # run_fit
+}
 
 
 def module_files(root: Path) -> dict:
@@ -173,6 +202,39 @@ def test04_nothing_imports_the_cli():
     assert not up, "library modules importing the CLI:\n  " + "\n  ".join(up)
 
 
+def layer_of(module: str, pkg: str, layers=LAYERS):
+    """``(index, name)`` of the layer of ``module`` (dotted, with the package name), or None."""
+    rel = module[len(pkg) + 1:] if module.startswith(pkg + ".") else ("" if module == pkg else None)
+    if rel is None:
+        return None
+    best = None
+    for i, (name, prefixes) in enumerate(layers):
+        for p in prefixes:
+            if p.startswith("="):
+                hit, p = rel == p[1:], p[1:]
+            else:
+                hit = rel == p or (p and rel.startswith(p + ".")) or (not p and not rel)
+            if hit:
+                if best is None or len(p) > best[2]:
+                    best = (i, name, len(p))
+    return None if best is None else best[:2]
+
+
+def upward_imports(root: Path, layers=LAYERS) -> tuple:
+    """(modules without a layer, ``["a -> b (line n): layer -> higher layer"]``)."""
+    edges, _ = import_graph(root)
+    pkg = root.name
+    unplaced = sorted(m for m in edges if layer_of(m, pkg, layers) is None)
+    up = []
+    for m, ts in sorted(edges.items()):
+        lm = layer_of(m, pkg, layers)
+        for t, line in sorted(ts.items()):
+            lt = layer_of(t, pkg, layers)
+            if lm is not None and lt is not None and lt[0] > lm[0]:
+                up.append(f"{m} -> {t} (line {line}): {lm[1]} -> {lt[1]}")
+    return unplaced, up
+
+
 def test05_checker_sees_lazy_cycles_and_private_names(tmp_path):
     """The checker itself: a cycle through a lazy import and a private import are both found."""
     pkg = tmp_path / "pkg"
@@ -193,6 +255,50 @@ def test05_checker_sees_lazy_cycles_and_private_names(tmp_path):
     (pkg / "sub" / "b.py").write_text("def f():\n    from .. import c\n")
     cycles = find_cycles(import_graph(pkg)[0])
     assert len(cycles) == 1 and "pkg.sub " in cycles[0] + " " and "pkg.c" in cycles[0]
+
+
+def test06_imports_point_down_the_layers():
+    unplaced, up = upward_imports(ROOT)
+    assert not unplaced, "modules in no layer of LAYERS (place them):\n  " + "\n  ".join(unplaced)
+    assert not up, "imports that point up the layers:\n  " + "\n  ".join(up)
+
+
+def test07_benchmarks_do_not_import_the_cli():
+    found = set()
+    for path in sorted(BENCHMARKS.glob("*.py")):
+        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+        for node in ast.walk(tree):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+            for n in names:
+                if n == "mi_svbrdf.cli" or n.startswith("mi_svbrdf.cli."):
+                    found.add(f"{path.name}: {'.'.join(n.split('.')[:3])}")
+                    break
+    new = sorted(found - BENCHMARK_CLI_IMPORTS)
+    assert not new, "benchmarks importing the CLI:\n  " + "\n  ".join(new)
+
+
+def test08_layer_checker_sees_an_upward_import(tmp_path):
+    """The checker itself: a lazy upward import, a CLI import and an unplaced module are found."""
+    pkg = tmp_path / "pkg"
+    for d in ("low", "high", "cli"):
+        (pkg / d).mkdir(parents=True)
+        (pkg / d / "__init__.py").write_text("")
+    (pkg / "__init__.py").write_text("")
+    (pkg / "high" / "a.py").write_text("from ..low import b\n")
+    (pkg / "low" / "b.py").write_text("def f():\n    from ..high import a\n")
+    layers = [("low", ["", "low"]), ("high", ["high"]), ("cli", ["cli"])]
+    unplaced, up = upward_imports(pkg, layers)
+    assert unplaced == [] and [u.split(" (")[0] for u in up] == ["pkg.low.b -> pkg.high",
+                                                                 "pkg.low.b -> pkg.high.a"]
+    (pkg / "low" / "b.py").write_text("import pkg.cli\n")
+    assert [u.split(" (")[0] for u in upward_imports(pkg, layers)[1]] == ["pkg.low.b -> pkg.cli"]
+    (pkg / "low" / "b.py").write_text("")
+    (pkg / "other.py").write_text("")
+    assert upward_imports(pkg, layers) == (["pkg.other"], [])
 
 
 if __name__ == "__main__":
