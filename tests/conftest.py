@@ -34,3 +34,15 @@ def rng():
 @pytest.fixture(scope="session")
 def variant():
     return VARIANT
+
+
+@pytest.fixture(scope="module", autouse=True)
+def variant_caches_flushed():
+    """The variant, with Dr.Jit's kernel and memory caches flushed after each test module, so
+    that no module runs on kernels or allocations another one left behind."""
+    yield VARIANT
+    if os.environ.get("MI_SVBRDF_TEST_KEEP_CACHES"):
+        return
+    dr.sync_thread()
+    dr.flush_kernel_cache()
+    dr.flush_malloc_cache()

@@ -61,6 +61,7 @@ def test02_outputs_and_cache(tiny_eval, capsys):
     assert "Opt_3 (paper)" in md and f"{PAPER_TABLE1['Opt_1']['diff']:.4f}" in md
 
 
+@pytest.mark.slow
 def test03_init_rows_for_every_initializer(tiny_eval):
     from mi_svbrdf.evaluation.table1 import init_rows, init_rows_markdown
     from mi_svbrdf.initializers.builtin import INITIALIZERS

@@ -147,7 +147,7 @@ def test07_cli(tmp_path):
     assert (tmp_path / "mix.png").is_file()
 
 
-def test07b_sampler_streams_the_same_statistics(drawn):
+def test08_sampler_streams_the_same_statistics(drawn):
     sampler = MapSampler(max_pixels=1024)
     for m in drawn[:10]:
         sampler.add(m)
@@ -170,7 +170,7 @@ def test07b_sampler_streams_the_same_statistics(drawn):
     (["--generator", "composed", "--composed-fraction", "0.5"], "--composed-fraction applies"),
     (["--generator", "mix", "--composed-fraction", "1.5"], "--composed-fraction"),
 ])
-def test08_cli_bad_input(tmp_path, capsys, args, msg):
+def test09_cli_bad_input(tmp_path, capsys, args, msg):
     from mi_svbrdf.cli import main
     out = tmp_path / "never.png"
     assert main(["materials", "--count", "2", "--res", "32", "--out", str(out), *args]) == 2

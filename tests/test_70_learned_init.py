@@ -53,7 +53,7 @@ def test01_output_ranges(rng, res):
         assert torch.isfinite(v_).all()
 
 
-def test01b_bad_sizes_are_named():
+def test02_bad_sizes_are_named():
     model = _model()
     with pytest.raises(ValueError, match="multiple of its stride 16"):
         model(torch.zeros(1, 6, 120, 128))
@@ -62,7 +62,7 @@ def test01b_bad_sizes_are_named():
 
 
 # ------------------------------------------------------------------------------------ weights
-def test02_weights_load_offline(monkeypatch):
+def test03_weights_load_offline(monkeypatch):
     """The shipped weights exist, are small, and load with every socket refused."""
     path = M.DEFAULT_WEIGHTS
     assert path.is_file() and path.stat().st_size <= 20 * 2 ** 20
@@ -79,7 +79,7 @@ def test02_weights_load_offline(monkeypatch):
     assert ck["extra"]["final"] is True
 
 
-def test02b_missing_weights_are_named(tmp_path):
+def test04_missing_weights_are_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="nope.pt"):
         M.load_checkpoint(tmp_path / "nope.pt")
     bad = tmp_path / "bad.pt"
@@ -89,7 +89,7 @@ def test02b_missing_weights_are_named(tmp_path):
 
 
 # ------------------------------------------------------------------------------------ gradients
-def test03_gradcheck_float64(rng):
+def test05_gradcheck_float64(rng):
     """float64 gradcheck of a small network (decode included) against finite differences."""
     torch.manual_seed(0)
     net = M.InitNet(M.InitNetConfig(widths=(3, 4))).double().eval()
@@ -109,7 +109,7 @@ def test03_gradcheck_float64(rng):
 
 # ------------------------------------------------------------------------------------ accuracy
 @pytest.mark.slow
-def test04_heldout_normals_beat_flat():
+def test06_heldout_normals_beat_flat():
     """On 10 held-out synthetic samples the base normal error (against n_b ∘ n_d) is at least
     30% below that of a flat map facing the camera."""
     learned, flat = [], []
@@ -128,7 +128,7 @@ def test04_heldout_normals_beat_flat():
     assert gain >= MIN_GAIN_OVER_FLAT, (np.mean(learned), np.mean(flat))
 
 
-def test05_training_seeds_disjoint_from_benchmark():
+def test07_training_seeds_disjoint_from_benchmark():
     """Training, validation and test pools never use a benchmark object's shape or material seed."""
     ck = M.load_checkpoint()
     assert int(ck["extra"]["samples"]) >= 1000           # samples actually trained on
@@ -146,7 +146,7 @@ def test05_training_seeds_disjoint_from_benchmark():
 
 
 # ------------------------------------------------------------------------------------ registration
-def test06_registered_and_returns_init_result():
+def test08_registered_and_returns_init_result():
     """``learned`` is registered, returns a complete InitResult, pads odd sizes, and
     keeps a given intensity."""
     assert "learned" in fi.INITIALIZERS and not fi.INITIALIZERS["learned"].needs_geometry
@@ -183,7 +183,7 @@ def test06_registered_and_returns_init_result():
 
 # ------------------------------------------------------------------------------------ real photos
 @pytest.mark.slow
-def test07_real_photos():
+def test09_real_photos():
     """All 12 real photos: nothing NaN, >= 95% of mask pixels face the camera, smooth depth."""
     import cv2
     from mi_svbrdf.initializers.learned.evaluate import run_real
