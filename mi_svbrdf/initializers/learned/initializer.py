@@ -83,9 +83,7 @@ class LearnedInitConfig:
     calib_min_cos: float = 0.4
     """Only mask pixels with ``n·v`` at least this take part in the calibration."""
     saturation_level: float = SaturationRule().collocated_linear
-    """A linear I_col value at or above this in any channel counts as saturated
-    (:attr:`SaturationRule.collocated_linear`); used when the caller passes no saturation mask
-    (a fit passes its rule's :meth:`SaturationRule.collocated_mask`)."""
+    """As :attr:`mi_svbrdf.initializers.builtin.MaterialInitConfig.saturation_level`."""
     mask_threshold: float | None = None
     """Mask from I_col (no mask given): linear luminance threshold, None for Otsu."""
     mask_method: str = "otsu_log"
