@@ -34,6 +34,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mi_svbrdf.imaging import LUMINANCE
 from mi_svbrdf.synth.materials import (Material, fbm, finish_layer, generate_material, hsv,
                                         metal_specular, pixel_grid, smoothstep)
 
@@ -612,7 +613,7 @@ class MapSampler:
         max_pixels: at most this many pixels (a regular stride) are kept per material.
     """
 
-    _LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
+    _LUMA = np.asarray(LUMINANCE, np.float32)
 
     def __init__(self, max_pixels: int = 4096):
         self.max_pixels = int(max_pixels)
