@@ -33,7 +33,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mi_svbrdf.imaging import SATURATION_8BIT_LINEAR, luminance
+from mi_svbrdf.imaging import SaturationRule, luminance
+from mi_svbrdf.model import ALPHA_MAX, ALPHA_MIN
+from mi_svbrdf.model.numpy_ref import collocated_shading
 from mi_svbrdf.initializers.builtin import (InitInputs, InitResult, check_collocated, depth_to_positions,
                                             object_mask, register_initializer)
 
@@ -59,7 +61,7 @@ class LearnedInitConfig:
     """Average the outputs over the four mirror flips of the input (4x the network time)."""
     detail_transfer: bool = False
     """Restore the image's high frequencies in k_d when ``work_res`` is below the image size
-    (measured on the 256² benchmark: no gain, k_d RMSE 0.1752 with it, 0.1730 without)."""
+    (off by default: docs/defaults.md)."""
     detail_clamp: tuple = (0.5, 2.0)
     """Range of the detail ratio ``I_col / blur(I_col)``."""
     calibrate: str = "diffuse"
@@ -80,8 +82,8 @@ class LearnedInitConfig:
     """Floor of ``n·v`` in the ``shading`` division; below it the network's k_d is kept."""
     calib_min_cos: float = 0.4
     """Only mask pixels with ``n·v`` at least this take part in the calibration."""
-    saturation_level: float = SATURATION_8BIT_LINEAR
-    """A linear I_col value at or above this in any channel counts as saturated."""
+    saturation_level: float = SaturationRule().collocated_linear
+    """As :attr:`mi_svbrdf.initializers.builtin.MaterialInitConfig.saturation_level`."""
     mask_threshold: float | None = None
     """Mask from I_col (no mask given): linear luminance threshold, None for Otsu."""
     mask_method: str = "otsu_log"
@@ -118,21 +120,6 @@ def get_model(weights=None):
     if key not in _MODELS:
         _MODELS[key] = load_model(key)
     return _MODELS[key]
-
-
-def collocated_shading(normals, positions, origin, diffuse, specular, roughness) -> np.ndarray:
-    """Collocated render ``(H, W, 3)`` at unit intensity of maps under the flash at ``origin``."""
-    to_cam = np.asarray(origin, np.float64) - positions
-    d2 = np.maximum((to_cam * to_cam).sum(-1), 1e-12)
-    v = to_cam / np.sqrt(d2)[..., None]
-    c = np.clip((normals * v).sum(-1), 0.0, 1.0)
-    a2 = np.clip(roughness, 0.02, 1.0) ** 2
-    t = c * c * (a2 - 1.0) + 1.0
-    D = a2 / (np.pi * t * t)
-    g1c = 2.0 / (c + np.sqrt(a2 + (1.0 - a2) * c * c))
-    spec = D * g1c * g1c * 0.25 * c
-    val = diffuse * (c / np.pi)[..., None] + specular * spec[..., None]
-    return np.where((c > 0)[..., None], val / d2[..., None], 0.0)
 
 
 def _resize(a: np.ndarray, w: int, h: int, area: bool) -> np.ndarray:
@@ -294,7 +281,7 @@ def init_learned(inputs: InitInputs, config: LearnedInitConfig | None = None) ->
     # ---- materials
     kd = np.clip(out["diffuse"], 0.0, 1.0)
     ks = np.clip(out["specular"], 0.0, 1.0)
-    alpha = np.clip(out["roughness"][..., 0], 0.02, 1.0)
+    alpha = np.clip(out["roughness"][..., 0], ALPHA_MIN, ALPHA_MAX)
     if cfg.detail_transfer and max(info["work_size"]) < max(H, W):
         k = max(H, W) / max(info["work_size"])
         sigma = 0.5 * k
