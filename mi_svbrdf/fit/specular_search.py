@@ -256,11 +256,11 @@ def held_back_loss(problem, held, maps, intensity: float, known_lights: bool, li
     else:
         img = {k: v for k, v in maps.to_images(problem.gbuffer).items()}
         lh = search_lights(problem.scene, problem.camera, images, img, float(intensity),
-                           LightSearchConfig()).lights
+                           LightSearchConfig(), saturation=problem.saturation).lights
     out = []
     with dr.suspend_grad():
         for i in range(len(held)):
-            target = r.make_target(images[i:i + 1])
+            target = r.make_target(images[i:i + 1], problem.saturation)
             vis = problem.visibility(lh[i:i + 1], per_light=False)
             out.append(float(r.loss(r.shade(maps, lh[i:i + 1], float(intensity), vis), target)[0]))
     return np.asarray(out)
