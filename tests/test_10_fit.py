@@ -297,3 +297,9 @@ def test13_estimated_geometry_casts_no_shadows_unless_asked(scan48, monkeypatch)
         assert seen == [want], f"{kw}: cast_shadows {seen}, expected {want}"
     with pytest.raises(ValueError, match="FitConfig.shadows"):
         FitConfig(shadows="sometimes")
+    # the command line: fit --shadows reaches the FitConfig
+    from mi_svbrdf.cli.fit import build_fit_config
+    from mi_svbrdf.cli.main import build_parser
+    args = build_parser().parse_args(["fit", str(scan48), "--out", "unused", "--shadows", "off"])
+    assert build_fit_config(args).shadows == "off"
+    assert build_fit_config(build_parser().parse_args(["fit", str(scan48), "--out", "unused"])).shadows == "auto"

@@ -62,7 +62,8 @@ def build_fit_config(args):
     latent, refine = parse_iters(args.iters)
     return FitConfig(init=args.init, frames=args.frames, known_lights=args.known_lights,
                      resolution=args.res, distance=args.distance, prior=args.prior,
-                     saturated=args.saturated, latent=LatentConfig(iterations=latent),
+                     saturated=args.saturated, shadows=getattr(args, "shadows", FitConfig.shadows),
+                     latent=LatentConfig(iterations=latent),
                      refine=RefineConfig(iterations=refine, sharing=SharingConfig(materials=args.share)))
 
 
@@ -94,6 +95,10 @@ def add_fit_args(p):
     number_arg(p, "--distance", kind=float, lo=0, lo_open=True, default=None,
                help="camera-to-object distance for --init image (default: the camera's)")
     p.add_argument("--prior", default=None, help="auto-encoder weights (default: shipped)")
+    from ..fit.pipeline import SHADOW_POLICIES, FitConfig
+    p.add_argument("--shadows", default=FitConfig.shadows, choices=SHADOW_POLICIES,
+                   help="cast shadows: auto (only from the scan's own mesh or depth, never from a surface "
+                        "the initializer estimated; default) | on | off")
     p.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant (default llvm_ad_rgb)")
     threads_arg(p)
 
@@ -101,7 +106,8 @@ def add_fit_args(p):
 #: Settings of a fit named by their flag in ``--resume`` messages.
 RESUME_FLAGS = {"frames": "--frames", "resolution": "--res", "init": "--init",
                 "known_lights": "--known-lights", "prior": "--prior", "distance": "--distance",
-                "latent.iterations": "--iters (latent)", "refine.iterations": "--iters (refine)"}
+                "latent.iterations": "--iters (latent)", "refine.iterations": "--iters (refine)",
+                "shadows": "--shadows"}
 
 
 def check_checkpoints(scan, config, out, resume=False, restart=False, overwrite=False) -> dict:
