@@ -450,6 +450,7 @@ def test14_held_back_frames_decide_between_the_search_and_the_plain_start():
                                   known_lights=True)
     d1, d2 = plain_wins.held_back, search_wins.held_back
     assert d1["kept"] == "plain" and d1["plain"] < d1["search"], d1
+    assert plain_wins.roughness == pytest.approx(0.05) and plain_wins.specular == pytest.approx(0.3)
     assert d2["kept"] == "search" and d2["search"] < d2["plain"], d2
     for res in (plain_wins, search_wins):
         assert res.mean_roughness < 0.1, res.summary()

@@ -99,9 +99,9 @@ class SpecularSearchResult:
     """Outcome of :func:`search_specular`."""
 
     specular: float
-    """The chosen constant k_s."""
+    """The chosen constant k_s (the plain start's mean k_s when the held-back frames kept it)."""
     roughness: float
-    """The chosen constant α."""
+    """The chosen constant α (the plain start's mean α when the held-back frames kept it)."""
     scores: list = field(default_factory=list)
     """``(k_s, α, score)`` of every candidate, in the order tried."""
     maps: object = None
@@ -197,8 +197,9 @@ def search_specular(problem, maps, lights, intensity: float,
         decision = {"frames": [int(i) for i in held], "search": round(float(np.mean(f_search)), 6),
                     "plain": round(float(np.mean(f_plain)), 6), "gain": round(gain, 6), "noise": round(noise, 6),
                     "kept": "plain" if keep_plain else "search"}
-        if keep_plain:
+        if keep_plain:                # the start is the plain one: report its constants
             m = plain
+            ks, a = float(np.mean(np.asarray(maps.specular))), float(np.mean(np.asarray(maps.roughness)))
     metal = []
     if cfg.metal_regions > 0:
         m, metal = _metal_trials(problem, composed(m), best_lights, rc, cfg, intensity)
