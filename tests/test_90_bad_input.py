@@ -743,3 +743,18 @@ def test23_scene_xml_follows_res_on_both_sides(result_src, tmp_path):
     r = cli("render-scene", d / "scene.xml", "--spp", "1", "--param", "res=64", "--out", tmp_path / "b.exr")
     assert r.returncode == 0, r.stderr[-2000:]
     assert read_exr(tmp_path / "b.exr").shape == (32, 64, 3)
+
+
+def test24_fit_overwrite_never_removes_the_prior_it_reads(result_src, scan, tmp_path):
+    # --prior inside a result that --overwrite would replace: refused before any work
+    import shutil
+    from mi_svbrdf.prior.autoencoder import DEFAULT_WEIGHTS
+    out = tmp_path / "r"
+    shutil.copytree(result_src, out)
+    prior = out / "myprior.pt"
+    shutil.copy(DEFAULT_WEIGHTS, prior)
+    before = prior.read_bytes()
+    for extra in ((), ("--check",)):
+        r = cli("fit", scan, "--out", out, "--prior", prior, "--overwrite", "--iters", ITERS, "--quiet", *extra)
+        refused(r, "--out")
+        assert prior.read_bytes() == before

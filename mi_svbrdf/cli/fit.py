@@ -180,8 +180,8 @@ def _run_fit(scan_path, out, config, overwrite, resume, progress, quiet, restart
     from ..io.result import write_result
     from ..io.scan import load_scan
     scan = load_scan(scan_path)
-    guard.check_output(out, inputs=scan_inputs(scan), overwrite=overwrite, resume=resume, command=command,
-                       recognise=is_legacy_result)
+    guard.check_output(out, inputs=scan_inputs(scan) + ([config.prior] if config.prior else []),
+                       overwrite=overwrite, resume=resume, command=command, recognise=is_legacy_result)
     check_resolution(scan, config.resolution)
     state = prepare_state(scan, out, config, resume=resume, restart=restart, overwrite=overwrite)
     try:
@@ -259,8 +259,8 @@ def cmd_fit(sub):
         from ..io.scan import load_scan
         cfg = build_fit_config(a)
         scan = load_scan(a.scan)           # every check before the variant and any long work
-        guard.check_output(a.out, inputs=scan_inputs(scan), overwrite=a.overwrite, resume=a.resume,
-                           command="fit", recognise=is_legacy_result)
+        guard.check_output(a.out, inputs=scan_inputs(scan) + ([cfg.prior] if cfg.prior else []),
+                           overwrite=a.overwrite, resume=a.resume, command="fit", recognise=is_legacy_result)
         check_resolution(scan, cfg.resolution)
         check_checkpoints(scan, cfg, a.out, a.resume, a.restart, a.overwrite)
         if a.check:
