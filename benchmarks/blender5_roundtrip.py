@@ -248,21 +248,10 @@ def make_constant(result: Path, work: Path) -> Path:
 
 
 def sheet(path: Path, rows: list, title: str):
-    import numpy as np
-    from matplotlib.figure import Figure
-    from mi_svbrdf.io.exr import linear_to_srgb
-    ncol = max(len(r[1]) for r in rows)
-    fig = Figure(figsize=(2.0 * ncol, 2.15 * len(rows)), dpi=100)
-    for i, (label, imgs) in enumerate(rows):
-        for j, (name, img) in enumerate(imgs):
-            ax = fig.add_subplot(len(rows), ncol, i * ncol + j + 1)
-            ax.axis("off")
-            ax.imshow(np.clip(linear_to_srgb(np.clip(img, 0, None)), 0, 1))
-            ax.set_title(f"{label}: {name}", fontsize=7)
-    fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
+    """One PNG of the rows (:func:`common.sheet`)."""
+    sys.path.insert(0, os.path.dirname(__file__))
+    import common
+    common.sheet(path, rows, title)
 
 
 COMMAND = ("nice -n 10 .venv/bin/python benchmarks/blender5_roundtrip.py --demo DEMO/result "
@@ -290,14 +279,7 @@ def main(argv=None):
     from mi_svbrdf.io.result import load_result
     work = Path(a.out)
     work.mkdir(parents=True, exist_ok=True)
-    cases = []
-    if a.demo:
-        cases.append(("copper (demo)", Path(a.demo)))
-    if a.dielectric:
-        cases.append(("dielectric", Path(a.dielectric)))
-        cases.append(("constant", make_constant(Path(a.dielectric), work)))
-    if not cases:
-        raise SystemExit("give --demo and/or --dielectric result folders")
+    cases = common.roundtrip_cases(a.demo, a.dielectric, work, make_constant)
     report = {"date": common.today(), "machine": common.machine(), "samples": a.samples, "spp": a.spp,
               "bpy_python": py, "results": {}}
     rows = []

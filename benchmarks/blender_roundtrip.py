@@ -459,22 +459,9 @@ def compare(ours, blender, sel):
 
 
 def sheet(path: Path, rows: list, title: str):
-    """Rows of (label, [images]) as one PNG (Figure API)."""
-    import numpy as np
-    from matplotlib.figure import Figure
-    from mi_svbrdf.io.exr import linear_to_srgb
-    ncol = max(len(r[1]) for r in rows)
-    fig = Figure(figsize=(2.0 * ncol, 2.1 * len(rows)), dpi=100)
-    for i, (label, imgs) in enumerate(rows):
-        for j, (name, img) in enumerate(imgs):
-            ax = fig.add_subplot(len(rows), ncol, i * ncol + j + 1)
-            ax.axis("off")
-            ax.imshow(np.clip(linear_to_srgb(img) if name != "diff" else img, 0, 1))
-            ax.set_title(f"{label}: {name}", fontsize=7)
-    fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
+    """One PNG of the rows (:func:`common.sheet`)."""
+    import common
+    common.sheet(path, rows, title, height=2.1)
 
 
 def calibrate_figures(exr) -> dict:

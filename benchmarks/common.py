@@ -66,3 +66,38 @@ def update_benchmarks_md(section: str, body: str):
     tmp = path.with_suffix(".md.tmp")
     tmp.write_text(text)
     os.replace(tmp, path)
+
+
+def sheet(path, rows: list, title: str, height: float = 2.15):
+    """Rows of ``(label, [(name, image)])`` as one PNG (matplotlib's Figure API): linear images
+    are shown sRGB-encoded, an image named ``diff`` as it is."""
+    import numpy as np
+    from matplotlib.figure import Figure
+    from mi_svbrdf.io.exr import linear_to_srgb
+    ncol = max(len(r[1]) for r in rows)
+    fig = Figure(figsize=(2.0 * ncol, height * len(rows)), dpi=100)
+    for i, (label, imgs) in enumerate(rows):
+        for j, (name, img) in enumerate(imgs):
+            ax = fig.add_subplot(len(rows), ncol, i * ncol + j + 1)
+            ax.axis("off")
+            shown = img if name == "diff" else linear_to_srgb(np.clip(img, 0, None))
+            ax.imshow(np.clip(shown, 0, 1))
+            ax.set_title(f"{label}: {name}", fontsize=7)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+
+
+def roundtrip_cases(demo, dielectric, work, make_constant) -> list:
+    """``(label, result folder)`` of the export round trips: the demo's copper, a dielectric and
+    constant maps on the dielectric's mesh (``make_constant(result, work)``)."""
+    cases = []
+    if demo:
+        cases.append(("copper (demo)", Path(demo)))
+    if dielectric:
+        cases.append(("dielectric", Path(dielectric)))
+        cases.append(("constant", make_constant(Path(dielectric), Path(work))))
+    if not cases:
+        raise SystemExit("give --demo and/or --dielectric result folders")
+    return cases

@@ -179,14 +179,7 @@ def main(argv=None):
     (site / "index.html").write_text(PAGE)
     if not (site / "three").exists():
         (site / "three").symlink_to(THREE)
-    cases = []
-    if a.demo:
-        cases.append(("copper (demo)", Path(a.demo)))
-    if a.dielectric:
-        cases.append(("dielectric", Path(a.dielectric)))
-        cases.append(("constant", make_constant(Path(a.dielectric), work)))
-    if not cases:
-        raise SystemExit("give --demo and/or --dielectric result folders")
+    cases = common.roundtrip_cases(a.demo, a.dielectric, work, make_constant)
     # (profile, --layering): rgb is the default; on the core profile max = rgb (F0 0.04 is grey)
     variants = [("specular", "none"), ("specular", "rgb"), ("specular", "max"), ("specular ext. off", "rgb"),
                 ("core", "none"), ("core", "rgb")]

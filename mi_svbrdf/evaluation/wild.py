@@ -89,16 +89,12 @@ def ensure_wild(cfg: WildEvalConfig) -> list:
     return folders
 
 
-def _finite(x):
-    return None if x is None or not np.isfinite(x) else float(x)
-
-
 def run_wild(cfg: WildEvalConfig) -> dict:
     """Fit every chosen object in every cell (reusing stored cells of the same key); returns
     ``{"rows": {cell: {object: metrics}}, "means": {cell: metrics}, ...}`` and writes
     ``wild.md`` and ``wild.json`` into ``cfg.out``."""
     from ..fit.pipeline import fit_scan
-    from ..io.atomic import write_text
+    from ..io.atomic import json_safe, write_json, write_text
     from ..io.scan import load_scan
     from .errors import result_errors
     from ..synth.generate import UNIFORM
@@ -121,18 +117,17 @@ def run_wild(cfg: WildEvalConfig) -> dict:
                 scan = load_scan(folder / UNIFORM)
                 t = time.time()
                 res = fit_scan(scan, fc, progress=cfg.progress)
-                row = {k: _finite(v) for k, v in result_errors(res, scan).items()}
-                stored = {"key": key, "code": digest, "row": row, "seconds": round(time.time() - t, 1),
-                          "specular_search": res.specular_search}
+                stored = json_safe({"key": key, "code": digest, "row": result_errors(res, scan),
+                                    "seconds": round(time.time() - t, 1), "specular_search": res.specular_search})
                 path.parent.mkdir(parents=True, exist_ok=True)
-                write_text(path, json.dumps(stored, indent=1, allow_nan=False))
+                write_json(path, stored)
             rows[cell][spec.name] = stored["row"]
             extra[cell][spec.name] = {"seconds": stored["seconds"],
                                       "held_back": (stored.get("specular_search") or {}).get("held_back")}
     means = {c: {k: _mean([r[k] for r in rows[c].values()]) for k in COLUMNS} for c in cfg.cells}
     result = {"rows": rows, "means": means, "cells": extra, "code": digest, "res": cfg.res,
               "iters": list(cfg.iters), "init": cfg.init}
-    write_text(out / "wild.json", json.dumps(result, indent=1, allow_nan=False))
+    write_json(out / "wild.json", result)
     write_text(out / "wild.md", wild_markdown(result))
     return result
 

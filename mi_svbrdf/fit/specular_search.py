@@ -228,12 +228,12 @@ def with_frames_held_back(problem, held):
     import drjit as dr
     import mitsuba as mi
     t = problem.target
-    weights = [dr.zeros(mi.Float, problem.renderer.P) if i in set(int(h) for h in held) else w
-               for i, w in enumerate(t.weight_per_light)]
-    count = float(sum(float(dr.sum(w)[0]) for w in weights))
-    lanes = np.concatenate([np.asarray(w) for w in weights])
-    target = replace(t, weight=mi.Float(lanes), weight_per_light=weights,
-                     norm=dr.opaque(mi.Float, 1.0 / (3.0 * count)))
+    w = [np.asarray(x, np.float32) for x in t.weight_per_light]
+    for i in held:
+        w[int(i)] = np.zeros_like(w[int(i)])
+    lanes = np.concatenate(w)
+    target = replace(t, weight=mi.Float(lanes), weight_per_light=[mi.Float(x) for x in w],
+                     norm=dr.opaque(mi.Float, 1.0 / (3.0 * float(lanes.sum()))))
     return replace(problem, target=target)
 
 

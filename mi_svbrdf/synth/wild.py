@@ -81,10 +81,6 @@ WILD = (
 PATH_SPP, PATH_MAX_DEPTH = 64, 3
 
 
-def wild_names() -> list:
-    return [s.name for s in WILD]
-
-
 # ------------------------------------------------------------------------------- materials
 def _alpha_pattern(rng, res: int, lo: float, hi: float) -> np.ndarray:
     """An α map in [lo, hi] from its own noise and stripes (independent of k_d)."""
