@@ -370,14 +370,14 @@ def test12_metal_trials_move_a_diffuse_looking_metal_into_k_s():
         res = search_specular(problem, start, lights, 5.0, replace(cfg, metal_regions=n), known_lights=True)
         out[n] = (res, res.maps.to_images(gb))
     metal, diel = gb.mask & ~left, gb.mask & left
-    assert out[0][0].metal == [] and any(t[3] for t in out[4][0].metal), out[4][0].metal
+    assert out[0][0].metal == [] and any(t["kept"] for t in out[4][0].metal), out[4][0].metal
     kd_of = {n: o["diffuse"][metal].mean() for n, (_, o) in out.items()}
     ks_err = {n: np.abs(o["specular"][metal] - ks_t[metal]).mean() for n, (_, o) in out.items()}
     assert kd_of[4] <= METAL_KD_GAIN * kd_of[0], kd_of
     assert ks_err[4] <= METAL_KS_GAIN * ks_err[0], ks_err
     for k in ("diffuse", "specular"):
         assert np.abs(out[4][1][k][diel] - out[0][1][k][diel]).mean() < 0.01, k
-    assert out[4][0].summary()["metal"] and len(out[4][0].summary()["metal"][0]) == 4
+    assert out[4][0].summary()["metal"][0]["held_back"] is None      # no frames held back
     for bad in (dict(metal_regions=-1), dict(metal_iterations=0), dict(metal_diffuse=1.0)):
         with pytest.raises(ValueError, match=next(iter(bad))):
             search_specular(problem, start, lights, 5.0, replace(replace(cfg, metal_regions=4), **bad),

@@ -69,6 +69,17 @@ class SpecularSearchConfig:
     00 worse."""
     metal_min_share: float = 0.03
     """Regions smaller than this share of the object's pixels are not tried."""
+    linear_starts: bool = False
+    """Besides the constant (k_s, α) grid, try one start per candidate α whose k_d and k_s are
+    solved per pixel from the frames (:func:`linear_albedo`): with α and the normals held, the
+    image is linear in k_d and k_s, so the split between the two is decided by how each pixel's
+    brightness changes from frame to frame, not by the initializer's diffuse-only reading of the
+    collocated image. A coloured metal, which that reading paints into a dim k_d, gets its
+    colour and level in k_s from the start."""
+    linear_ridge: float = 0.05
+    """Ridge weight of :func:`linear_albedo`'s per-pixel solve, towards the plain start's k_d and
+    k_s (relative to each pixel's own normal-equation diagonal), for pixels whose frames cannot
+    tell the two terms apart."""
     keep_normals: bool = True
     """The start the search returns carries its best probe's normals (composed into n_b, n_d
     flat), which moved with its maps, instead of the initializer's. On the quick benchmark
@@ -111,9 +122,12 @@ class SpecularSearchResult:
     mean_roughness: float = 0.0
     """Mean α of :attr:`maps` over the object."""
     metal: list = field(default_factory=list)
-    """``(share of the pixels, score of the trial, score of the reference, kept)`` of every
-    metal trial (:attr:`SpecularSearchConfig.metal_regions`); when several regions passed, the
-    last entry is their union, whose reference is the best single region's score."""
+    """One dict per metal trial (:attr:`SpecularSearchConfig.metal_regions`): the region's
+    ``share`` of the pixels, the training ``score`` of the trial and of its ``reference``, their
+    mean held-back losses (``held_back``, ``held_back_reference``; None without held-back
+    frames), the ``gain`` of the trial over the reference with its ``noise`` (standard error),
+    and whether it was ``kept``. When several regions passed, the last entry is their union,
+    whose reference is the best single region."""
     held_back: dict | None = None
     """The held-back decision (:attr:`SpecularSearchConfig.held_back`): the frames, the
     held-back losses of the search's pick and of the plain start, and which was kept; None
@@ -124,7 +138,7 @@ class SpecularSearchResult:
         return {"start_specular": self.specular, "start_roughness": self.roughness,
                 "mean_specular": round(self.mean_specular, 5), "mean_roughness": round(self.mean_roughness, 5),
                 "scores": [[k, a, round(s, 6)] for k, a, s in self.scores],
-                "metal": [[round(f, 4), round(t, 6), round(r, 6), bool(k)] for f, t, r, k in self.metal],
+                "metal": list(self.metal),
                 "held_back": self.held_back}
 
 
@@ -173,8 +187,15 @@ def search_specular(problem, maps, lights, intensity: float,
             out, out_lights, out_I, rec = refine(train, cand, lights, rc, progress=False, intensity=intensity)
             scores.append((float(ks), float(a), _score(rec.losses, cfg.score_last)))
             if best is None or scores[-1][2] < best[0][2]:
-                best = (scores[-1], out, out_lights, out_I)
-    (ks, a, _), m, best_lights, best_I = best
+                best = (scores[-1], out, out_lights, out_I, float(ks))
+    if cfg.linear_starts:
+        for a in cfg.roughness:
+            cand = linear_albedo(train, maps, lights, intensity, a, cfg.linear_ridge)
+            out, out_lights, out_I, rec = refine(train, cand, lights, rc, progress=False, intensity=intensity)
+            scores.append(("linear", float(a), _score(rec.losses, cfg.score_last)))
+            if scores[-1][2] < best[0][2]:
+                best = (scores[-1], out, out_lights, out_I, float(np.mean(np.asarray(cand.specular))))
+    (_, a, _), m, best_lights, best_I, ks = best
     flat = dr.zeros(mi.Vector3f, P)
     flat.z = 1.0
     # the probe's composed normal as n_b, with a flat n_d (the polish starts from it too)
@@ -182,14 +203,14 @@ def search_specular(problem, maps, lights, intensity: float,
                                     dr.normalize(compose_normal(x.base_normal, x.detail_normal)))
     polish = replace(rc, iterations=cfg.polish)
     if cfg.polish > 0:                            # the best probe goes on alone, from where it ended
-        m, _, best_I, _ = refine(train, composed(m), best_lights, polish, progress=False, intensity=intensity)
+        m, best_lights, best_I, _ = refine(train, composed(m), best_lights, polish, progress=False,
+                                           intensity=intensity)
     decision = None
     if held is not None:
         # the plain start, polished the same way, against the search's pick, on frames neither saw
-        plain = maps
-        plain_I = intensity
+        plain, plain_lights, plain_I = maps, lights, intensity
         if cfg.polish > 0:
-            plain, _, plain_I, _ = refine(train, maps, lights, polish, progress=False, intensity=intensity)
+            plain, plain_lights, plain_I, _ = refine(train, maps, lights, polish, progress=False, intensity=intensity)
         f_search = held_back_loss(problem, held, m, best_I, known_lights, lights)
         f_plain = held_back_loss(problem, held, plain, plain_I, known_lights, lights)
         gain, noise = paired_gain(f_search, f_plain)
@@ -198,11 +219,11 @@ def search_specular(problem, maps, lights, intensity: float,
                     "plain": round(float(np.mean(f_plain)), 6), "gain": round(gain, 6), "noise": round(noise, 6),
                     "kept": "plain" if keep_plain else "search"}
         if keep_plain:                # the start is the plain one: report its constants
-            m = plain
+            m, best_lights, best_I = plain, plain_lights, plain_I
             ks, a = float(np.mean(np.asarray(maps.specular))), float(np.mean(np.asarray(maps.roughness)))
     metal = []
     if cfg.metal_regions > 0:
-        m, metal = _metal_trials(problem, composed(m), best_lights, rc, cfg, intensity)
+        m, metal = _metal_trials(problem, train, held, composed(m), best_lights, rc, cfg, best_I, known_lights)
     m = composed(m) if cfg.keep_normals else \
         SVBRDFMaps(m.diffuse, m.specular, m.roughness, maps.detail_normal, maps.base_normal)
     return SpecularSearchResult(specular=ks, roughness=a, scores=scores, maps=m, metal=metal, held_back=decision,
@@ -267,6 +288,53 @@ def held_back_loss(problem, held, maps, intensity: float, known_lights: bool, li
     return np.asarray(out)
 
 
+def linear_albedo(problem, maps, lights, intensity: float, alpha: float, ridge: float = 0.05):
+    """``maps`` with α set to ``alpha`` and k_d, k_s solved per pixel and channel from the frames.
+
+    With the normals, lights and α held, a pixel's value under frame i is
+    ``M_i + k_d D_i + k_s S_i`` (``M`` the Schlick term's share of the specular at k_s = 0), so
+    k_d and k_s follow from a 2×2 weighted least-squares solve over the frames, weighted by
+    ``1 / (y + ε)²`` as the fit's log loss weighs relative errors. Lanes out of the loss (weight 0:
+    held-back or dropped frames) and censored (saturated) channels do not count. A ridge of
+    ``ridge`` times each diagonal term pulls towards ``maps``' own k_d and k_s, where the frames
+    cannot tell the terms apart; a negative solution is re-solved with that term at 0. The
+    result is clipped to [0, 1]."""
+    import drjit as dr
+    import mitsuba as mi
+    from ..render import SVBRDFMaps
+    from ..render.deferred import LOG_EPS
+    r, t = problem.renderer, problem.target
+    P, N = r.P, problem.count
+    al = mi.Float(np.full(P, alpha, np.float32))
+    const = lambda v: mi.Color3f(np.full((3, P), v, np.float32))
+    start = lambda kd, ks: SVBRDFMaps(kd, ks, al, maps.detail_normal, maps.base_normal)
+    pts = np.asarray(lights, np.float32)
+    with dr.suspend_grad():
+        vis = problem.visibility(pts, per_light=False)
+        lanes = lambda kd, ks: np.asarray(r.shade(start(const(kd), const(ks)), pts, float(intensity), vis),
+                                          np.float64)[0].reshape(N, P)
+        m0 = lanes(0.0, 0.0)
+        d = lanes(1.0, 0.0) - m0
+        sp = lanes(0.0, 1.0) - m0
+    y = np.asarray(t.images, np.float64).reshape(3, N, P)
+    w = np.asarray(t.weight, np.float64).reshape(N, P)[None] / (y + LOG_EPS) ** 2
+    if t.censored is not None:
+        w = np.where(np.asarray(t.censored).reshape(3, N, P) > 0.5, 0.0, w)
+    res = y - m0[None]
+    a, b, c = (w * d * d).sum(1), (w * d * sp).sum(1), (w * sp * sp).sum(1)
+    u, v = (w * d * res).sum(1), (w * sp * res).sum(1)
+    kd0, ks0 = np.asarray(maps.diffuse, np.float64), np.asarray(maps.specular, np.float64)
+    ld, ls = ridge * a + 1e-12, ridge * c + 1e-12
+    u, v, a, c = u + ld * kd0, v + ls * ks0, a + ld, c + ls
+    det = a * c - b * b
+    kd = (c * u - b * v) / det
+    ks = (a * v - b * u) / det
+    kd, ks = np.where(ks < 0, u / a, kd), np.where(ks < 0, 0.0, ks)
+    ks, kd = np.where(kd < 0, v / c, ks), np.where(kd < 0, 0.0, kd)
+    kd, ks = np.clip(kd, 0.0, 1.0).astype(np.float32), np.clip(ks, 0.0, 1.0).astype(np.float32)
+    return start(mi.Color3f(np.ascontiguousarray(kd)), mi.Color3f(np.ascontiguousarray(ks)))
+
+
 def _score(losses: list, last: int) -> float:
     """A short refinement's score: its mean loss over the ``last`` iterations
     (:attr:`SpecularSearchConfig.score_last`)."""
@@ -277,9 +345,15 @@ def _score(losses: list, last: int) -> float:
 METAL_DIFFUSE_MIN = 0.03
 
 
-def _metal_trials(problem, m, lights, rc, cfg: SpecularSearchConfig, intensity) -> tuple:
+def _metal_trials(problem, train, held, m, lights, rc, cfg: SpecularSearchConfig, intensity,
+                  known_lights: bool) -> tuple:
     """The metal hypothesis per region of ``m`` (:attr:`SpecularSearchConfig.metal_regions`):
-    (the maps with every accepted region converted, the trials' records)."""
+    (the maps with every accepted region converted, the trials' records).
+
+    Each trial and its reference (the same short refinement from ``m`` unconverted) run on the
+    frames of ``train``. With held-back frames (``held``), a trial is kept only when it is better
+    on them by more than :attr:`SpecularSearchConfig.held_back_z` standard errors of the paired
+    per-frame differences; without them, when its training loss is lower."""
     import mitsuba as mi
     from ..render import SVBRDFMaps
     from .refine import refine
@@ -288,9 +362,18 @@ def _metal_trials(problem, m, lights, rc, cfg: SpecularSearchConfig, intensity) 
     _, labels = kmeans(material_features(kd, ks, al, cfg.metal_features), cfg.metal_regions, seed=0)
     trial_cfg = replace(rc, iterations=cfg.metal_iterations)
 
-    def score(start):
-        return _score(refine(problem, start, lights, trial_cfg, progress=False, intensity=intensity)[3].losses,
-                      cfg.score_last)
+    def run(start):
+        """(training score, held-back losses per frame or None) of a short refinement."""
+        out, _, out_I, rec = refine(train, start, lights, trial_cfg, progress=False, intensity=intensity)
+        score = _score(rec.losses, cfg.score_last)
+        return score, None if held is None else held_back_loss(problem, held, out, out_I, known_lights, lights)
+
+    def better(trial, ref) -> tuple:
+        """(kept, gain, noise): ``trial`` beats ``ref`` (held-back paired test, or training loss)."""
+        if held is None:
+            return trial[0] < ref[0], ref[0] - trial[0], 0.0
+        gain, noise = paired_gain(ref[1], trial[1])          # > 0: the trial is lower on held-back frames
+        return gain > cfg.held_back_z * noise, gain, noise
 
     def converted(sel):
         kd2, ks2 = kd.copy(), ks.copy()
@@ -301,6 +384,12 @@ def _metal_trials(problem, m, lights, rc, cfg: SpecularSearchConfig, intensity) 
     def with_maps(kd2, ks2):
         return SVBRDFMaps(mi.Color3f(np.ascontiguousarray(kd2.T)), mi.Color3f(np.ascontiguousarray(ks2.T)),
                           m.roughness, m.detail_normal, m.base_normal)
+
+    def record(share, t, r, verdict):
+        held_mean = (lambda x: None if x[1] is None else round(float(np.mean(x[1])), 6))
+        return {"share": round(share, 4), "score": round(t[0], 6), "reference": round(r[0], 6),
+                "held_back": held_mean(t), "held_back_reference": held_mean(r),
+                "gain": round(float(verdict[1]), 6), "noise": round(float(verdict[2]), 6), "kept": bool(verdict[0])}
     reference, trials, kept = None, [], []
     for j in range(int(labels.max()) + 1):
         sel = labels == j
@@ -308,20 +397,22 @@ def _metal_trials(problem, m, lights, rc, cfg: SpecularSearchConfig, intensity) 
         if share < cfg.metal_min_share or kd[sel].mean() < METAL_DIFFUSE_MIN:    # small, or already metal
             continue
         if reference is None:
-            reference = score(m)
-        t = score(with_maps(*converted(sel)))
-        trials.append((share, t, reference, t < reference))
-        if t < reference:
-            kept.append((t, j))
+            reference = run(m)
+        t = run(with_maps(*converted(sel)))
+        verdict = better(t, reference)
+        trials.append(record(share, t, reference, verdict))
+        if verdict[0]:
+            kept.append((-verdict[1], j, t))
     if not kept:
         return m, trials
-    best_t, best_j = min(kept)
+    _, best_j, best_t = min(kept, key=lambda x: (x[0], x[1]))
     chosen = labels == best_j
     if len(kept) > 1:
         # the regions were tried one at a time: their union must beat the best of them
-        union = np.isin(labels, [j for _, j in kept])
-        t = score(with_maps(*converted(union)))
-        trials.append((float(union.mean()), t, best_t, t < best_t))
-        if t < best_t:
+        union = np.isin(labels, [j for _, j, _ in kept])
+        t = run(with_maps(*converted(union)))
+        verdict = better(t, best_t)
+        trials.append(record(float(union.mean()), t, best_t, verdict))
+        if verdict[0]:
             chosen = union
     return with_maps(*converted(chosen)), trials
