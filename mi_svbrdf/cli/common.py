@@ -98,6 +98,43 @@ def check_image_out(out, inputs=(), overwrite: bool = False, command: str = "", 
     return check_image_output(out, inputs=inputs, overwrite=overwrite, flag=flag, command=command)
 
 
+def weights_format(path) -> str | None:
+    """The ``format`` entry of a torch checkpoint file (``"mi_svbrdf.prior/1"``,
+    ``"mi_svbrdf.init_net/1"``), None when the file is not such a checkpoint (read with
+    ``weights_only=True``: nothing is unpickled)."""
+    import warnings
+    try:
+        import torch
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:  # noqa: BLE001 - any unreadable file is not ours
+        return None
+    fmt = ck.get("format") if isinstance(ck, dict) else None
+    return fmt if isinstance(fmt, str) else None
+
+
+def check_weights_out(out, command: str, fmt: str, overwrite: bool = False, flag: str = "--out"):
+    """The output guard for training weights (``--out X.pt``): the rules of
+    :func:`mi_svbrdf.io.guard.check_output_file`, and an existing file is replaced only with
+    ``overwrite`` and only when it is a checkpoint that ``command`` writes (its ``format`` is
+    ``fmt``); a user's file, or another command's weights, is never replaced."""
+    from pathlib import Path
+    from ..io import guard
+    guard.check_output_file(out, suffixes=(".pt",), command=command, flag=flag)
+    p = Path(out)
+    if p.is_symlink() and not p.exists():
+        raise guard.OutputError(f"{flag} {out}: is a broken symbolic link; remove it or name another file")
+    if p.exists():
+        if weights_format(p) != fmt:
+            raise guard.OutputError(f"{flag} {out}: exists and is not weights that '{command}' wrote; it is "
+                                    "never replaced, even with --overwrite: name a new file")
+        if not overwrite:
+            raise guard.OutputError(f"{flag} {out}: already exists; pass --overwrite to replace it, or name "
+                                    "a new file")
+    return p
+
+
 def scene_files(path) -> list:
     """Every file a scene XML names (``<string value=...>`` resolved against the XML's folder,
     ``<include>`` files too) that exists: the inputs a render of the scene reads."""
@@ -143,10 +180,29 @@ def load_scene_file(mi, path, **params):
         else:
             params["res_h"] = str(max(1, round(r * h / w)))
     try:
-        return mi.load_file(str(path), **params)
+        scene = mi.load_file(str(path), **params)
     except Exception as e:
-        msg = " ".join(str(e).split())
-        raise SceneError(f"{path}: cannot load the scene: {msg}") from None
+        raise SceneError(f"{path}: cannot load the scene: {plugin_message(e)}") from None
+    for sensor in scene.sensors():
+        size = [int(x) for x in sensor.film().size()]
+        if min(size) < 1:
+            given = ", ".join(f"{k}={v}" for k, v in params.items() if k in ("res", "res_h")) or "its defaults"
+            raise SceneError(f"{path}: the film is {size[0]}x{size[1]} pixels ({given}); give a resolution "
+                             ">= 1 (--param res=N)")
+    return scene
+
+
+def plugin_message(e: BaseException) -> str:
+    """One line for an error Mitsuba raised: a Python exception raised inside a plugin (e.g. a
+    NaN map refused by the ``svbrdf`` BSDF) arrives with its traceback inside Mitsuba's message;
+    only the message's head and the exception's last line are kept."""
+    text = str(e)
+    head, tb, rest = text.partition("Traceback (most recent call last):")
+    if tb:
+        lines = [x.strip() for x in rest.splitlines() if x.strip()]
+        last = next((x for x in reversed(lines) if not x.startswith("File ")), "")
+        text = f"{head.rstrip()} {last}"
+    return " ".join(text.split())
 
 
 class SceneError(ValueError):
@@ -164,8 +220,9 @@ def setup(args):
     return mi
 
 
-#: Options that name what a command writes: each is locked for the whole run.
-OUTPUT_OPTIONS = ("out", "log_dir", "maps_out", "hist")
+#: Options that name what a command writes: each is locked for the whole run (``evaluate
+#: --data``, whose default depends on ``--set``, is locked by the command itself).
+OUTPUT_OPTIONS = ("out", "log_dir", "maps_out", "hist", "cache")
 
 
 def lock_outputs(args, stack):
@@ -174,25 +231,30 @@ def lock_outputs(args, stack):
     output is refused at once, naming the running one. An output the guard will refuse anyway
     (an empty name, a missing or read-only folder, a name too long, a place inside another
     command's output) is left to the guard's message, and no lock file is made there."""
+    for key in OUTPUT_OPTIONS:
+        lock_output(getattr(args, key, None), getattr(args, "command", ""), stack,
+                    flag="--" + key.replace("_", "-"))
+
+
+def lock_output(val, command: str, stack, flag: str = "--out"):
+    """Hold the lock of the one output ``val`` in ``stack`` (see :func:`lock_outputs`)."""
     from pathlib import Path
     from ..io import guard, lock
-    for key in OUTPUT_OPTIONS:
-        val = getattr(args, key, None)
-        if not isinstance(val, str) or not val.strip():
-            continue
-        out = Path(val)
-        if out.name in ("", ".", "..") or not out.parent.is_dir():
-            continue
-        if len(os.fsencode(out.name)) + guard.DERIVED_EXTRA > guard.name_max(out.parent):
-            continue
-        if not os.access(out.parent, os.W_OK | os.X_OK):
-            continue
-        folder, marker = guard.enclosing_output(out)
-        if folder is not None and marker.get("command") != getattr(args, "command", ""):
-            continue                    # inside another command's output: the guard refuses it
-        try:
-            stack.enter_context(lock.hold(out, command=getattr(args, "command", "")))
-        except lock.LockError:
-            raise
-        except OSError:
-            continue
+    if not isinstance(val, str) or not val.strip():
+        return
+    out = Path(val)
+    if out.name in ("", ".", "..") or not out.parent.is_dir():
+        return
+    if len(os.fsencode(out.name)) + guard.DERIVED_EXTRA > guard.name_max(out.parent):
+        return
+    if not os.access(out.parent, os.W_OK | os.X_OK):
+        return
+    folder, marker = guard.enclosing_output(out)
+    if folder is not None and marker.get("command") != command:
+        return                          # inside another command's output: the guard refuses it
+    try:
+        stack.enter_context(lock.hold(out, command=command, flag=flag))
+    except lock.LockError:
+        raise
+    except OSError:
+        return

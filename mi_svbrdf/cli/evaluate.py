@@ -46,6 +46,14 @@ def cmd_evaluate(sub):
     add_accuracy_args(p)
 
     def run(a):
+        import contextlib
+        from .common import lock_output
+        data = a.data or ("data/wild" if a.set == "wild" else "data/synth")
+        with contextlib.ExitStack() as stack:
+            lock_output(data, "evaluate", stack, flag="--data")    # missing scans are generated there
+            return _run(a)
+
+    def _run(a):
         from .cluster import check_cluster_args, executor_from_args, unit_threads
         from ..io import guard
         check_cluster_args(a)

@@ -53,6 +53,10 @@ def cmd_export(sub):
             set_variant(a.variant)
         info = export(res, out, a.format, cfg, overwrite=a.overwrite)
         extra = "" if a.format == "mitsuba" else f": {info['faces']} faces, {info['vertices']} vertices"
+        if info.get("texels_zero_normal"):
+            import sys
+            print(f"warning: {res / 'normal.exr'}: {info['texels_zero_normal']} object texels have a zero "
+                  "normal; exported as the mesh's own normal ((0, 0, 1) in tangent space)", file=sys.stderr)
         print(f"wrote {out} ({a.format}){extra}")
     p.set_defaults(func=run)
 

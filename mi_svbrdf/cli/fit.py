@@ -297,6 +297,10 @@ def cmd_render(sub):
             raise FileNotFoundError(f"{res}: not a fit result (no scene.xml)")
         if a.light is None and a.envmap is None:
             raise ValueError("give --light X,Y,Z or --envmap FILE")
+        if a.envmap and (a.light is not None or a.intensity is not None):
+            raise ValueError("--envmap lights the object by the environment map alone: drop "
+                             f"{'--light' if a.light is not None else '--intensity'} (a point light "
+                             "and an environment map are not combined)")
         light = np.asarray(a.light, np.float64) if a.light else None
         if a.envmap:
             check_envmap(a.envmap)
@@ -305,7 +309,7 @@ def cmd_render(sub):
         check_result_files(res)
         setup(a)
         img = relight(res, light=light, envmap=a.envmap, intensity=a.intensity, spp=a.spp)
-        (write_exr if out.suffix.lower() == ".exr" else write_png)(out, img)
+        (write_exr if out.suffix.lower() == ".exr" else write_png)(out, img, command="render")
         print(f"wrote {out}")
     p.set_defaults(func=run)
 
@@ -332,7 +336,11 @@ def check_result_files(result_dir):
     from ..io.result import MAP_FILES
     d = Path(result_dir)
     for k in MAP_FILES:
-        read_exr(d / f"{k}.exr")                       # ImageError names the file
+        m = read_exr(d / f"{k}.exr")                   # ImageError names the file
+        if not np.isfinite(m).all():
+            n = int((~np.isfinite(m)).any(-1).sum())
+            raise ValueError(f"{d / (k + '.exr')}: {n} texels are NaN or Inf; cannot render them "
+                             "(refit the scan: fit --overwrite)")
     lj = d / "lights.json"
     try:
         v = json.loads(lj.read_text())["intensity"]

@@ -43,7 +43,7 @@ def _cmd_render_scene(sub):
         from mi_svbrdf.io.exr import write_exr, write_png
         scene = load_scene_file(mi, scene_file, **dict(a.param))
         img = mi.render(scene, spp=a.spp).numpy()
-        (write_exr if out.suffix.lower() == ".exr" else write_png)(out, img)
+        (write_exr if out.suffix.lower() == ".exr" else write_png)(out, img, command="render-scene")
         print(f"wrote {out}")
     p.set_defaults(func=run)
 
@@ -140,12 +140,13 @@ def _cmd_materials(sub):
                 sampler.add(m)
         if a.out:
             material_sheet(mats, a.out, labels=[f"{a.seed + i} {m.family}" for i, m in enumerate(mats)],
-                           tile=a.tile)
+                           tile=a.tile, command="materials")
             print(f"wrote {a.out}")
         if a.maps_out:
             print(f"wrote {a.count} material folders under {a.maps_out}")
         if a.hist:
-            write_histograms(sampler, a.hist, title=f"{a.count} materials, --generator {a.generator}, {a.res}²")
+            write_histograms(sampler, a.hist, title=f"{a.count} materials, --generator {a.generator}, {a.res}²",
+                             command="materials")
             st = sampler.stats()
             print(f"metallic materials: {st['metal_fraction']:.1%} of {st['count']}")
             print("per-pixel quantiles  q05 / q25 / q50 / q75 / q95")
@@ -188,6 +189,8 @@ def _cmd_train_prior(sub):
     p.add_argument("--resume", action="store_true",
                    help="continue the run whose state is in --log-dir (train_state.pt), same settings; "
                         "--minutes may change (the schedule then spans the new budget)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --out checkpoint (only weights that train-prior wrote)")
     threads_arg(p, default=2, help="torch threads (default 2)")
     p.add_argument("--no-progress", action="store_true")
 
@@ -208,7 +211,8 @@ def _cmd_train_prior(sub):
                     raise ValueError(f"--exclude-component {c!r} is not one of {', '.join(COMPONENTS)}")
             if a.generator == "families":
                 raise ValueError("--exclude-component needs --generator composed or mix")
-        guard.check_output_file(a.out, suffixes=(".pt",), command="train-prior")
+        from .common import check_weights_out
+        check_weights_out(a.out, "train-prior", "mi_svbrdf.prior/1", overwrite=a.overwrite or a.resume)
         guard.check_output(a.log_dir, command="train-prior", into=True, recognise=guard.is_log_folder,
                            flag="--log-dir")
         guard.make_dir(a.log_dir)
@@ -243,7 +247,6 @@ def _cmd_prior_eval(sub):
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
     def run(a):
-        import json
         from mi_svbrdf.prior.autoencoder import load_checkpoint, load_prior
         from mi_svbrdf.prior.evaluate import METRIC_KEYS, PCABaseline, evaluate_folder
         model = load_prior(a.weights)
@@ -251,7 +254,8 @@ def _cmd_prior_eval(sub):
         pca = PCABaseline.from_dict(ck["extra"]["pca"]) if "pca" in ck.get("extra", {}) else None
         res = evaluate_folder(a.dir, model, pca)
         if a.json:
-            print(json.dumps(res))
+            from mi_svbrdf.io.atomic import json_text
+            print(json_text(res))          # a metric that cannot be computed is null, never NaN
             return
         print(f"{res['count']} materials in {a.dir}")
         print(f"{'':12s}" + "".join(f"{k:>16s}" for k in METRIC_KEYS))

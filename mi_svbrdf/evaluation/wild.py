@@ -74,7 +74,10 @@ def ensure_wild(cfg: WildEvalConfig) -> list:
     """The chosen objects' folders, generating the missing ones (each atomically)."""
     from ..io import guard
     from ..synth.wild import WILD, generate_wild_object
+    from ..synth.generate import UNIFORM, check_set_folder
     out = Path(cfg.data)
+    check_set_folder(out, {"set": "wild", "res": int(cfg.res)}, [out / spec.name for spec in WILD],
+                     scans=(UNIFORM,))
     out.mkdir(parents=True, exist_ok=True)
     if not (out / guard.MARKER).is_file():
         guard.write_marker(out, "generate", {"set": "wild", "res": int(cfg.res)})

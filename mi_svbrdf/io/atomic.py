@@ -44,9 +44,14 @@ def swap_in_dir(tmp, out) -> Path:
     only after the new one is complete: readers see the old folder or the new one, never a mix.
 
     ``tmp`` gets the umask's permissions first (``tempfile.mkdtemp`` made it 0700). Replacing
-    is for outputs the guard (:func:`mi_svbrdf.io.guard.check_output`) has let through."""
+    is for outputs the guard (:func:`mi_svbrdf.io.guard.check_output`) has let through.
+
+    ``--overwrite`` replaces only what the command wrote: files a user added to the old ``out``
+    are copied into the new one (:func:`keep_user_files`), and the new folder's marker lists the
+    files the command wrote."""
     tmp, out = Path(tmp), Path(out)
     honour_umask(tmp, folder=True)
+    keep_user_files(out, tmp)
     if out.exists():
         trash = out.with_name(f".{out.name}.old-{os.getpid()}")
         os.replace(out, trash)
@@ -55,6 +60,41 @@ def swap_in_dir(tmp, out) -> Path:
     else:
         os.replace(tmp, out)
     return out
+
+
+def keep_user_files(out, tmp) -> list:
+    """Before ``tmp`` replaces ``out``: copy into ``tmp`` every file of ``out`` that the command
+    did not write (not in the ``files`` list of its marker, :data:`mi_svbrdf.io.guard.MARKER`;
+    for a folder whose marker has no list, every file ``tmp`` does not hold), then record in
+    ``tmp``'s marker (when it has one) the files the command wrote. Returns the kept files
+    (relative paths). A kept file that the new output also writes is refused
+    (:class:`mi_svbrdf.io.guard.OutputError`): neither is lost."""
+    from . import guard
+    out, tmp = Path(out), Path(tmp)
+    written = sorted(p.relative_to(tmp).as_posix() for p in tmp.rglob("*")
+                     if (p.is_file() or p.is_symlink()) and p.name != guard.MARKER)
+    kept = []
+    if out.is_dir() and not out.is_symlink():
+        old = guard.read_marker(out) or {}
+        listed = set(old["files"]) if isinstance(old.get("files"), list) else None
+        for p in sorted(out.rglob("*")):
+            if not (p.is_file() or p.is_symlink()) or p.name == guard.MARKER:
+                continue
+            rel = p.relative_to(out).as_posix()
+            if listed is None:
+                if (tmp / rel).exists() or (tmp / rel).is_symlink():
+                    continue
+            elif rel in listed:
+                continue
+            elif (tmp / rel).exists():
+                raise guard.OutputError(f"{out}: {rel} was added by you, and the new output writes a file "
+                                        "of that name: move it out of the folder, then rerun")
+            (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(p, tmp / rel, follow_symlinks=False)
+            kept.append(rel)
+    if (tmp / guard.MARKER).is_file():
+        guard.record_files(tmp, written)
+    return kept
 
 
 def json_safe(obj):

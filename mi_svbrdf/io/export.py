@@ -95,6 +95,11 @@ GENERATOR = "mi_svbrdf"
 
 #: files of a result that a ``mitsuba`` export copies (those ``scene.xml`` names, and the rest
 #: of the maps, the mask and the fitted lights)
+#: A fitted normal shorter than this has no direction: it is exported as the mesh's normal,
+#: (0, 0, 1) in tangent space (the flat texel (128, 128, 255) a glTF viewer expects), and
+#: counted (``texels_zero_normal``; the CLI warns), never encoded as (128, 128, 128).
+ZERO_NORMAL = 1e-6
+
 MITSUBA_FILES = ("scene.xml", "object.ply", "diffuse.exr", "specular.exr", "roughness.exr",
                  "normal.exr", "base_normal.exr", "detail_normal.exr", "mask.png", "lights.xml",
                  "lights.json")
@@ -315,14 +320,18 @@ def build_export(result_dir, config: ExportConfig | None = None):
     bary = barycentric_2d(centres, uv[fc])
     frame = interpolated_frame(fc, bary, normals, tangents)
     n_world = res["normal"][jj, ii].astype(np.float64)
-    n_world /= np.maximum(np.linalg.norm(n_world, axis=1, keepdims=True), 1e-12)
+    length = np.linalg.norm(n_world, axis=1, keepdims=True)
+    zero = length[:, 0] < ZERO_NORMAL
+    n_world /= np.maximum(length, 1e-12)
     n_ts = np.zeros((H, W, 3), np.float64)
     n_ts[..., 2] = 1.0
     n_ts[jj, ii] = world_to_tangent(n_world, frame)
+    n_ts[jj[zero], ii[zero]] = (0.0, 0.0, 1.0)   # no normal fitted: the mesh's own (flat texel)
     maps = {k: res[k] for k in ("diffuse", "specular", "roughness", "normal")}
     extras = {"faces_in_ply": int(len(F)), "faces_exported": int(len(src)),
               "faces_dropped_at_frame_edge": dropped_frame,
-              "mask_texels": int(mask.sum()), "texels_without_face": int((mask & ~covered).sum())}
+              "mask_texels": int(mask.sum()), "texels_without_face": int((mask & ~covered).sum()),
+              "texels_zero_normal": int(zero.sum())}
     intensity = (res.get("lights") or {}).get("intensity")
     if cfg.light and not (isinstance(intensity, (int, float)) and intensity > 0):
         raise ExportError(f"{Path(result_dir) / 'lights.json'}: no positive 'intensity' for the "
@@ -787,10 +796,15 @@ def export_mitsuba(result_dir, out, overwrite: bool = False) -> dict:
     if missing:
         raise ExportError(f"{result_dir}: missing {', '.join(missing)}")
     out = _check_folder_out(out, result_dir, overwrite)
-    from .exr import read_exr
-    from .result import MAP_FILES
-    check_finite_maps(result_dir, {k: read_exr(result_dir / f"{k}.exr") for k in MAP_FILES
-                                   if f"{k}.exr" in MITSUBA_FILES})
+    from .exr import ImageError, read_exr, read_mask
+    from .result import MAP_FILES, read_lights
+    try:
+        check_finite_maps(result_dir, {k: read_exr(result_dir / f"{k}.exr") for k in MAP_FILES
+                                       if f"{k}.exr" in MITSUBA_FILES})
+        read_mask(result_dir / "mask.png")
+    except ImageError as e:
+        raise ExportError(str(e)) from None
+    check_mitsuba_files(result_dir, read_lights(result_dir))
     tmp = guard.staging_dir(out)
     try:
         for f in MITSUBA_FILES:
@@ -800,6 +814,39 @@ def export_mitsuba(result_dir, out, overwrite: bool = False) -> dict:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return {"out": str(out), "files": list(MITSUBA_FILES)}
+
+
+def check_mitsuba_files(result_dir, lights: dict):
+    """Refuse (:class:`ExportError`, naming the file) a result whose ``lights.json`` (``lights``:
+    its content) has no finite positive intensity or malformed positions, whose ``object.ply``
+    is not a readable triangle mesh, or whose ``scene.xml`` / ``lights.xml`` is not a Mitsuba
+    XML: an export copies nothing broken."""
+    import math
+    import xml.etree.ElementTree as ET
+    from ..render.geometry import GeometryError, mesh_arrays
+    d = Path(result_dir)
+    lj = d / "lights.json"
+    inten = lights.get("intensity")
+    if isinstance(inten, bool) or not isinstance(inten, (int, float)) or not (math.isfinite(inten) and inten > 0):
+        raise ExportError(f"{lj}: 'intensity' must be a finite positive number, got {inten!r}")
+    pos = lights.get("positions")
+    try:
+        p = np.asarray(pos, dtype=np.float64)
+    except (TypeError, ValueError):
+        p = np.zeros((0,))
+    if p.ndim != 2 or p.shape[1:] != (3,) or not np.isfinite(p).all():
+        raise ExportError(f"{lj}: 'positions' must be a list of finite [x, y, z] positions")
+    try:
+        mesh_arrays(d / "object.ply")
+    except GeometryError as e:
+        raise ExportError(str(e)) from None
+    for name in ("scene.xml", "lights.xml"):
+        try:
+            root = ET.parse(d / name).getroot()
+        except (ET.ParseError, OSError) as e:
+            raise ExportError(f"{d / name}: not a readable XML file ({e})") from None
+        if root.tag != "scene":
+            raise ExportError(f"{d / name}: not a Mitsuba scene (its root element is <{root.tag}>)")
 
 
 def export(result_dir, out, format: str = "glb", config: ExportConfig | None = None,

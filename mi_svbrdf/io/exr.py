@@ -70,6 +70,13 @@ def _as_rgb(arr) -> np.ndarray:
 IMAGE_KEY = "mi_svbrdf"
 
 
+def mark_text(command: str = "") -> str:
+    """The value of the mark (:data:`IMAGE_KEY`): ``"written by mi_svbrdf"``, followed by
+    ``" command=NAME"`` when a command writes the image to a path the user named (``render``,
+    ``render-scene``, ``materials``): ``--overwrite`` of that command replaces only its own images."""
+    return "written by mi_svbrdf" + (f" command={command}" if command else "")
+
+
 def check_finite(path, arr, what: str = "image") -> np.ndarray:
     """Raise :class:`ImageError` naming ``path`` and the count of bad pixels when ``arr`` holds
     NaN or Inf (nothing non-finite is ever written as data)."""
@@ -83,11 +90,11 @@ def check_finite(path, arr, what: str = "image") -> np.ndarray:
     return a
 
 
-def write_exr(path, arr, finite: bool = True) -> Path:
+def write_exr(path, arr, finite: bool = True, command: str = "") -> Path:
     """Write ``arr`` ((H, W), (H, W, 1) or (H, W, 3)) as a float32 RGB EXR, atomically.
 
     NaN or Inf are refused (:func:`check_finite`) unless ``finite=False`` (tests that make bad
-    scans on purpose). The header carries :data:`IMAGE_KEY`."""
+    scans on purpose). The header carries :data:`IMAGE_KEY` (:func:`mark_text` of ``command``)."""
     import OpenEXR
     path = Path(path)
     a = _as_rgb(arr)
@@ -97,7 +104,7 @@ def write_exr(path, arr, finite: bool = True) -> Path:
         check_finite(path, a)
     def write(tmp):
         hdr = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage,
-               IMAGE_KEY: "written by mi_svbrdf"}
+               IMAGE_KEY: mark_text(command)}
         with OpenEXR.File(hdr, {"RGB": np.ascontiguousarray(a)}) as f:
             f.write(str(tmp))
     return atomic_write(path, write)
@@ -133,15 +140,16 @@ def read_image(path, linearize_ldr: bool = True) -> np.ndarray:
     return read_ldr(p, linearize=linearize_ldr)
 
 
-def write_png(path, arr, srgb: bool = True) -> Path:
+def write_png(path, arr, srgb: bool = True, command: str = "") -> Path:
     """Write a float image in [0, 1] as an 8-bit PNG (sRGB-encoded by default), atomically.
-    NaN or Inf are refused (:func:`check_finite`); the file carries :data:`IMAGE_KEY`."""
+    NaN or Inf are refused (:func:`check_finite`); the file carries :data:`IMAGE_KEY`
+    (:func:`mark_text` of ``command``)."""
     path = Path(path)
     a = _as_rgb(arr)
     check_finite(path, a)
     a = linear_to_srgb(a) if srgb else np.clip(a, 0, 1)
     u8 = np.round(a[..., :3] * 255.0).astype(np.uint8)[..., ::-1]
-    return atomic_write(path, lambda tmp: _imwrite(tmp, u8, path))
+    return atomic_write(path, lambda tmp: _imwrite(tmp, u8, path, mark_text(command)))
 
 
 # ------------------------------------------------------------------------------ the tool's mark
@@ -180,31 +188,62 @@ def png_text(path) -> dict:
     return out
 
 
-def is_tool_image(path) -> bool:
-    """True when the image file ``path`` was written by this tool (its :data:`IMAGE_KEY`)."""
+def image_mark(path) -> str | None:
+    """The mark (:data:`IMAGE_KEY`) of the image file ``path``, or None when it has none."""
     p = Path(path)
     if not p.is_file():
-        return False
+        return None
     if p.suffix.lower() == ".png":
-        return IMAGE_KEY in png_text(p)
+        return png_text(p).get(IMAGE_KEY)
     if p.suffix.lower() == ".exr":
         try:
             import OpenEXR
             with OpenEXR.File(str(p), header_only=True) as f:
-                return IMAGE_KEY in f.header()
+                v = f.header().get(IMAGE_KEY)
         except Exception:  # noqa: BLE001 - any unreadable file is not ours
-            return False
-    return False
+            return None
+        return None if v is None else (v.decode("latin-1") if isinstance(v, bytes) else str(v))
+    return None
+
+
+def is_tool_image(path) -> bool:
+    """True when the image file ``path`` was written by this tool (its :data:`IMAGE_KEY`)."""
+    return image_mark(path) is not None
+
+
+def image_command(path) -> str:
+    """The command named by the mark of the image ``path`` (:func:`mark_text`): ``"render"``,
+    ``"render-scene"``, ``"materials"``; ``""`` for an image written as part of a folder (a
+    scan's frames, a result's maps) or before marks named their command."""
+    mark = image_mark(path) or ""
+    return mark.partition(" command=")[2].strip()
 
 
 def check_image_output(out, inputs=(), overwrite: bool = False, flag: str = "--out",
                        command: str = "", suffixes=(".exr", ".png")) -> Path:
     """The output guard (:func:`mi_svbrdf.io.guard.check_output_file`) for one image: not an
     input, not inside another command's output folder, an existing file replaced only with
-    ``overwrite`` and only when this tool wrote it (:func:`is_tool_image`)."""
+    ``overwrite`` and only when ``command`` itself wrote it (:func:`image_command`): ``render
+    --overwrite`` never replaces a copied scan's frame or a ``gt/`` map, nor ``materials``' sheet."""
     from . import guard
-    return guard.check_output_file(out, inputs=inputs, flag=flag, suffixes=suffixes, overwrite=overwrite,
-                                   mine=is_tool_image, command=command)
+    guard.check_output_file(out, inputs=inputs, flag=flag, suffixes=suffixes, command=command)
+    p = Path(out)
+    if p.is_symlink() and not p.exists():
+        raise guard.OutputError(f"{flag} {out}: is a broken symbolic link; remove it or name another file")
+    if p.exists():
+        if not is_tool_image(p):
+            raise guard.OutputError(f"{flag} {out}: exists and was not written by mi-svbrdf; it is never "
+                                    "replaced, even with --overwrite: name a new file")
+        who = image_command(p)
+        if command and who != command:
+            raise guard.OutputError(f"{flag} {out}: was written by mi-svbrdf "
+                                    + (f"'{who}'" if who else "as part of a scan, result or older output")
+                                    + f", not by '{command}'; it is never replaced, even with --overwrite: "
+                                      "name a new file")
+        if not overwrite:
+            raise guard.OutputError(f"{flag} {out}: already exists; pass --overwrite to replace it, or name "
+                                    "a new file")
+    return p
 
 
 def read_mask(path) -> np.ndarray:
@@ -221,14 +260,14 @@ def write_mask(path, mask) -> Path:
     return atomic_write(path, lambda tmp: _imwrite(tmp, (np.asarray(mask) > 0).astype(np.uint8) * 255, path))
 
 
-def _imwrite(tmp, img, path):
+def _imwrite(tmp, img, path, mark: str = "written by mi_svbrdf"):
     import cv2
     tmp = Path(tmp)
     if tmp.suffix.lower() == ".png":
         ok, buf = cv2.imencode(".png", img)
         if not ok:
             raise ImageError(f"{path}: could not write image")
-        tmp.write_bytes(png_with_text(buf.tobytes()))
+        tmp.write_bytes(png_with_text(buf.tobytes(), text=mark))
         return
     if not cv2.imwrite(str(tmp), img):
         raise ImageError(f"{path}: could not write image")

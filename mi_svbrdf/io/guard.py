@@ -177,6 +177,17 @@ def write_marker(folder, command: str, info: dict | None = None) -> Path:
     return path
 
 
+def record_files(folder, files) -> Path:
+    """Add to the marker of ``folder`` the list of files (relative paths) that its command
+    wrote: ``--overwrite`` later replaces only those and keeps whatever a user added."""
+    path = Path(folder) / MARKER
+    d = json.loads(path.read_text())
+    d["files"] = sorted(str(f) for f in files)
+    path.write_text(json.dumps(d, indent=1, default=str) + "\n")
+    honour_umask(path, folder=False)
+    return path
+
+
 def read_marker(folder) -> dict | None:
     """The marker of ``folder`` as a dict, or None when it has none (or an unreadable one)."""
     p = Path(folder) / MARKER

@@ -300,6 +300,29 @@ def load_result(folder) -> dict:
         raise FileNotFoundError(f"{folder}: not a mi_svbrdf result (no lights.json)")
     out = {k: read_exr(folder / f"{k}.exr") for k in MAP_FILES}
     out["mask"] = read_mask(folder / "mask.png")
-    out["lights"] = json.loads((folder / "lights.json").read_text())
-    out["summary"] = json.loads((folder / "summary.json").read_text()) if (folder / "summary.json").is_file() else {}
+    out["lights"] = read_lights(folder)
+    out["summary"] = read_json_file(folder / "summary.json") if (folder / "summary.json").is_file() else {}
     return out
+
+
+def read_json_file(path) -> dict:
+    """A JSON object file of a result; ``ValueError`` naming the file when it is unreadable,
+    not JSON, holds NaN or Inf, or is not an object."""
+    path = Path(path)
+
+    def constant(name):
+        raise ValueError(f"{name} is not a JSON number")
+    try:
+        d = json.loads(path.read_text(), parse_constant=constant)
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read it ({e.strerror})") from None
+    except (ValueError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(d, dict):
+        raise ValueError(f"{path}: must hold a JSON object, got {type(d).__name__}")
+    return d
+
+
+def read_lights(folder) -> dict:
+    """The ``lights.json`` of a result folder (:func:`read_json_file`: errors name the file)."""
+    return read_json_file(Path(folder) / "lights.json")

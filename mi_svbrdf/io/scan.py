@@ -35,8 +35,11 @@ gt             ground-truth maps: ``diffuse``, ``specular``, ``roughness``, ``no
                ``detail_normal``, which is in the frame C(p))
 =============  ==========================================================================
 
-Unknown keys are kept (:attr:`Scan.extra`) and written back by :func:`save_scan`. A malformed
-file raises :class:`ScanError` naming the file and the key.
+Other top-level keys are kept (:attr:`Scan.extra`) and written back by :func:`save_scan`, but a
+key close to a known one (``"colorspce"``) is refused as a misspelling, naming it and the key it
+resembles; so is any unknown key of ``camera`` or of a frame. NaN, Infinity and numbers beyond
+float range are refused anywhere in the file. A malformed file raises :class:`ScanError` naming
+the file and the key.
 
 Images (frames, test frames, the collocated image) are light: a pixel value below
 :data:`NEGATIVE_FLOOR` (-1e-3) is refused on load, naming the file and the fraction of such
@@ -357,6 +360,7 @@ def _relpath(v, source, key) -> str:
 def _frame(v, source, key, light_allowed=True) -> Frame:
     if not isinstance(v, dict):
         _fail(source, key, f"must be an object {{\"file\": ..., \"light\": ...}}, got {v!r}")
+    _check_keys(v, ("file", "light"), source, key + ".")
     if "file" not in v:
         _fail(source, key + ".file", "missing")
     light = v.get("light")
@@ -374,6 +378,7 @@ def _frames(v, source, key) -> list:
 def _camera(v, source) -> Camera:
     if not isinstance(v, dict):
         _fail(source, "camera", f"must be an object, got {v!r}")
+    _check_keys(v, _CAMERA_KEYS, source, "camera.")
     for k in _CAMERA_KEYS:
         if k not in v:
             _fail(source, f"camera.{k}", "missing")
@@ -395,6 +400,7 @@ def _camera(v, source) -> Camera:
 def _parse(d, root, source) -> Scan:
     if not isinstance(d, dict):
         raise ScanError(f"{source}: must hold a JSON object, got {type(d).__name__}")
+    _check_keys(d, _KNOWN_KEYS, source, strict=False)
     version = d.get("version", FORMAT_VERSION)
     if version != FORMAT_VERSION or isinstance(version, bool):
         _fail(source, "version", f"unsupported version {version!r} (this reader knows {FORMAT_VERSION})")
@@ -425,11 +431,41 @@ def _parse(d, root, source) -> Scan:
     if d.get("gt") is not None:
         if not isinstance(d["gt"], dict):
             _fail(source, "gt", f"must be an object of map paths, got {d['gt']!r}")
+        _check_keys(d["gt"], GT_MAPS + ("mask", "depth", "mesh"), source, "gt.", strict=False)
         gt = {k: _relpath(v, source, f"gt.{k}") for k, v in d["gt"].items()}
     extra = {k: v for k, v in d.items() if k not in _KNOWN_KEYS}
     return Scan(camera=camera, colorspace=d["colorspace"], intensity=intensity, frames=frames,
                 collocated=collocated, test=test, gt=gt, video=video, version=version,
                 extra=extra, root=None if root is None else Path(root), **opt)
+
+
+class _NonFinite(ValueError):
+    pass
+
+
+def _no_constant(name):
+    raise _NonFinite(name)
+
+
+def _finite_float(text):
+    v = float(text)
+    if not math.isfinite(v):
+        raise _NonFinite(text)
+    return v
+
+
+def _check_keys(v: dict, allowed, source, where: str = "", strict: bool = True):
+    """Refuse a key of ``v`` that is not in ``allowed``, naming it and the closest valid key.
+    ``strict=False`` (the top level, where other keys are kept as metadata) refuses only keys
+    close to a valid one: a misspelling (``"colorspce"``) is an error, ``"note"`` is kept."""
+    import difflib
+    for k in v:
+        if k in allowed:
+            continue
+        close = difflib.get_close_matches(str(k), list(allowed), n=1, cutoff=0.75)
+        if strict or close:
+            hint = f"; did you mean '{close[0]}'?" if close else f" (valid: {', '.join(sorted(allowed))})"
+            raise ScanError(f"{source}: unknown key '{where}{k}'{hint}")
 
 
 # ---------------------------------------------------------------------- files
@@ -444,8 +480,14 @@ def load_scan(path, check_files: bool = True) -> Scan:
         p = p / "scan.json"
     if not p.is_file():
         raise ScanError(f"{p}: file not found")
+    text = None
     try:
-        d = json.loads(p.read_text())
+        text = p.read_text()
+        d = json.loads(text, parse_constant=_no_constant, parse_float=_finite_float)
+    except _NonFinite as e:
+        line = text.count("\n", 0, max(text.find(str(e)), 0)) + 1
+        raise ScanError(f"{p}: line {line}: {e} is not a number JSON allows (a NaN or infinite "
+                        "value); write a finite number or null") from None
     except json.JSONDecodeError as e:
         raise ScanError(f"{p}: not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
     except UnicodeDecodeError as e:

@@ -668,7 +668,7 @@ def distribution_stats(materials, max_pixels: int = 4096) -> dict:
     return sampler.stats()
 
 
-def write_histograms(sampler: MapSampler, path, title: str = "") -> Path:
+def write_histograms(sampler: MapSampler, path, title: str = "", command: str = "") -> Path:
     """Write a PNG of the histograms of ``sampler``'s materials: per-pixel alpha and k_s (log
     axes, dielectric and metallic stacked), k_d luminance, and the fractions of metallic
     materials and of each component. Written atomically (matplotlib's Figure API)."""
@@ -700,5 +700,5 @@ def write_histograms(sampler: MapSampler, path, title: str = "") -> Path:
     axs[3].set_title("fraction of materials")
     fig.suptitle(title or f"{st['count']} materials")
     fig.tight_layout()
-    from mi_svbrdf.io.exr import IMAGE_KEY
-    return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", metadata={IMAGE_KEY: "written by mi_svbrdf"}))
+    from mi_svbrdf.io.exr import IMAGE_KEY, mark_text
+    return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", metadata={IMAGE_KEY: mark_text(command)}))

@@ -369,6 +369,54 @@ def is_set_folder(folder) -> bool:
                                  for p in entries)
 
 
+#: The flag behind each setting a set's marker records (:func:`set_info`), for messages.
+SET_FLAGS = {"set": "--set", "seed": "--seed", "res": "--res", "frames": "--png (frame format)",
+             "family": "--family", "video": "--video"}
+
+
+def set_info(name: str, seed: int, config: GenerateConfig) -> dict:
+    """The settings of a set that its objects depend on, recorded in the set folder's marker."""
+    return {"set": name, "seed": int(seed), "res": int(config.protocol.res), "frames": config.frame_format,
+            "family": config.material_family, "video": bool(config.video)}
+
+
+def check_set_folder(out, info: dict, folders, scans=(UNIFORM, DENSE)) -> None:
+    """Refuse (:class:`mi_svbrdf.io.guard.OutputError`) adding to the set folder ``out`` when it
+    was made with other settings than ``info`` (its marker, or its objects' resolution and frame
+    format), or when an object folder already there is incomplete or broken: objects already
+    there are skipped, so a rerun would otherwise mix settings or keep a broken scan."""
+    from mi_svbrdf.io import guard
+    from mi_svbrdf.io.scan import ScanError, load_scan
+    out = Path(out)
+    if not out.is_dir():
+        return
+    old = (guard.read_marker(out) or {}).get("info") or {}
+    diff = [f"{SET_FLAGS.get(k, k)} {old[k]!r}, now {v!r}" for k, v in info.items() if k in old and old[k] != v]
+    if diff:
+        raise guard.OutputError(f"--out {out}: holds a set made with other settings ({'; '.join(diff)}); "
+                                "objects already there are never regenerated: name a new folder, or "
+                                "rerun with the set's settings")
+    colorspace = {"exr": "linear", "png": "srgb"}.get(info.get("frames"))
+    for f in folders:
+        f = Path(f)
+        if not f.exists():
+            continue
+        for s in tuple(scans) + ((VIDEO,) if info.get("video") else ()):
+            try:
+                scan = load_scan(f / s)
+            except ScanError as e:
+                raise guard.OutputError(f"--out {out}: the object {f.name} is incomplete or broken ({e}); "
+                                        f"remove {f} and rerun to regenerate it") from None
+            got = {"res": scan.camera.width, "frames": {"linear": "exr", "srgb": "png"}[scan.colorspace]}
+            if s != VIDEO:
+                for k, v in got.items():
+                    if k in info and info[k] != v and not (k == "frames" and colorspace is None):
+                        raise guard.OutputError(
+                            f"--out {out}: the object {f.name} was made with {SET_FLAGS[k]} {v!r}, now "
+                            f"{info[k]!r}; objects already there are never regenerated: name a new folder, "
+                            "or rerun with the set's settings")
+
+
 def object_files(seed: int, index: int, kind: str, name: str, config: GenerateConfig | None = None) -> dict:
     """The unit of work of a set: object ``index`` as its folder's contents, ``{relative path:
     bytes}`` (rendered into a scratch folder; needs an active variant)."""
@@ -429,9 +477,11 @@ def generate_set(name: str = "benchmark", seed: int = 0, out="data/synth",
             raise ValueError(f"--only must be >= 1, got {only}")
         items = items[:only]
     out = guard.check_output(out, command="generate", into=True, recognise=is_set_folder)
+    info = set_info(name, seed, config)
+    check_set_folder(out, info, [out / f"{index:02d}_{kind}" for index, kind in items])
     out.mkdir(parents=True, exist_ok=True)
     if not (out / guard.MARKER).is_file():
-        guard.write_marker(out, "generate", {"set": name, "seed": int(seed)})
+        guard.write_marker(out, "generate", info)
     for stale in [*out.glob(".tmp-*"), *out.glob(".*.tmp-*")]:   # AtomicFolder's and write_folder's
         if stale.is_dir():
             shutil.rmtree(stale, ignore_errors=True)

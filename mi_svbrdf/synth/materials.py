@@ -521,7 +521,7 @@ def flash_preview(m: Material, light_height: float = 1.2, intensity: float = 2.0
     return ((m.diffuse / np.pi + spec) * cos * intensity / d2).astype(np.float32)
 
 
-def material_sheet(materials, path, labels=None, tile: int = 128) -> Path:
+def material_sheet(materials, path, labels=None, tile: int = 128, command: str = "") -> Path:
     """Write a contact sheet PNG: one row per material with k_d, k_s, alpha, n_d and a flash preview.
 
     Args:
@@ -529,6 +529,7 @@ def material_sheet(materials, path, labels=None, tile: int = 128) -> Path:
         path: output PNG path (written atomically).
         labels: optional strings drawn on each row (default: the family names).
         tile: side length in pixels of each panel.
+        command: the command named in the image mark (:func:`mi_svbrdf.io.exr.mark_text`).
     """
     from mi_svbrdf.io.exr import linear_to_srgb, write_png
     materials = list(materials)
@@ -559,7 +560,7 @@ def material_sheet(materials, path, labels=None, tile: int = 128) -> Path:
                                 np.concatenate(right, 0)], 1)
     else:
         sheet = np.concatenate(rows, 0)
-    return write_png(path, sheet, srgb=False)
+    return write_png(path, sheet, srgb=False, command=command)
 
 
 def write_material_maps(m: Material, folder) -> Path:

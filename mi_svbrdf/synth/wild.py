@@ -209,7 +209,10 @@ def generate_wild(out, res: int = 128, progress: bool = True) -> list:
     returns the folders."""
     from tqdm import tqdm
     from mi_svbrdf.io import guard
+    from mi_svbrdf.synth import generate as G
     out = Path(out)
+    G.check_set_folder(out, {"set": "wild", "res": int(res)}, [out / spec.name for spec in WILD],
+                       scans=(G.UNIFORM,))
     out.mkdir(parents=True, exist_ok=True)
     if not (out / guard.MARKER).is_file():
         guard.write_marker(out, "generate", {"set": "wild", "res": int(res)})

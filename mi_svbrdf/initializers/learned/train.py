@@ -336,7 +336,8 @@ def _train_init(cfg: InitTrainConfig) -> dict:
         for g in opt.param_groups:
             g["lr"] = lr
         half = frac < 1.0 - cfg.full_res_fraction
-        idx = rng.choice(n, size=cfg.batch_half if half else cfg.batch, replace=False)
+        size = cfg.batch_half if half else cfg.batch
+        idx = rng.choice(n, size=size, replace=n < size)     # a pool smaller than a batch: repeats
         x, tg = make_batch(pool, idx, rng, cfg.augment, half=half)
         out = losses(model(x), tg, cfg)
         opt.zero_grad(set_to_none=True)
