@@ -91,5 +91,9 @@ def add_fit_batch(sub):
         print(rep.table())
         print(f"{rep.count('fitted')} fitted, {rep.count('skipped')} already there, "
               f"{rep.count('failed')} failed in {rep.seconds:.1f} s; wrote {a.out}/batch.json")
-        return 1 if rep.count("failed") else 0
+        if rep.count("failed"):          # a unit's failure (a timeout, a bad input) is no bug: exit 2
+            print(f"error: {rep.count('failed')} of {len(rep.rows)} scans failed (their reasons are in the "
+                  f"table and in {a.out}/batch.json); rerun to retry them", file=sys.stderr)
+            return 2
+        return 0
     p.set_defaults(func=run)

@@ -112,7 +112,9 @@ def fit_batch(scans, out, config, executor: Executor | None = None, variant: str
     """Fit every scan of ``scans`` into ``out/<name>/`` (see :func:`result_names`).
 
     Args:
-        scans: scan folders (or ``scan.json`` files); all are validated before any fit starts.
+        scans: scan folders (or ``scan.json`` files); all are validated before any fit starts,
+            each with every check its fit makes first (:func:`mi_svbrdf.fit.pipeline.preflight`:
+            a bad scan is refused at once, naming the scan and the file, not as a failed unit).
         out: output folder; a result already there with the same settings is skipped, one with
             other settings is an error unless ``overwrite``.
         config: the :class:`~mi_svbrdf.fit.pipeline.FitConfig` of every fit.
@@ -134,6 +136,14 @@ def fit_batch(scans, out, config, executor: Executor | None = None, variant: str
     loaded = [load_scan(s) for s in scans]            # every input checked before any work
     for scan in loaded:
         check_resolution(scan, config.resolution)
+    from ..fit.pipeline import preflight
+    from ..io.scan import ScanError
+    for s, scan in zip(scans, loaded):
+        try:
+            preflight(scan, config)
+        except ScanError as e:
+            msg = str(e)
+            raise ScanError(msg if str(Path(scan.root)) in msg else f"{s}: {msg}") from None
     names = result_names(scans)
     inputs = [p for scan in loaded for p in scan_inputs(scan)]
     out = guard.check_output(out, inputs=inputs, command="fit-batch", into=True)
