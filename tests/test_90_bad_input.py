@@ -758,3 +758,263 @@ def test24_fit_overwrite_never_removes_the_prior_it_reads(result_src, scan, tmp_
         r = cli("fit", scan, "--out", out, "--prior", prior, "--overwrite", "--iters", ITERS, "--quiet", *extra)
         refused(r, "--out")
         assert prior.read_bytes() == before
+
+
+# ---------------------------------------------------------------------- every command keeps fit's promises (issue 23)
+def test25_overwrite_replaces_only_images_the_same_command_wrote(result_src, scan, tmp_path):
+    from mi_svbrdf.io.exr import check_image_output, image_command
+    from mi_svbrdf.io.guard import OutputError
+    user = tmp_path / "copy"                   # a copied scan frame and gt map: marked, but no command's
+    user.mkdir()
+    shutil.copy(scan / "frames" / "000.exr", user / "000.exr")
+    shutil.copy(scan / "gt" / "diffuse.exr", user / "diffuse.exr")
+    before = tree(user)
+    r = cli("render", result_src, "--light", "0,0,2", "--spp", "1", "--out", user / "000.exr", "--overwrite")
+    assert "not by 'render'" in one_line(refused(r, str(user / "000.exr")))
+    r = cli("render-scene", result_src / "scene.xml", "--spp", "1", "--out", user / "diffuse.exr", "--overwrite")
+    one_line(refused(r, str(user / "diffuse.exr"), "not by 'render-scene'"))
+    assert tree(user) == before
+    img = np.full((4, 4, 3), 0.5, np.float32)
+    for cmd in ("render", "render-scene", "materials"):
+        for ext in (".png", ".exr"):
+            p = tmp_path / f"{cmd}{ext}"
+            (write_exr if ext == ".exr" else write_png)(p, img, command=cmd)
+            assert image_command(p) == cmd
+            check_image_output(p, overwrite=True, command=cmd)          # its own image: replaced
+            for other in {"render", "render-scene", "materials"} - {cmd}:
+                with pytest.raises(OutputError, match=f"written by mi-svbrdf '{cmd}', not by '{other}'"):
+                    check_image_output(p, overwrite=True, command=other, suffixes=(".png", ".exr"))
+    write_png(tmp_path / "plain.png", img)                              # a frame, a map: no command
+    with pytest.raises(OutputError, match="not by 'render'"):
+        check_image_output(tmp_path / "plain.png", overwrite=True, command="render")
+
+
+def test26_overwrite_replaces_only_the_files_the_command_wrote(result_src, scan, tmp_path):
+    res = tmp_path / "r"
+    shutil.copytree(result_src, res)
+    (res / "notes.txt").write_text("mine")
+    (res / "renders" / "mine.png").write_bytes(b"my render")
+    (res / "stale.png").write_bytes(b"an output of an older run")      # listed in the marker: fit's
+    m = json.loads((res / MARKER).read_text())
+    assert "diffuse.exr" in m["files"] and MARKER not in m["files"]
+    m["files"].append("stale.png")
+    (res / MARKER).write_text(json.dumps(m))
+    r = cli("fit", scan, "--out", res, "--iters", ITERS, "--quiet", "--threads", "1", "--overwrite")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (res / "notes.txt").read_text() == "mine" and (res / "renders" / "mine.png").read_bytes() == b"my render"
+    assert not (res / "stale.png").exists()
+    m = json.loads((res / MARKER).read_text())
+    assert "notes.txt" not in m["files"] and "renders/mine.png" not in m["files"]
+    # the same rule for an export folder (and every folder swapped in: scan-from-video, fit-batch)
+    out = tmp_path / "mi"
+    assert cli("export", res, "--format", "mitsuba", "--out", out).returncode == 0
+    (out / "readme.md").write_text("my notes")
+    r = cli("export", res, "--format", "mitsuba", "--out", out, "--overwrite")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (out / "readme.md").read_text() == "my notes" and (out / "scene.xml").is_file()
+    # a user's file where the new output writes one of that name: refused, neither is lost
+    from mi_svbrdf.io.atomic import swap_in_dir
+    from mi_svbrdf.io.guard import OutputError, staging_dir, write_marker
+    tmp = staging_dir(out)
+    (tmp / "readme.md").write_text("the command's")
+    write_marker(tmp, "export")
+    with pytest.raises(OutputError, match="readme.md was added by you"):
+        swap_in_dir(tmp, out)
+    assert (out / "readme.md").read_text() == "my notes"
+    shutil.rmtree(tmp)
+
+
+def test27_training_weights_are_replaced_only_with_overwrite_and_only_their_own(result_src, tmp_path, capsys):
+    import torch
+    from mi_svbrdf.cli import main
+    from mi_svbrdf.cli.common import check_weights_out
+    from mi_svbrdf.io.guard import OutputError
+    prior, init, user = tmp_path / "prior.pt", tmp_path / "init.pt", tmp_path / "user.pt"
+    torch.save({"format": "mi_svbrdf.prior/1"}, prior)
+    torch.save({"format": "mi_svbrdf.init_net/1"}, init)
+    user.write_bytes(b"my weights")
+    with pytest.raises(OutputError, match="pass --overwrite"):
+        check_weights_out(prior, "train-prior", "mi_svbrdf.prior/1")
+    check_weights_out(prior, "train-prior", "mi_svbrdf.prior/1", overwrite=True)
+    for p, cmd, fmt in ((user, "train-prior", "mi_svbrdf.prior/1"), (init, "train-prior", "mi_svbrdf.prior/1"),
+                        (prior, "train-init", "mi_svbrdf.init_net/1")):
+        with pytest.raises(OutputError, match=f"not weights that '{cmd}' wrote"):
+            check_weights_out(p, cmd, fmt, overwrite=True)
+    log = tmp_path / "log"
+    assert main(["train-prior", "--minutes", "0.01", "--out", str(prior), "--log-dir", str(log), "--no-progress"]) == 2
+    assert "--overwrite" in capsys.readouterr().err and not log.exists()
+    assert main(["train-init", "--minutes", "0.01", "--out", str(user), "--log-dir", str(log), "--overwrite",
+                 "--cache", str(tmp_path / "c"), "--no-generate"]) == 2
+    assert "user.pt" in capsys.readouterr().err and not log.exists()
+    # --cache is an output too: never a fit result; --samples at least one batch, at parse time
+    before = tree(result_src)
+    assert main(["train-init", "--out", str(tmp_path / "new.pt"), "--log-dir", str(log),
+                 "--cache", str(result_src), "--no-generate"]) == 2
+    assert "--cache" in capsys.readouterr().err and tree(result_src) == before and not log.exists()
+    assert main(["train-init", "--samples", "1", "--out", str(tmp_path / "new.pt")]) == 2
+    assert "--samples" in capsys.readouterr().err
+
+
+def test28_generate_refuses_a_set_made_with_other_settings_or_holding_a_broken_object(tmp_path):
+    out = tmp_path / "set"
+    r = cli("generate", "--set", "mini", "--only", "1", "--res", "16", "--out", out)
+    assert r.returncode == 0, r.stderr[-2000:]
+    info = json.loads((out / MARKER).read_text())["info"]
+    assert info["res"] == 16 and info["frames"] == "exr" and info["seed"] == 0
+    before = tree(out)
+    for extra, named in ((["--res", "32"], "--res 16, now 32"), (["--res", "16", "--png"], "--png"),
+                         (["--res", "16", "--seed", "1"], "--seed 0, now 1")):
+        r = cli("generate", "--set", "mini", "--only", "1", "--out", out, *extra)
+        one_line(refused(r, str(out), named))
+    assert tree(out) == before
+    # a set written before its marker recorded the settings: the objects tell
+    m = json.loads((out / MARKER).read_text())
+    m["info"] = {"set": "mini", "seed": 0}
+    (out / MARKER).write_text(json.dumps(m))
+    from mi_svbrdf.io.guard import OutputError
+    from mi_svbrdf.synth.generate import GenerateConfig, check_set_folder, set_info
+    from mi_svbrdf.synth.protocol import ProtocolConfig
+    obj = next(p for p in out.iterdir() if p.is_dir())
+    with pytest.raises(OutputError, match=f"{obj.name} was made with --res 16"):
+        check_set_folder(out, set_info("mini", 0, GenerateConfig(protocol=ProtocolConfig(res=32))), [obj])
+    with pytest.raises(OutputError, match="--png"):
+        check_set_folder(out, set_info("mini", 0, GenerateConfig(protocol=ProtocolConfig(res=16),
+                                                                frame_format="png")), [obj])
+    (obj / "dense400" / "frames" / "007.exr").unlink()               # a broken object
+    r = cli("generate", "--set", "mini", "--only", "1", "--res", "16", "--out", out)
+    one_line(refused(r, obj.name, "incomplete or broken", "007.exr"))
+
+
+def test29_export_validates_lights_mesh_and_xml_before_copying(result_src, tmp_path):
+    from mi_svbrdf.io.export import ExportError, export_mitsuba
+    cases = [("lights.json", "{not json", "lights.json: not valid JSON"),
+             ("lights.json", '{"positions": [[0, 0, 2]], "intensity": NaN}', "lights.json: not valid JSON"),
+             ("lights.json", '{"positions": [[0, 0, 2]], "intensity": -1}', "'intensity' must be"),
+             ("lights.json", '{"positions": [[0, 0]], "intensity": 3}', "'positions' must be"),
+             ("object.ply", "ply\nformat ascii 1.0\nend_header\n", "object.ply"),
+             ("scene.xml", "<scene version='3.0.0'>", "scene.xml: not a readable XML"),
+             ("lights.xml", "<html/>", "lights.xml: not a Mitsuba scene")]
+    for name, text, match in cases:
+        res = tmp_path / "r"
+        shutil.rmtree(res, ignore_errors=True)
+        shutil.copytree(result_src, res)
+        (res / name).write_text(text)
+        with pytest.raises(ExportError, match=match):
+            export_mitsuba(res, tmp_path / "mi")
+        assert not (tmp_path / "mi").exists()
+    # the error for a malformed lights.json names it, for every format (issue 23 item 11)
+    res = tmp_path / "r"
+    (res / "lights.json").write_text("{not json")
+    (res / "object.ply").write_bytes((result_src / "object.ply").read_bytes())
+    r = cli("export", res, "--format", "glb", "--out", tmp_path / "a.glb")
+    assert one_line(refused(r, str(res / "lights.json"))).startswith("error:")
+
+
+def test30_prior_eval_json_writes_null_for_a_metric_that_cannot_be_computed(tmp_path, capsys, monkeypatch):
+    import mi_svbrdf.prior.evaluate as pe
+    from mi_svbrdf.cli import main
+    monkeypatch.setattr(pe, "evaluate_folder", lambda *a, **k: {"count": 1, "normal_deg": float("nan"),
+                                                               "trivial": {"normal_deg": float("inf")}})
+    assert main(["prior-eval", str(tmp_path), "--json"]) == 0
+
+    def no_constant(name):
+        raise AssertionError(f"prior-eval --json printed {name}, which is not JSON")
+    d = json.loads(capsys.readouterr().out, parse_constant=no_constant)
+    assert d == {"count": 1, "normal_deg": None, "trivial": {"normal_deg": None}}
+
+
+def test31_a_zero_normal_is_exported_as_the_mesh_normal_with_a_warning(result_src, tmp_path):
+    import cv2
+    res = tmp_path / "r"
+    shutil.copytree(result_src, res)
+    from mi_svbrdf.io.exr import read_mask
+    mask = read_mask(res / "mask.png")
+    cj, ci = (int(round(x.mean())) for x in np.nonzero(mask))          # well inside the object
+    pick = (np.full(5, cj), np.arange(ci - 2, ci + 3))
+    assert mask[pick].all()
+    n = read_exr(res / "normal.exr")
+    n[pick] = 0.0
+    write_exr(res / "normal.exr", n)
+    out = tmp_path / "tex"
+    r = cli("export", res, "--format", "textures", "--out", out)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "5 object texels have a zero normal" in r.stderr and "normal.exr" in r.stderr
+    png = cv2.imread(str(out / "normal.png"), cv2.IMREAD_UNCHANGED)[..., ::-1]
+    assert (png[pick][:, 2] == 255).all() and np.isin(png[pick][:, :2], (127, 128)).all()
+    assert json.loads((out / "material.json").read_text())["counts"]["texels_zero_normal"] == 5
+
+
+def test32_render_and_render_scene_errors_are_one_line(result_src, tmp_path):
+    r = cli("render-scene", result_src / "scene.xml", "--spp", "1", "--param", "res=0", "--out", tmp_path / "a.png")
+    line = one_line(refused(r, "scene.xml", "res=0"))
+    assert "internal error" not in line
+    res = tmp_path / "r"
+    shutil.copytree(result_src, res)
+    _nan_at(res / "diffuse.exr")
+    r = cli("render", res, "--light", "0,0,2", "--spp", "1", "--out", tmp_path / "b.png")
+    assert "1 texels are NaN" in one_line(refused(r, str(res / "diffuse.exr")))
+    r = cli("render-scene", res / "scene.xml", "--spp", "1", "--out", tmp_path / "b.png")
+    line = one_line(refused(r, "scene.xml", "NaN"))
+    assert "File " not in line and "Traceback" not in line               # Mitsuba's message, no traceback
+    env = tmp_path / "env.exr"
+    write_exr(env, np.ones((8, 16, 3), np.float32))
+    for extra, named in ((["--light", "0,0,2"], "--light"), (["--intensity", "3"], "--intensity")):
+        r = cli("render", result_src, "--envmap", env, *extra, "--out", tmp_path / "c.png")
+        one_line(refused(r, "--envmap", named))
+    assert not any((tmp_path / f).exists() for f in ("a.png", "b.png", "c.png"))
+
+
+def test33_fit_batch_refuses_a_bad_scan_at_once_and_a_failed_unit_is_exit_2(scan, tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(scan, bad)
+    _nan_at(bad / "collocated.exr")
+    out = tmp_path / "b"
+    r = cli("fit-batch", scan, bad, "--out", out, "--iters", ITERS, "--quiet", "--threads", "1")
+    one_line(refused(r, str(bad), "collocated.exr", "NaN"))
+    assert not out.exists()
+    r = cli("fit-batch", scan, "--out", out, "--iters", ITERS, "--quiet", "--threads", "1", "--timeout", "0.01")
+    err = refused(r, "1 of 1 scans failed", str(out / "batch.json"))
+    assert "internal error" not in err
+    assert json.loads((out / "batch.json").read_text())["rows"][0]["error"].startswith("TaskTimeout")
+
+
+def test34_scan_json_refuses_misspelt_keys_and_non_finite_numbers(scan):
+    from mi_svbrdf.io.scan import ScanError, load_scan
+    good = (scan / "scan.json").read_text()
+
+    def edit(fn):
+        d = json.loads(good)
+        fn(d)
+        (scan / "scan.json").write_text(json.dumps(d))
+    cases = [(lambda d: d.update(colorspce=d.pop("colorspace")), "unknown key 'colorspce'; did you mean 'colorspace'"),
+             (lambda d: d.update(intensty=3.0), "did you mean 'intensity'"),
+             (lambda d: d["frames"][0].update(lihgt=d["frames"][0].pop("light")),
+              "unknown key 'frames[0].lihgt'; did you mean 'light'"),
+             (lambda d: d["camera"].update(fovdeg=60), "unknown key 'camera.fovdeg'; did you mean 'fov_deg'"),
+             (lambda d: d["gt"].update(difuse=d["gt"]["diffuse"]), "unknown key 'gt.difuse'; did you mean 'diffuse'")]
+    for fn, match in cases:
+        edit(fn)
+        with pytest.raises(ScanError, match=match.replace("[", r"\[").replace("]", r"\]")) as e:
+            load_scan(scan)
+        assert str(scan / "scan.json") in str(e.value)
+    edit(lambda d: d.update(note={"made_by": "me"}))                     # other keys: kept as metadata
+    assert load_scan(scan).extra["note"] == {"made_by": "me"}
+    for bad, token in (('"intensity": NaN', "NaN"), ('"intensity": 1e400', "1e400"),
+                       ('"intensity": -Infinity', "-Infinity")):
+        text = good.replace('"intensity": ' + json.dumps(json.loads(good)["intensity"]), bad)
+        assert text != good
+        (scan / "scan.json").write_text(text)
+        with pytest.raises(ScanError, match=f"line {text[:text.index(bad)].count(chr(10)) + 1}: {token} is not"):
+            load_scan(scan)
+
+
+def test35_evaluate_locks_its_data_folder(tmp_path):
+    data = tmp_path / "data"
+    p = _holder(data)
+    try:
+        r = cli("evaluate", "--set", "mini", "--quick", "--data", data, "--out", tmp_path / "e", "--init-rows")
+        one_line(refused(r, "--data", str(data), f"pid {p.pid}"))
+    finally:
+        p.kill()
+        p.wait()
+    assert not (tmp_path / "e").exists()

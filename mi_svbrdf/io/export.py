@@ -804,7 +804,11 @@ def export_mitsuba(result_dir, out, overwrite: bool = False) -> dict:
         read_mask(result_dir / "mask.png")
     except ImageError as e:
         raise ExportError(str(e)) from None
-    check_mitsuba_files(result_dir, read_lights(result_dir))
+    try:
+        lights = read_lights(result_dir)
+    except ValueError as e:
+        raise ExportError(str(e)) from None
+    check_mitsuba_files(result_dir, lights)
     tmp = guard.staging_dir(out)
     try:
         for f in MITSUBA_FILES:
