@@ -975,7 +975,7 @@ def test33_fit_batch_refuses_a_bad_scan_at_once_and_a_failed_unit_is_exit_2(scan
     r = cli("fit-batch", scan, "--out", out, "--iters", ITERS, "--quiet", "--threads", "1", "--timeout", "0.01")
     err = refused(r, "1 of 1 scans failed", str(out / "batch.json"))
     assert "internal error" not in err
-    assert json.loads((out / "batch.json").read_text())["rows"][0]["error"].startswith("TaskTimeout")
+    assert "ran past the timeout of 0.01 s" in json.loads((out / "batch.json").read_text())["rows"][0]["error"]
 
 
 def test34_scan_json_refuses_misspelt_keys_and_non_finite_numbers(scan):
