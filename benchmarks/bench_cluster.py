@@ -61,7 +61,7 @@ def empty_overhead(ex, scan_dir, n: int, nbytes: int) -> dict:
 def child(a) -> dict:
     """One way, in this (fresh) process."""
     import resource
-    from mi_svbrdf.cli.fit import parse_iters
+    from mi_svbrdf.fit.run import parse_iters
     from mi_svbrdf.cluster.executor import InProcessExecutor, RayExecutor
     from mi_svbrdf.evaluation.table1 import EvalConfig, run_evaluation
     common.setup(2, torch_threads=a.child == "in_process")   # a Ray driver needs no torch

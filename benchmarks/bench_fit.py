@@ -30,7 +30,7 @@ def main(argv=None):
     ap.add_argument("--write", action="store_true")
     a = ap.parse_args(argv)
     common.setup(2)
-    from mi_svbrdf.cli.fit import parse_iters
+    from mi_svbrdf.fit.run import parse_iters
     from mi_svbrdf.fit.latent import LatentConfig
     from mi_svbrdf.fit.pipeline import FitConfig, fit_scan
     from mi_svbrdf.fit.refine import RefineConfig

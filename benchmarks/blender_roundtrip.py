@@ -291,7 +291,7 @@ def _read_exr_layers(path):
 
 def make_result(family: str, seed: int, res: int, iters: int, work: Path) -> Path:
     """A synthetic scan of one material family, fitted with the known lights (refine only)."""
-    from mi_svbrdf.cli.fit import run_fit
+    from mi_svbrdf.fit.run import run_fit
     from mi_svbrdf.fit.latent import LatentConfig
     from mi_svbrdf.fit.pipeline import FitConfig
     from mi_svbrdf.fit.refine import RefineConfig

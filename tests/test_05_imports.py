@@ -1,6 +1,6 @@
 """The package's import graph: no cycles, no private names taken from another module, imports
-that point down the layers of :data:`LAYERS` only, and no import of the CLI from the library or
-the benchmarks.
+that point down the layers of :data:`LAYERS` only, and no import of the CLI from the library, the
+benchmarks or the notebooks.
 
 The graph is read from the source with ``ast`` (nothing is imported), and it counts every import
 statement, also the lazy ones inside functions: a lazy import still ties the two modules
@@ -23,6 +23,7 @@ import pytest
 
 ROOT = Path(os.environ.get("MI_SVBRDF_IMPORT_ROOT", Path(__file__).resolve().parents[1] / "mi_svbrdf"))
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 
 #: The package's layers, lowest first, as module names relative to the package (the longest
 #: matching prefix places a module; ``""`` is the package's ``__init__``; ``"=name"`` is the
@@ -37,19 +38,10 @@ LAYERS = [
     ("scan input and output", ["io.scan", "io.capture", "io.result", "io.export", "keyframes"]),
     ("scale-out infrastructure", ["cluster.folders", "cluster.worker"]),
     ("synthetic data", ["synth"]),
-    ("estimation", ["fit", "prior", "initializers"]),
+    ("estimation", ["fit", "prior", "initializers", "evaluation.errors"]),
     ("evaluation and batch fits", ["evaluation", "cluster.batch"]),
     ("command line", ["cli"]),
 ]
-
-#: Benchmarks that still import the CLI, as ``file: module``, until what they use moves into the
-#: library. A new one fails :func:`test07_benchmarks_do_not_import_the_cli`.
-BENCHMARK_CLI_IMPORTS = {
-    "bench_cluster.py: mi_svbrdf.cli.fit",      # parse_iters
-    "bench_fit.py: mi_svbrdf.cli.fit",          # parse_iters
-    "blender_roundtrip.py: mi_svbrdf.cli.fit",  # run_fit
-}
-
 
 def module_files(root: Path) -> dict:
     """``{dotted module name: path}`` of every ``.py`` file under the package folder ``root``."""
@@ -263,26 +255,47 @@ def test06_imports_point_down_the_layers():
     assert not up, "imports that point up the layers:\n  " + "\n  ".join(up)
 
 
-def test07_benchmarks_do_not_import_the_cli():
-    found = set()
-    for path in sorted(BENCHMARKS.glob("*.py")):
-        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
-        for node in ast.walk(tree):
+def _code_of(path: Path) -> str:
+    """The Python source of a ``.py`` file, or the code cells of a notebook (IPython's ``%`` and
+    ``!`` lines left out)."""
+    if path.suffix != ".ipynb":
+        return path.read_text(encoding="utf-8")
+    import json
+    cells = json.loads(path.read_text(encoding="utf-8")).get("cells", [])
+    return "\n".join("".join(c.get("source", "")) for c in cells if c.get("cell_type") == "code")
+
+
+def cli_imports(folder: Path, pkg: str = "mi_svbrdf") -> list:
+    """``["file:line: module"]`` for every import of ``pkg.cli`` (or below) in the ``.py`` files
+    and notebooks of ``folder``, lazy imports included."""
+    cli, found = pkg + ".cli", []
+    for path in sorted([*folder.rglob("*.py"), *folder.rglob("*.ipynb")]):
+        if ".ipynb_checkpoints" in path.parts:
+            continue
+        code = "\n".join("" if x.lstrip().startswith(("%", "!")) else x for x in _code_of(path).splitlines())
+        for node in ast.walk(ast.parse(code, filename=str(path))):
             names = []
             if isinstance(node, ast.Import):
                 names = [a.name for a in node.names]
             elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
                 names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
-            for n in names:
-                if n == "mi_svbrdf.cli" or n.startswith("mi_svbrdf.cli."):
-                    found.add(f"{path.name}: {'.'.join(n.split('.')[:3])}")
-                    break
-    new = sorted(found - BENCHMARK_CLI_IMPORTS)
-    assert not new, "benchmarks importing the CLI:\n  " + "\n  ".join(new)
+            hit = next((n for n in names if n == cli or n.startswith(cli + ".")), None)
+            if hit is not None:
+                found.append(f"{path.relative_to(folder)}:{node.lineno}: {hit}")
+    return found
+
+
+@pytest.mark.parametrize("folder", [BENCHMARKS, NOTEBOOKS], ids=["benchmarks", "notebooks"])
+def test07_benchmarks_and_notebooks_do_not_import_the_cli(folder):
+    """The benchmarks and the notebooks are library callers: what they need lives in the library."""
+    assert folder.is_dir()
+    found = cli_imports(folder)
+    assert not found, f"{folder.name} importing the CLI:\n  " + "\n  ".join(found)
 
 
 def test08_layer_checker_sees_an_upward_import(tmp_path):
-    """The checker itself: a lazy upward import, a CLI import and an unplaced module are found."""
+    """The checker itself: a lazy upward import, a CLI import (in the package, a benchmark and a
+    notebook) and an unplaced module are found."""
     pkg = tmp_path / "pkg"
     for d in ("low", "high", "cli"):
         (pkg / d).mkdir(parents=True)
@@ -299,6 +312,12 @@ def test08_layer_checker_sees_an_upward_import(tmp_path):
     (pkg / "low" / "b.py").write_text("")
     (pkg / "other.py").write_text("")
     assert upward_imports(pkg, layers) == (["pkg.other"], [])
+    bench = tmp_path / "bench"                       # a benchmark's lazy import of the CLI
+    bench.mkdir()
+    (bench / "b.py").write_text("def f():\n    from mi_svbrdf.cli.fit import x\n")
+    (bench / "n.ipynb").write_text('{"cells": [{"cell_type": "code", "source": ["%matplotlib inline\\n", '
+                                   '"import mi_svbrdf.cli.main"]}]}')
+    assert cli_imports(bench) == ["b.py:2: mi_svbrdf.cli.fit", "n.ipynb:2: mi_svbrdf.cli.main"]
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@ import shutil
 import numpy as np
 import pytest
 
-from mi_svbrdf.cli.fit import run_fit
+from mi_svbrdf.fit.run import run_fit
 from mi_svbrdf.fit.latent import LatentConfig
 from mi_svbrdf.fit.lights import LightSearchConfig, search_lights
 from mi_svbrdf.fit.pipeline import FitConfig, fit_scan
@@ -185,7 +185,7 @@ def test08_bad_input_fails_before_long_work(scan48, tmp_path):
     with pytest.raises(ScanError, match="colorspace"):
         load_scan(tmp_path / "cs", check_files=False)
     # bad --iters
-    from mi_svbrdf.cli.fit import parse_iters
+    from mi_svbrdf.fit.run import parse_iters
     with pytest.raises(ValueError, match="iters"):
         parse_iters("100")
 

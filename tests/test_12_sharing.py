@@ -231,7 +231,7 @@ def test07_result_has_confidence_and_the_new_metrics(tmp_path):
     rou_corr 1 against itself."""
     import dataclasses
     import json
-    from mi_svbrdf.cli.fit import run_fit
+    from mi_svbrdf.fit.run import run_fit
     from mi_svbrdf.evaluation.errors import gt_at_fit_resolution, result_errors
     from mi_svbrdf.fit.latent import LatentConfig
     from mi_svbrdf.fit.pipeline import FitConfig

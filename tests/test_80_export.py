@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from mi_svbrdf.cli import main as cli_main
-from mi_svbrdf.cli.fit import run_fit
+from mi_svbrdf.fit.run import run_fit
 from mi_svbrdf.fit.latent import LatentConfig
 from mi_svbrdf.fit.pipeline import FitConfig
 from mi_svbrdf.fit.refine import RefineConfig
@@ -607,7 +607,7 @@ def test18_threejs_renders_the_glb_from_its_camera_under_its_light(two_material_
     assert info["lights"] == 1 and info["materials"] == ["MeshStandardMaterial"]
     px = np.frombuffer(got["pixels"], np.float32).reshape(H, W, 4)[::-1]
     import mitsuba as mi
-    from mi_svbrdf.cli.fit import relight
+    from mi_svbrdf.io.result import relight
     assert mi.variant() is not None
     ours = np.asarray(relight(two_material_result, light=np.asarray(cam["origin"]), spp=4))[..., :3]
     from mi_svbrdf.io.result import load_result

@@ -568,8 +568,9 @@ def test17_two_concurrent_fits_of_two_scans_into_one_out(scan, scan_src, tmp_pat
 
 def _state_for(scan, out, iters=ITERS):
     """The checkpoint folder a ``fit SCAN --out OUT --iters ITERS`` run would make (its fingerprint)."""
-    from mi_svbrdf.cli.fit import build_fit_config, prepare_state
+    from mi_svbrdf.cli.fit import build_fit_config
     from mi_svbrdf.cli.main import build_parser
+    from mi_svbrdf.fit.run import prepare_state
     from mi_svbrdf.io.scan import load_scan
     a = build_parser().parse_args(["fit", str(scan), "--out", str(out), "--iters", iters])
     return prepare_state(load_scan(scan), out, build_fit_config(a))
@@ -758,3 +759,35 @@ def test24_fit_overwrite_never_removes_the_prior_it_reads(result_src, scan, tmp_
         r = cli("fit", scan, "--out", out, "--prior", prior, "--overwrite", "--iters", ITERS, "--quiet", *extra)
         refused(r, "--out")
         assert prior.read_bytes() == before
+
+
+def test25_resume_and_restart_together_are_refused(scan, tmp_path):
+    out = tmp_path / "r"
+    state = _state_for(scan, out)
+    (state / "ckpt_latent.npz").write_bytes(b"kept")
+    kept = tree(state)
+    for extra in ((), ("--check",)):
+        r = cli("fit", scan, "--out", out, "--iters", ITERS, "--quiet", "--resume", "--restart", *extra)
+        line = one_line(refused(r, "--resume", "--restart"))
+        assert "internal error" not in line
+    assert tree(state) == kept and not out.exists()          # neither continued nor discarded
+
+
+@pytest.mark.parametrize("case", ["ckpt_truncated", "ckpt_foreign", "variant"])
+def test26_check_refuses_a_bad_checkpoint_and_an_unknown_variant(scan, tmp_path, case):
+    out, extra = tmp_path / "r", ["--resume"]
+    if case == "variant":
+        extra, named = ["--variant", "no_such_variant"], "--variant"
+    else:
+        state = _state_for(scan, out)
+        ck = named = state / "ckpt_latent.npz"
+        if case == "ckpt_truncated":
+            ck.write_bytes(b"PK\x03\x04 truncated")
+        else:
+            np.savez(ck, weights=np.zeros(3))                   # somebody else's npz
+    before = tree(tmp_path)
+    check = one_line(refused(cli("fit", scan, "--out", out, "--iters", ITERS, "--check", *extra), named))
+    fit = one_line(refused(cli("fit", scan, "--out", out, "--iters", ITERS, "--quiet", "--threads", "1",
+                               *extra), named))
+    assert check == fit and "internal error" not in check   # the same check, the same refusal
+    assert tree(tmp_path) == before and not out.exists()

@@ -17,11 +17,17 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
-def set_variant(name: str = "llvm_ad_rgb"):
-    """Select the Mitsuba variant for a CLI run and register the plugins."""
+def check_variant(name: str):
+    """Refuse a ``--variant`` this Mitsuba build does not have (without selecting it)."""
     import mitsuba as mi
     if name not in mi.variants():
-        raise SystemExit(f"error: --variant {name!r} is not available (have: {', '.join(mi.variants())})")
+        raise ValueError(f"--variant {name!r}: not available (have: {', '.join(mi.variants())})")
+    return mi
+
+
+def set_variant(name: str = "llvm_ad_rgb"):
+    """Select the Mitsuba variant for a CLI run and register the plugins."""
+    mi = check_variant(name)
     mi.set_variant(name)
     import mi_svbrdf
     mi_svbrdf.register()
@@ -96,61 +102,6 @@ def check_image_out(out, inputs=(), overwrite: bool = False, command: str = "", 
     replaced only with ``--overwrite`` and only when mi-svbrdf wrote it."""
     from ..io.exr import check_image_output
     return check_image_output(out, inputs=inputs, overwrite=overwrite, flag=flag, command=command)
-
-
-def scene_files(path) -> list:
-    """Every file a scene XML names (``<string value=...>`` resolved against the XML's folder,
-    ``<include>`` files too) that exists: the inputs a render of the scene reads."""
-    import xml.etree.ElementTree as ET
-    from pathlib import Path
-    path = Path(path)
-    try:
-        root = ET.parse(path).getroot()
-    except (ET.ParseError, OSError):
-        return []
-    found = []
-    for el in root.iter():
-        v = el.get("filename") if el.tag == "include" else (el.get("value") if el.tag == "string" else None)
-        if not v or "$" in v:
-            continue
-        p = Path(v) if os.path.isabs(v) else path.parent / v
-        if p.is_file():
-            found.append(p)
-    return found
-
-
-def scene_defaults(path) -> dict:
-    """The ``<default name=... value=...>`` entries of a scene XML (``{}`` when unreadable)."""
-    import xml.etree.ElementTree as ET
-    try:
-        root = ET.parse(path).getroot()
-    except (ET.ParseError, OSError):
-        return {}
-    return {el.get("name"): el.get("value") for el in root.findall("default") if el.get("name")}
-
-
-def load_scene_file(mi, path, **params):
-    """``mi.load_file`` whose errors name the file (Mitsuba's parser message, first lines).
-
-    A result's ``scene.xml`` of a non-square camera names its film height ``res_h``: with
-    ``res`` given and ``res_h`` not, the height follows ``res`` keeping the aspect ratio."""
-    if "res" in params and "res_h" not in params:
-        d = scene_defaults(path)
-        try:
-            w, h, r = int(d["res"]), int(d["res_h"]), int(params["res"])
-        except (KeyError, TypeError, ValueError):
-            pass
-        else:
-            params["res_h"] = str(max(1, round(r * h / w)))
-    try:
-        return mi.load_file(str(path), **params)
-    except Exception as e:
-        msg = " ".join(str(e).split())
-        raise SceneError(f"{path}: cannot load the scene: {msg}") from None
-
-
-class SceneError(ValueError):
-    """A scene XML Mitsuba's parser refused; the message names the file."""
 
 
 def setup(args):

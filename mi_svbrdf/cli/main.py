@@ -11,8 +11,8 @@ import argparse
 import os
 import sys
 
-from .common import (MAX_THREADS, SceneError, check_image_out, describe_range,  # noqa: F401  (re-exported)
-                     load_scene_file, number_arg, param_type, set_variant, threads_arg, vec3_type)
+from .common import (MAX_THREADS, check_image_out, describe_range,  # noqa: F401  (re-exported)
+                     number_arg, param_type, set_variant, threads_arg, vec3_type)
 
 
 def _variant_arg(p):
@@ -32,7 +32,7 @@ def _cmd_render_scene(sub):
 
     def run(a):
         from pathlib import Path
-        from .common import scene_files
+        from ..render.scene_file import load_scene_file, scene_files
         scene_file = Path(a.scene)
         if not scene_file.is_file():
             raise FileNotFoundError(f"{scene_file}: scene file not found")

@@ -12,7 +12,7 @@ once with one line naming the running process::
 The kernel releases a ``flock`` when its process ends, however it ends (``kill -9`` included):
 a lock file left by a dead process is taken over, with a note on stderr. The file is removed
 when the lock is released. Within one process the lock is re-entrant (``fit`` takes it in the
-CLI, and :func:`mi_svbrdf.cli.fit.run_fit` again for library callers).
+CLI, and :func:`mi_svbrdf.fit.run.run_fit` again for library callers).
 """
 from __future__ import annotations
 

@@ -303,3 +303,59 @@ def load_result(folder) -> dict:
     out["lights"] = json.loads((folder / "lights.json").read_text())
     out["summary"] = json.loads((folder / "summary.json").read_text()) if (folder / "summary.json").is_file() else {}
     return out
+
+
+def check_envmap(path):
+    """Refuse an environment map for :func:`relight` that is missing or not a readable EXR/HDR
+    image (cheap)."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"--envmap {p}: file not found")
+    if p.suffix.lower() not in (".exr", ".hdr", ".rgbe", ".pfm", ".png", ".jpg", ".jpeg"):
+        raise ValueError(f"--envmap {p}: expected an .exr or .hdr image")
+    if p.suffix.lower() == ".exr":
+        from .exr import read_exr
+        read_exr(p)
+    else:
+        import cv2
+        if cv2.imread(str(p), cv2.IMREAD_UNCHANGED) is None:
+            raise ValueError(f"--envmap {p}: not a readable image")
+
+
+def check_result_files(result_dir):
+    """Refuse a result folder with a missing or unreadable map, mesh or lights.json (naming it)."""
+    from .exr import read_exr
+    d = Path(result_dir)
+    for k in MAP_FILES:
+        read_exr(d / f"{k}.exr")                       # ImageError names the file
+    lj = d / "lights.json"
+    try:
+        v = json.loads(lj.read_text())["intensity"]
+        float(v)
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{lj}: missing or malformed ({type(e).__name__}: {e})") from None
+    if not (d / "object.ply").is_file():
+        raise FileNotFoundError(f"{d / 'object.ply'}: file not found (not a complete fit result)")
+
+
+def relight(result_dir, light=None, envmap=None, intensity=None, spp=64):
+    """Render a result folder with Mitsuba (``direct`` + point light, or ``path`` + envmap)."""
+    import mitsuba as mi
+    from ..render.scene_file import load_scene_file
+    result_dir = Path(result_dir)
+    lj = json.loads((result_dir / "lights.json").read_text())
+    I = float(intensity if intensity is not None else lj["intensity"])
+    if envmap is None:
+        scene = load_scene_file(mi, result_dir / "scene.xml", lx=float(light[0]), ly=float(light[1]),
+                                lz=float(light[2]), intensity=I, spp=spp)
+        return mi.render(scene).numpy()
+    scene = load_scene_file(mi, result_dir / "scene.xml", spp=spp)
+    params = {"type": "scene", "integrator": {"type": "path", "max_depth": 4},
+              "sensor": scene.sensors()[0], "emitter": {"type": "envmap", "filename": str(envmap)}}
+    for i, s in enumerate(scene.shapes()):
+        params[f"shape{i}"] = s
+    try:
+        scene = mi.load_dict(params)
+    except Exception as e:
+        raise ValueError(f"--envmap {envmap}: Mitsuba cannot load it: {' '.join(str(e).split())}") from None
+    return mi.render(scene, spp=spp).numpy()
