@@ -791,3 +791,20 @@ def test26_check_refuses_a_bad_checkpoint_and_an_unknown_variant(scan, tmp_path,
                                *extra), named))
     assert check == fit and "internal error" not in check   # the same check, the same refusal
     assert tree(tmp_path) == before and not out.exists()
+
+
+def test27_check_reads_the_initializers_from_the_registry(scan_src):
+    from mi_svbrdf.fit.latent import LatentConfig
+    from mi_svbrdf.fit.pipeline import FitConfig, preflight
+    from mi_svbrdf.initializers import INITIALIZERS, register_initializer
+    from mi_svbrdf.io.scan import load_scan
+    s = load_scan(scan_src)
+    with pytest.raises(ValueError, match="--init 'mine': unknown initializer"):
+        preflight(s, FitConfig(init="mine", latent=LatentConfig(iterations=0)))
+    image = INITIALIZERS["image"]
+    register_initializer("mine", image.fn, image.config_class, description="a test's")
+    try:
+        inputs, _ = preflight(s, FitConfig(init="mine", latent=LatentConfig(iterations=0)))
+        assert len(inputs.frames) == s.num_frames
+    finally:
+        del INITIALIZERS["mine"]

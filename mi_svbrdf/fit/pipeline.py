@@ -207,6 +207,15 @@ def resolve_init(scan: Scan, config: FitConfig) -> str:
     return ("geometry" if has_geo else "learned") if config.init == "auto" else config.init
 
 
+def check_init(name: str):
+    """The registered initializer ``name`` (:data:`mi_svbrdf.initializers.INITIALIZERS`); an
+    unknown name is refused."""
+    from ..initializers import INITIALIZERS
+    if name not in INITIALIZERS:
+        raise ValueError(f"--init {name!r}: unknown initializer; known: auto, {', '.join(sorted(INITIALIZERS))}")
+    return INITIALIZERS[name]
+
+
 def load_weights(scan: Scan, config: FitConfig, method: str = "latent") -> dict:
     """Load every network the fit will use, before its first stage (and in ``fit --check``):
     the prior (``config.prior``) when the latent stage runs, the learned initializer's weights
@@ -242,10 +251,9 @@ def preflight(scan: Scan, config: FitConfig, method: str = "latent"):
                         f"frames' {inputs.frames.shape[1:3]}")
     if scan.mesh is not None:
         scan.load_mesh()
-    if config.init not in ("auto", "geometry", "learned", "image"):
-        raise ValueError(f"--init {config.init!r}: unknown initializer (auto, geometry, learned, image)")
-    if config.init == "geometry" and scan.mesh is None and scan.depth is None:
-        raise ScanError(f"{scan.json_path}: --init geometry needs a 'mesh' or 'depth' in the scan")
+    name = resolve_init(scan, config)
+    if check_init(name).needs_geometry and scan.mesh is None and scan.depth is None:
+        raise ScanError(f"{scan.json_path}: --init {name} needs a 'mesh' or 'depth' in the scan")
     return inputs, load_weights(scan, config, method)
 
 
@@ -308,12 +316,9 @@ def initialise(inputs: FitInputs, config: FitConfig):
     from ..render.geometry import depth_to_mesh_arrays
     from ..initializers import INITIALIZERS, InitInputs
     scan, cam = inputs.scan, inputs.camera
-    name = config.init
+    name = resolve_init(scan, config)
     has_geo = scan.mesh is not None or scan.depth is not None
-    if name == "auto":
-        name = "geometry" if has_geo else "learned"
-    if name not in INITIALIZERS:
-        raise ValueError(f"--init {name!r}: unknown initializer; known: {sorted(INITIALIZERS)}")
+    check_init(name)
     ii = InitInputs(collocated=inputs.collocated, camera=cam, mask=inputs.mask,
                     intensity=scan.intensity, distance=config.distance,
                     saturated=config.saturation_rule.collocated_mask(inputs.collocated))
