@@ -147,8 +147,9 @@ def exp_gtstart(out, objs):
                                         gt["detail_normal"],
                                         np.where(gb.mask[..., None], gt["base_normal"], [0, 0, 1.0]))
             L = np.concatenate([inp.lights_gt, np.asarray(inp.camera.origin)[None]], 0)
-            maps, _, _, rec = refine(prob, m0, L, RefineConfig(iterations=1000, optimize_lights=False,
-                                                              sharing=SharingConfig(materials=K)), progress=False)
+            fit = refine(prob, m0, L, RefineConfig(iterations=1000, optimize_lights=False,
+                                                   sharing=SharingConfig(materials=K)), progress=False)
+            maps, rec = fit.maps, fit.record
             o = maps.to_images(gb)
             r = o["roughness"][..., 0] if o["roughness"].ndim == 3 else o["roughness"]
             m = gb.mask

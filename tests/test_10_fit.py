@@ -227,11 +227,10 @@ def test10_fixed_lights_do_not_move_in_the_latent_stage_or_the_refinement(scan48
     lights = np.concatenate([scan.lights()[:4] + 0.1, np.asarray(scan.camera.origin)[None]], 0)
     gb = trace_gbuffer(scene, scan.camera)
     maps = SVBRDFMaps.constant(gb)
-    _, out, _, _ = refine(problem, maps, lights, RefineConfig(iterations=30), progress=False)
+    out = refine(problem, maps, lights, RefineConfig(iterations=30), progress=False).lights
     assert np.array_equal(out[4], lights[4]) and np.abs(out[:4] - lights[:4]).max() > 1e-3
     img = maps.to_images(gb)
-    _, out2, _, _, _ = latent_stage(problem, load_prior(), img, lights, LatentConfig(iterations=10),
-                                    progress=False)
+    out2 = latent_stage(problem, load_prior(), img, lights, LatentConfig(iterations=10), progress=False).lights
     assert np.allclose(out2[4], lights[4], atol=1e-7) and np.abs(out2[:4] - lights[:4]).max() > 1e-4
     with pytest.raises(ValueError, match="fixed_lights"):
         build_problem(scene, scan.camera, images, scan.intensity, True, fixed_lights=fixed[:3])

@@ -63,7 +63,8 @@ def fit_specular(cam, scene, gb, gt, lights, truth, intensity, materials, satura
     problem = build_problem(scene, cam, imgs, intensity, True, saturation=SaturationRule(mode=saturated))
     start = SVBRDFMaps.from_images(gb, kd, np.full_like(ks_img, 0.2), np.full_like(a_img, 0.5))
     cfg = RefineConfig(iterations=iters, optimize_lights=False, sharing=SharingConfig(materials=materials))
-    maps, _, _, rec = refine(problem, start, lights, cfg, progress=False)
+    r = refine(problem, start, lights, cfg, progress=False)
+    maps, rec = r.maps, r.record
     out = maps.to_images(gb)
     a = out["roughness"][..., 0] if out["roughness"].ndim == 3 else out["roughness"]
     return (metrics.map_rmse(a, a_img, gb.mask), metrics.map_rmse(out["specular"], ks_img, gb.mask),

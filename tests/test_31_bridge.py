@@ -88,9 +88,9 @@ def test02_latent_only_fit_beats_the_best_constant_material():
              "roughness": np.full((64, 64), 0.4, np.float32),
              "detail_normal": np.broadcast_to(np.float32([0, 0, 1]), (64, 64, 3)),
              "base_normal": gb.scatter(gb.normals_np())}
-    maps, _, _, rec, _ = latent_stage(problem, model, const, lights,
-                                      LatentConfig(iterations=500, lr=1e-2, optimize_lights=False),
-                                      progress=False)
+    r = latent_stage(problem, model, const, lights, LatentConfig(iterations=500, lr=1e-2, optimize_lights=False),
+                     progress=False)
+    maps, rec = r.maps, r.record
     est = maps.to_images(gb)
     gt = {"diffuse": mat.diffuse, "specular": mat.specular, "roughness": np.repeat(mat.roughness[..., None], 3, -1)}
 

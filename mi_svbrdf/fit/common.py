@@ -5,8 +5,12 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from ..render import SVBRDFMaps
 
 
 @dataclass
@@ -52,6 +56,22 @@ class StageRecord:
     """The shared specular basis at the end of the stage (:meth:`SharedSpecular.summary`)."""
     blend: np.ndarray | None = None
     """``(K, P)`` blending weights of the shared basis at the end of the stage (or None)."""
+
+
+@dataclass(frozen=True)
+class StageResult:
+    """What an optimisation stage (latent, refine, classic) returns."""
+
+    maps: SVBRDFMaps
+    """The fitted maps of the object pixels."""
+    lights: np.ndarray
+    """``(N, 3)`` light positions at the end of the stage."""
+    intensity: float
+    """Flash intensity at the end of the stage."""
+    record: StageRecord | None
+    """Losses, sampled lights and time of the stage (None for a saved light search)."""
+    latent: object = None
+    """The latent stage's final code z at full size (a torch tensor); None for the others."""
 
 
 def unit(v):

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..render import SVBRDFMaps
-from .common import Checkpoint, StageConfig, StageRecord, run_loop
+from .common import Checkpoint, StageConfig, StageRecord, StageResult, run_loop
 from .problem import FitProblem
 
 
@@ -76,7 +76,7 @@ def latent_stage(problem: FitProblem, model, maps_img: dict, lights: np.ndarray,
                  checkpoint: Checkpoint | None = None):
     """Run the latent stage from image-space initial maps.
 
-    Returns (SVBRDFMaps of the object pixels, lights (N, 3), intensity, StageRecord, z).
+    Returns a :class:`~mi_svbrdf.fit.common.StageResult` with the code z in ``latent``.
     """
     from ..threads import torch_threads
     cfg = config or LatentConfig()
@@ -164,4 +164,4 @@ def _latent_stage(problem, model, maps_img, lights, cfg: LatentConfig, progress,
                       detail_normal=mi.Vector3f(m[0:3]), base_normal=mi.Vector3f(n))
     z_full = z0.clone()
     z_full[:, :, r0:r1, c0:c1] = z.detach()
-    return maps, L.detach().numpy().astype(np.float64), float(I.detach()[0]), rec, z_full
+    return StageResult(maps, L.detach().numpy().astype(np.float64), float(I.detach()[0]), rec, latent=z_full)

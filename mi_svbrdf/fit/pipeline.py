@@ -18,7 +18,7 @@ from ..imaging import SaturationRule, area_downsample
 from ..io.scan import Scan, ScanError
 from ..keyframes import KeyframeConfig
 from ..render import Camera, SVBRDFMaps, load_geometry, trace_gbuffer
-from .common import Checkpoint, CheckpointError, StageRecord
+from .common import Checkpoint, CheckpointError, StageRecord, StageResult
 from .latent import LatentConfig
 from .lights import LightSearchConfig
 from .refine import ClassicConfig, RefineConfig
@@ -407,7 +407,7 @@ def _load_stage(state_dir, name):
             if "blend" in a:
                 import json
                 rec.blend, rec.sharing = a["blend"], json.loads(a["sharing"].tobytes().decode())
-        return maps, a["lights"], float(a["intensity"]), rec
+        return StageResult(maps, a["lights"], float(a["intensity"]), rec)
     except (KeyError, ValueError, TypeError, RuntimeError) as e:
         raise CheckpointError(f"{Path(state_dir) / f'stage_{name}.npz'}: not a mi_svbrdf checkpoint of this "
                               f"stage ({type(e).__name__}: {e}); pass --restart to start over") from None
@@ -461,7 +461,7 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
     else:
         st = _load_stage(state_dir, "lights")
         if st is not None:
-            lights0 = st[1]
+            lights0 = st.lights
         else:
             lights0 = search_lights(scene, inputs.camera, inputs.frames, init_maps, init.intensity,
                                     replace(cfg.lights, shadows=cfg.lights.shadows and shadows),
@@ -504,9 +504,9 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
             c = replace(settings, optimize_lights=opt_lights and settings.optimize_lights,
                         optimize_intensity=opt_I)
             st = run(c, ck(name))
-            _save_stage(state_dir, name, gb, *st)
-        maps, lights, intensity, rec = st
-        records.append(rec)
+            _save_stage(state_dir, name, gb, st.maps, st.lights, st.intensity, st.record)
+        maps, lights, intensity = st.maps, st.lights, st.intensity
+        records.append(st.record)
         seconds[name] = time.time() - t
 
     if method == "latent":
@@ -514,7 +514,7 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
             from .latent import latent_stage
 
             def run_latent(c, checkpoint):
-                return latent_stage(problem, weights["prior"], start_maps, lights, c, progress, checkpoint)[:4]
+                return latent_stage(problem, weights["prior"], start_maps, lights, c, progress, checkpoint)
             stage("latent", run_latent, cfg.latent)
         if cfg.refine.iterations > 0:
             stage("refine", lambda c, checkpoint: refine(problem, maps, lights, c, progress, checkpoint,

@@ -14,8 +14,8 @@ import numpy as np
 
 from ..model import ALPHA_MAX, ALPHA_MIN, clamp_alpha
 from ..render import SVBRDFMaps, as_points
-from .common import (Checkpoint, StageConfig, StageRecord, clamp01, clamp_positive, run_loop,
-                     unit, unit_up)
+from .common import (Checkpoint, StageConfig, StageRecord, StageResult, clamp01, clamp_positive,
+                     run_loop, unit, unit_up)
 from .optim import Adam
 from .confidence import own_lobe_coverage
 from .problem import FitProblem
@@ -160,7 +160,7 @@ def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_
 
 def refine(problem: FitProblem, maps: SVBRDFMaps, lights: np.ndarray, config: RefineConfig | None = None,
            progress: bool = True, checkpoint: Checkpoint | None = None, intensity: float | None = None):
-    """Per-pixel refinement. Returns (maps, lights (N, 3), intensity, StageRecord); the record's
+    """Per-pixel refinement. Returns a :class:`~mi_svbrdf.fit.common.StageResult`; its record's
     ``sharing`` holds the basis materials when k_s and α are shared."""
     import mitsuba as mi
     cfg = config or RefineConfig()
@@ -194,13 +194,13 @@ def refine(problem: FitProblem, maps: SVBRDFMaps, lights: np.ndarray, config: Re
     if shared is not None:
         rec.sharing = shared.summary()
         rec.blend = shared.weights().astype(np.float32)
-    return make(opt), out_lights, I, rec
+    return StageResult(make(opt), out_lights, I, rec)
 
 
 def classic(problem: FitProblem, maps: SVBRDFMaps, lights: np.ndarray, config: ClassicConfig | None = None,
             progress: bool = True, checkpoint: Checkpoint | None = None):
-    """The classic baseline (eq. 6). Returns (maps, lights, intensity, StageRecord); the maps'
-    base normal holds the fitted normal n and the detail normal is flat."""
+    """The classic baseline (eq. 6). Returns a :class:`~mi_svbrdf.fit.common.StageResult`; the
+    maps' base normal holds the fitted normal n and the detail normal is flat."""
     import drjit as dr
     import mitsuba as mi
     from ..model import compose_normal
@@ -230,4 +230,4 @@ def classic(problem: FitProblem, maps: SVBRDFMaps, lights: np.ndarray, config: C
                     L, progress, checkpoint, stop=stalled, renames={"normal": "base_normal"})
     out_lights = np.asarray(opt["lights"]).T.copy() if cfg.optimize_lights else np.asarray(lights)
     I = float(opt["intensity"][0]) if cfg.optimize_intensity else problem.intensity
-    return make(opt), out_lights, I, rec
+    return StageResult(make(opt), out_lights, I, rec)

@@ -170,10 +170,10 @@ def search_specular(problem, maps, lights, intensity: float,
         for a in cfg.roughness:
             cand = SVBRDFMaps(maps.diffuse, mi.Color3f(np.full((3, P), ks, np.float32)),
                               mi.Float(np.full(P, a, np.float32)), maps.detail_normal, maps.base_normal)
-            out, out_lights, out_I, rec = refine(train, cand, lights, rc, progress=False, intensity=intensity)
-            scores.append((float(ks), float(a), _score(rec.losses, cfg.score_last)))
+            r = refine(train, cand, lights, rc, progress=False, intensity=intensity)
+            scores.append((float(ks), float(a), _score(r.record.losses, cfg.score_last)))
             if best is None or scores[-1][2] < best[0][2]:
-                best = (scores[-1], out, out_lights, out_I)
+                best = (scores[-1], r.maps, r.lights, r.intensity)
     (ks, a, _), m, best_lights, best_I = best
     flat = dr.zeros(mi.Vector3f, P)
     flat.z = 1.0
@@ -182,14 +182,16 @@ def search_specular(problem, maps, lights, intensity: float,
                                     dr.normalize(compose_normal(x.base_normal, x.detail_normal)))
     polish = replace(rc, iterations=cfg.polish)
     if cfg.polish > 0:                            # the best probe goes on alone, from where it ended
-        m, _, best_I, _ = refine(train, composed(m), best_lights, polish, progress=False, intensity=intensity)
+        r = refine(train, composed(m), best_lights, polish, progress=False, intensity=intensity)
+        m, best_I = r.maps, r.intensity
     decision = None
     if held is not None:
         # the plain start, polished the same way, against the search's pick, on frames neither saw
         plain = maps
         plain_I = intensity
         if cfg.polish > 0:
-            plain, _, plain_I, _ = refine(train, maps, lights, polish, progress=False, intensity=intensity)
+            r = refine(train, maps, lights, polish, progress=False, intensity=intensity)
+            plain, plain_I = r.maps, r.intensity
         f_search = held_back_loss(problem, held, m, best_I, known_lights, lights)
         f_plain = held_back_loss(problem, held, plain, plain_I, known_lights, lights)
         gain, noise = paired_gain(f_search, f_plain)
@@ -289,7 +291,7 @@ def _metal_trials(problem, m, lights, rc, cfg: SpecularSearchConfig, intensity) 
     trial_cfg = replace(rc, iterations=cfg.metal_iterations)
 
     def score(start):
-        return _score(refine(problem, start, lights, trial_cfg, progress=False, intensity=intensity)[3].losses,
+        return _score(refine(problem, start, lights, trial_cfg, progress=False, intensity=intensity).record.losses,
                       cfg.score_last)
 
     def converted(sel):
