@@ -35,7 +35,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import subprocess
 import sys
 import time
@@ -106,20 +105,9 @@ def bpy_main(job_path: str):
                      "camera_location": list(cams[0].matrix_world.translation),
                      "radius": float(lights[0].data.shadow_soft_size)}
     lights[0].data.shadow_soft_size = 0.0     # glTF's punctual light: a point
-    sc.render.engine = "CYCLES"
-    cy = sc.cycles
-    cy.device = "CPU"
-    cy.samples = int(job["samples"])
-    cy.use_denoising = False
-    cy.use_adaptive_sampling = False
-    cy.max_bounces = 0                         # direct light only, like our renderer
-    cy.transparent_max_bounces = 16            # alpha-masked texels let rays through
-    cy.pixel_filter_type = "GAUSSIAN"          # one ray through the pixel centre, as ours
-    cy.filter_width = 0.01
-    cy.light_sampling_threshold = 0.0
-    cy.seed = 0
-    sc.render.threads_mode = "FIXED"
-    sc.render.threads = int(job.get("threads", 2))
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import common
+    common.cycles_direct_light(sc, job)
     sc.render.resolution_x, sc.render.resolution_y = W, H
     sc.render.resolution_percentage = 100
     sc.render.film_transparent = True
@@ -247,13 +235,6 @@ def make_constant(result: Path, work: Path) -> Path:
     return mc(result, work)
 
 
-def sheet(path: Path, rows: list, title: str):
-    """One PNG of the rows (:func:`common.sheet`)."""
-    sys.path.insert(0, os.path.dirname(__file__))
-    import common
-    common.sheet(path, rows, title)
-
-
 COMMAND = ("nice -n 10 .venv/bin/python benchmarks/blender5_roundtrip.py --demo DEMO/result "
            "--dielectric PAINT_RESULT --sheet docs/blender5_roundtrip.png --json")
 
@@ -318,20 +299,12 @@ def main(argv=None):
     tex = work / "texture_set"
     export_textures(cases[0][1], tex, overwrite=True)
     report["obj_import"] = run_bpy(py, {"obj": str(tex / "mesh.obj")}, work / "bpy_obj")
-    if a.sheet:
-        sheet(work / "sheet.png", rows, "exported .glb (with --light) imported by Blender 5.0 (bpy), Cycles, "
-              "beside mi-svbrdf render, light at the camera")
-        shutil.copy2(work / "sheet.png", a.sheet)
-    (work / "report.json").write_text(json.dumps(report, indent=1))
-    if a.json:
-        print(json.dumps(report))
-    else:
-        for kind, e in report["results"].items():
-            for tag, rec in e["profiles"].items():
-                s = "  ".join(f"{v}: rel L1 {rec[v]['rel_l1']:.3f} ratio "
-                              + "/".join(f"{x:.3f}" for x in rec[v]["ratio_rgb"]) for v in ("import", "ggx"))
-                print(f"{kind:14s} {tag:14s} {s}")
-    return report
+    return common.finish_roundtrip(
+        work, report, rows, "exported .glb (with --light) imported by Blender 5.0 (bpy), Cycles, beside "
+        "mi-svbrdf render, light at the camera", a.sheet, a.json,
+        lambda kind, tag, rec: f"{kind:14s} {tag:14s} " + "  ".join(
+            f"{v}: rel L1 {rec[v]['rel_l1']:.3f} ratio " + "/".join(f"{x:.3f}" for x in rec[v]["ratio_rgb"])
+            for v in ("import", "ggx")))
 
 
 if __name__ == "__main__":

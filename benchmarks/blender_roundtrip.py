@@ -62,22 +62,9 @@ def blender_main(job_path: str):
     job = json.loads(Path(job_path).read_text())
     bpy.ops.wm.read_factory_settings(use_empty=True)
     sc = bpy.context.scene
-    sc.render.engine = "CYCLES"
-    cy = sc.cycles
-    cy.device = "CPU"
-    cy.samples = int(job["samples"])
-    cy.use_denoising = False
-    cy.use_adaptive_sampling = False
-    cy.max_bounces = 0                      # direct light only, like our renderer
-    cy.transparent_max_bounces = 16         # alpha-masked texels let rays through
-    # one ray through the pixel centre, as ours: a 0.01-pixel Gaussian (Cycles' BOX filter
-    # ignores filter_width and jitters over the whole pixel: measured on a random texture)
-    cy.pixel_filter_type = "GAUSSIAN"
-    cy.filter_width = 0.01
-    cy.light_sampling_threshold = 0.0       # the default 0.01 drops dim light samples at random
-    cy.seed = 0
-    sc.render.threads_mode = "FIXED"
-    sc.render.threads = int(job.get("threads", 2))
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import common
+    common.cycles_direct_light(sc, job)
     cam = job["camera"]
     sc.render.resolution_x, sc.render.resolution_y = cam["width"], cam["height"]
     sc.render.resolution_percentage = 100

@@ -101,3 +101,46 @@ def roundtrip_cases(demo, dielectric, work, make_constant) -> list:
     if not cases:
         raise SystemExit("give --demo and/or --dielectric result folders")
     return cases
+
+
+def cycles_direct_light(scene, job: dict):
+    """Blender Cycles set up as our renderer renders: CPU, ``job["samples"]`` samples, no
+    denoising or adaptive sampling, direct light only, one ray through the pixel centre, fixed
+    seed and ``job["threads"]`` threads (default 2). Runs inside Blender (``bpy``)."""
+    scene.render.engine = "CYCLES"
+    cy = scene.cycles
+    cy.device = "CPU"
+    cy.samples = int(job["samples"])
+    cy.use_denoising = False
+    cy.use_adaptive_sampling = False
+    cy.max_bounces = 0                      # direct light only, like our renderer
+    cy.transparent_max_bounces = 16         # alpha-masked texels let rays through
+    # one ray through the pixel centre, as ours: a 0.01-pixel Gaussian (Cycles' BOX filter
+    # ignores filter_width and jitters over the whole pixel: measured on a random texture)
+    cy.pixel_filter_type = "GAUSSIAN"
+    cy.filter_width = 0.01
+    cy.light_sampling_threshold = 0.0       # the default 0.01 drops dim light samples at random
+    cy.seed = 0
+    scene.render.threads_mode = "FIXED"
+    scene.render.threads = int(job.get("threads", 2))
+    return cy
+
+
+def finish_roundtrip(work, report: dict, rows: list, title: str, sheet_to, as_json: bool, line) -> dict:
+    """The end of a viewer round trip: the sheet of ``rows`` copied to ``sheet_to`` (when given),
+    ``work/report.json``, and the report printed as JSON or as one ``line(kind, tag, record)``
+    per case and profile."""
+    import json
+    import shutil
+    work = Path(work)
+    if sheet_to:
+        sheet(work / "sheet.png", rows, title)
+        shutil.copy2(work / "sheet.png", sheet_to)
+    (work / "report.json").write_text(json.dumps(report, indent=1))
+    if as_json:
+        print(json.dumps(report))
+    else:
+        for kind, e in report["results"].items():
+            for tag, rec in e["profiles"].items():
+                print(line(kind, tag, rec))
+    return report

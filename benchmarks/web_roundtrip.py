@@ -166,7 +166,7 @@ def main(argv=None):
     sys.path.insert(0, os.path.dirname(__file__))
     import numpy as np
     import common
-    from blender5_roundtrip import compare, make_constant, object_pixels, our_render, sheet
+    from blender5_roundtrip import compare, make_constant, object_pixels, our_render
     if not (THREE / "build" / "three.module.js").is_file():
         raise SystemExit(f"{THREE}: missing (scripts/setup_web.sh)")
     common.setup()
@@ -221,19 +221,11 @@ def main(argv=None):
                 imgs.append((f"three.js: {prof}", rgb))
         rows.append((kind, imgs))
         report["results"][kind] = entry
-    if a.shot:
-        sheet(work / "sheet.png", rows, f"exported .glb (with --light) in three.js r{info['three']} (headless "
-              "Chromium, software WebGL) beside mi-svbrdf render, light at the camera")
-        shutil.copy2(work / "sheet.png", a.shot)
-    (work / "report.json").write_text(json.dumps(report, indent=1))
-    if a.json:
-        print(json.dumps(report))
-    else:
-        for kind, e in report["results"].items():
-            for tag, rec in e["profiles"].items():
-                print(f"{kind:14s} {tag:24s} rel L1 {rec['rel_l1']:.3f} ratio "
-                      + "/".join(f"{x:.3f}" for x in rec["ratio_rgb"]) + f"  ({rec['materials']})")
-    return report
+    return common.finish_roundtrip(
+        work, report, rows, f"exported .glb (with --light) in three.js r{info['three']} (headless Chromium, "
+        "software WebGL) beside mi-svbrdf render, light at the camera", a.shot, a.json,
+        lambda kind, tag, rec: f"{kind:14s} {tag:24s} rel L1 {rec['rel_l1']:.3f} ratio "
+        + "/".join(f"{x:.3f}" for x in rec["ratio_rgb"]) + f"  ({rec['materials']})")
 
 
 if __name__ == "__main__":
