@@ -63,7 +63,8 @@ def fit_specular(cam, scene, gb, gt, lights, truth, intensity, materials, satura
     problem = build_problem(scene, cam, imgs, intensity, True, saturation=SaturationRule(mode=saturated))
     start = SVBRDFMaps.from_images(gb, kd, np.full_like(ks_img, 0.2), np.full_like(a_img, 0.5))
     cfg = RefineConfig(iterations=iters, optimize_lights=False, sharing=SharingConfig(materials=materials))
-    maps, _, _, rec = refine(problem, start, lights, cfg, progress=False)
+    r = refine(problem, start, lights, cfg, progress=False)
+    maps, rec = r.maps, r.record
     out = maps.to_images(gb)
     a = out["roughness"][..., 0] if out["roughness"].ndim == 3 else out["roughness"]
     return (metrics.map_rmse(a, a_img, gb.mask), metrics.map_rmse(out["specular"], ks_img, gb.mask),
@@ -231,7 +232,7 @@ def test07_result_has_confidence_and_the_new_metrics(tmp_path):
     rou_corr 1 against itself."""
     import dataclasses
     import json
-    from mi_svbrdf.cli.fit import run_fit
+    from mi_svbrdf.fit.run import run_fit
     from mi_svbrdf.evaluation.errors import gt_at_fit_resolution, result_errors
     from mi_svbrdf.fit.latent import LatentConfig
     from mi_svbrdf.fit.pipeline import FitConfig

@@ -568,8 +568,9 @@ def test17_two_concurrent_fits_of_two_scans_into_one_out(scan, scan_src, tmp_pat
 
 def _state_for(scan, out, iters=ITERS):
     """The checkpoint folder a ``fit SCAN --out OUT --iters ITERS`` run would make (its fingerprint)."""
-    from mi_svbrdf.cli.fit import build_fit_config, prepare_state
+    from mi_svbrdf.cli.fit import build_fit_config
     from mi_svbrdf.cli.main import build_parser
+    from mi_svbrdf.fit.run import prepare_state
     from mi_svbrdf.io.scan import load_scan
     a = build_parser().parse_args(["fit", str(scan), "--out", str(out), "--iters", iters])
     return prepare_state(load_scan(scan), out, build_fit_config(a))
@@ -760,7 +761,7 @@ def test24_fit_overwrite_never_removes_the_prior_it_reads(result_src, scan, tmp_
         assert prior.read_bytes() == before
 
 
-# ---------------------------------------------------------------------- every command keeps fit's promises (issue 23)
+# ---------------------------------------------------------------------- every command keeps fit's promises
 def test25_overwrite_replaces_only_images_the_same_command_wrote(result_src, scan, tmp_path):
     from mi_svbrdf.io.exr import check_image_output, image_command
     from mi_svbrdf.io.guard import OutputError
@@ -1018,3 +1019,52 @@ def test35_evaluate_locks_its_data_folder(tmp_path):
         p.kill()
         p.wait()
     assert not (tmp_path / "e").exists()
+
+
+def test36_resume_and_restart_together_are_refused(scan, tmp_path):
+    out = tmp_path / "r"
+    state = _state_for(scan, out)
+    (state / "ckpt_latent.npz").write_bytes(b"kept")
+    kept = tree(state)
+    for extra in ((), ("--check",)):
+        r = cli("fit", scan, "--out", out, "--iters", ITERS, "--quiet", "--resume", "--restart", *extra)
+        line = one_line(refused(r, "--resume", "--restart"))
+        assert "internal error" not in line
+    assert tree(state) == kept and not out.exists()          # neither continued nor discarded
+
+
+@pytest.mark.parametrize("case", ["ckpt_truncated", "ckpt_foreign", "variant"])
+def test37_check_refuses_a_bad_checkpoint_and_an_unknown_variant(scan, tmp_path, case):
+    out, extra = tmp_path / "r", ["--resume"]
+    if case == "variant":
+        extra, named = ["--variant", "no_such_variant"], "--variant"
+    else:
+        state = _state_for(scan, out)
+        ck = named = state / "ckpt_latent.npz"
+        if case == "ckpt_truncated":
+            ck.write_bytes(b"PK\x03\x04 truncated")
+        else:
+            np.savez(ck, weights=np.zeros(3))                   # somebody else's npz
+    before = tree(tmp_path)
+    check = one_line(refused(cli("fit", scan, "--out", out, "--iters", ITERS, "--check", *extra), named))
+    fit = one_line(refused(cli("fit", scan, "--out", out, "--iters", ITERS, "--quiet", "--threads", "1",
+                               *extra), named))
+    assert check == fit and "internal error" not in check   # the same check, the same refusal
+    assert tree(tmp_path) == before and not out.exists()
+
+
+def test38_check_reads_the_initializers_from_the_registry(scan_src):
+    from mi_svbrdf.fit.latent import LatentConfig
+    from mi_svbrdf.fit.pipeline import FitConfig, preflight
+    from mi_svbrdf.initializers import INITIALIZERS, register_initializer
+    from mi_svbrdf.io.scan import load_scan
+    s = load_scan(scan_src)
+    with pytest.raises(ValueError, match="--init 'mine': unknown initializer"):
+        preflight(s, FitConfig(init="mine", latent=LatentConfig(iterations=0)))
+    image = INITIALIZERS["image"]
+    register_initializer("mine", image.fn, image.config_class, description="a test's")
+    try:
+        inputs, _ = preflight(s, FitConfig(init="mine", latent=LatentConfig(iterations=0)))
+        assert len(inputs.frames) == s.num_frames
+    finally:
+        del INITIALIZERS["mine"]

@@ -18,7 +18,7 @@ from ..imaging import SaturationRule, area_downsample
 from ..io.scan import Scan, ScanError
 from ..keyframes import KeyframeConfig
 from ..render import Camera, SVBRDFMaps, load_geometry, trace_gbuffer
-from .common import Checkpoint, CheckpointError, StageRecord
+from .common import Checkpoint, CheckpointError, StageRecord, StageResult
 from .latent import LatentConfig
 from .lights import LightSearchConfig
 from .refine import ClassicConfig, RefineConfig
@@ -207,6 +207,15 @@ def resolve_init(scan: Scan, config: FitConfig) -> str:
     return ("geometry" if has_geo else "learned") if config.init == "auto" else config.init
 
 
+def check_init(name: str):
+    """The registered initializer ``name`` (:data:`mi_svbrdf.initializers.INITIALIZERS`); an
+    unknown name is refused."""
+    from ..initializers import INITIALIZERS
+    if name not in INITIALIZERS:
+        raise ValueError(f"--init {name!r}: unknown initializer; known: auto, {', '.join(sorted(INITIALIZERS))}")
+    return INITIALIZERS[name]
+
+
 def load_weights(scan: Scan, config: FitConfig, method: str = "latent") -> dict:
     """Load every network the fit will use, before its first stage (and in ``fit --check``):
     the prior (``config.prior``) when the latent stage runs, the learned initializer's weights
@@ -242,10 +251,9 @@ def preflight(scan: Scan, config: FitConfig, method: str = "latent"):
                         f"frames' {inputs.frames.shape[1:3]}")
     if scan.mesh is not None:
         scan.load_mesh()
-    if config.init not in ("auto", "geometry", "learned", "image"):
-        raise ValueError(f"--init {config.init!r}: unknown initializer (auto, geometry, learned, image)")
-    if config.init == "geometry" and scan.mesh is None and scan.depth is None:
-        raise ScanError(f"{scan.json_path}: --init geometry needs a 'mesh' or 'depth' in the scan")
+    name = resolve_init(scan, config)
+    if check_init(name).needs_geometry and scan.mesh is None and scan.depth is None:
+        raise ScanError(f"{scan.json_path}: --init {name} needs a 'mesh' or 'depth' in the scan")
     return inputs, load_weights(scan, config, method)
 
 
@@ -308,12 +316,9 @@ def initialise(inputs: FitInputs, config: FitConfig):
     from ..render.geometry import depth_to_mesh_arrays
     from ..initializers import INITIALIZERS, InitInputs
     scan, cam = inputs.scan, inputs.camera
-    name = config.init
+    name = resolve_init(scan, config)
     has_geo = scan.mesh is not None or scan.depth is not None
-    if name == "auto":
-        name = "geometry" if has_geo else "learned"
-    if name not in INITIALIZERS:
-        raise ValueError(f"--init {name!r}: unknown initializer; known: {sorted(INITIALIZERS)}")
+    check_init(name)
     ii = InitInputs(collocated=inputs.collocated, camera=cam, mask=inputs.mask,
                     intensity=scan.intensity, distance=config.distance,
                     saturated=config.saturation_rule.collocated_mask(inputs.collocated))
@@ -402,7 +407,7 @@ def _load_stage(state_dir, name):
             if "blend" in a:
                 import json
                 rec.blend, rec.sharing = a["blend"], json.loads(a["sharing"].tobytes().decode())
-        return maps, a["lights"], float(a["intensity"]), rec
+        return StageResult(maps, a["lights"], float(a["intensity"]), rec)
     except (KeyError, ValueError, TypeError, RuntimeError) as e:
         raise CheckpointError(f"{Path(state_dir) / f'stage_{name}.npz'}: not a mi_svbrdf checkpoint of this "
                               f"stage ({type(e).__name__}: {e}); pass --restart to start over") from None
@@ -456,7 +461,7 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
     else:
         st = _load_stage(state_dir, "lights")
         if st is not None:
-            lights0 = st[1]
+            lights0 = st.lights
         else:
             lights0 = search_lights(scene, inputs.camera, inputs.frames, init_maps, init.intensity,
                                     replace(cfg.lights, shadows=cfg.lights.shadows and shadows),
@@ -499,9 +504,9 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
             c = replace(settings, optimize_lights=opt_lights and settings.optimize_lights,
                         optimize_intensity=opt_I)
             st = run(c, ck(name))
-            _save_stage(state_dir, name, gb, *st)
-        maps, lights, intensity, rec = st
-        records.append(rec)
+            _save_stage(state_dir, name, gb, st.maps, st.lights, st.intensity, st.record)
+        maps, lights, intensity = st.maps, st.lights, st.intensity
+        records.append(st.record)
         seconds[name] = time.time() - t
 
     if method == "latent":
@@ -509,7 +514,7 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
             from .latent import latent_stage
 
             def run_latent(c, checkpoint):
-                return latent_stage(problem, weights["prior"], start_maps, lights, c, progress, checkpoint)[:4]
+                return latent_stage(problem, weights["prior"], start_maps, lights, c, progress, checkpoint)
             stage("latent", run_latent, cfg.latent)
         if cfg.refine.iterations > 0:
             stage("refine", lambda c, checkpoint: refine(problem, maps, lights, c, progress, checkpoint,

@@ -184,17 +184,17 @@ def search_specular(problem, maps, lights, intensity: float,
         for a in cfg.roughness:
             cand = SVBRDFMaps(maps.diffuse, mi.Color3f(np.full((3, P), ks, np.float32)),
                               mi.Float(np.full(P, a, np.float32)), maps.detail_normal, maps.base_normal)
-            out, out_lights, out_I, rec = refine(train, cand, lights, rc, progress=False, intensity=intensity)
-            scores.append((float(ks), float(a), _score(rec.losses, cfg.score_last)))
+            r = refine(train, cand, lights, rc, progress=False, intensity=intensity)
+            scores.append((float(ks), float(a), _score(r.record.losses, cfg.score_last)))
             if best is None or scores[-1][2] < best[0][2]:
-                best = (scores[-1], out, out_lights, out_I, float(ks))
+                best = (scores[-1], r.maps, r.lights, r.intensity, float(ks))
     if cfg.linear_starts:
         for a in cfg.roughness:
             cand = linear_albedo(train, maps, lights, intensity, a, cfg.linear_ridge)
-            out, out_lights, out_I, rec = refine(train, cand, lights, rc, progress=False, intensity=intensity)
-            scores.append(("linear", float(a), _score(rec.losses, cfg.score_last)))
+            r = refine(train, cand, lights, rc, progress=False, intensity=intensity)
+            scores.append(("linear", float(a), _score(r.record.losses, cfg.score_last)))
             if scores[-1][2] < best[0][2]:
-                best = (scores[-1], out, out_lights, out_I, float(np.mean(np.asarray(cand.specular))))
+                best = (scores[-1], r.maps, r.lights, r.intensity, float(np.mean(np.asarray(cand.specular))))
     (_, a, _), m, best_lights, best_I, ks = best
     flat = dr.zeros(mi.Vector3f, P)
     flat.z = 1.0
@@ -203,14 +203,15 @@ def search_specular(problem, maps, lights, intensity: float,
                                     dr.normalize(compose_normal(x.base_normal, x.detail_normal)))
     polish = replace(rc, iterations=cfg.polish)
     if cfg.polish > 0:                            # the best probe goes on alone, from where it ended
-        m, best_lights, best_I, _ = refine(train, composed(m), best_lights, polish, progress=False,
-                                           intensity=intensity)
+        r = refine(train, composed(m), best_lights, polish, progress=False, intensity=intensity)
+        m, best_lights, best_I = r.maps, r.lights, r.intensity
     decision = None
     if held is not None:
         # the plain start, polished the same way, against the search's pick, on frames neither saw
         plain, plain_lights, plain_I = maps, lights, intensity
         if cfg.polish > 0:
-            plain, plain_lights, plain_I, _ = refine(train, maps, lights, polish, progress=False, intensity=intensity)
+            r = refine(train, maps, lights, polish, progress=False, intensity=intensity)
+            plain, plain_lights, plain_I = r.maps, r.lights, r.intensity
         f_search = held_back_loss(problem, held, m, best_I, known_lights, lights)
         f_plain = held_back_loss(problem, held, plain, plain_I, known_lights, lights)
         gain, noise = paired_gain(f_search, f_plain)
@@ -364,9 +365,10 @@ def _metal_trials(problem, train, held, m, lights, rc, cfg: SpecularSearchConfig
 
     def run(start):
         """(training score, held-back losses per frame or None) of a short refinement."""
-        out, _, out_I, rec = refine(train, start, lights, trial_cfg, progress=False, intensity=intensity)
-        score = _score(rec.losses, cfg.score_last)
-        return score, None if held is None else held_back_loss(problem, held, out, out_I, known_lights, lights)
+        r = refine(train, start, lights, trial_cfg, progress=False, intensity=intensity)
+        score = _score(r.record.losses, cfg.score_last)
+        return score, None if held is None else held_back_loss(problem, held, r.maps, r.intensity, known_lights,
+                                                               lights)
 
     def better(trial, ref) -> tuple:
         """(kept, gain, noise): ``trial`` beats ``ref`` (held-back paired test, or training loss)."""
