@@ -1,7 +1,6 @@
 """``mi-svbrdf evaluate``: the synthetic benchmark (:mod:`mi_svbrdf.evaluation.table1`)."""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from ..evaluation.table1 import (EvalConfig, failed_markdown, init_rows, init_rows_markdown, run_evaluation,
@@ -94,14 +93,14 @@ def cmd_evaluate(sub):
             print(init_rows_markdown(rows))
             print(f"wrote {cfg.out}/init_rows.md, init_rows.json")
             if a.json:
-                print(json.dumps({"init_rows": rows}))
+                print(json_text({"init_rows": rows}, default=float))
             return
         with executor_from_args(a) as ex:
             res = run_evaluation(cfg, ex, variant=a.variant, threads=unit_threads(a))
         print(table_markdown(res["rows"]) + failed_markdown(res["failed"]))
         print(f"wrote {cfg.out}/table1.md, table1.json, fig6.png" + (", fig8.png" if res["fig8"] else ""))
         if a.json:
-            print(json.dumps({"rows": res["rows"], "failed": res["failed"]}))
+            print(json_text({"rows": res["rows"], "failed": res["failed"]}))
         return 1 if res["failed"] else 0
     p.set_defaults(func=run)
 
@@ -132,5 +131,5 @@ def _run_wild(a):
     print(wild_markdown(res))
     print(f"wrote {cfg.out}/wild.md, wild.json")
     if a.json:
-        print(json.dumps({"rows": res["rows"], "means": res["means"]}))
+        print(json_text({"rows": res["rows"], "means": res["means"]}))
     return 0

@@ -2,10 +2,10 @@
 benchmark objects, or the real-photo contact sheet (:mod:`mi_svbrdf.initializers.learned.evaluate`)."""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from ..initializers.learned.evaluate import evaluate, real_sheet
+from ..io.atomic import json_text
 from .common import set_variant
 
 
@@ -52,7 +52,7 @@ def main(argv=None) -> int:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         from ..io.atomic import write_json
         write_json(a.out, res)
-    print(json.dumps(res["mean"]))
+    print(json_text(res["mean"]))
     return 0
 
 

@@ -198,7 +198,7 @@ def _cmd_train_prior(sub):
         from pathlib import Path
         from mi_svbrdf.io import guard
         from mi_svbrdf.prior.autoencoder import V2_CONFIG, AEConfig
-        from mi_svbrdf.prior.train import TrainConfig, train_prior
+        from mi_svbrdf.prior.train import TrainConfig, check_train_paths, train_prior
         from mi_svbrdf.synth.materials import FAMILIES
         if a.out_kernel is not None and a.arch != "v2":
             raise ValueError("--out-kernel applies to --arch v2 (v1's output convolution is 3x3)")
@@ -215,9 +215,6 @@ def _cmd_train_prior(sub):
         check_weights_out(a.out, "train-prior", "mi_svbrdf.prior/1", overwrite=a.overwrite or a.resume)
         guard.check_output(a.log_dir, command="train-prior", into=True, recognise=guard.is_log_folder,
                            flag="--log-dir")
-        guard.make_dir(a.log_dir)
-        if not (Path(a.log_dir) / guard.MARKER).is_file():
-            guard.write_marker(a.log_dir, "train-prior")
         ae = AEConfig() if a.arch == "v1" else AEConfig(**{**V2_CONFIG, "out_kernel": a.out_kernel or 1,
                                                             "widths": (a.half_width,) + V2_CONFIG["widths"][1:]})
         fams = ()
@@ -232,6 +229,10 @@ def _cmd_train_prior(sub):
                           generator=a.generator, exclude_components=tuple(a.exclude_component),
                           ae=ae, w_normal=a.normal_weight, w_specular=a.specular_weight,
                           resume=a.resume, threads=a.threads, progress=not a.no_progress)
+        check_train_paths(cfg)                 # before the marker: a refusal writes nothing
+        guard.make_dir(a.log_dir)
+        if not (Path(a.log_dir) / guard.MARKER).is_file():
+            guard.write_marker(a.log_dir, "train-prior")
         s = train_prior(cfg)
         v = s["final_val"]
         print(f"trained {s['steps']} steps in {s['train_seconds'] / 60:.1f} min; wrote {s['out']}; "

@@ -41,7 +41,8 @@ def add_train_init(sub):
     def run(a):
         from pathlib import Path
         from mi_svbrdf.initializers.learned.model import DEFAULT_WEIGHTS
-        from mi_svbrdf.initializers.learned.train import InitTrainConfig, ensure_cache, train_init
+        from mi_svbrdf.initializers.learned.train import (InitTrainConfig, check_train_paths, ensure_cache,
+                                                           train_init)
         from mi_svbrdf.io import guard
         from .common import check_weights_out
         check_weights_out(a.out or str(DEFAULT_WEIGHTS), "train-init", "mi_svbrdf.init_net/1",
@@ -50,15 +51,16 @@ def add_train_init(sub):
                            flag="--cache")
         guard.check_output(a.log_dir, command="train-init", into=True, recognise=guard.is_log_folder,
                            flag="--log-dir")
+        cfg = InitTrainConfig(minutes=a.minutes, seed=a.seed, samples=a.samples, cache=a.cache,
+                              out=a.out or str(DEFAULT_WEIGHTS), log_dir=a.log_dir,
+                              threads=a.threads, progress=not a.no_progress)
+        check_train_paths(cfg, generate=not a.no_generate)     # a refusal writes nothing
         guard.make_dir(a.log_dir)
         if not (Path(a.log_dir) / guard.MARKER).is_file():
             guard.write_marker(a.log_dir, "train-init")
         guard.make_dir(a.cache)
         if not (Path(a.cache) / guard.MARKER).is_file():
             guard.write_marker(a.cache, "train-init")
-        cfg = InitTrainConfig(minutes=a.minutes, seed=a.seed, samples=a.samples, cache=a.cache,
-                              out=a.out or str(DEFAULT_WEIGHTS), log_dir=a.log_dir,
-                              threads=a.threads, progress=not a.no_progress)
         if not a.no_generate:
             from .common import set_variant
             set_variant(a.variant)

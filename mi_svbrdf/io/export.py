@@ -67,6 +67,7 @@ from pathlib import Path
 import numpy as np
 
 from . import guard
+from .atomic import json_text
 from .exr import atomic_write, linear_to_srgb, swap_in_dir
 from .tangents import (barycentric_2d, interpolated_frame, vertex_normals, vertex_tangents,
                        world_to_tangent)
@@ -179,16 +180,15 @@ class ExportMaps:
 def _load(result_dir):
     from ..render.camera import Camera
     from ..render.geometry import GeometryError, mesh_arrays
-    from .exr import ImageError
     from .result import load_result
     result_dir = Path(result_dir)
     if not result_dir.is_dir():
         raise FileNotFoundError(f"{result_dir}: result folder not found")
     try:
-        res = load_result(result_dir)
-    except ImageError as e:
+        res = load_result(result_dir)       # maps (ImageError) and lights.json (ValueError)
+    except ValueError as e:
         raise ExportError(str(e)) from None
-    check_finite_maps(result_dir, res)
+    check_finite_maps(result_dir, res, res["mask"])
     cam = res["summary"].get("camera")
     if not cam:
         raise ExportError(f"{result_dir / 'summary.json'}: no 'camera' entry (not a fit result?)")
@@ -204,19 +204,13 @@ def _load(result_dir):
     return res, camera, v.astype(np.float64), f.astype(np.int64)
 
 
-def check_finite_maps(result_dir, maps: dict):
-    """Refuse (:class:`ExportError`) a result whose maps hold NaN or Inf, naming the first such
-    map and its count of bad texels: an export never turns them into black or white texels."""
-    from .result import MAP_FILES
-    for k in MAP_FILES:
-        if k not in maps:
-            continue
-        a = np.asarray(maps[k])
-        bad = ~np.isfinite(a)
-        if bad.any():
-            n = int(bad.reshape(a.shape[0], a.shape[1], -1).any(-1).sum())
-            raise ExportError(f"{Path(result_dir) / (k + '.exr')}: {n} texels are NaN or Inf; refusing to "
-                              "export them (refit the scan: fit --overwrite)")
+def check_finite_maps(result_dir, maps: dict, mask=None):
+    """Refuse (:class:`ExportError`) a result whose maps hold NaN or Inf, a negative albedo or
+    roughness, or a zero roughness on an object texel of ``mask``
+    (:func:`mi_svbrdf.io.result.map_value_problem`), naming the first such map and its count of
+    bad texels: an export never turns them into black or white texels."""
+    from .result import check_map_values
+    check_map_values(result_dir, maps, mask, doing="export", error=ExportError)
 
 
 def _trace(vertices, faces, origin, directions):
@@ -368,8 +362,20 @@ def _pad(img: np.ndarray, mask: np.ndarray, steps: int) -> np.ndarray:
     return out if img.ndim == 3 else out[..., 0]
 
 
+def _finite(x) -> np.ndarray:
+    """``x`` as an array; :class:`ExportError` when a value computed from the maps is NaN or
+    Inf (a cast to an integer texture would silently make it 0)."""
+    x = np.asarray(x)
+    bad = ~np.isfinite(x)
+    if bad.any():
+        n = int(bad.reshape(bad.shape[0], -1).any(-1).sum()) if x.ndim > 1 else int(bad.sum())
+        raise ExportError(f"{n} texels of a texture computed from the maps are NaN or Inf; nothing "
+                          "was written")
+    return x
+
+
 def _u8(x) -> np.ndarray:
-    return np.round(np.clip(x, 0.0, 1.0) * 255.0).astype(np.uint8)
+    return np.round(np.clip(_finite(x), 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
 def core_encoding(kd: np.ndarray, ks: np.ndarray, f0: float = CORE_DIELECTRIC_F0,
@@ -446,7 +452,7 @@ def texture_images(em: ExportMaps, config: ExportConfig | None = None) -> dict:
         "specular_color": _u8(linear_to_srgb(ks)),
         "normal": _u8(nts * 0.5 + 0.5),
         "roughness": _u8(rough),
-        "alpha": np.round(np.clip(alpha, 0, 1) * 65535.0).astype(np.uint16),
+        "alpha": np.round(np.clip(_finite(alpha), 0, 1) * 65535.0).astype(np.uint16),
         "mask": a8,
     }
     if cfg.profile == "core":
@@ -766,7 +772,7 @@ def export_textures(result_dir, out, config: ExportConfig | None = None,
                                 "specularColorFactor": 1.0 / f0_of_ior(cfg.ior), "specularFactor": 1.0},
             "counts": {"vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces)), **em.extras},
         }
-        (tmp / "material.json").write_text(json.dumps(meta, indent=1))
+        (tmp / "material.json").write_text(json_text(meta, indent=1))
         _publish(tmp, out, result_dir, "textures")
     finally:
         if tmp.exists():
@@ -799,9 +805,9 @@ def export_mitsuba(result_dir, out, overwrite: bool = False) -> dict:
     from .exr import ImageError, read_exr, read_mask
     from .result import MAP_FILES, read_lights
     try:
+        mask = read_mask(result_dir / "mask.png")
         check_finite_maps(result_dir, {k: read_exr(result_dir / f"{k}.exr") for k in MAP_FILES
-                                       if f"{k}.exr" in MITSUBA_FILES})
-        read_mask(result_dir / "mask.png")
+                                       if f"{k}.exr" in MITSUBA_FILES}, mask)
     except ImageError as e:
         raise ExportError(str(e)) from None
     try:
@@ -825,21 +831,15 @@ def check_mitsuba_files(result_dir, lights: dict):
     its content) has no finite positive intensity or malformed positions, whose ``object.ply``
     is not a readable triangle mesh, or whose ``scene.xml`` / ``lights.xml`` is not a Mitsuba
     XML: an export copies nothing broken."""
-    import math
     import xml.etree.ElementTree as ET
     from ..render.geometry import GeometryError, mesh_arrays
+    from .result import check_lights
     d = Path(result_dir)
     lj = d / "lights.json"
-    inten = lights.get("intensity")
-    if isinstance(inten, bool) or not isinstance(inten, (int, float)) or not (math.isfinite(inten) and inten > 0):
-        raise ExportError(f"{lj}: 'intensity' must be a finite positive number, got {inten!r}")
-    pos = lights.get("positions")
     try:
-        p = np.asarray(pos, dtype=np.float64)
-    except (TypeError, ValueError):
-        p = np.zeros((0,))
-    if p.ndim != 2 or p.shape[1:] != (3,) or not np.isfinite(p).all():
-        raise ExportError(f"{lj}: 'positions' must be a list of finite [x, y, z] positions")
+        check_lights(lj, {"positions": None, **lights}, need_intensity=True)
+    except ValueError as e:
+        raise ExportError(str(e)) from None
     try:
         mesh_arrays(d / "object.ply")
     except GeometryError as e:

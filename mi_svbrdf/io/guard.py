@@ -255,6 +255,22 @@ def check_not_inside_output(out, command: str = "", flag: str = "--out") -> Path
     return Path(out)
 
 
+def check_apart(out, folder, names=(), flag: str = "--out", folder_flag: str = "--log-dir",
+                command: str = "") -> Path:
+    """Refuse an output file ``out`` that is the folder ``folder`` the same command writes into,
+    or one of the files ``names`` it writes there (compared as resolved real paths): one would
+    overwrite the other. Call it before anything is written."""
+    real, d = _real(out), _real(folder)
+    what = f"'{command}'" if command else "the command"
+    if real == d:
+        raise OutputError(f"{flag} {out}: is the {folder_flag} folder too; name another file")
+    for n in (*names, MARKER):
+        if real == _real(Path(folder) / n):
+            raise OutputError(f"{flag} {out}: is {Path(folder) / n}, a file {what} writes in "
+                              f"{folder_flag}; name another file")
+    return Path(out)
+
+
 # ---------------------------------------------------------------------- the check
 def check_output_file(out, inputs=(), flag: str = "--out", suffixes=None, overwrite: bool = False,
                       mine=None, command: str = "") -> Path:

@@ -324,8 +324,31 @@ def read_json_file(path) -> dict:
 
 
 def read_lights(folder) -> dict:
-    """The ``lights.json`` of a result folder (:func:`read_json_file`: errors name the file)."""
-    return read_json_file(Path(folder) / "lights.json")
+    """The ``lights.json`` of a result folder (:func:`read_json_file`: errors name the file),
+    checked by :func:`check_lights`."""
+    path = Path(folder) / "lights.json"
+    return check_lights(path, read_json_file(path))
+
+
+def check_lights(path, lights: dict, need_intensity: bool = False) -> dict:
+    """Refuse (``ValueError`` naming ``path``) the content ``lights`` of a ``lights.json`` whose
+    ``intensity`` is not a finite positive number (a zero or negative one renders black) or
+    whose ``positions`` are not a list of finite ``[x, y, z]``; a missing entry is refused only
+    for ``intensity`` with ``need_intensity``. Returns ``lights``."""
+    import math
+    if "intensity" in lights or need_intensity:
+        v = lights.get("intensity")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+            raise ValueError(f"{path}: 'intensity' must be a finite positive number, got {v!r} "
+                             "(refit the scan: fit --overwrite)")
+    if "positions" in lights:
+        try:
+            p = np.asarray(lights["positions"], dtype=np.float64)
+        except (TypeError, ValueError):
+            p = np.zeros((0,))
+        if p.ndim != 2 or p.shape[1:] != (3,) or not np.isfinite(p).all():
+            raise ValueError(f"{path}: 'positions' must be a list of finite [x, y, z] positions")
+    return lights
 
 
 def check_envmap(path):
@@ -345,22 +368,59 @@ def check_envmap(path):
             raise ValueError(f"--envmap {p}: not a readable image")
 
 
+#: Maps whose texels are never negative (albedos and the GGX roughness alpha).
+NON_NEGATIVE_MAPS = ("diffuse", "specular", "roughness")
+
+
+def map_value_problem(maps: dict, mask=None) -> tuple | None:
+    """The first map of ``maps`` (``{name: (H, W, C) array}``, :data:`MAP_FILES` order) whose
+    values no renderer or exporter can use, as ``(name, texels, what)``, or None: NaN or Inf
+    anywhere, a negative albedo or roughness anywhere, a zero roughness on an object texel of
+    ``mask`` (``(H, W)`` bool; a fit writes zeros outside the object). A texel counts once,
+    whichever of its channels is bad."""
+    def count(bad):
+        return int(bad.reshape(bad.shape[0], bad.shape[1], -1).any(-1).sum())
+    for k in MAP_FILES:
+        if k not in maps:
+            continue
+        a = np.asarray(maps[k])
+        finite = np.isfinite(a)
+        if not finite.all():
+            return k, count(~finite), "NaN or Inf"
+        if k in NON_NEGATIVE_MAPS and (a < 0).any():
+            return k, count(a < 0), f"negative (down to {float(a.min()):.3g})"
+        if k == "roughness" and mask is not None:
+            m = np.asarray(mask, bool)
+            if m.shape == a.shape[:2]:
+                zero = (a <= 0) & m.reshape(m.shape + (1,) * (a.ndim - 2))
+                if zero.any():
+                    return k, count(zero), "object texels with a zero roughness"
+    return None
+
+
+def check_map_values(result_dir, maps: dict, mask=None, doing: str = "render", error=ValueError):
+    """Raise ``error`` naming the map file and its count of bad texels when
+    :func:`map_value_problem` finds one: NaN, a negative roughness or albedo never turns into
+    black or white texels (``doing``: what is refused, for the message)."""
+    bad = map_value_problem(maps, mask)
+    if bad is not None:
+        k, n, what = bad
+        what = f"{n} {what}" if what.startswith("object") else f"{n} texels are {what}"
+        raise error(f"{Path(result_dir) / (k + '.exr')}: {what}; refusing to {doing} them "
+                    "(refit the scan: fit --overwrite)")
+
+
 def check_result_files(result_dir):
     """Refuse a result folder with a missing or unreadable map, mesh or lights.json (naming it)."""
-    from .exr import read_exr
+    from .exr import read_exr, read_mask
     d = Path(result_dir)
-    for k in MAP_FILES:
-        m = read_exr(d / f"{k}.exr")                   # ImageError names the file
-        if not np.isfinite(m).all():
-            n = int((~np.isfinite(m)).any(-1).sum())
-            raise ValueError(f"{d / (k + '.exr')}: {n} texels are NaN or Inf; cannot render them "
-                             "(refit the scan: fit --overwrite)")
+    maps = {k: read_exr(d / f"{k}.exr") for k in MAP_FILES}      # ImageError names the file
+    mask = read_mask(d / "mask.png") if (d / "mask.png").is_file() else None
+    check_map_values(d, maps, mask, doing="render")
     lj = d / "lights.json"
-    try:
-        v = json.loads(lj.read_text())["intensity"]
-        float(v)
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise ValueError(f"{lj}: missing or malformed ({type(e).__name__}: {e})") from None
+    if not lj.is_file():
+        raise FileNotFoundError(f"{lj}: file not found (not a complete fit result)")
+    check_lights(lj, read_json_file(lj), need_intensity=True)
     if not (d / "object.ply").is_file():
         raise FileNotFoundError(f"{d / 'object.ply'}: file not found (not a complete fit result)")
 

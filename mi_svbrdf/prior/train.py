@@ -344,8 +344,27 @@ def train_prior(cfg: TrainConfig) -> dict:
 RESUMABLE_CHANGES = ("minutes", "steps", "resume", "progress", "threads", "checkpoint_every_s", "val_every_s")
 
 
+#: The files a run writes in ``log_dir``.
+LOG_FILES = ("train_state.pt", "loss_curve.png", "heldout_sheet.png", "history.json")
+
+
 def _state_path(cfg: TrainConfig) -> Path:
     return Path(cfg.log_dir) / "train_state.pt"
+
+
+def check_train_paths(cfg: TrainConfig):
+    """Refuse, before anything is written, an ``out`` that is ``log_dir`` or a file the run
+    writes there (:data:`LOG_FILES`: the weights would be lost), ``resume`` without a training
+    state in ``log_dir``, and a state there without ``resume``."""
+    from mi_svbrdf.io.guard import check_apart
+    check_apart(cfg.out, cfg.log_dir, LOG_FILES, command="train-prior")
+    state_path = _state_path(cfg)
+    if cfg.resume and not state_path.is_file():
+        raise FileNotFoundError(f"resume: no training state at {state_path} (train without --resume "
+                                f"first, with the same --log-dir)")
+    if not cfg.resume and state_path.is_file():
+        raise FileExistsError(f"{state_path} exists: pass --resume to continue that run, or choose "
+                              f"another --log-dir (nothing was overwritten)")
 
 
 def _check_resume(cfg_dict: dict, saved: dict, path: Path):
@@ -374,12 +393,10 @@ def _train_prior(cfg: TrainConfig) -> dict:
                 raise ValueError(f"TrainConfig.exclude_components: unknown component {c!r} "
                                  f"(have: {', '.join(COMPONENTS)})")
     cfg_dict = json.loads(json.dumps(asdict(cfg), default=list))
+    check_train_paths(cfg)
     state_path = _state_path(cfg)
     saved = None
     if cfg.resume:
-        if not state_path.is_file():
-            raise FileNotFoundError(f"resume: no training state at {state_path} (train without --resume "
-                                    f"first, with the same --log-dir)")
         try:
             import warnings
             with warnings.catch_warnings():     # a foreign file: our one line, not torch's warnings
@@ -391,9 +408,6 @@ def _train_prior(cfg: TrainConfig) -> dict:
             raise ValueError(f"{state_path}: not a readable mi_svbrdf training state ({type(e).__name__}); "
                              "delete it to train from the start, or name another --log-dir") from None
         _check_resume(cfg_dict, saved["config"], state_path)
-    elif state_path.is_file():
-        raise FileExistsError(f"{state_path} exists: pass --resume to continue that run, or choose "
-                              f"another --log-dir (nothing was overwritten)")
     log_dir.mkdir(parents=True, exist_ok=True)
 
     torch.manual_seed(cfg.seed)

@@ -165,13 +165,20 @@ def write_shard(cache_dir, pool_seed: int, shard: int, shard_size: int = 50,
     return atomic_write(out, lambda tmp: np.savez(tmp, **arrays))
 
 
-def load_pool(cache_dir, pool_seed: int, max_samples: int | None = None) -> dict:
-    """All cached shards of a pool, concatenated (``image`` rescaled to linear at intensity 1)."""
+def pool_files(cache_dir, pool_seed: int, check: bool = False) -> list:
+    """The cached shard files of a pool, sorted; with ``check``, ``FileNotFoundError`` naming
+    the folder when there are none."""
     files = sorted(Path(cache_dir).glob(f"pool{pool_seed}_*.npz"))
     files = [f for f in files if not f.name.endswith(".tmp.npz")]
-    if not files:
+    if check and not files:
         raise FileNotFoundError(f"{cache_dir}: no cached samples of pool {pool_seed} "
                                 f"(run `python -m mi_svbrdf.cli.init_cache` or `mi-svbrdf train-init`)")
+    return files
+
+
+def load_pool(cache_dir, pool_seed: int, max_samples: int | None = None) -> dict:
+    """All cached shards of a pool, concatenated (``image`` rescaled to linear at intensity 1)."""
+    files = pool_files(cache_dir, pool_seed, check=True)
     parts = [dict(np.load(f)) for f in files]
     out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     if max_samples is not None:

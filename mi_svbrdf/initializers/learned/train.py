@@ -18,7 +18,6 @@ loss curve and a sheet of held-out inputs against predictions are written to ``l
 """
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -28,10 +27,10 @@ import numpy as np
 import torch
 
 from mi_svbrdf.initializers.learned.data import (TRAIN_POOL_SEED, VAL_POOL_SEED, AugmentConfig, SampleConfig,
-                                 expose, load_pool, write_shard)
+                                 expose, load_pool, pool_files, write_shard)
 from mi_svbrdf.initializers.learned.model import (DEFAULT_WEIGHTS, InitNet, InitNetConfig, normalise_image,
                                   ray_slopes, save_weights)
-from mi_svbrdf.io.atomic import atomic_write
+from mi_svbrdf.io.atomic import atomic_write, json_text
 from mi_svbrdf.training import LRSchedule
 
 
@@ -279,6 +278,22 @@ def ensure_cache(cfg: InitTrainConfig, progress: bool = True):
         write_shard(cfg.cache, seed, s, size, sc)
 
 
+#: The files a run writes in ``log_dir``.
+LOG_FILES = ("history.json", "loss.png", "sheet.png", "summary.json")
+
+
+def check_train_paths(cfg: InitTrainConfig, generate: bool = True):
+    """Refuse, before anything is written, an ``out`` that is ``log_dir``, ``cache`` or a file
+    the run writes in ``log_dir`` (:data:`LOG_FILES`), and without ``generate`` (train on the
+    cache as it is) a cache without the shards of the training or the validation pool."""
+    from mi_svbrdf.io.guard import check_apart
+    check_apart(cfg.out, cfg.log_dir, LOG_FILES, command="train-init")
+    check_apart(cfg.out, cfg.cache, folder_flag="--cache", command="train-init")
+    if not generate:
+        for seed in (TRAIN_POOL_SEED, VAL_POOL_SEED):
+            pool_files(cfg.cache, seed, check=True)
+
+
 def train_init(cfg: InitTrainConfig) -> dict:
     """Train the network on the cached pool; returns a summary (also in ``history.json``).
 
@@ -321,7 +336,7 @@ def _train_init(cfg: InitTrainConfig) -> dict:
                  "pool_seed": TRAIN_POOL_SEED, "val": v, "config": _jsonable(asdict(cfg)),
                  "final": final}
         save_weights(model, cfg.out, extra)
-        (log_dir / "history.json").write_text(json.dumps(_jsonable(hist)) + "\n")
+        (log_dir / "history.json").write_text(json_text(_jsonable(hist)) + "\n")
         loss_curve(hist, log_dir / "loss.png")
         model.train()
         return v
@@ -362,7 +377,7 @@ def _train_init(cfg: InitTrainConfig) -> dict:
     prediction_sheet(model, val, log_dir / "sheet.png")
     summary = {"steps": step, "train_seconds": time.time() - t0, "samples": n, "out": cfg.out,
                "final_val": v}
-    (log_dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2) + "\n")
+    (log_dir / "summary.json").write_text(json_text(_jsonable(summary), indent=2) + "\n")
     return summary
 
 
