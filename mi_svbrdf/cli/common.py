@@ -34,6 +34,58 @@ def set_variant(name: str = "llvm_ad_rgb"):
     return mi
 
 
+# ------------------------------------------------------------------------------ the parser
+class Parser(argparse.ArgumentParser):
+    """``argparse.ArgumentParser`` (its sub-command parsers too) whose message for a value that
+    starts with ``-`` says what is wrong with it: argparse reads ``--iters -5,10`` or ``--light
+    -1,0,2`` as a flag followed by an option and says only "expected one argument". The flag's
+    own check of the value is reported when it refuses it, otherwise the ``--flag=VALUE``
+    spelling that passes it."""
+
+    def __init__(self, *args, **kwargs):
+        self.flag_actions = {}                 # before argparse adds --help
+        self.given_args = []
+        super().__init__(*args, **kwargs)
+
+    def add_argument(self, *args, **kwargs):
+        action = super().add_argument(*args, **kwargs)
+        for flag in action.option_strings:
+            self.flag_actions[flag] = action
+        return action
+
+    def parse_known_args(self, args=None, namespace=None):
+        import sys
+        self.given_args = [str(x) for x in (sys.argv[1:] if args is None else args)]
+        return super().parse_known_args(args, namespace)
+
+    def error(self, message):
+        super().error(self.explain(message))
+
+    def explain(self, message: str) -> str:
+        """``message``, or for "argument --F: expected one argument" followed on the command line
+        by a value that starts with ``-``, what is wrong with that value."""
+        import re
+        m = re.fullmatch(r"argument (\S+): expected one argument", message)
+        if not m:
+            return message
+        flags = m.group(1).split("/")
+        args = self.given_args
+        i = next((j for j, x in enumerate(args) if x in flags), None)
+        if i is None or i + 1 >= len(args) or not re.match(r"-\.?\d", args[i + 1]):
+            return message
+        flag, value = args[i], args[i + 1]
+        action = self.flag_actions.get(flag)
+        check = getattr(action, "type", None)
+        if callable(check):
+            try:
+                check(value)
+            except (argparse.ArgumentTypeError, TypeError, ValueError) as e:
+                why = str(e)
+                return f"argument {flag}: {why}" + ("" if value in why else f", got {value}")
+        return (f"argument {flag}: {value} starts with '-', so it reads as an option: write "
+                f"{flag}={value}")
+
+
 # ------------------------------------------------------------------------------ numeric flags
 def _number(kind, lo=None, hi=None, lo_open=False, name=None):
     """An argparse ``type`` for a finite ``kind`` (int or float) in [lo, hi] (or (lo, hi] with

@@ -11,7 +11,7 @@ import argparse
 import os
 import sys
 
-from .common import (MAX_THREADS, check_image_out, describe_range,  # noqa: F401  (re-exported)
+from .common import (MAX_THREADS, Parser, check_image_out, describe_range,  # noqa: F401  (re-exported)
                      number_arg, param_type, set_variant, threads_arg, vec3_type)
 
 
@@ -387,7 +387,7 @@ EPILOG = """exit codes: 0 done, 2 bad input (one line naming the file or flag), 
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mi-svbrdf", description=__doc__.splitlines()[0], epilog=EPILOG)
+    parser = Parser(prog="mi-svbrdf", description=__doc__.splitlines()[0], epilog=EPILOG)
     parser.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     sub = parser.add_subparsers(dest="command", required=True)
     for add in COMMANDS:

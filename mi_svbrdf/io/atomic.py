@@ -50,6 +50,10 @@ def swap_in_dir(tmp, out) -> Path:
     are copied into the new one (:func:`keep_user_files`), and the new folder's marker lists the
     files the command wrote."""
     tmp, out = Path(tmp), Path(out)
+    if out.is_symlink():                # made while the command ran: the guard refuses one up front
+        from .guard import OutputError
+        raise OutputError(f"{out}: is a symbolic link; name the folder itself (a link is never "
+                          "replaced by a folder)")
     honour_umask(tmp, folder=True)
     keep_user_files(out, tmp)
     if out.exists():

@@ -11,6 +11,8 @@ a PNG ``tEXt`` chunk), so that :func:`is_tool_image` tells an image this tool wr
 """
 from __future__ import annotations
 
+import contextlib
+import os
 import struct
 import zlib
 from pathlib import Path
@@ -25,6 +27,53 @@ class ImageError(ValueError):
     """A missing, unreadable or malformed image; the message names the file."""
 
 
+def _flush_all():
+    import sys
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (AttributeError, OSError, ValueError):
+            pass
+    try:
+        import ctypes
+        ctypes.CDLL(None).fflush(None)        # C stdio buffers (C++ iostreams write through them)
+    except (OSError, AttributeError):
+        pass
+
+
+@contextlib.contextmanager
+def quiet_native_output():
+    """Catch what C and C++ libraries (OpenEXR, FFmpeg) print on the process's stdout and stderr
+    (file descriptors 1 and 2) during the block: dropped when the block raises, since the
+    caller's one-line error says what went wrong; written to stderr when it succeeds, so that
+    nothing is lost."""
+    import tempfile
+    _flush_all()
+    try:
+        saved = (os.dup(1), os.dup(2))
+    except OSError:                           # no stdout or stderr to silence
+        yield
+        return
+    ok = False
+    with tempfile.TemporaryFile() as cap:
+        os.dup2(cap.fileno(), 1)
+        os.dup2(cap.fileno(), 2)
+        try:
+            yield
+            ok = True
+        finally:
+            _flush_all()
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            os.close(saved[0])
+            os.close(saved[1])
+            if ok:
+                cap.seek(0)
+                text = cap.read()
+                if text:
+                    os.write(2, text)
+
+
 def read_exr(path, channels: int | None = 3) -> np.ndarray:
     """Read an EXR as float32 ``(H, W, C)``. ``channels=3`` replicates a 1-channel image."""
     import OpenEXR
@@ -32,7 +81,7 @@ def read_exr(path, channels: int | None = 3) -> np.ndarray:
     if not path.is_file():
         raise ImageError(f"{path}: file not found")
     try:
-        with OpenEXR.File(str(path)) as f:
+        with quiet_native_output(), OpenEXR.File(str(path)) as f:
             chans = f.channels()
             if "RGB" in chans:
                 arr = np.asarray(chans["RGB"].pixels, dtype=np.float32)
@@ -198,7 +247,7 @@ def image_mark(path) -> str | None:
     if p.suffix.lower() == ".exr":
         try:
             import OpenEXR
-            with OpenEXR.File(str(p), header_only=True) as f:
+            with quiet_native_output(), OpenEXR.File(str(p), header_only=True) as f:
                 v = f.header().get(IMAGE_KEY)
         except Exception:  # noqa: BLE001 - any unreadable file is not ours
             return None

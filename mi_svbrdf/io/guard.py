@@ -17,7 +17,9 @@ The rules (README, "Bad input"):
 
 * the output may never be, contain, or sit inside an input (resolved real paths: symlinks and
   ``..`` count);
-* a plain file at the output is refused;
+* a plain file at the output is refused, and so is a symbolic link at an output that is
+  replaced whole (a folder swapped in, a single file): the link would be replaced and its
+  target left as it was; a folder the command adds to (``into=True``) is written through a link;
 * an existing folder is replaced (``overwrite=True``) only when it holds this tool's
   :data:`MARKER`; any other folder is refused, whatever the flags;
 * ``into=True`` is for commands that add to a folder of their own (``generate`` adds objects to
@@ -296,9 +298,12 @@ def check_output_file(out, inputs=(), flag: str = "--out", suffixes=None, overwr
             raise OutputError(f"{flag} {out}: {how} the input {inp}; name another file (an input is never "
                               "replaced)")
     check_not_inside_output(out, command, flag)
-    if mine is not None:
-        if out.is_symlink() and not out.exists():
+    if out.is_symlink():
+        if not out.exists():
             raise OutputError(f"{flag} {out}: is a broken symbolic link; remove it or name another file")
+        raise OutputError(f"{flag} {out}: is a symbolic link (to {os.readlink(out)}); name the file "
+                          "itself (a link is never replaced by a file)")
+    if mine is not None:
         if out.exists():
             if not mine(out):
                 raise OutputError(f"{flag} {out}: exists and was not written by mi-svbrdf; it is never "
@@ -389,6 +394,9 @@ def check_output(out, inputs=(), overwrite: bool = False, resume: bool = False,
                               "else (the input is never replaced)")
     if out.is_symlink() and not out.exists():
         raise OutputError(f"{flag} {raw}: is a broken symbolic link; remove it or name another folder")
+    if out.is_symlink() and not into:
+        raise OutputError(f"{flag} {raw}: is a symbolic link (to {os.readlink(out)}); name the folder "
+                          "itself (a link is never replaced by a folder)")
     check_not_inside_output(out, command, flag)
     check_name_length(out, flag)
     if out.exists():

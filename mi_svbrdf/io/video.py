@@ -30,7 +30,7 @@ from typing import Iterable, Iterator, Sequence
 import numpy as np
 
 from ..imaging import SaturationRule, linear_to_srgb, luminance, srgb_to_linear
-from .exr import ImageError, read_image
+from .exr import ImageError, quiet_native_output, read_image
 
 VIDEO_EXTENSIONS = (".mp4", ".mov", ".m4v", ".avi", ".mkv", ".webm")
 """File suffixes treated as videos (case-insensitive)."""
@@ -53,10 +53,11 @@ def _open_capture(path):
     path = Path(path)
     if not path.is_file():
         raise VideoError(f"{path}: video file not found")
-    cap = cv2.VideoCapture(str(path))
-    if not cap.isOpened():
-        cap.release()
-        raise VideoError(f"{path}: not a readable video (OpenCV could not open it)")
+    with quiet_native_output():               # FFmpeg's "moov atom not found": our line says it
+        cap = cv2.VideoCapture(str(path))
+        if not cap.isOpened():
+            cap.release()
+            raise VideoError(f"{path}: not a readable video (OpenCV could not open it)")
     return cap
 
 
