@@ -1068,3 +1068,202 @@ def test38_check_reads_the_initializers_from_the_registry(scan_src):
         assert len(inputs.frames) == s.num_frames
     finally:
         del INITIALIZERS["mine"]
+
+
+def _set_intensity(res, value):
+    d = json.loads((res / "lights.json").read_text())
+    d["intensity"] = value
+    (res / "lights.json").write_text(json.dumps(d))
+
+
+@pytest.mark.parametrize("value", [-3, 0, "NaN"])
+def test39_a_non_positive_intensity_in_lights_json_is_refused_by_render_and_export(result_src, tmp_path, value):
+    res = tmp_path / "r"
+    shutil.copytree(result_src, res)
+    if value == "NaN":
+        text = (res / "lights.json").read_text()
+        d = json.loads(text)
+        (res / "lights.json").write_text(text.replace(json.dumps(d["intensity"]), "NaN"))
+        assert "NaN" in (res / "lights.json").read_text()
+    else:
+        _set_intensity(res, value)
+    before = tree(res)
+    line = one_line(refused(cli("render", res, "--light", "0,0,2", "--spp", "1", "--out", tmp_path / "a.png"),
+                            str(res / "lights.json")))
+    assert "internal error" not in line
+    if value != "NaN":
+        assert "'intensity' must be a finite positive number" in line
+        for fmt, out in (("textures", tmp_path / "tex"), ("glb", tmp_path / "a.glb"), ("mitsuba", tmp_path / "mi")):
+            r = cli("export", res, "--format", fmt, "--out", out)
+            assert "'intensity' must be" in one_line(refused(r, str(res / "lights.json"))), fmt
+            assert not out.exists()
+    assert tree(res) == before and not (tmp_path / "a.png").exists()
+
+
+def _object_texels(res, n):
+    """``n`` object texels of a result (rows, columns), well inside its mask."""
+    from mi_svbrdf.io.exr import read_mask
+    mask = read_mask(res / "mask.png")
+    cj, ci = (int(round(x.mean())) for x in np.nonzero(mask))
+    pick = (np.full(n, cj), np.arange(ci - n // 2, ci - n // 2 + n))
+    assert mask[pick].all()
+    return pick
+
+
+def test40_export_and_render_refuse_negative_or_zero_map_values_naming_the_file(result_src, tmp_path):
+    res = tmp_path / "r"
+    half = (slice(0, RES // 2),)                                 # the top half: object and background
+    for name, where, value, named in (("roughness", half, -5.0, f"{RES // 2 * RES} texels are negative"),
+                                      ("diffuse", 3, -0.1, "3 texels are negative"),
+                                      ("roughness", 4, 0.0, "4 object texels with a zero roughness")):
+        shutil.rmtree(res, ignore_errors=True)
+        shutil.copytree(result_src, res)
+        img = read_exr(res / f"{name}.exr")
+        img[where if isinstance(where, tuple) else _object_texels(res, where)] = value
+        write_exr(res / f"{name}.exr", img)
+        before = tree(res)
+        for fmt, out in (("textures", tmp_path / "tex"), ("glb", tmp_path / "a.glb"), ("mitsuba", tmp_path / "mi")):
+            line = one_line(refused(cli("export", res, "--format", fmt, "--out", out), str(res / f"{name}.exr")))
+            assert named in line and "refusing to export" in line, (fmt, line)
+            assert not out.exists()
+        line = one_line(refused(cli("render", res, "--light", "0,0,2", "--spp", "1", "--out", tmp_path / "a.png"),
+                                str(res / f"{name}.exr")))
+        assert named in line and not (tmp_path / "a.png").exists()
+        assert tree(res) == before
+
+
+def test41_a_texture_value_computed_as_nan_is_refused_never_written_as_black(result_src):
+    from mi_svbrdf.io.export import ExportError, build_export, texture_images
+    _, em = build_export(result_src)
+    texture_images(em)                                           # the result as it is: fine
+    em.normal_tangent[_object_texels(result_src, 2)] = np.nan    # e.g. a degenerate tangent frame
+    with pytest.raises(ExportError, match="2 texels of a texture computed from the maps are NaN"):
+        texture_images(em)
+
+
+def test42_training_out_is_never_a_file_of_its_log_dir_and_refusals_write_nothing(tmp_path, capsys):
+    from mi_svbrdf.cli import main
+    log = tmp_path / "log"
+    for out in (log / "train_state.pt", tmp_path / "x" / ".." / "log" / "train_state.pt"):   # the same file
+        assert main(["train-prior", "--steps", "1", "--minutes", "0.05", "--threads", "1", "--no-progress",
+                     "--out", str(out), "--log-dir", str(log)]) == 2
+        err = capsys.readouterr().err
+        assert one_line(err).startswith(f"error: --out {out}: is {log / 'train_state.pt'}, a file 'train-prior' "
+                                        "writes in --log-dir")
+        assert not log.exists()
+    # --resume without a state, train-init on an empty cache: refused before a marker is written
+    assert main(["train-prior", "--resume", "--minutes", "0.01", "--no-progress", "--out", str(tmp_path / "p.pt"),
+                 "--log-dir", str(log)]) == 2
+    assert "no training state" in one_line(capsys.readouterr().err) and not log.exists()
+    cache = tmp_path / "cache"
+    assert main(["train-init", "--no-generate", "--minutes", "0.01", "--out", str(tmp_path / "i.pt"),
+                 "--log-dir", str(log), "--cache", str(cache)]) == 2
+    assert "no cached samples" in one_line(capsys.readouterr().err)
+    assert not log.exists() and not cache.exists()
+    assert main(["train-init", "--no-generate", "--minutes", "0.01", "--out", str(tmp_path / "x.pt"),
+                 "--log-dir", str(tmp_path / "x.pt"), "--cache", str(cache)]) == 2
+    assert "is the --log-dir folder too" in one_line(capsys.readouterr().err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test43_every_json_printer_prints_valid_json_for_a_metric_that_cannot_be_computed(tmp_path, capsys, monkeypatch):
+    import mi_svbrdf.cli.evaluate as ce
+    import mi_svbrdf.cli.init_eval as ie
+    import mi_svbrdf.evaluation.wild as ew
+    from mi_svbrdf.cli import main
+    nan = float("nan")
+    monkeypatch.setattr(ce, "init_rows", lambda cfg: [{"object": "o", "render": nan, "diff": np.float32(0.5)}])
+    monkeypatch.setattr(ce, "init_rows_markdown", lambda rows: "| table |")
+    monkeypatch.setattr(ce, "run_evaluation", lambda *a, **k: {"rows": [{"render": nan}], "failed": [],
+                                                                "fig8": False})
+    monkeypatch.setattr(ce, "table_markdown", lambda rows: "| table |")
+    monkeypatch.setattr(ew, "run_wild", lambda cfg: {"rows": [{"render": float("inf")}], "means": {"render": nan}})
+    monkeypatch.setattr(ew, "wild_markdown", lambda res: "| table |")
+    monkeypatch.setattr(ie, "evaluate", lambda *a, **k: {"mean": {"image": {"diff": nan, "rou": nan, "spe": nan,
+                                                                             "nrm": nan, "seconds": 0.0}}})
+
+    def no_constant(name):
+        raise AssertionError(f"--json printed {name}, which is not JSON")
+    base = ["evaluate", "--set", "mini", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "e"),
+            "--json", "--threads", "1"]
+    for argv, key, want in ((base + ["--init-rows"], "init_rows", [{"object": "o", "render": None, "diff": 0.5}]),
+                            (base, "rows", [{"render": None}]),
+                            (["evaluate", "--set", "wild", "--data", str(tmp_path / "wild"), "--out",
+                              str(tmp_path / "w"), "--json"], "means", {"render": None})):
+        assert main(argv) == 0, capsys.readouterr().err
+        last = capsys.readouterr().out.strip().splitlines()[-1]
+        assert json.loads(last, parse_constant=no_constant)[key] == want, argv
+    assert ie.main(["--objects", "0", "--init", "image"]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert json.loads(last, parse_constant=no_constant) == {"image": {"diff": None, "rou": None, "spe": None,
+                                                                       "nrm": None, "seconds": 0.0}}
+
+
+def test44_a_symlinked_out_is_refused_where_the_output_is_replaced_whole(result_src, scan, tmp_path):
+    real = tmp_path / "real"
+    shutil.copytree(result_src, real)
+    link = tmp_path / "lnk"
+    link.symlink_to(real, target_is_directory=True)
+    before = tree(real)
+    r = cli("fit", scan, "--out", link, "--overwrite", "--iters", ITERS, "--quiet", "--threads", "1")
+    assert "is a symbolic link" in one_line(refused(r, "--out", str(link)))
+    assert link.is_symlink() and os.readlink(link) == str(real) and tree(real) == before
+    mi = tmp_path / "mi"
+    assert cli("export", result_src, "--format", "mitsuba", "--out", mi).returncode == 0
+    (tmp_path / "milink").symlink_to(mi, target_is_directory=True)
+    r = cli("export", result_src, "--format", "mitsuba", "--out", tmp_path / "milink", "--overwrite")
+    one_line(refused(r, "is a symbolic link"))
+    img = tmp_path / "img.png"
+    assert cli("render", result_src, "--light", "0,0,2", "--spp", "1", "--out", img).returncode == 0
+    (tmp_path / "imglink.png").symlink_to(img)
+    r = cli("render", result_src, "--light", "0,0,2", "--spp", "1", "--out", tmp_path / "imglink.png", "--overwrite")
+    one_line(refused(r, "is a symbolic link"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["img.png", "imglink.png", "lnk", "mi", "milink", "real",
+                                                          "scan"]
+    # a folder a command adds to is written through a link; a link made while a command ran is
+    # never replaced by the swap
+    from mi_svbrdf.io import guard
+    from mi_svbrdf.io.atomic import swap_in_dir
+    (tmp_path / "logs").mkdir()
+    (tmp_path / "loglink").symlink_to(tmp_path / "logs", target_is_directory=True)
+    guard.check_output(tmp_path / "loglink", command="train-prior", into=True, flag="--log-dir")
+    tmp = guard.staging_dir(link)
+    with pytest.raises(guard.OutputError, match="is a symbolic link"):
+        swap_in_dir(tmp, link)
+    assert link.is_symlink() and tree(real) == before
+
+
+def test45_a_flag_value_starting_with_a_minus_gets_a_clear_message(scan, result_src, tmp_path):
+    r = cli("fit", scan, "--out", tmp_path / "r", "--iters", "-5,10")
+    err = refused(r, "--iters")
+    assert "argument --iters: expected two integers 'LATENT,REFINE' in [0, 1000000], got -5,10" in err
+    assert "expected one argument" not in err
+    r = cli("render", result_src, "--light", "-1,0,2", "--out", tmp_path / "a.png")
+    assert "argument --light: -1,0,2 starts with '-', so it reads as an option: write --light=-1,0,2" in refused(r)
+    assert "expected one argument" in refused(cli("fit", scan, "--out", tmp_path / "r", "--iters"), "--iters")
+    assert not (tmp_path / "r").exists() and not (tmp_path / "a.png").exists()
+
+
+def test46_a_truncated_exr_is_one_line_without_the_library_s_messages(result_src, tmp_path):
+    res = tmp_path / "r"
+    shutil.copytree(result_src, res)
+    for k in ("normal", "base_normal", "detail_normal"):
+        with open(res / f"{k}.exr", "r+b") as f:
+            f.truncate(500)
+    r = cli("export", res, "--format", "textures", "--out", tmp_path / "tex")
+    assert "not a readable EXR file" in one_line(refused(r, str(res / "normal.exr")))
+    assert r.stdout == "" and "EXR_ERR" not in r.stderr
+    r = cli("render", res, "--light", "0,0,2", "--spp", "1", "--out", tmp_path / "a.png")
+    one_line(refused(r, "normal.exr"))
+    assert r.stdout == ""
+
+
+def test47_a_corrupt_video_is_one_line_without_ffmpeg_s_messages(scan, tmp_path):
+    bad = tmp_path / "bad.mp4"
+    bad.write_bytes(np.random.default_rng(47).integers(0, 256, 20000, dtype=np.uint8).tobytes())
+    col = tmp_path / "col.png"
+    write_png(col, read_exr(scan / "collocated.exr"))
+    r = cli("scan-from-video", bad, "--collocated", col, "--fov", "60", "--out", tmp_path / "s")
+    assert "not a readable video" in one_line(refused(r, str(bad)))
+    assert "moov" not in r.stderr and r.stdout == ""
+    assert not (tmp_path / "s").exists()

@@ -368,7 +368,7 @@ def _finite(x) -> np.ndarray:
     x = np.asarray(x)
     bad = ~np.isfinite(x)
     if bad.any():
-        n = int(bad.reshape(bad.shape[0], -1).any(-1).sum()) if x.ndim > 1 else int(bad.sum())
+        n = int((bad.any(-1) if x.ndim == 3 else bad).sum())     # texels of (H, W, C) or (H, W)
         raise ExportError(f"{n} texels of a texture computed from the maps are NaN or Inf; nothing "
                           "was written")
     return x
