@@ -38,6 +38,9 @@ POLISH_GAIN = 0.3
 #: mean |k_s error| (0.207 / 0.261)
 METAL_KD_GAIN = 0.8
 METAL_KS_GAIN = 0.85
+#: linear_albedo at the true α and normals, lights known, noise-free frames, ridge 1e-4: largest
+#: mean per-channel error of k_d and k_s (measured 0.019 on the metal, 0.011 on the dielectric).
+LINEAR_TOL = 0.03
 
 
 def two_material_sphere(res=48, intensity=5.0, lights_n=3, ks=(0.35, 0.12), alpha=(0.08, 0.3)):
@@ -464,3 +467,45 @@ def test14_held_back_frames_decide_between_the_search_and_the_plain_start():
     assert gain > 2.0 * noise
     with pytest.raises(ValueError, match="held_back"):
         search_specular(problem, sharp, lights, 5.0, replace(cfg, held_back=1), known_lights=True)
+
+
+def _one_material_sphere(kd, ks, alpha, res=48, lights_n=5, intensity=5.0):
+    """A sphere of one material under a narrow grid near the camera (lights known)."""
+    from mi_svbrdf.render import DeferredRenderer
+    cam, scene, gb, _, lights, _ = two_material_sphere(res=res, lights_n=lights_n)
+    lights = lights * np.array([0.4, 0.4, 1.0])
+    H, W = gb.mask.shape
+    kd_t, ks_t = np.broadcast_to(kd, (H, W, 3)).copy(), np.broadcast_to(ks, (H, W, 3)).copy()
+    gt = SVBRDFMaps.from_images(gb, kd_t, ks_t, np.full((H, W), alpha))
+    imgs = np.clip(DeferredRenderer(scene, gb).render_images(gt, lights, intensity), 0, 1)
+    return cam, scene, gb, lights, imgs, kd_t, ks_t
+
+
+@pytest.mark.parametrize("kind", ["metal", "dielectric"])
+def test15_linear_albedo_solves_kd_and_ks_from_the_frames(kind):
+    """At the true α and normals, :func:`linear_albedo` recovers a copper-like metal's coloured
+    k_s (and its k_d near 0) and a dielectric's k_d from a start that has them swapped
+    (k_d 0.3, k_s 0.04), within LINEAR_TOL per channel, with a ridge of 1e-4. Under lights this
+    close to the camera the two terms are nearly collinear: the default ridge (0.05) stays near
+    the start (measured: the metal's k_s 0.13 instead of 0.7), so it is a damped step there.
+    Frames out of the loss (held back) do not count: spoiling one changes nothing."""
+    from mi_svbrdf.fit.specular_search import linear_albedo, with_frames_held_back
+    kd, ks = ((0.01, 0.01, 0.01), (0.7, 0.45, 0.3)) if kind == "metal" else ((0.6, 0.3, 0.15), (0.04,) * 3)
+    cam, scene, gb, lights, imgs, kd_t, ks_t = _one_material_sphere(kd, ks, 0.3)
+    problem = build_problem(scene, cam, imgs, 5.0, True)
+    H, W = gb.mask.shape
+    start = SVBRDFMaps.from_images(gb, np.full((H, W, 3), 0.3), np.full((H, W, 3), 0.04), np.full((H, W), 0.5))
+    out = linear_albedo(problem, start, lights, 5.0, 0.3, ridge=1e-4).to_images(gb)
+    m = gb.mask
+    err_kd = np.abs(out["diffuse"][m] - kd_t[m]).mean(0)
+    err_ks = np.abs(out["specular"][m] - ks_t[m]).mean(0)
+    assert err_kd.max() < LINEAR_TOL and err_ks.max() < LINEAR_TOL, (err_kd, err_ks)
+    spoiled = imgs.copy()
+    spoiled[3] = np.clip(spoiled[3] * 3.0 + 0.1, 0, 1)
+    held = np.array([3])
+    a = linear_albedo(with_frames_held_back(build_problem(scene, cam, imgs, 5.0, True), held), start, lights, 5.0, 0.3)
+    b = linear_albedo(with_frames_held_back(build_problem(scene, cam, spoiled, 5.0, True), held), start, lights, 5.0,
+                      0.3)
+    assert np.array_equal(np.asarray(a.specular), np.asarray(b.specular))
+    assert np.array_equal(np.asarray(a.diffuse), np.asarray(b.diffuse))
+

@@ -72,10 +72,10 @@ class SpecularSearchConfig:
     linear_starts: bool = False
     """Besides the constant (k_s, α) grid, try one start per candidate α whose k_d and k_s are
     solved per pixel from the frames (:func:`linear_albedo`): with α and the normals held, the
-    image is linear in k_d and k_s, so the split between the two is decided by how each pixel's
-    brightness changes from frame to frame, not by the initializer's diffuse-only reading of the
-    collocated image. A coloured metal, which that reading paints into a dim k_d, gets its
-    colour and level in k_s from the start."""
+    image is linear in k_d and k_s, so the split between the two is read from how each pixel's
+    brightness changes from frame to frame, not from the initializer's diffuse-only reading of
+    the collocated image. Off by default: such a start can win a probe on a lower loss and still
+    end with worse k_s (docs/accuracy.md, section 12)."""
     linear_ridge: float = 0.05
     """Ridge weight of :func:`linear_albedo`'s per-pixel solve, towards the plain start's k_d and
     k_s (relative to each pixel's own normal-equation diagonal), for pixels whose frames cannot
