@@ -125,7 +125,7 @@ def fit(a) -> dict:
     from mi_svbrdf.fit.specular_search import SpecularSearchConfig
     from mi_svbrdf.io.scan import load_scan
     scan = load_scan(a.scan)
-    cfg = FitConfig(init="image", latent=LatentConfig(iterations=a.fit_iters[0]),
+    cfg = FitConfig(init="image", resolution=a.res, latent=LatentConfig(iterations=a.fit_iters[0]),
                     refine=RefineConfig(iterations=a.fit_iters[1]),
                     specular_search=SpecularSearchConfig(**json.loads(a.search)))
     t = time.time()
@@ -148,6 +148,7 @@ def main(argv=None):
     ap.add_argument("--ridge", type=float, default=0.05, help="linear: linear_albedo's ridge")
     ap.add_argument("--search", default="{}", help="fit: SpecularSearchConfig fields as JSON")
     ap.add_argument("--fit-iters", type=int, nargs=2, default=[1000, 1000], help="fit: latent and refine")
+    ap.add_argument("--res", type=int, default=None, help="fit: resolution (the quick Table 1 fits at 128)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
