@@ -1267,3 +1267,52 @@ def test47_a_corrupt_video_is_one_line_without_ffmpeg_s_messages(scan, tmp_path)
     assert "not a readable video" in one_line(refused(r, str(bad)))
     assert "moov" not in r.stderr and r.stdout == ""
     assert not (tmp_path / "s").exists()
+
+
+def test48_an_albedo_above_one_is_refused_by_export_and_render(result_src, tmp_path):
+    res = tmp_path / "r"
+    for name, value, n in (("specular", 50.0, 3), ("diffuse", 1.01, 2)):
+        shutil.rmtree(res, ignore_errors=True)
+        shutil.copytree(result_src, res)
+        img = read_exr(res / f"{name}.exr")
+        assert img.max() <= 1.0                                   # what a fit writes
+        img[_object_texels(res, n)] = value
+        write_exr(res / f"{name}.exr", img)
+        before = tree(res)
+        for fmt, out in (("textures", tmp_path / "tex"), ("glb", tmp_path / "a.glb"), ("mitsuba", tmp_path / "mi")):
+            line = one_line(refused(cli("export", res, "--format", fmt, "--out", out), str(res / f"{name}.exr")))
+            assert f"{n} texels are above 1" in line and "refusing to export" in line, (fmt, line)
+            assert not out.exists()
+        line = one_line(refused(cli("render", res, "--light", "0,0,2", "--spp", "1", "--out", tmp_path / "a.png"),
+                                str(res / f"{name}.exr")))
+        assert f"{n} texels are above 1" in line and not (tmp_path / "a.png").exists()
+        assert tree(res) == before
+
+
+def test49_an_envmap_with_negative_or_non_finite_pixels_is_refused(result_src, tmp_path):
+    env = tmp_path / "env.exr"
+    for value, named in ((-5.0, "3 of 1024 pixels are negative"), (np.nan, "3 of 1024 pixels are NaN or Inf"),
+                         (np.inf, "3 of 1024 pixels are NaN or Inf")):
+        img = np.full((RES, RES, 3), 0.5, np.float32)
+        img[0, :3, 1] = value
+        write_exr(env, img, finite=False)
+        r = cli("render", result_src, "--envmap", env, "--spp", "1", "--out", tmp_path / "a.exr")
+        assert named in one_line(refused(r, "--envmap", str(env)))
+        assert not (tmp_path / "a.exr").exists()
+
+
+def test50_a_checkpoint_of_another_kind_is_refused_as_a_prior(scan, tmp_path):
+    from mi_svbrdf.initializers.learned.model import DEFAULT_WEIGHTS
+    r = cli("fit", scan, "--out", tmp_path / "o", "--prior", DEFAULT_WEIGHTS, "--check")
+    line = one_line(refused(r, str(DEFAULT_WEIGHTS), "--prior"))
+    assert "the learned initializer's weights" in line and "internal error" not in line
+    r = cli("fit", scan, "--out", tmp_path / "o", "--prior", DEFAULT_WEIGHTS, "--iters", ITERS, "--quiet",
+            "--threads", "1")
+    assert "the learned initializer's weights" in one_line(refused(r, str(DEFAULT_WEIGHTS)))
+    r = cli("prior-eval", tmp_path, "--weights", DEFAULT_WEIGHTS)
+    line = one_line(refused(r, str(DEFAULT_WEIGHTS), "name another --weights"))
+    assert "--prior" not in line
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    assert "name another --weights" in one_line(refused(cli("prior-eval", tmp_path, "--weights", junk), str(junk)))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["junk.pt", "scan"]

@@ -250,8 +250,8 @@ def _cmd_prior_eval(sub):
     def run(a):
         from mi_svbrdf.prior.autoencoder import load_checkpoint, load_prior
         from mi_svbrdf.prior.evaluate import METRIC_KEYS, PCABaseline, evaluate_folder
-        model = load_prior(a.weights)
-        ck = load_checkpoint(a.weights)
+        model = load_prior(a.weights, flag="--weights")
+        ck = load_checkpoint(a.weights, flag="--weights")
         pca = PCABaseline.from_dict(ck["extra"]["pca"]) if "pca" in ck.get("extra", {}) else None
         res = evaluate_folder(a.dir, model, pca)
         if a.json:

@@ -352,8 +352,9 @@ def check_lights(path, lights: dict, need_intensity: bool = False) -> dict:
 
 
 def check_envmap(path):
-    """Refuse an environment map for :func:`relight` that is missing or not a readable EXR/HDR
-    image (cheap)."""
+    """Refuse an environment map for :func:`relight` that is missing, not a readable EXR/HDR
+    image, or holds a negative, NaN or infinite pixel value (light is never negative; such a map
+    renders negative or NaN radiance)."""
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"--envmap {p}: file not found")
@@ -361,21 +362,41 @@ def check_envmap(path):
         raise ValueError(f"--envmap {p}: expected an .exr or .hdr image")
     if p.suffix.lower() == ".exr":
         from .exr import read_exr
-        read_exr(p)
+        img = read_exr(p)
     else:
         import cv2
-        if cv2.imread(str(p), cv2.IMREAD_UNCHANGED) is None:
+        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        if img is None:
             raise ValueError(f"--envmap {p}: not a readable image")
+    a = np.asarray(img)
+    if a.dtype.kind == "f":
+        a = a.reshape(a.shape[0], a.shape[1], -1) if a.ndim >= 2 else a.reshape(1, -1, 1)
+        finite = np.isfinite(a)
+        n_total = a.shape[0] * a.shape[1]
+        if not finite.all():
+            n = int((~finite).any(-1).sum())
+            raise ValueError(f"--envmap {p}: {n} of {n_total} pixels are NaN or Inf; an environment "
+                             "map holds finite light values")
+        if (a < 0).any():
+            n = int((a < 0).any(-1).sum())
+            raise ValueError(f"--envmap {p}: {n} of {n_total} pixels are negative (down to "
+                             f"{float(a.min()):.3g}); light cannot be negative")
 
 
 #: Maps whose texels are never negative (albedos and the GGX roughness alpha).
 NON_NEGATIVE_MAPS = ("diffuse", "specular", "roughness")
 
+#: Maps whose texels are never above 1 (the albedos: a fit clips them to [0, 1]), and the
+#: tolerance above 1 a texel may have (the rounding of a stored map).
+AT_MOST_ONE_MAPS = ("diffuse", "specular")
+ABOVE_ONE_TOLERANCE = 1e-4
+
 
 def map_value_problem(maps: dict, mask=None) -> tuple | None:
     """The first map of ``maps`` (``{name: (H, W, C) array}``, :data:`MAP_FILES` order) whose
     values no renderer or exporter can use, as ``(name, texels, what)``, or None: NaN or Inf
-    anywhere, a negative albedo or roughness anywhere, a zero roughness on an object texel of
+    anywhere, a negative albedo or roughness anywhere, an albedo above 1 anywhere (it reflects
+    more light than it receives), a zero roughness on an object texel of
     ``mask`` (``(H, W)`` bool; a fit writes zeros outside the object). A texel counts once,
     whichever of its channels is bad."""
     def count(bad):
@@ -389,6 +410,9 @@ def map_value_problem(maps: dict, mask=None) -> tuple | None:
             return k, count(~finite), "NaN or Inf"
         if k in NON_NEGATIVE_MAPS and (a < 0).any():
             return k, count(a < 0), f"negative (down to {float(a.min()):.3g})"
+        above = a > 1.0 + ABOVE_ONE_TOLERANCE
+        if k in AT_MOST_ONE_MAPS and above.any():
+            return k, count(above), f"above 1 (up to {float(a.max()):.3g}; an albedo is at most 1)"
         if k == "roughness" and mask is not None:
             m = np.asarray(mask, bool)
             if m.shape == a.shape[:2]:
@@ -400,8 +424,8 @@ def map_value_problem(maps: dict, mask=None) -> tuple | None:
 
 def check_map_values(result_dir, maps: dict, mask=None, doing: str = "render", error=ValueError):
     """Raise ``error`` naming the map file and its count of bad texels when
-    :func:`map_value_problem` finds one: NaN, a negative roughness or albedo never turns into
-    black or white texels (``doing``: what is refused, for the message)."""
+    :func:`map_value_problem` finds one: NaN, a negative roughness or albedo, an albedo above 1
+    never turns into black or white texels (``doing``: what is refused, for the message)."""
     bad = map_value_problem(maps, mask)
     if bad is not None:
         k, n, what = bad

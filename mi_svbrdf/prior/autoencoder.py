@@ -392,8 +392,17 @@ def save_prior(model: SVBRDFAutoencoder, path, extra: dict | None = None) -> Pat
     return atomic_write(path, lambda tmp: torch.save(payload, tmp))
 
 
-def load_checkpoint(path=None) -> dict:
-    """Read a prior checkpoint (no code is unpickled: ``weights_only=True``)."""
+#: The ``format`` entry of a prior checkpoint (:func:`save_prior`).
+PRIOR_FORMAT = "mi_svbrdf.prior/1"
+
+#: What other mi_svbrdf checkpoints are, by their ``format``, for the message refusing them.
+_OTHER_FORMATS = {"mi_svbrdf.init_net/1": "the learned initializer's weights (train-init), not a prior"}
+
+
+def load_checkpoint(path=None, flag: str = "--prior") -> dict:
+    """Read a prior checkpoint (no code is unpickled: ``weights_only=True``); refuse a file that
+    is not one, or another kind of checkpoint (``format`` not :data:`PRIOR_FORMAT`), naming it
+    and ``flag`` (the option that named the file)."""
     path = Path(path) if path is not None else DEFAULT_WEIGHTS
     if not path.is_file():
         raise FileNotFoundError(f"prior weights not found: {path}")
@@ -404,18 +413,29 @@ def load_checkpoint(path=None) -> dict:
             ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - report any unpickling failure with the file name
         raise ValueError(f"{path}: not a readable mi_svbrdf prior checkpoint (truncated or foreign: "
-                         f"{type(e).__name__}); name another --prior or retrain it") from None
+                         f"{type(e).__name__}); name another {flag} or retrain it") from None
+    fmt = ck.get("format") if isinstance(ck, dict) else None
+    if fmt is not None and fmt != PRIOR_FORMAT:
+        what = _OTHER_FORMATS.get(fmt, f"a checkpoint of format {fmt!r}, not a prior")
+        raise ValueError(f"{path}: is {what} (a prior checkpoint has format {PRIOR_FORMAT!r}); "
+                         f"name another {flag}")
     for key in ("config", "state_dict"):
         if not isinstance(ck, dict) or key not in ck:
-            raise ValueError(f"{path}: not a prior checkpoint (missing key {key!r})")
+            raise ValueError(f"{path}: not a prior checkpoint (missing key {key!r}); name another {flag}")
     return ck
 
 
-def load_prior(path=None) -> SVBRDFAutoencoder:
+def load_prior(path=None, flag: str = "--prior") -> SVBRDFAutoencoder:
     """Load an auto-encoder (the shipped ``weights/prior.pt`` by default) on the CPU, in eval
-    mode, with gradients of its parameters switched off. Needs no network."""
-    ck = load_checkpoint(path)
-    model = SVBRDFAutoencoder(AEConfig(**ck["config"]))
+    mode, with gradients of its parameters switched off. Needs no network. A file that is not a
+    prior checkpoint is refused (``ValueError`` naming it and ``flag``)."""
+    ck = load_checkpoint(path, flag=flag)
+    try:
+        config = AEConfig(**ck["config"])
+    except TypeError as e:
+        raise ValueError(f"{path or DEFAULT_WEIGHTS}: its config is not a prior's ({e}); "
+                         f"name another {flag}") from None
+    model = SVBRDFAutoencoder(config)
     try:
         model.load_state_dict(ck["state_dict"])
     except RuntimeError as e:
