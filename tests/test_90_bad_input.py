@@ -1316,3 +1316,21 @@ def test50_a_checkpoint_of_another_kind_is_refused_as_a_prior(scan, tmp_path):
     junk.write_bytes(b"not a checkpoint")
     assert "name another --weights" in one_line(refused(cli("prior-eval", tmp_path, "--weights", junk), str(junk)))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["junk.pt", "scan"]
+
+
+def test51_generate_never_writes_a_set_inside_another_command_s_output(result_src, tmp_path):
+    synth = tmp_path / "synth"
+    args = ("--set", "mini", "--only", "1", "--res", "16")
+    assert cli("generate", *args, "--out", synth).returncode == 0
+    before = tree(synth)
+    scan = next(p for p in synth.iterdir() if p.is_dir())
+    for out in (scan / "more", synth / "more", synth / "new" / "deeper"):
+        line = one_line(refused(cli("generate", *args, "--out", out), "--out", str(out)))
+        assert "the output of 'generate'" in line, line
+        assert not out.exists()
+    assert tree(synth) == before
+    res = tmp_path / "r"
+    shutil.copytree(result_src, res)
+    assert "the output of 'fit'" in one_line(refused(cli("generate", *args, "--out", res / "more")))
+    assert not (res / "more").exists()
+    assert cli("generate", *args, "--out", synth).returncode == 0          # adding to the set itself: fine

@@ -296,13 +296,13 @@ def _cmd_generate(sub):
             if a.png or a.video or a.family or a.ray is not None or a.only is not None:
                 raise ValueError("--set wild: takes --out and --res only (its materials and frames are fixed)")
             out = a.out if a.out != "data/synth" else "data/wild"
-            guard.check_output(out, command="generate", into=True)
+            guard.check_output(out, command="generate", into=True, nest=False)
             set_variant(a.variant)
             done = generate_wild(out, res=a.res or 128)
             print(f"{len(done)} objects in {out}")
             return
         a.res = a.res or 256
-        guard.check_output(a.out, command="generate", into=True, recognise=is_set_folder)
+        guard.check_output(a.out, command="generate", into=True, recognise=is_set_folder, nest=False)
         cfg = GenerateConfig(protocol=ProtocolConfig(res=a.res), material_family=a.family,
                              frame_format="png" if a.png else "exr", video=a.video)
         set_variant(a.variant)

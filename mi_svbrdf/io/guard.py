@@ -245,13 +245,13 @@ def enclosing_output(path) -> tuple:
     return None, None
 
 
-def check_not_inside_output(out, command: str = "", flag: str = "--out") -> Path:
+def check_not_inside_output(out, command: str = "", flag: str = "--out", nest: bool = True) -> Path:
     """Refuse an output inside a folder that another command wrote (a fit result, a scan, an
     export ...): that command replaces its folder whole, and its readers trust every file in it.
     A command may write inside its own kind of folder (``demo`` its result, ``fit-batch`` its
-    results)."""
+    results) unless ``nest`` is False (``generate``: a set inside another set is refused)."""
     folder, marker = enclosing_output(out)
-    if folder is not None and (not command or marker.get("command") != command):
+    if folder is not None and (not command or not nest or marker.get("command") != command):
         raise OutputError(f"{flag} {out}: is inside {folder}, the output of '{marker.get('command')}'; "
                           "write somewhere else (a command's output folder is never written into)")
     return Path(out)
@@ -344,7 +344,7 @@ def _overlaps(a: Path, b: Path) -> str | None:
 
 def check_output(out, inputs=(), overwrite: bool = False, resume: bool = False,
                  command: str = "", into: bool = False, flag: str = "--out",
-                 recognise=None, commands=None) -> Path:
+                 recognise=None, commands=None, nest: bool = True) -> Path:
     """Check that ``out`` may be written; call it before any long work. Returns ``Path(out)``.
 
     Args:
@@ -368,6 +368,8 @@ def check_output(out, inputs=(), overwrite: bool = False, resume: bool = False,
             (default: ``command`` itself). A folder another command wrote is never written
             into or replaced: ``demo --out`` a fit result, ``fit-batch --out`` a result,
             ``fit --out`` an export are refused.
+        nest: ``out`` may sit inside an output of ``command`` itself (see
+            :func:`check_not_inside_output`); False refuses any enclosing output.
 
     Raises:
         OutputError: the output may not be written; the message says why and what to do.
@@ -397,7 +399,7 @@ def check_output(out, inputs=(), overwrite: bool = False, resume: bool = False,
     if out.is_symlink() and not into:
         raise OutputError(f"{flag} {raw}: is a symbolic link (to {os.readlink(out)}); name the folder "
                           "itself (a link is never replaced by a folder)")
-    check_not_inside_output(out, command, flag)
+    check_not_inside_output(out, command, flag, nest=nest)
     check_name_length(out, flag)
     if out.exists():
         if not out.is_dir():
