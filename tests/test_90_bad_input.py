@@ -1334,3 +1334,35 @@ def test51_generate_never_writes_a_set_inside_another_command_s_output(result_sr
     assert "the output of 'fit'" in one_line(refused(cli("generate", *args, "--out", res / "more")))
     assert not (res / "more").exists()
     assert cli("generate", *args, "--out", synth).returncode == 0          # adding to the set itself: fine
+
+
+def test52_a_checkpoint_holding_nan_is_refused_naming_the_file_and_restart(scan, tmp_path):
+    from mi_svbrdf.fit.common import Checkpoint
+    out = tmp_path / "r"
+    ck = _state_for(scan, out) / "stage_lights.npz"
+    Checkpoint(ck).save(0, {"lights": np.full((3, 3), np.nan), "intensity": np.float64(1.0)}, [])
+    before = tree(tmp_path)
+    for extra in (["--quiet", "--threads", "1"], ["--check"]):
+        r = cli("fit", scan, "--out", out, "--iters", ITERS, "--resume", *extra)
+        line = one_line(refused(r, str(ck), "--restart"))
+        assert "9 values of 'lights' are NaN or Inf" in line and "internal error" not in line, line
+    assert tree(tmp_path) == before and not out.exists()
+
+
+def test53_a_foreign_or_truncated_marker_is_named_as_such_not_as_missing(scan, tmp_path, result_src):
+    plain, foreign, cut = tmp_path / "plain", tmp_path / "foreign", tmp_path / "cut"
+    plain.mkdir()
+    (plain / "data.bin").write_text("precious")
+    foreign.mkdir()
+    (foreign / "data.bin").write_text("precious")
+    (foreign / MARKER).write_text(json.dumps({"tool": "othertool", "command": "bake", "files": ["data.bin"]}))
+    shutil.copytree(result_src, cut)
+    with open(cut / MARKER, "r+b") as f:
+        f.truncate(50)
+    before = tree(tmp_path)
+    for out, want in ((plain, f"(no {MARKER})"), (foreign, f"its {MARKER} is unreadable or not mi-svbrdf's"),
+                      (cut, f"its {MARKER} is unreadable or not mi-svbrdf's")):
+        r = cli("fit", scan, "--out", out, "--overwrite", "--iters", ITERS, "--quiet", "--threads", "1")
+        line = one_line(refused(r, str(out)))
+        assert want in line and "was not written by mi-svbrdf" in line, line
+    assert tree(tmp_path) == before

@@ -151,8 +151,8 @@ class Checkpoint:
 
     Each file records its owner, the digest of the fingerprint (scan files and settings) beside
     it, and :meth:`load` refuses a file of another owner: a checkpoint of another scan or config
-    is never reused, whatever the timing. A truncated or foreign file is refused with its path
-    and the fix (:class:`CheckpointError`)."""
+    is never reused, whatever the timing. A truncated or foreign file, or one holding a NaN or
+    Inf value, is refused with its path and the fix (:class:`CheckpointError`)."""
 
     def __init__(self, path: Path | None):
         self.path = Path(path) if path is not None else None
@@ -185,6 +185,10 @@ class Checkpoint:
         if owner is not None and mine and owner != mine:
             raise CheckpointError(f"{self.path}: a checkpoint of another fit (another scan or other settings "
                                   f"than the fingerprint beside it); {fix}")
+        for k, v in arrays.items():
+            if v.dtype.kind in "fc" and not np.isfinite(v).all():
+                raise CheckpointError(f"{self.path}: {int((~np.isfinite(v)).sum())} values of {k!r} are NaN "
+                                      f"or Inf (a checkpoint of a failed run); {fix}")
         return out
 
 

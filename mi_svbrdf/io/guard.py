@@ -413,12 +413,14 @@ def check_output(out, inputs=(), overwrite: bool = False, resume: bool = False,
                               f"'{command}' never writes into or replaces it: name a new folder")
         mine = marker is not None or (known and not into)
         empty = not any(out.iterdir())
+        why = (f"its {MARKER} is unreadable or not mi-svbrdf's" if (out / MARKER).exists()
+               else f"no {MARKER}")
         if into:
             if not (mine or empty or known):
-                raise OutputError(f"{flag} {raw}: exists and was not written by mi-svbrdf (no {MARKER}); "
+                raise OutputError(f"{flag} {raw}: exists and was not written by mi-svbrdf ({why}); "
                                   "name a new or empty folder")
         elif not mine:
-            raise OutputError(f"{flag} {raw}: exists and was not written by mi-svbrdf (no {MARKER}); "
+            raise OutputError(f"{flag} {raw}: exists and was not written by mi-svbrdf ({why}); "
                               "it is never replaced, even with --overwrite: name a new folder")
         elif not overwrite:
             what = (read_marker(out) or {}).get("command") or "mi-svbrdf"
