@@ -1366,3 +1366,18 @@ def test53_a_foreign_or_truncated_marker_is_named_as_such_not_as_missing(scan, t
         line = one_line(refused(r, str(out)))
         assert want in line and "was not written by mi-svbrdf" in line, line
     assert tree(tmp_path) == before
+
+
+def test54_known_lights_all_at_one_place_or_inside_the_object_are_refused(scan, tmp_path):
+    before = tree(scan)
+    assert cli("fit", scan, "--out", tmp_path / "o", "--known-lights", "--check").returncode == 0
+    for light, named in ((lambda i: [0.0, 0.0, 0.0], "every frame's 'light' is at the same position"),
+                         (lambda i: [0.01 * i, 0.0, 0.0],
+                          "frames[0].light [0.0, 0.0, 0.0] lies inside the bounding box")):
+        _edit_scan(scan, lambda d: [f.update(light=light(i)) for i, f in enumerate(d["frames"])])
+        for extra in (["--check"], ["--iters", ITERS, "--quiet", "--threads", "1"]):
+            r = cli("fit", scan, "--out", tmp_path / "o", "--known-lights", *extra)
+            line = one_line(refused(r, str(scan / "scan.json"), "--known-lights"))
+            assert named in line, line
+        assert not (tmp_path / "o").exists()
+    assert set(tree(scan)) == set(before)

@@ -240,6 +240,31 @@ def load_weights(scan: Scan, config: FitConfig, method: str = "latent") -> dict:
     return out
 
 
+def _check_known_lights(scan: Scan, inputs: FitInputs, mesh=None):
+    """Refuse known lights (``--known-lights``) no fit can use: all at one position (the frames
+    then differ by nothing the lights explain), or one inside the bounding box of the scan's mesh
+    (a flash inside the object lights nothing the camera sees). Names scan.json and the frame."""
+    L = np.asarray(inputs.lights_gt, np.float64).reshape(-1, 3)
+    if len(L) > 1 and np.ptp(L, axis=0).max() <= 1e-9 * max(1.0, float(np.abs(L).max())):
+        raise ScanError(f"{scan.json_path}: --known-lights: every frame's 'light' is at the same position "
+                        f"{L[0].tolist()}; the lights of a scan move with the camera: fix the 'light' "
+                        "entries or fit without --known-lights")
+    if mesh is None:
+        return
+    v = np.asarray(mesh.vertices, np.float64).reshape(-1, 3)
+    if len(v) == 0 or not np.isfinite(v).all():
+        return                                          # the mesh's own check names it
+    lo, hi = v.min(0), v.max(0)
+    inside = ((L > lo) & (L < hi)).all(1)
+    if inside.any():
+        i = int(np.flatnonzero(inside)[0])
+        frame = inputs.frame_indices[i]
+        raise ScanError(f"{scan.json_path}: --known-lights: frames[{frame}].light {L[i].tolist()} lies inside "
+                        f"the bounding box of the mesh ({int(inside.sum())} of {len(L)} frames' lights do); a "
+                        "flash inside the object lights nothing the camera sees: fix the 'light' entries or "
+                        "fit without --known-lights")
+
+
 def preflight(scan: Scan, config: FitConfig, method: str = "latent"):
     """Every check a fit makes before its long work, in the fit's order: the frames (NaN,
     negative, black, saturated; sizes), the collocated image, mask and depth, the mesh, the
@@ -249,8 +274,9 @@ def preflight(scan: Scan, config: FitConfig, method: str = "latent"):
     if config.collocated_frame and inputs.collocated.shape != inputs.frames.shape[1:]:
         raise ScanError(f"collocated image: size {inputs.collocated.shape[:2]} does not match the "
                         f"frames' {inputs.frames.shape[1:3]}")
-    if scan.mesh is not None:
-        scan.load_mesh()
+    mesh = scan.load_mesh() if scan.mesh is not None else None
+    if config.known_lights:
+        _check_known_lights(scan, inputs, mesh)
     name = resolve_init(scan, config)
     if check_init(name).needs_geometry and scan.mesh is None and scan.depth is None:
         raise ScanError(f"{scan.json_path}: --init {name} needs a 'mesh' or 'depth' in the scan")
