@@ -509,3 +509,34 @@ def test15_linear_albedo_solves_kd_and_ks_from_the_frames(kind):
     assert np.array_equal(np.asarray(a.specular), np.asarray(b.specular))
     assert np.array_equal(np.asarray(a.diffuse), np.asarray(b.diffuse))
 
+
+
+def test16_all_frames_polish_refines_the_kept_start_on_every_frame():
+    """SpecularSearchConfig.all_frames_polish: the probes and polishes never see the held-back
+    frames, so dimming those frames leaves the search's maps unchanged to the bit (the decision
+    being the same); with an all-frames polish after the decision, the kept start is refined on
+    them too and the maps change. A negative count is refused."""
+    from mi_svbrdf.fit.specular_search import SpecularSearchConfig, held_back_frames, search_specular
+    from mi_svbrdf.render import DeferredRenderer
+    cam, scene, gb, _, lights, (kd, _, _) = two_material_sphere(lights_n=5)
+    H, W = kd.shape[:2]
+    kd = np.full_like(kd, 0.3)
+    gt = SVBRDFMaps.from_images(gb, kd, np.full((H, W, 3), 0.3), np.full((H, W), 0.08))
+    imgs = np.clip(DeferredRenderer(scene, gb).render_images(gt, lights, 5.0), 0, 1)
+    dimmed = imgs.copy()
+    held = held_back_frames(build_problem(scene, cam, imgs, 5.0, True), 4)
+    dimmed[held] *= 0.8
+    start = SVBRDFMaps.from_images(gb, kd * 2.0, np.full((H, W, 3), 0.02), np.full((H, W), 0.8))
+    cfg = SpecularSearchConfig(specular=(0.3,), roughness=(0.08,), iterations=30, polish=30, materials=1)
+    out = {}
+    for n in (0, 30):
+        for name, im in (("same", imgs), ("dimmed", dimmed)):
+            res = search_specular(build_problem(scene, cam, im, 5.0, True), start, lights, 5.0,
+                                  replace(cfg, all_frames_polish=n), known_lights=True)
+            assert res.held_back["kept"] == "search", res.held_back
+            out[n, name] = np.asarray(res.maps.specular).tobytes() + np.asarray(res.maps.diffuse).tobytes()
+    assert out[0, "same"] == out[0, "dimmed"]
+    assert out[30, "same"] != out[30, "dimmed"]
+    with pytest.raises(ValueError, match="all_frames_polish"):
+        search_specular(build_problem(scene, cam, imgs, 5.0, True), start, lights, 5.0,
+                        replace(cfg, all_frames_polish=-1), known_lights=True)

@@ -510,7 +510,8 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
         t = time.time()
         search = search_specular(problem, maps0, lights, init.intensity,
                                  replace(cfg.specular_search, iterations=probe,
-                                         polish=min(cfg.specular_search.polish, max(stages))),
+                                         polish=min(cfg.specular_search.polish, max(stages)),
+                                         all_frames_polish=min(cfg.specular_search.all_frames_polish, max(stages))),
                                  known_lights=cfg.known_lights)
         maps = search.maps
         kept = ("diffuse", "specular", "roughness") + \

@@ -103,6 +103,11 @@ class SpecularSearchConfig:
     normals and lights), before its start is returned (the fit caps it at its longest stage).
     Quick benchmark, Opt_2 means (docs/accuracy.md): polish 0 / 150 / 300 / 1000 gave nrm 3.75° /
     3.22° / 2.76° / 2.57°, spe 0.088 / 0.081 / 0.074 / 0.070, diff 0.072 / 0.064 / 0.060 / 0.056."""
+    all_frames_polish: int = 0
+    """After the held-back decision, the kept start is refined this many more iterations on every
+    frame, the held-back ones included (0: none). The probes and both polishes see only the frames
+    that are not held back, so without it the start is fitted to a quarter fewer frames (fewer
+    highlights) than the stages after it (docs/accuracy.md, section 12)."""
 
 
 @dataclass
@@ -163,8 +168,9 @@ def search_specular(problem, maps, lights, intensity: float,
     cfg = config or SpecularSearchConfig()
     if not cfg.specular or not cfg.roughness:
         raise ValueError("SpecularSearchConfig: specular and roughness need at least one candidate each")
-    if cfg.polish < 0:
-        raise ValueError(f"SpecularSearchConfig.polish: expected iterations >= 0, got {cfg.polish}")
+    if cfg.polish < 0 or cfg.all_frames_polish < 0:
+        raise ValueError(f"SpecularSearchConfig.polish / all_frames_polish: expected iterations >= 0, got "
+                         f"{cfg.polish} / {cfg.all_frames_polish}")
     if cfg.metal_regions < 0 or (cfg.metal_regions > 0 and cfg.metal_iterations < 1):
         raise ValueError(f"SpecularSearchConfig.metal_regions / metal_iterations: expected regions >= 0 and, "
                          f"with regions, iterations >= 1; got {cfg.metal_regions} / {cfg.metal_iterations}")
@@ -222,6 +228,10 @@ def search_specular(problem, maps, lights, intensity: float,
         if keep_plain:                # the start is the plain one: report its constants
             m, best_lights, best_I = plain, plain_lights, plain_I
             ks, a = float(np.mean(np.asarray(maps.specular))), float(np.mean(np.asarray(maps.roughness)))
+    if held is not None and cfg.all_frames_polish > 0:      # the kept start, on every frame
+        r = refine(problem, composed(m), best_lights, replace(rc, iterations=cfg.all_frames_polish), progress=False,
+                   intensity=best_I)
+        m, best_lights, best_I = r.maps, r.lights, r.intensity
     metal = []
     if cfg.metal_regions > 0:
         m, metal = _metal_trials(problem, train, held, composed(m), best_lights, rc, cfg, best_I, known_lights)
