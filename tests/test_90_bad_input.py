@@ -1381,3 +1381,16 @@ def test54_known_lights_all_at_one_place_or_inside_the_object_are_refused(scan, 
             assert named in line, line
         assert not (tmp_path / "o").exists()
     assert set(tree(scan)) == set(before)
+
+
+def test55_fit_demo_and_fit_batch_never_write_inside_another_command_s_output(result_src, scan, tmp_path):
+    res = tmp_path / "r"
+    shutil.copytree(result_src, res)
+    before = tree(res)
+    for cmd in (("fit", scan, "--quiet"), ("fit", scan, "--check"), ("fit-batch", scan, "--quiet"), ("demo",)):
+        for out in (res / "renders" / "new", res / "more"):
+            r = cli(*cmd, "--out", out, "--iters", ITERS, "--threads", "1")
+            line = one_line(refused(r, "--out", str(out)))
+            assert f"is inside {res}, the output of 'fit'" in line, line
+            assert not out.exists()
+    assert tree(res) == before

@@ -167,7 +167,7 @@ def cmd_demo(sub):
         from ..fit.run import run_fit
         from ..io import guard
         latent, refine = parse_iters(a.iters)
-        out = guard.check_output(a.out, command="demo", into=True, recognise=_is_demo_folder)
+        out = guard.check_output(a.out, command="demo", into=True, recognise=_is_demo_folder, nest=False)
         setup(a)
         from ..synth.generate import generate_scan
         guard.make_dir(out)

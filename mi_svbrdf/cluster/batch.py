@@ -146,7 +146,7 @@ def fit_batch(scans, out, config, executor: Executor | None = None, variant: str
             raise ScanError(msg if str(Path(scan.root)) in msg else f"{s}: {msg}") from None
     names = result_names(scans)
     inputs = [p for scan in loaded for p in scan_inputs(scan)]
-    out = guard.check_output(out, inputs=inputs, command="fit-batch", into=True)
+    out = guard.check_output(out, inputs=inputs, command="fit-batch", into=True, nest=False)
     earlier = _earlier_rows(out / REPORT)
     rows, tasks, fps = [], [], {}
     for scan, s, name in zip(loaded, scans, names):

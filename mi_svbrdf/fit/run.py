@@ -90,7 +90,8 @@ def check_output(scan, config, out, overwrite=False, resume=False, restart=False
     from ..io.result import is_legacy_result
     from ..io.scan import check_resolution, scan_inputs
     guard.check_output(out, inputs=scan_inputs(scan) + ([config.prior] if config.prior else []),
-                       overwrite=overwrite, resume=resume, command=command, recognise=is_legacy_result)
+                       overwrite=overwrite, resume=resume, command=command, recognise=is_legacy_result,
+                       nest=command != "fit")
     check_resolution(scan, config.resolution)
     check_checkpoints(scan, config, out, resume, restart, overwrite)
 
