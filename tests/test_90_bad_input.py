@@ -1394,3 +1394,32 @@ def test55_fit_demo_and_fit_batch_never_write_inside_another_command_s_output(re
             assert f"is inside {res}, the output of 'fit'" in line, line
             assert not out.exists()
     assert tree(res) == before
+
+
+@pytest.mark.parametrize("name,value,named", [("specular.exr", 50.0, "texels are above 1 (up to 50"),
+                                              ("diffuse.exr", 5.0, "texels are above 1 (up to 5"),
+                                              ("roughness.exr", -0.5, "has negative values")])
+def test56_render_scene_refuses_albedo_above_one_or_negative_roughness_naming_the_file(
+        result_src, tmp_path, name, value, named):
+    res = tmp_path / "r"
+    shutil.copytree(result_src, res)
+    a = read_exr(res / name)
+    a.reshape(-1, a.shape[-1] if a.ndim == 3 else 1)[: a.size // (2 * (a.shape[-1] if a.ndim == 3 else 1))] = value
+    write_exr(res / name, a)
+    before = tree(tmp_path)
+    r = cli("render-scene", res / "scene.xml", "--spp", "1", "--out", tmp_path / "a.exr")
+    refused(r, str(res / name), named)
+    assert tree(tmp_path) == before and not (tmp_path / "a.exr").exists()
+
+
+def test57_known_lights_behind_the_object_are_warned_about_not_refused(scan, tmp_path):
+    r = cli("fit", scan, "--out", tmp_path / "o", "--known-lights", "--check")
+    assert r.returncode == 0 and "warning" not in r.stderr, r.stderr[-2000:]
+    _edit_scan(scan, lambda d: [f.update(light=[f["light"][0], f["light"][1], -f["light"][2]]) for f in d["frames"]])
+    n = len(json.loads((scan / "scan.json").read_text())["frames"])
+    r = cli("fit", scan, "--out", tmp_path / "o", "--known-lights", "--check")
+    assert r.returncode == 0, r.stderr[-2000:]
+    line = one_line(r)
+    assert line.startswith("warning:") and str(scan / "scan.json") in line, line
+    assert f"{n} of {n} frames' lights lie behind the object" in line, line
+    assert not (tmp_path / "o").exists()

@@ -75,6 +75,8 @@ _DEFAULTS = {"diffuse": (0.5, 0.5, 0.5), "specular": (0.04, 0.04, 0.04), "roughn
              "detail_normal": (0.0, 0.0, 1.0)}
 _CHANNELS = {"diffuse": 3, "specular": 3, "roughness": 1, "detail_normal": 3, "base_normal": 3}
 _IS_NORMAL = {"detail_normal", "base_normal"}
+_IS_ALBEDO = {"diffuse", "specular"}
+_ALBEDO_MAX = 1.0 + 1e-4
 
 
 def _tensor(arr: np.ndarray):
@@ -82,12 +84,14 @@ def _tensor(arr: np.ndarray):
     return mi.TensorXf(a.ravel(), shape=a.shape)
 
 
+def _resolved(filename: str) -> str:
+    path = Path(filename)
+    return str(path) if path.is_absolute() else str(mi.file_resolver().resolve(str(path)))
+
+
 def _load_file(name: str, filename: str) -> np.ndarray:
     from ..io.exr import ImageError, read_image
-    path = Path(filename)
-    if not path.is_absolute():
-        resolved = mi.file_resolver().resolve(str(path))
-        path = Path(str(resolved))
+    path = Path(_resolved(filename))
     if not path.is_file():
         raise ValueError(f"svbrdf: parameter '{name}': file not found: {filename}")
     try:
@@ -105,8 +109,10 @@ def _map_from_props(props, name: str):
         return None if name == "base_normal" else np.float32(_DEFAULTS[name]).reshape(1, 1, C)
     t = props.type(name)
     T = mi.Properties.Type
+    what = f"parameter '{name}'"
     if t == T.String:
         arr = _load_file(name, props[name])
+        what = f"parameter '{name}' ({_resolved(props[name])})"
     elif t in (T.Float, T.Integer):
         arr = np.full((1, 1, C), float(props[name]), np.float32)
     elif t in (T.Color, T.Vector):
@@ -133,9 +139,13 @@ def _map_from_props(props, name: str):
         else:
             raise ValueError(f"svbrdf: parameter '{name}' needs {C} channels, has {arr.shape[-1]}")
     if not np.isfinite(arr).all():
-        raise ValueError(f"svbrdf: parameter '{name}' contains NaN or inf")
+        raise ValueError(f"svbrdf: {what} contains NaN or inf")
     if name not in _IS_NORMAL and arr.min() < 0:
-        raise ValueError(f"svbrdf: parameter '{name}' has negative values (min {arr.min():.4g})")
+        raise ValueError(f"svbrdf: {what} has negative values (min {arr.min():.4g})")
+    if name in _IS_ALBEDO and arr.max() > _ALBEDO_MAX:
+        n = int((arr > _ALBEDO_MAX).any(axis=-1).sum())
+        raise ValueError(f"svbrdf: {what}: {n} texels are above 1 (up to {arr.max():.4g}; "
+                         "an albedo is at most 1)")
     return arr
 
 

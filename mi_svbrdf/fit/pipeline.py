@@ -7,6 +7,7 @@ so an interrupted fit resumes where it stopped.
 """
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -249,11 +250,11 @@ def _check_known_lights(scan: Scan, inputs: FitInputs, mesh=None):
         raise ScanError(f"{scan.json_path}: --known-lights: every frame's 'light' is at the same position "
                         f"{L[0].tolist()}; the lights of a scan move with the camera: fix the 'light' "
                         "entries or fit without --known-lights")
-    if mesh is None:
-        return
-    v = np.asarray(mesh.vertices, np.float64).reshape(-1, 3)
-    if len(v) == 0 or not np.isfinite(v).all():
-        return                                          # the mesh's own check names it
+    v = np.asarray(mesh.vertices, np.float64).reshape(-1, 3) if mesh is not None else np.zeros((0, 3))
+    usable = len(v) > 0 and np.isfinite(v).all()
+    _warn_lights_behind(scan, L, (v.min(0) + v.max(0)) / 2 if usable else None)
+    if not usable:
+        return                                          # no mesh, or the mesh's own check names it
     lo, hi = v.min(0), v.max(0)
     inside = ((L > lo) & (L < hi)).all(1)
     if inside.any():
@@ -263,6 +264,22 @@ def _check_known_lights(scan: Scan, inputs: FitInputs, mesh=None):
                         f"the bounding box of the mesh ({int(inside.sum())} of {len(L)} frames' lights do); a "
                         "flash inside the object lights nothing the camera sees: fix the 'light' entries or "
                         "fit without --known-lights")
+
+
+def _warn_lights_behind(scan: Scan, L: np.ndarray, centre=None):
+    """Warn (on stderr) about known lights behind the object as the camera sees it: beyond the
+    plane through the object's centre (the mesh's bounding-box centre, else the camera's target)
+    perpendicular to the view direction. Side and back lights can be meant, so this is no refusal."""
+    cam = scan.camera
+    origin = np.asarray(cam.origin, np.float64)
+    centre = np.asarray(cam.target if centre is None else centre, np.float64)
+    view = np.asarray(cam.target, np.float64) - origin
+    view /= np.linalg.norm(view)
+    behind = (L - centre) @ view > 0
+    if behind.any():
+        print(f"warning: {scan.json_path}: --known-lights: {int(behind.sum())} of {len(L)} frames' lights lie "
+              "behind the object as the camera sees it (they light little of the visible surface); check "
+              "the sign of the 'light' entries", file=sys.stderr)
 
 
 def preflight(scan: Scan, config: FitConfig, method: str = "latent"):
