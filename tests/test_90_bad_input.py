@@ -1423,3 +1423,18 @@ def test57_known_lights_behind_the_object_are_warned_about_not_refused(scan, tmp
     assert line.startswith("warning:") and str(scan / "scan.json") in line, line
     assert f"{n} of {n} frames' lights lie behind the object" in line, line
     assert not (tmp_path / "o").exists()
+
+
+def test58_a_wrong_size_result_mask_is_refused_naming_the_file_and_both_sizes(result_src, tmp_path):
+    import cv2
+    res = tmp_path / "r"
+    shutil.copytree(result_src, res)
+    m = cv2.imread(str(res / "mask.png"), cv2.IMREAD_GRAYSCALE)
+    cv2.imwrite(str(res / "mask.png"), cv2.resize(m, (RES // 2, RES // 2), interpolation=cv2.INTER_NEAREST))
+    before = tree(tmp_path)
+    for cmd in (["export", res, "--format", "textures", "--out", tmp_path / "tex"],
+                ["export", res, "--out", tmp_path / "m.glb"],
+                ["render", res, "--light", "0,0,2", "--spp", "1", "--out", tmp_path / "a.exr"]):
+        line = one_line(refused(cli(*cmd), str(res / "mask.png")))
+        assert f"{RES // 2}x{RES // 2} does not match diffuse.exr's {RES}x{RES}" in line, line
+    assert tree(tmp_path) == before

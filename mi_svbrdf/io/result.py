@@ -426,6 +426,14 @@ def check_map_values(result_dir, maps: dict, mask=None, doing: str = "render", e
     """Raise ``error`` naming the map file and its count of bad texels when
     :func:`map_value_problem` finds one: NaN, a negative roughness or albedo, an albedo above 1
     never turns into black or white texels (``doing``: what is refused, for the message)."""
+    if mask is not None:
+        sizes = [np.asarray(maps[k]).shape[:2] for k in MAP_FILES if k in maps]
+        m = np.asarray(mask).shape[:2]
+        if sizes and m != sizes[0]:
+            k = next(k for k in MAP_FILES if k in maps)
+            raise error(f"{Path(result_dir) / 'mask.png'}: {m[1]}x{m[0]} does not match {k}.exr's "
+                        f"{sizes[0][1]}x{sizes[0][0]}; refusing to {doing} the result (refit the scan: "
+                        "fit --overwrite)")
     bad = map_value_problem(maps, mask)
     if bad is not None:
         k, n, what = bad
