@@ -1438,3 +1438,15 @@ def test58_a_wrong_size_result_mask_is_refused_naming_the_file_and_both_sizes(re
         line = one_line(refused(cli(*cmd), str(res / "mask.png")))
         assert f"{RES // 2}x{RES // 2} does not match diffuse.exr's {RES}x{RES}" in line, line
     assert tree(tmp_path) == before
+
+
+def test59_prior_eval_refuses_a_material_folder_missing_a_map(tmp_path):
+    maps = tmp_path / "maps"
+    assert cli("materials", "--count", "2", "--res", "16", "--out", tmp_path / "s.png",
+               "--maps-out", maps).returncode == 0
+    first = sorted(p for p in maps.iterdir() if p.is_dir())[0]
+    (first / "diffuse.exr").unlink()
+    before = tree(tmp_path)
+    line = one_line(refused(cli("prior-eval", maps), str(first), "missing diffuse.exr"))
+    assert "internal error" not in line, line
+    assert tree(tmp_path) == before

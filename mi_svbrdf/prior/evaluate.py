@@ -154,11 +154,16 @@ def read_material_folder(folder) -> torch.Tensor:
 
 
 def material_folders(root) -> list[Path]:
-    """The sub-folders of ``root`` that hold a ``diffuse.exr``, sorted by name."""
+    """The sub-folders of ``root`` that hold any of :data:`MAP_FILES`, sorted by name; one that
+    lacks some of them is refused (naming it and the missing files), never skipped."""
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"prior-eval: not a folder: {root}")
-    subs = sorted(p for p in root.iterdir() if (p / "diffuse.exr").is_file())
+    subs = sorted(p for p in root.iterdir() if any((p / f).is_file() for f in MAP_FILES))
+    for p in subs:
+        missing = [f for f in MAP_FILES if not (p / f).is_file()]
+        if missing:
+            raise FileNotFoundError(f"material folder {p}: missing {', '.join(missing)}")
     if not subs:
         raise ValueError(f"prior-eval: no material sub-folders (with diffuse.exr) in {root}")
     return subs
