@@ -1381,3 +1381,72 @@ def test54_known_lights_all_at_one_place_or_inside_the_object_are_refused(scan, 
             assert named in line, line
         assert not (tmp_path / "o").exists()
     assert set(tree(scan)) == set(before)
+
+
+def test55_fit_demo_and_fit_batch_never_write_inside_another_command_s_output(result_src, scan, tmp_path):
+    res = tmp_path / "r"
+    shutil.copytree(result_src, res)
+    before = tree(res)
+    for cmd in (("fit", scan, "--quiet"), ("fit", scan, "--check"), ("fit-batch", scan, "--quiet"), ("demo",)):
+        for out in (res / "renders" / "new", res / "more"):
+            r = cli(*cmd, "--out", out, "--iters", ITERS, "--threads", "1")
+            line = one_line(refused(r, "--out", str(out)))
+            assert f"is inside {res}, the output of 'fit'" in line, line
+            assert not out.exists()
+    assert tree(res) == before
+
+
+@pytest.mark.parametrize("name,value,named", [("specular.exr", 50.0, "texels are above 1 (up to 50"),
+                                              ("diffuse.exr", 5.0, "texels are above 1 (up to 5"),
+                                              ("roughness.exr", -0.5, "has negative values")])
+def test56_render_scene_refuses_albedo_above_one_or_negative_roughness_naming_the_file(
+        result_src, tmp_path, name, value, named):
+    res = tmp_path / "r"
+    shutil.copytree(result_src, res)
+    a = read_exr(res / name)
+    a.reshape(-1, a.shape[-1] if a.ndim == 3 else 1)[: a.size // (2 * (a.shape[-1] if a.ndim == 3 else 1))] = value
+    write_exr(res / name, a)
+    before = tree(tmp_path)
+    r = cli("render-scene", res / "scene.xml", "--spp", "1", "--out", tmp_path / "a.exr")
+    refused(r, str(res / name), named)
+    assert tree(tmp_path) == before and not (tmp_path / "a.exr").exists()
+
+
+def test57_known_lights_behind_the_object_are_warned_about_not_refused(scan, tmp_path):
+    r = cli("fit", scan, "--out", tmp_path / "o", "--known-lights", "--check")
+    assert r.returncode == 0 and "warning" not in r.stderr, r.stderr[-2000:]
+    _edit_scan(scan, lambda d: [f.update(light=[f["light"][0], f["light"][1], -f["light"][2]]) for f in d["frames"]])
+    n = len(json.loads((scan / "scan.json").read_text())["frames"])
+    r = cli("fit", scan, "--out", tmp_path / "o", "--known-lights", "--check")
+    assert r.returncode == 0, r.stderr[-2000:]
+    line = one_line(r)
+    assert line.startswith("warning:") and str(scan / "scan.json") in line, line
+    assert f"{n} of {n} frames' lights lie behind the object" in line, line
+    assert not (tmp_path / "o").exists()
+
+
+def test58_a_wrong_size_result_mask_is_refused_naming_the_file_and_both_sizes(result_src, tmp_path):
+    import cv2
+    res = tmp_path / "r"
+    shutil.copytree(result_src, res)
+    m = cv2.imread(str(res / "mask.png"), cv2.IMREAD_GRAYSCALE)
+    cv2.imwrite(str(res / "mask.png"), cv2.resize(m, (RES // 2, RES // 2), interpolation=cv2.INTER_NEAREST))
+    before = tree(tmp_path)
+    for cmd in (["export", res, "--format", "textures", "--out", tmp_path / "tex"],
+                ["export", res, "--out", tmp_path / "m.glb"],
+                ["render", res, "--light", "0,0,2", "--spp", "1", "--out", tmp_path / "a.exr"]):
+        line = one_line(refused(cli(*cmd), str(res / "mask.png")))
+        assert f"{RES // 2}x{RES // 2} does not match diffuse.exr's {RES}x{RES}" in line, line
+    assert tree(tmp_path) == before
+
+
+def test59_prior_eval_refuses_a_material_folder_missing_a_map(tmp_path):
+    maps = tmp_path / "maps"
+    assert cli("materials", "--count", "2", "--res", "16", "--out", tmp_path / "s.png",
+               "--maps-out", maps).returncode == 0
+    first = sorted(p for p in maps.iterdir() if p.is_dir())[0]
+    (first / "diffuse.exr").unlink()
+    before = tree(tmp_path)
+    line = one_line(refused(cli("prior-eval", maps), str(first), "missing diffuse.exr"))
+    assert "internal error" not in line, line
+    assert tree(tmp_path) == before
