@@ -69,14 +69,12 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..model import brdf_cos, clamp_alpha, compose_normal
+from ..model import ALBEDO_MAPS, ALBEDO_TOLERANCE, NON_NEGATIVE_MAPS, brdf_cos, clamp_alpha, compose_normal
 
 _DEFAULTS = {"diffuse": (0.5, 0.5, 0.5), "specular": (0.04, 0.04, 0.04), "roughness": (0.3,),
              "detail_normal": (0.0, 0.0, 1.0)}
 _CHANNELS = {"diffuse": 3, "specular": 3, "roughness": 1, "detail_normal": 3, "base_normal": 3}
 _IS_NORMAL = {"detail_normal", "base_normal"}
-_IS_ALBEDO = {"diffuse", "specular"}
-_ALBEDO_MAX = 1.0 + 1e-4
 
 
 def _tensor(arr: np.ndarray):
@@ -140,10 +138,10 @@ def _map_from_props(props, name: str):
             raise ValueError(f"svbrdf: parameter '{name}' needs {C} channels, has {arr.shape[-1]}")
     if not np.isfinite(arr).all():
         raise ValueError(f"svbrdf: {what} contains NaN or inf")
-    if name not in _IS_NORMAL and arr.min() < 0:
+    if name in NON_NEGATIVE_MAPS and arr.min() < 0:
         raise ValueError(f"svbrdf: {what} has negative values (min {arr.min():.4g})")
-    if name in _IS_ALBEDO and arr.max() > _ALBEDO_MAX:
-        n = int((arr > _ALBEDO_MAX).any(axis=-1).sum())
+    if name in ALBEDO_MAPS and arr.max() > 1.0 + ALBEDO_TOLERANCE:
+        n = int((arr > 1.0 + ALBEDO_TOLERANCE).any(axis=-1).sum())
         raise ValueError(f"svbrdf: {what}: {n} texels are above 1 (up to {arr.max():.4g}; "
                          "an albedo is at most 1)")
     return arr

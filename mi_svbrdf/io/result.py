@@ -383,22 +383,15 @@ def check_envmap(path):
                              f"{float(a.min()):.3g}); light cannot be negative")
 
 
-#: Maps whose texels are never negative (albedos and the GGX roughness alpha).
-NON_NEGATIVE_MAPS = ("diffuse", "specular", "roughness")
-
-#: Maps whose texels are never above 1 (the albedos: a fit clips them to [0, 1]), and the
-#: tolerance above 1 a texel may have (the rounding of a stored map).
-AT_MOST_ONE_MAPS = ("diffuse", "specular")
-ABOVE_ONE_TOLERANCE = 1e-4
-
-
 def map_value_problem(maps: dict, mask=None) -> tuple | None:
     """The first map of ``maps`` (``{name: (H, W, C) array}``, :data:`MAP_FILES` order) whose
     values no renderer or exporter can use, as ``(name, texels, what)``, or None: NaN or Inf
     anywhere, a negative albedo or roughness anywhere, an albedo above 1 anywhere (it reflects
     more light than it receives), a zero roughness on an object texel of
     ``mask`` (``(H, W)`` bool; a fit writes zeros outside the object). A texel counts once,
-    whichever of its channels is bad."""
+    whichever of its channels is bad (the valid ranges: :data:`mi_svbrdf.model.ALBEDO_MAPS`)."""
+    from ..model import ALBEDO_MAPS, ALBEDO_TOLERANCE, NON_NEGATIVE_MAPS
+
     def count(bad):
         return int(bad.reshape(bad.shape[0], bad.shape[1], -1).any(-1).sum())
     for k in MAP_FILES:
@@ -410,8 +403,8 @@ def map_value_problem(maps: dict, mask=None) -> tuple | None:
             return k, count(~finite), "NaN or Inf"
         if k in NON_NEGATIVE_MAPS and (a < 0).any():
             return k, count(a < 0), f"negative (down to {float(a.min()):.3g})"
-        above = a > 1.0 + ABOVE_ONE_TOLERANCE
-        if k in AT_MOST_ONE_MAPS and above.any():
+        above = a > 1.0 + ALBEDO_TOLERANCE
+        if k in ALBEDO_MAPS and above.any():
             return k, count(above), f"above 1 (up to {float(a.max()):.3g}; an albedo is at most 1)"
         if k == "roughness" and mask is not None:
             m = np.asarray(mask, bool)

@@ -22,6 +22,15 @@ ALPHA_MIN = 0.02
 ALPHA_MAX = 1.0
 
 
+#: The maps whose texels are never negative (the albedos and α), and the albedos, which are also
+#: at most 1 (a fit clips them to [0, 1]) up to ``ALBEDO_TOLERANCE`` (the rounding of a stored map).
+#: The one statement of the maps' valid range: the ``svbrdf`` plugin and the result and export
+#: checks (:func:`mi_svbrdf.io.result.map_value_problem`) both read it.
+NON_NEGATIVE_MAPS = ("diffuse", "specular", "roughness")
+ALBEDO_MAPS = ("diffuse", "specular")
+ALBEDO_TOLERANCE = 1e-4
+
+
 def clamp_alpha(alpha):
     """Clamp GGX roughness α to the model's range [0.02, 1]."""
     return dr.clip(alpha, ALPHA_MIN, ALPHA_MAX)
