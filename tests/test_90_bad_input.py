@@ -1450,3 +1450,29 @@ def test59_prior_eval_refuses_a_material_folder_missing_a_map(tmp_path):
     line = one_line(refused(cli("prior-eval", maps), str(first), "missing diffuse.exr"))
     assert "internal error" not in line, line
     assert tree(tmp_path) == before
+
+
+def test60_render_refuses_a_light_inside_the_object_naming_the_mesh(result_src, tmp_path):
+    import trimesh
+    v = np.asarray(trimesh.load(str(result_src / "object.ply"), force="mesh", process=False).vertices)
+    centre = ",".join(f"{x:.6f}" for x in (v.min(0) + v.max(0)) / 2)
+    before = tree(tmp_path)
+    line = one_line(refused(cli("render", result_src, "--light", centre, "--spp", "1", "--out", tmp_path / "a.exr"),
+                            "--light", str(result_src / "object.ply"), "inside the object"))
+    assert "internal error" not in line, line
+    assert tree(tmp_path) == before
+    r = cli("render", result_src, "--light", "0,0,2", "--spp", "1", "--out", tmp_path / "ok.exr")
+    assert r.returncode == 0 and (tmp_path / "ok.exr").is_file(), r.stderr[-2000:]
+
+
+def test61_render_refuses_to_write_a_black_image_when_the_light_lights_nothing_seen(result_src, tmp_path):
+    import re
+    xml = (result_src / "scene.xml").read_text()
+    o, t = (np.array([float(x) for x in re.search(fr'{k}="([^"]+)"', xml).group(1).split(",")])
+            for k in ("origin", "target"))
+    behind = ",".join(f"{x:.6f}" for x in t + 10 * (t - o))     # far behind the object, on the view axis
+    before = tree(tmp_path)
+    line = one_line(refused(cli("render", result_src, "--light", behind, "--spp", "1", "--out", tmp_path / "a.exr"),
+                            "the image is black", str(tmp_path / "a.exr")))
+    assert "not written" in line, line
+    assert tree(tmp_path) == before

@@ -19,6 +19,7 @@ from ..imaging import SaturationRule, area_downsample
 from ..io.scan import Scan, ScanError
 from ..keyframes import KeyframeConfig
 from ..render import Camera, SVBRDFMaps, load_geometry, trace_gbuffer
+from ..render.geometry import inside_bounding_box
 from .common import Checkpoint, CheckpointError, StageRecord, StageResult
 from .latent import LatentConfig
 from .lights import LightSearchConfig
@@ -255,8 +256,7 @@ def _check_known_lights(scan: Scan, inputs: FitInputs, mesh=None):
     _warn_lights_behind(scan, L, (v.min(0) + v.max(0)) / 2 if usable else None)
     if not usable:
         return                                          # no mesh, or the mesh's own check names it
-    lo, hi = v.min(0), v.max(0)
-    inside = ((L > lo) & (L < hi)).all(1)
+    inside = inside_bounding_box(L, v)
     if inside.any():
         i = int(np.flatnonzero(inside)[0])
         frame = inputs.frame_indices[i]

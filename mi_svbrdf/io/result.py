@@ -435,6 +435,24 @@ def check_map_values(result_dir, maps: dict, mask=None, doing: str = "render", e
                     "(refit the scan: fit --overwrite)")
 
 
+def check_render_light(result_dir, light):
+    """Refuse a point light (``render --light``) inside the bounding box of the result's mesh
+    (``object.ply``): a light there lights nothing the camera sees, and the render would be black.
+    The rule is :func:`mi_svbrdf.render.geometry.inside_bounding_box`, as for ``fit --known-lights``."""
+    import trimesh
+    from ..render.geometry import inside_bounding_box
+    path = Path(result_dir) / "object.ply"
+    try:
+        v = np.asarray(trimesh.load(str(path), force="mesh", process=False).vertices, np.float64)
+    except Exception as e:
+        raise ValueError(f"{path}: not a readable mesh ({' '.join(str(e).split())})") from None
+    if inside_bounding_box(light, v).any():
+        lo, hi = v.min(0), v.max(0)
+        raise ValueError(f"--light {list(map(float, light))}: lies inside the object ({path}'s bounding box "
+                         f"is {np.round(lo, 4).tolist()} to {np.round(hi, 4).tolist()}); a light there lights "
+                         "nothing the camera sees: put it outside, for example where lights.json's lights are")
+
+
 def check_result_files(result_dir):
     """Refuse a result folder with a missing or unreadable map, mesh or lights.json (naming it)."""
     from .exr import read_exr, read_mask

@@ -49,6 +49,17 @@ def checked_arrays(vertices, faces, name: str = "mesh") -> tuple[np.ndarray, np.
     return v, f.astype(np.uint32)
 
 
+def inside_bounding_box(points, vertices) -> np.ndarray:
+    """``(N,)`` bool: which of ``points`` (``(N,3)``) lie strictly inside the axis-aligned bounding
+    box of ``vertices``. The one rule for "a light inside the object" (a flash there lights nothing
+    the camera sees), read by ``fit --known-lights`` and by ``render --light``."""
+    P = np.asarray(points, np.float64).reshape(-1, 3)
+    v = np.asarray(vertices, np.float64).reshape(-1, 3)
+    if len(v) == 0 or not np.isfinite(v).all():
+        return np.zeros(len(P), bool)
+    return ((P > v.min(0)) & (P < v.max(0))).all(1)
+
+
 def mitsuba_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "object", bsdf=None):
     """Build an ``mi.Mesh`` from numpy arrays (needs an active variant)."""
     import drjit as dr
