@@ -540,3 +540,37 @@ def test16_all_frames_polish_refines_the_kept_start_on_every_frame():
     with pytest.raises(ValueError, match="all_frames_polish"):
         search_specular(build_problem(scene, cam, imgs, 5.0, True), start, lights, 5.0,
                         replace(cfg, all_frames_polish=-1), known_lights=True)
+
+
+def test17_refit_decides_on_the_split_then_fits_the_winner_on_every_frame():
+    """SpecularSearchConfig.refit: the held-back frames decide (on short polishes of the split),
+    then the winner's probe and polish run again on all frames from the light search's lights.
+    With one candidate and the search kept, that is to the bit the search without held-back
+    frames; the decision is recorded and made on ``decision_polish`` iterations (another count,
+    another held-back loss). A negative count is refused."""
+    from mi_svbrdf.fit.specular_search import SpecularSearchConfig, search_specular
+    from mi_svbrdf.render import DeferredRenderer
+    cam, scene, gb, _, lights, (kd, _, _) = two_material_sphere(lights_n=5)
+    H, W = kd.shape[:2]
+    kd = np.full_like(kd, 0.3)
+    gt = SVBRDFMaps.from_images(gb, kd, np.full((H, W, 3), 0.3), np.full((H, W), 0.08))
+    imgs = np.clip(DeferredRenderer(scene, gb).render_images(gt, lights, 5.0), 0, 1)
+    start = SVBRDFMaps.from_images(gb, kd * 2.0, np.full((H, W, 3), 0.02), np.full((H, W), 0.8))
+    cfg = SpecularSearchConfig(specular=(0.3,), roughness=(0.08,), iterations=30, polish=30, materials=1)
+
+    def run(**kw):
+        return search_specular(build_problem(scene, cam, imgs, 5.0, True), start, lights, 5.0, replace(cfg, **kw),
+                               known_lights=True)
+    maps = lambda r: b"".join(np.asarray(x).tobytes() for x in (r.maps.diffuse, r.maps.specular, r.maps.roughness,
+                                                                r.maps.base_normal))
+    plain = run(held_back=0)
+    refit = run(refit=True, decision_polish=10)
+    split = run()
+    assert plain.held_back is None and refit.held_back["kept"] == "search", refit.held_back
+    assert maps(refit) == maps(plain)
+    assert maps(split) != maps(plain)
+    other = run(refit=True, decision_polish=20)
+    assert other.held_back["search"] != refit.held_back["search"]
+    assert maps(other) == maps(refit)
+    with pytest.raises(ValueError, match="decision_polish"):
+        run(refit=True, decision_polish=-1)

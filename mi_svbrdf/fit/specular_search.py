@@ -108,6 +108,16 @@ class SpecularSearchConfig:
     frame, the held-back ones included (0: none). The probes and both polishes see only the frames
     that are not held back, so without it the start is fitted to a quarter fewer frames (fewer
     highlights) than the stages after it (docs/accuracy.md, section 12)."""
+    refit: bool = False
+    """Decide on the held-back split, then fit the winner on every frame: the best probe and the
+    plain start are polished only :attr:`decision_polish` iterations on the frames not held back,
+    the held-back frames decide between them, and the winner's own probe (from its constant start)
+    and its :attr:`polish` are then run again on all frames, from the light search's lights. So
+    the start that the later stages get has seen every frame's highlights, as with no held-back
+    frames, and the decision still guards against a search that the data likes less than the plain
+    start (docs/accuracy.md, section 12b). Off: the decision's polishes are the start."""
+    decision_polish: int = 300
+    """With :attr:`refit`, the iterations of the two polishes that the held-back decision compares."""
 
 
 @dataclass
@@ -168,9 +178,9 @@ def search_specular(problem, maps, lights, intensity: float,
     cfg = config or SpecularSearchConfig()
     if not cfg.specular or not cfg.roughness:
         raise ValueError("SpecularSearchConfig: specular and roughness need at least one candidate each")
-    if cfg.polish < 0 or cfg.all_frames_polish < 0:
-        raise ValueError(f"SpecularSearchConfig.polish / all_frames_polish: expected iterations >= 0, got "
-                         f"{cfg.polish} / {cfg.all_frames_polish}")
+    if cfg.polish < 0 or cfg.all_frames_polish < 0 or cfg.decision_polish < 0:
+        raise ValueError(f"SpecularSearchConfig.polish / all_frames_polish / decision_polish: expected iterations "
+                         f">= 0, got {cfg.polish} / {cfg.all_frames_polish} / {cfg.decision_polish}")
     if cfg.metal_regions < 0 or (cfg.metal_regions > 0 and cfg.metal_iterations < 1):
         raise ValueError(f"SpecularSearchConfig.metal_regions / metal_iterations: expected regions >= 0 and, "
                          f"with regions, iterations >= 1; got {cfg.metal_regions} / {cfg.metal_iterations}")
@@ -186,36 +196,42 @@ def search_specular(problem, maps, lights, intensity: float,
     held = held_back_frames(problem, cfg.held_back)
     train = problem if held is None else with_frames_held_back(problem, held)
     scores, best = [], None
+
+    def constant(ks, a, on=None):
+        return SVBRDFMaps(maps.diffuse, mi.Color3f(np.full((3, P), ks, np.float32)),
+                          mi.Float(np.full(P, a, np.float32)), maps.detail_normal, maps.base_normal)
+
+    def linear(ks, a, on=None):
+        return linear_albedo(on or train, maps, lights, intensity, a, cfg.linear_ridge)
     for ks in cfg.specular:
         for a in cfg.roughness:
-            cand = SVBRDFMaps(maps.diffuse, mi.Color3f(np.full((3, P), ks, np.float32)),
-                              mi.Float(np.full(P, a, np.float32)), maps.detail_normal, maps.base_normal)
-            r = refine(train, cand, lights, rc, progress=False, intensity=intensity)
+            r = refine(train, constant(ks, a), lights, rc, progress=False, intensity=intensity)
             scores.append((float(ks), float(a), _score(r.record.losses, cfg.score_last)))
             if best is None or scores[-1][2] < best[0][2]:
-                best = (scores[-1], r.maps, r.lights, r.intensity, float(ks))
+                best = (scores[-1], r.maps, r.lights, r.intensity, float(ks), constant)
     if cfg.linear_starts:
         for a in cfg.roughness:
-            cand = linear_albedo(train, maps, lights, intensity, a, cfg.linear_ridge)
+            cand = linear(None, a)
             r = refine(train, cand, lights, rc, progress=False, intensity=intensity)
             scores.append(("linear", float(a), _score(r.record.losses, cfg.score_last)))
             if scores[-1][2] < best[0][2]:
-                best = (scores[-1], r.maps, r.lights, r.intensity, float(np.mean(np.asarray(cand.specular))))
-    (_, a, _), m, best_lights, best_I, ks = best
+                best = (scores[-1], r.maps, r.lights, r.intensity, float(np.mean(np.asarray(cand.specular))), linear)
+    (best_ks, a, _), m, best_lights, best_I, ks, start_of = best
+    refit = held is not None and cfg.refit
     flat = dr.zeros(mi.Vector3f, P)
     flat.z = 1.0
     # the probe's composed normal as n_b, with a flat n_d (the polish starts from it too)
     composed = lambda x: SVBRDFMaps(x.diffuse, x.specular, x.roughness, flat,
                                     dr.normalize(compose_normal(x.base_normal, x.detail_normal)))
-    polish = replace(rc, iterations=cfg.polish)
-    if cfg.polish > 0:                            # the best probe goes on alone, from where it ended
+    polish = replace(rc, iterations=cfg.decision_polish if refit else cfg.polish)
+    if polish.iterations > 0:                            # the best probe goes on alone, from where it ended
         r = refine(train, composed(m), best_lights, polish, progress=False, intensity=intensity)
         m, best_lights, best_I = r.maps, r.lights, r.intensity
     decision = None
     if held is not None:
         # the plain start, polished the same way, against the search's pick, on frames neither saw
         plain, plain_lights, plain_I = maps, lights, intensity
-        if cfg.polish > 0:
+        if polish.iterations > 0:
             r = refine(train, maps, lights, polish, progress=False, intensity=intensity)
             plain, plain_lights, plain_I = r.maps, r.lights, r.intensity
         f_search = held_back_loss(problem, held, m, best_I, known_lights, lights)
@@ -228,6 +244,15 @@ def search_specular(problem, maps, lights, intensity: float,
         if keep_plain:                # the start is the plain one: report its constants
             m, best_lights, best_I = plain, plain_lights, plain_I
             ks, a = float(np.mean(np.asarray(maps.specular))), float(np.mean(np.asarray(maps.roughness)))
+    if refit:                      # the winner again, on every frame: its probe (the search's), its polish
+        m, best_lights, best_I = maps, lights, intensity
+        if not keep_plain:
+            r = refine(problem, start_of(best_ks, a, problem), lights, rc, progress=False, intensity=intensity)
+            m, best_lights, best_I = composed(r.maps), r.lights, r.intensity
+        if cfg.polish > 0:
+            r = refine(problem, m, best_lights, replace(rc, iterations=cfg.polish), progress=False,
+                       intensity=best_I)
+            m, best_lights, best_I = r.maps, r.lights, r.intensity
     if held is not None and cfg.all_frames_polish > 0:      # the kept start, on every frame
         r = refine(problem, composed(m), best_lights, replace(rc, iterations=cfg.all_frames_polish), progress=False,
                    intensity=best_I)
