@@ -1476,3 +1476,28 @@ def test61_render_refuses_to_write_a_black_image_when_the_light_lights_nothing_s
                             "the image is black", str(tmp_path / "a.exr")))
     assert "not written" in line, line
     assert tree(tmp_path) == before
+
+
+@pytest.mark.parametrize("cmd,why", [
+    (["render-scene", "{res}/scene.xml", "--param", "intensity=-1"], "negative radiance"),
+    (["render-scene", "{res}/scene.xml", "--param", "lx=0", "--param", "ly=0", "--param", "lz=0"], "is black"),
+    (["render", "{res}", "--light", "0,0,1", "--intensity", "3.4e38"], "--intensity beyond float32"),
+])
+def test62_render_and_render_scene_never_write_a_negative_black_or_overflowed_image(result_src, tmp_path, cmd, why):
+    before = tree(tmp_path)
+    args = [c.format(res=result_src) for c in cmd] + ["--spp", "1", "--out", tmp_path / "a.exr"]
+    line = one_line(refused(cli(*args), why, str(tmp_path / "a.exr")))
+    assert line.startswith(f"error: {cmd[0]}:") and "not written" in line, line
+    assert tree(tmp_path) == before
+
+
+def test63_ctrl_c_of_fit_batch_says_what_is_kept_and_how_to_go_on(scan, tmp_path):
+    out = tmp_path / "b"
+    p = start("fit-batch", scan, "--out", out, "--iters", "3000,0", "--quiet", "--threads", "1")
+    _wait_for(out, p)
+    time.sleep(3.0)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err[-3000:]
+    line = one_line(err)
+    assert "interrupted" in line and str(out) in line and "rerun the same command" in line, line

@@ -85,9 +85,17 @@ def add_fit_batch(sub):
         if a.ray is None:
             from .common import setup
             setup(a)
-        with executor_from_args(a) as ex:
-            rep = fit_batch(a.scans, a.out, cfg, ex, variant=a.variant, threads=threads,
-                            overwrite=a.overwrite, progress=not a.quiet)
+        try:
+            with executor_from_args(a) as ex:
+                rep = fit_batch(a.scans, a.out, cfg, ex, variant=a.variant, threads=threads,
+                                overwrite=a.overwrite, progress=not a.quiet)
+        except BaseException as e:
+            from .. import interrupts
+            if not (isinstance(e, KeyboardInterrupt) or interrupts.seen()):
+                raise
+            raise KeyboardInterrupt(f"interrupted: the scans already fitted are kept in {a.out}; rerun the same "
+                                    "command to fit the rest (they are skipped; the scan that was running starts "
+                                    "over)") from None
         print(rep.table())
         print(f"{rep.count('fitted')} fitted, {rep.count('skipped')} already there, "
               f"{rep.count('failed')} failed in {rep.seconds:.1f} s; wrote {a.out}/batch.json")

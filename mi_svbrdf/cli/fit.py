@@ -127,7 +127,7 @@ def cmd_render(sub):
 
     def run(a):
         from .common import check_image_out
-        from ..io.exr import write_exr, write_png
+        from ..io.exr import check_render, write_exr, write_png
         from ..io.result import check_envmap, check_render_light, check_result_files, relight
         res = Path(a.result)
         if not (res / "scene.xml").is_file():
@@ -148,9 +148,7 @@ def cmd_render(sub):
             check_render_light(res, light)
         setup(a)
         img = relight(res, light=light, envmap=a.envmap, intensity=a.intensity, spp=a.spp)
-        if not np.isfinite(img).all() or not (img > 0).any():
-            raise ValueError(f"render: the image is {'not finite' if not np.isfinite(img).all() else 'black'}"
-                             f" (the light lights nothing the camera sees); {out} not written")
+        check_render(out, img, "render", "--envmap" if a.envmap else "--intensity")
         (write_exr if out.suffix.lower() == ".exr" else write_png)(out, img, command="render")
         print(f"wrote {out}")
     p.set_defaults(func=run)

@@ -40,9 +40,9 @@ def _cmd_render_scene(sub):
         check_image_out(out, inputs=[scene_file, *scene_files(scene_file)], overwrite=a.overwrite,
                         command="render-scene")
         mi = set_variant(a.variant)
-        from mi_svbrdf.io.exr import write_exr, write_png
+        from mi_svbrdf.io.exr import check_render, write_exr, write_png
         scene = load_scene_file(mi, scene_file, **dict(a.param))
-        img = mi.render(scene, spp=a.spp).numpy()
+        img = check_render(out, mi.render(scene, spp=a.spp).numpy(), "render-scene", "the scene's emitters and --param")
         (write_exr if out.suffix.lower() == ".exr" else write_png)(out, img, command="render-scene")
         print(f"wrote {out}")
     p.set_defaults(func=run)

@@ -139,6 +139,26 @@ def check_finite(path, arr, what: str = "image") -> np.ndarray:
     return a
 
 
+def check_render(path, img, command: str, emitter: str) -> np.ndarray:
+    """Refuse to write a render (``render``, ``render-scene``) that cannot be what was asked for:
+    NaN or Inf pixels (an emitter too strong for float32), negative radiance (a negative
+    emitter), or an all-black image (a light inside or behind the object lights nothing the camera
+    sees). ``emitter`` names the flag that sets the light (``--intensity``, ``--param``); the
+    :class:`ImageError` names ``path``, which is not written."""
+    a = np.asarray(img)
+    n = int(np.prod(a.shape[:2])) if a.ndim >= 2 else a.size
+    pixels = lambda bad: int(bad.reshape(a.shape[0], a.shape[1], -1).any(-1).sum()) if a.ndim >= 2 else int(bad.sum())
+    if not np.isfinite(a).all():
+        why = f"{pixels(~np.isfinite(a))} of {n} pixels are NaN or Inf (is {emitter} beyond float32's range?)"
+    elif (a < 0).any():
+        why = f"{pixels(a < 0)} of {n} pixels have negative radiance (a negative emitter: check {emitter})"
+    elif not (a > 0).any():
+        why = "the image is black (the light lights nothing the camera sees: is it inside or behind the object?)"
+    else:
+        return a
+    raise ImageError(f"{command}: {why}; {path} not written")
+
+
 def write_exr(path, arr, finite: bool = True, command: str = "") -> Path:
     """Write ``arr`` ((H, W), (H, W, 1) or (H, W, 3)) as a float32 RGB EXR, atomically.
 
