@@ -447,7 +447,7 @@ def test14_held_back_frames_decide_between_the_search_and_the_plain_start():
     assert held_back_frames(problem, 0) is None
     sharp = SVBRDFMaps.from_images(gb, kd, np.full((H, W, 3), 0.3), np.full((H, W), 0.05))
     broad = SVBRDFMaps.from_images(gb, kd, np.full((H, W, 3), 0.4), np.full((H, W), 0.5))
-    cfg = SpecularSearchConfig(iterations=60, polish=60, materials=1)
+    cfg = SpecularSearchConfig(iterations=60, polish=60, decision_polish=60, materials=1)
     plain_wins = search_specular(problem, sharp, lights, 5.0, replace(cfg, specular=(0.4,), roughness=(0.5,)),
                                  known_lights=True)
     search_wins = search_specular(problem, broad, lights, 5.0, replace(cfg, specular=(0.3,), roughness=(0.05,)),
@@ -527,7 +527,8 @@ def test16_all_frames_polish_refines_the_kept_start_on_every_frame():
     held = held_back_frames(build_problem(scene, cam, imgs, 5.0, True), 4)
     dimmed[held] *= 0.8
     start = SVBRDFMaps.from_images(gb, kd * 2.0, np.full((H, W, 3), 0.02), np.full((H, W), 0.8))
-    cfg = SpecularSearchConfig(specular=(0.3,), roughness=(0.08,), iterations=30, polish=30, materials=1)
+    cfg = SpecularSearchConfig(specular=(0.3,), roughness=(0.08,), iterations=30, polish=30, materials=1,
+                               refit=False)
     out = {}
     for n in (0, 30):
         for name, im in (("same", imgs), ("dimmed", dimmed)):
@@ -565,7 +566,7 @@ def test17_refit_decides_on_the_split_then_fits_the_winner_on_every_frame():
                                                                 r.maps.base_normal))
     plain = run(held_back=0)
     refit = run(refit=True, decision_polish=10)
-    split = run()
+    split = run(refit=False)
     assert plain.held_back is None and refit.held_back["kept"] == "search", refit.held_back
     assert maps(refit) == maps(plain)
     assert maps(split) != maps(plain)

@@ -528,6 +528,7 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
         search = search_specular(problem, maps0, lights, init.intensity,
                                  replace(cfg.specular_search, iterations=probe,
                                          polish=min(cfg.specular_search.polish, max(stages)),
+                                         decision_polish=min(cfg.specular_search.decision_polish, max(stages)),
                                          all_frames_polish=min(cfg.specular_search.all_frames_polish, max(stages))),
                                  known_lights=cfg.known_lights)
         maps = search.maps

@@ -108,14 +108,19 @@ class SpecularSearchConfig:
     frame, the held-back ones included (0: none). The probes and both polishes see only the frames
     that are not held back, so without it the start is fitted to a quarter fewer frames (fewer
     highlights) than the stages after it (docs/accuracy.md, section 12)."""
-    refit: bool = False
+    refit: bool = True
     """Decide on the held-back split, then fit the winner on every frame: the best probe and the
     plain start are polished only :attr:`decision_polish` iterations on the frames not held back,
     the held-back frames decide between them, and the winner's own probe (from its constant start)
     and its :attr:`polish` are then run again on all frames, from the light search's lights. So
     the start that the later stages get has seen every frame's highlights, as with no held-back
     frames, and the decision still guards against a search that the data likes less than the plain
-    start (docs/accuracy.md, section 12b). Off: the decision's polishes are the start."""
+    start. Off: the decision's polishes (on three quarters of the frames) are the start. Quick
+    protocol, Opt_2, 2026-12-20 (docs/accuracy.md, section 12c): on the benchmark's 6 quick objects
+    every mean error is lower (diff 0.0675 → 0.0582, nrm 3.49° → 2.58°, light 0.042 → 0.024); on
+    the wild set, which was not tuned on, 5 of 8 means are lower (nrm 1.87° → 1.71°, relight_wide
+    0.0274 → 0.0246, light 6 of 6 objects) and diff and rou are 3.5% higher. It also costs 250
+    iterations less than the polishes it replaces."""
     decision_polish: int = 300
     """With :attr:`refit`, the iterations of the two polishes that the held-back decision compares."""
 
