@@ -1501,3 +1501,56 @@ def test63_ctrl_c_of_fit_batch_says_what_is_kept_and_how_to_go_on(scan, tmp_path
     assert p.returncode == 130, err[-3000:]
     line = one_line(err)
     assert "interrupted" in line and str(out) in line and "rerun the same command" in line, line
+
+
+def test70_export_glb_refuses_a_symlinked_out_even_to_its_own_glb(result_src, tmp_path):
+    real, link = tmp_path / "real.glb", tmp_path / "lnk.glb"
+    assert cli("export", result_src, "--out", real).returncode == 0
+    link.symlink_to(real.name)
+    before = tree(tmp_path)
+    line = one_line(refused(cli("export", result_src, "--out", link, "--overwrite"), str(link), "symbolic link"))
+    assert "internal error" not in line, line
+    assert link.is_symlink() and tree(tmp_path) == before
+
+
+def test71_an_out_that_resolves_to_the_scan_is_refused_as_the_scan(scan, tmp_path):
+    line = one_line(refused(cli("fit", scan, "--out", f"{scan}/frames/..", "--check"), "the input"))
+    assert "current folder" not in line, line
+
+
+def test72_no_command_writes_inside_a_folder_another_running_command_is_writing(scan, tmp_path):
+    out = tmp_path / "o"
+    p = start("fit", scan, "--out", out, "--iters", "3000,0", "--quiet", "--threads", "1")
+    try:
+        _wait_for(tmp_path / ".o.lock", p)
+        before = tree(tmp_path)
+        line = one_line(refused(cli("fit", scan, "--out", out / "sub", "--iters", ITERS, "--threads", "1"),
+                                str(out / "sub"), f"pid {p.pid}"))
+        assert "is inside" in line, line
+        assert not (out / "sub").exists() and set(tree(tmp_path)) <= set(before) | {".o.partial/fingerprint.json"}
+    finally:
+        p.kill()
+        p.communicate(timeout=60)
+
+
+def test73_a_fit_whose_scan_changes_while_it_runs_writes_no_result(scan, tmp_path):
+    out = tmp_path / "r"
+    p = start("fit", scan, "--out", out, "--iters", "400,0", "--quiet", "--threads", "1")
+    _wait_for(tmp_path / ".r.partial" / "fingerprint.json", p)
+    frame = sorted((scan / "frames").iterdir())[0]
+    os.utime(frame, (time.time() + 5, time.time() + 5))        # another command rewrote a frame
+    _, err = p.communicate(timeout=300)
+    assert p.returncode == 2, err[-3000:]
+    line = one_line(err)
+    assert "changed while it was being fitted" in line and frame.name in line and "--restart" in line, line
+    assert not out.exists()
+
+
+def test74_render_never_writes_a_png_that_8_bits_make_black(result_src, tmp_path):
+    before = tree(tmp_path)
+    line = one_line(refused(cli("render", result_src, "--light", "0,0,2", "--intensity", "1e-30", "--spp", "1",
+                                "--out", tmp_path / "a.png"), "black as an 8-bit PNG", "--intensity", ".exr"))
+    assert "not written" in line, line
+    assert tree(tmp_path) == before
+    r = cli("render", result_src, "--light", "0,0,2", "--intensity", "1e-30", "--spp", "1", "--out", tmp_path / "a.exr")
+    assert r.returncode == 0, r.stderr[-2000:]

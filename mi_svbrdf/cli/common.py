@@ -227,6 +227,7 @@ def lock_output(val, command: str, stack, flag: str = "--out"):
     if not isinstance(val, str) or not val.strip():
         return
     out = Path(val)
+    lock.check_no_writer_above(out, flag)
     if out.name in ("", ".", "..") or not out.parent.is_dir():
         return
     if len(os.fsencode(out.name)) + guard.DERIVED_EXTRA > guard.name_max(out.parent):

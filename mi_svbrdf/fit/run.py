@@ -145,6 +145,7 @@ def _run_fit(scan_path, out, config, overwrite, resume, progress, quiet, restart
             raise FitInterrupted(f"interrupted: checkpoints kept in {state}; rerun the same command "
                                  "with --resume to continue") from None
         raise
+    check_scan_unchanged(scan, state)
     extra, gt = {}, None
     if scan.gt:
         try:
@@ -174,6 +175,26 @@ def _run_fit(scan_path, out, config, overwrite, resume, progress, quiet, restart
             print("errors vs ground truth: " + json_text({k: (round(v, 4) if v is not None else None)
                                                          for k, v in extra["errors"].items()}))
     return res, out
+
+
+def check_scan_unchanged(scan, state: Path):
+    """Refuse to write a result when the scan's files changed while it was fitted (another
+    command replaced or edited the scan): the fit's frames and the scan on disk no longer agree.
+    Compares the scan files' fingerprint saved in ``state`` when the fit began with the files now
+    (:mod:`mi_svbrdf.io.fingerprint`); the checkpoints are left as they are."""
+    from ..io import fingerprint
+    from ..io.scan import ScanError, load_scan
+    saved = fingerprint.load(state)
+    if saved is None:
+        return
+    try:
+        now = fingerprint.of_scan(load_scan(scan.root), {})["inputs"]
+    except (OSError, ValueError):
+        now = {}
+    diff = fingerprint.differences({"inputs": saved.get("inputs", {})}, {"inputs": now})
+    if diff:
+        raise ScanError(f"{scan.json_path}: the scan changed while it was being fitted ({'; '.join(diff[:3])}); "
+                        "the result is not written: fit it again with --restart")
 
 
 def _drop_if_empty(state: Path) -> bool:

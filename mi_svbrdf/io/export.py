@@ -639,8 +639,11 @@ def check_glb_output(out, result_dir, overwrite: bool = False, flag: str = "--ou
     if real.is_relative_to(src):
         raise guard.OutputError(f"{flag} {out}: is inside the result {result_dir}; write the export "
                                 "somewhere else (a result folder is replaced whole by fit --overwrite)")
-    if out.is_symlink() and not out.exists():
-        raise guard.OutputError(f"{flag} {out}: is a broken symbolic link; remove it or name another file")
+    if out.is_symlink():
+        if not out.exists():
+            raise guard.OutputError(f"{flag} {out}: is a broken symbolic link; remove it or name another file")
+        raise guard.OutputError(f"{flag} {out}: is a symbolic link (to {os.readlink(out)}); name the file "
+                                "itself (a link is never replaced by a file)")
     guard.check_not_inside_output(out, "export", flag)
     guard.check_name_length(out, flag, extra=10)
     if out.exists():

@@ -154,6 +154,9 @@ def check_render(path, img, command: str, emitter: str) -> np.ndarray:
         why = f"{pixels(a < 0)} of {n} pixels have negative radiance (a negative emitter: check {emitter})"
     elif not (a > 0).any():
         why = "the image is black (the light lights nothing the camera sees: is it inside or behind the object?)"
+    elif Path(path).suffix.lower() == ".png" and not png_levels(a).any():
+        why = (f"the image is black as an 8-bit PNG (its brightest pixel is {float(a.max()):.3g}: is the light too "
+               f"far or {emitter} too low?); write .exr to keep it")
     else:
         return a
     raise ImageError(f"{command}: {why}; {path} not written")
@@ -216,9 +219,15 @@ def write_png(path, arr, srgb: bool = True, command: str = "") -> Path:
     path = Path(path)
     a = _as_rgb(arr)
     check_finite(path, a)
-    a = linear_to_srgb(a) if srgb else np.clip(a, 0, 1)
-    u8 = np.round(a[..., :3] * 255.0).astype(np.uint8)[..., ::-1]
+    u8 = png_levels(a, srgb)[..., ::-1]
     return atomic_write(path, lambda tmp: _imwrite(tmp, u8, path, mark_text(command)))
+
+
+def png_levels(arr, srgb: bool = True) -> np.ndarray:
+    """The 8-bit RGB levels :func:`write_png` writes for the float image ``arr``."""
+    a = _as_rgb(arr)
+    a = linear_to_srgb(a) if srgb else np.clip(a, 0, 1)
+    return np.round(a[..., :3] * 255.0).astype(np.uint8)
 
 
 # ------------------------------------------------------------------------------ the tool's mark

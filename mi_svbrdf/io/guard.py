@@ -381,19 +381,19 @@ def check_output(out, inputs=(), overwrite: bool = False, resume: bool = False,
     real = _real(out)
     if real == Path(real.anchor):
         raise OutputError(f"{flag} {raw}: is the root folder; name a new folder")
-    if out.name in ("", ".", "..") or real == _real(Path.cwd()) or _real(Path.cwd()).is_relative_to(real):
-        raise OutputError(f"{flag} {raw}: is the current folder or one above it; name a new folder "
-                          "(e.g. results/NAME)")
-    home = _real(Path.home())
-    if real == home or home.is_relative_to(real):
-        raise OutputError(f"{flag} {raw}: is your home folder or one above it; name a new folder")
-    for inp in inputs:
+    for inp in inputs:                  # first: the most specific reason (e.g. SCAN/frames/..)
         if inp is None:
             continue
         how = _overlaps(real, _real(inp))
         if how:
             raise OutputError(f"{flag} {raw}: {how} the input {inp}; write the output somewhere "
                               "else (the input is never replaced)")
+    if out.name in ("", ".", "..") or real == _real(Path.cwd()) or _real(Path.cwd()).is_relative_to(real):
+        raise OutputError(f"{flag} {raw}: is the current folder or one above it; name a new folder "
+                          "(e.g. results/NAME)")
+    home = _real(Path.home())
+    if real == home or home.is_relative_to(real):
+        raise OutputError(f"{flag} {raw}: is your home folder or one above it; name a new folder")
     if out.is_symlink() and not out.exists():
         raise OutputError(f"{flag} {raw}: is a broken symbolic link; remove it or name another folder")
     if out.is_symlink() and not into:

@@ -75,7 +75,7 @@ def _alive(pid) -> bool:
 def acquire(out, command: str = "", flag: str = "--out", quiet: bool = False, record: bool = True):
     """Take the lock of ``out`` (re-entrant within a process); returns a token for
     :func:`release`. Raises :class:`LockError` at once when another process holds it.
-    ``record=False`` leaves the file's content alone (a probe, :func:`check_free`)."""
+    ``record=False`` leaves the file's content alone."""
     path = lock_path(out)
     key = _key(path)
     if key in _HELD:
@@ -155,3 +155,37 @@ def hold(out, command: str = "", flag: str = "--out", quiet: bool = False):
         yield lock_path(out)
     finally:
         release(token)
+
+
+def held_elsewhere(out) -> dict | None:
+    """The holder (as :func:`read_holder`, ``{}`` when unreadable) of the lock of ``out`` when
+    another process holds it now, else None. Only probes: the lock file is left as it is."""
+    path = lock_path(out)
+    if _key(path) in _HELD or not path.is_file():
+        return None
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return read_holder(out) or {}
+    except OSError:
+        return None
+    finally:
+        os.close(fd)                # closing drops a lock we took
+    return None
+
+
+def check_no_writer_above(out, flag: str = "--out"):
+    """Refuse ``out`` when a folder above it is being written by another running process (its
+    ``.DIR.lock`` is held): that run replaces its folder whole and would find, or lose, ``out``."""
+    real = Path(os.path.realpath(os.path.expanduser(str(out))))
+    for d in real.parents:
+        if d == d.parent:
+            break
+        holder = held_elsewhere(d)
+        if holder is not None:
+            raise LockError(f"{flag} {out}: is inside {d}, which {_describe(holder)} is writing; write "
+                            "somewhere else, or wait for it to finish")
