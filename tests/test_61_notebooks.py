@@ -61,7 +61,7 @@ def test04_runs_under_the_guard(path, tmp_path, monkeypatch, request):
     client.execute()
     seconds = time.time() - t
     _times[path.stem] = round(seconds, 1)
-    cache = request.config.cache
+    cache = getattr(request.config, "cache", None)      # None under -p no:cacheprovider
     if cache is not None:
         saved = cache.get("mi_svbrdf/notebook_seconds", {})
         saved[path.stem] = round(seconds, 1)
