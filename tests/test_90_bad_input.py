@@ -1501,3 +1501,12 @@ def test63_ctrl_c_of_fit_batch_says_what_is_kept_and_how_to_go_on(scan, tmp_path
     assert p.returncode == 130, err[-3000:]
     line = one_line(err)
     assert "interrupted" in line and str(out) in line and "rerun the same command" in line, line
+
+
+@pytest.mark.parametrize("image,maps", [("--out", "s.png"), ("--hist", "h.png"), ("--out", "m")])
+def test64_materials_refuses_maps_out_at_or_around_its_image_before_writing(tmp_path, image, maps):
+    png = tmp_path / ("m/s.png" if maps == "m" else maps)
+    r = cli("materials", "--count", "2", "--res", "16", image, png, "--maps-out", tmp_path / maps)
+    line = one_line(refused(r, image, "--maps-out", str(png)))
+    assert line.startswith("error: ") and ("name the same path" in line or "is inside --maps-out" in line), line
+    assert r.stdout == "" and sorted(tmp_path.iterdir()) == []

@@ -92,15 +92,19 @@ def _cmd_materials(sub):
         if a.out is not None and a.hist is not None and os.path.realpath(a.out) == os.path.realpath(a.hist):
             raise ValueError(f"--out and --hist name the same file {a.out}")
         if a.maps_out is not None:
+            maps = os.path.realpath(a.maps_out)
+            for flag, val in (("--out", a.out), ("--hist", a.hist)):    # before anything is written
+                if val is not None and os.path.realpath(val) == maps:
+                    raise ValueError(f"{flag} {val} and --maps-out {a.maps_out} name the same path; "
+                                     "give the image and the map folder different names")
+                if val is not None and os.path.realpath(val).startswith(maps + os.sep):
+                    raise ValueError(f"{flag} {val}: is inside --maps-out {a.maps_out}; write it somewhere else")
             guard.check_output(a.maps_out, command="materials", into=True, overwrite=a.overwrite,
                                flag="--maps-out")
             if (Path(a.maps_out).is_dir() and not a.overwrite
                     and any(p.name != guard.MARKER for p in Path(a.maps_out).iterdir())):
                 raise guard.OutputError(f"--maps-out {a.maps_out}: already holds material folders; pass "
                                         "--overwrite to replace them, or name a new folder")
-            for inp in (a.out, a.hist):
-                if inp is not None and os.path.realpath(inp).startswith(os.path.realpath(a.maps_out) + os.sep):
-                    raise ValueError(f"{inp}: is inside --maps-out {a.maps_out}; write it somewhere else")
         if a.generator == "families":
             check_family(a.family, "--family")
             if a.exclude or a.require:
