@@ -1510,3 +1510,23 @@ def test64_materials_refuses_maps_out_at_or_around_its_image_before_writing(tmp_
     line = one_line(refused(r, image, "--maps-out", str(png)))
     assert line.startswith("error: ") and ("name the same path" in line or "is inside --maps-out" in line), line
     assert r.stdout == "" and sorted(tmp_path.iterdir()) == []
+
+
+def test65_scan_from_video_onto_its_existing_scan_is_refused_before_the_video_is_read(scan, tmp_path):
+    from mi_svbrdf.io.video import write_video
+    frames = [read_exr(p) for p in sorted((scan / "frames").glob("*.exr"))]
+    gain = [np.array([1.0 + 0.5 * (i % 2), 1.0, 1.0 + 0.5 * (i % 3 == 0)]) * (0.5 + i / len(frames))
+            for i in range(len(frames))]            # auto exposure, auto white balance: warned
+    video = write_video([np.clip(f * g, 0, 1) for f, g in zip(frames, gain)], tmp_path / "v.mp4", fps=10)
+    col = tmp_path / "col.png"
+    write_png(col, read_exr(scan / "collocated.exr"))
+    out = tmp_path / "sc"
+    first = cli("scan-from-video", video, "--collocated", col, "--fov", "60", "--out", out)
+    assert first.returncode == 0 and (out / MARKER).is_file(), first.stderr[-2000:]
+    assert "warning:" in first.stderr, first.stderr[-2000:]
+    before = tree(tmp_path)
+    t = time.time()
+    r = cli("scan-from-video", video, "--collocated", col, "--fov", "60", "--out", out)
+    line = one_line(refused(r, "--out", str(out), "already exists", "--overwrite"))
+    assert line.startswith("error: ") and "warning" not in r.stderr and r.stdout == "", r.stderr
+    assert time.time() - t < 30 and tree(tmp_path) == before
