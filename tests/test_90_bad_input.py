@@ -1530,3 +1530,23 @@ def test65_scan_from_video_onto_its_existing_scan_is_refused_before_the_video_is
     line = one_line(refused(r, "--out", str(out), "already exists", "--overwrite"))
     assert line.startswith("error: ") and "warning" not in r.stderr and r.stdout == "", r.stderr
     assert time.time() - t < 30 and tree(tmp_path) == before
+
+
+def test66_train_init_names_a_truncated_cache_shard_and_how_to_render_it_again(tmp_path):
+    from mi_svbrdf.initializers.learned.data import KEYS, TRAIN_POOL_SEED, VAL_POOL_SEED, shard_path
+    from mi_svbrdf.io.guard import write_marker
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    write_marker(cache, "train-init")
+    for seed, shard in ((TRAIN_POOL_SEED, 0), (VAL_POOL_SEED, 0), (VAL_POOL_SEED, 1)):
+        np.savez(shard_path(cache, seed, shard), **{k: np.zeros((2, 1)) for k in (*KEYS, "index")})
+    cut = shard_path(cache, VAL_POOL_SEED, 0)
+    with open(cut, "r+b") as f:
+        f.truncate(50)
+    before = tree(tmp_path)
+    for extra in (["--no-generate"], []):       # rendering keeps a shard already there: named up front too
+        r = cli("train-init", "--samples", "16", "--minutes", "0.01", "--no-progress", "--cache", cache,
+                "--log-dir", tmp_path / "log", "--out", tmp_path / "i.pt", *extra)
+        line = one_line(refused(r, str(cut), "not a readable sample shard", "delete it"))
+        assert line.startswith("error: ") and "without --no-generate" in line, line
+        assert tree(tmp_path) == before and not (tmp_path / "log").exists() and not (tmp_path / "i.pt").exists()

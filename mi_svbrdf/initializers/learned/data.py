@@ -176,10 +176,38 @@ def pool_files(cache_dir, pool_seed: int, check: bool = False) -> list:
     return files
 
 
+class CacheError(ValueError):
+    """A cached shard that cannot be read; the message names the file and what to do."""
+
+
+def _shard_error(path, why) -> CacheError:
+    return CacheError(f"{path}: not a readable sample shard ({why}); delete it and rerun "
+                      "`mi-svbrdf train-init` without --no-generate to render it again")
+
+
+def read_shard(path, arrays: bool = True) -> dict:
+    """The arrays of one cached shard (``arrays=False``: only open it and list its arrays, a
+    cheap check of a whole cache before any work). Raises :class:`CacheError` naming the file
+    when it is truncated, not an ``.npz`` or lacks an array."""
+    import zipfile
+    import zlib
+    try:
+        with np.load(path) as z:
+            names = set(z.files)
+            missing = [k for k in (*KEYS, "index") if k not in names]
+            if missing:
+                raise _shard_error(path, f"no {', '.join(missing)}")
+            return {k: z[k] for k in z.files} if arrays else dict.fromkeys(z.files)
+    except CacheError:
+        raise
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
+        raise _shard_error(path, " ".join(str(e).split()) or type(e).__name__) from None
+
+
 def load_pool(cache_dir, pool_seed: int, max_samples: int | None = None) -> dict:
     """All cached shards of a pool, concatenated (``image`` rescaled to linear at intensity 1)."""
     files = pool_files(cache_dir, pool_seed, check=True)
-    parts = [dict(np.load(f)) for f in files]
+    parts = [read_shard(f) for f in files]
     out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     if max_samples is not None:
         out = {k: v[:max_samples] for k, v in out.items()}

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from mi_svbrdf.initializers.learned.data import (TRAIN_POOL_SEED, VAL_POOL_SEED, AugmentConfig, SampleConfig,
-                                 expose, load_pool, pool_files, write_shard)
+                                 expose, load_pool, pool_files, read_shard, write_shard)
 from mi_svbrdf.initializers.learned.model import (DEFAULT_WEIGHTS, InitNet, InitNetConfig, normalise_image,
                                   ray_slopes, save_weights)
 from mi_svbrdf.io.atomic import atomic_write, json_text
@@ -284,14 +284,16 @@ LOG_FILES = ("history.json", "loss.png", "sheet.png", "summary.json")
 
 def check_train_paths(cfg: InitTrainConfig, generate: bool = True):
     """Refuse, before anything is written, an ``out`` that is ``log_dir``, ``cache`` or a file
-    the run writes in ``log_dir`` (:data:`LOG_FILES`), and without ``generate`` (train on the
-    cache as it is) a cache without the shards of the training or the validation pool."""
+    the run writes in ``log_dir`` (:data:`LOG_FILES`), a cached shard that cannot be read
+    (:class:`~mi_svbrdf.initializers.learned.data.CacheError`: rendering skips a shard already
+    there), and without ``generate`` (train on the cache as it is) a cache without the shards of
+    the training or the validation pool."""
     from mi_svbrdf.io.guard import check_apart
     check_apart(cfg.out, cfg.log_dir, LOG_FILES, command="train-init")
     check_apart(cfg.out, cfg.cache, folder_flag="--cache", command="train-init")
-    if not generate:
-        for seed in (TRAIN_POOL_SEED, VAL_POOL_SEED):
-            pool_files(cfg.cache, seed, check=True)
+    for seed in (TRAIN_POOL_SEED, VAL_POOL_SEED):
+        for f in pool_files(cfg.cache, seed, check=not generate):
+            read_shard(f, arrays=False)          # a broken shard: named now, not after the rendering
 
 
 def train_init(cfg: InitTrainConfig) -> dict:
