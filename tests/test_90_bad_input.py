@@ -1550,3 +1550,27 @@ def test66_train_init_names_a_truncated_cache_shard_and_how_to_render_it_again(t
         line = one_line(refused(r, str(cut), "not a readable sample shard", "delete it"))
         assert line.startswith("error: ") and "without --no-generate" in line, line
         assert tree(tmp_path) == before and not (tmp_path / "log").exists() and not (tmp_path / "i.pt").exists()
+
+
+def test67_ctrl_c_of_train_prior_says_whether_a_state_was_kept_and_how_to_resume(tmp_path):
+    log, state = tmp_path / "log", tmp_path / "log" / "train_state.pt"
+    args = ("train-prior", "--minutes", "3", "--threads", "1", "--no-progress", "--out", tmp_path / "p.pt",
+            "--log-dir", log)
+
+    def interrupt(p, wait):
+        wait()
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=120)
+        assert p.returncode == 130, err[-3000:]
+        return one_line(err)
+
+    p = start(*args, "--steps", "4000")
+    line = interrupt(p, lambda: (_wait_for(log / MARKER, p), time.sleep(1.0)))    # past the imports
+    assert line == "interrupted before the first checkpoint; nothing was kept", line
+    assert not state.exists() and not (tmp_path / "p.pt").exists()
+    r = cli(*args, "--steps", "1")                                                  # a saved state
+    assert r.returncode == 0 and state.is_file(), r.stderr[-2000:]
+    p = start(*args, "--steps", "4000", "--resume")
+    line = interrupt(p, lambda: time.sleep(10.0))          # in the pool's setup or the training loop
+    assert line.startswith("interrupted:") and str(state) in line and "--resume" in line, line
+    assert state.is_file()

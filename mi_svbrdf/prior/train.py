@@ -331,13 +331,32 @@ def _validate(model, val: torch.Tensor) -> dict:
     return aggregate(parts)
 
 
+class TrainInterrupted(KeyboardInterrupt):
+    """Ctrl-C during a training; the message says whether a training state was kept and how to go on."""
+
+
 def train_prior(cfg: TrainConfig) -> dict:
     """Train an auto-encoder per ``cfg``; returns a summary dict (also written as JSON).
 
-    Runs with ``cfg.threads`` torch threads; the caller's count is restored afterwards."""
+    Runs with ``cfg.threads`` torch threads; the caller's count is restored afterwards.
+
+    Raises:
+        TrainInterrupted: Ctrl-C; the message names the training state kept in ``log_dir`` and
+            ``--resume``, or says that nothing was kept (interrupted before the first checkpoint).
+    """
+    from mi_svbrdf import interrupts
     from mi_svbrdf.threads import torch_threads
     with torch_threads(cfg.threads):
-        return _train_prior(cfg)
+        try:
+            return _train_prior(cfg)
+        except BaseException as e:
+            if isinstance(e, KeyboardInterrupt) or (isinstance(e, Exception) and interrupts.seen()):
+                state = _state_path(cfg)
+                if not state.is_file():
+                    raise TrainInterrupted("interrupted before the first checkpoint; nothing was kept") from None
+                raise TrainInterrupted(f"interrupted: the training state is kept in {state}; rerun the same "
+                                       "command with --resume to continue") from None
+            raise
 
 
 #: TrainConfig fields a resumed run may change.
