@@ -1503,6 +1503,79 @@ def test63_ctrl_c_of_fit_batch_says_what_is_kept_and_how_to_go_on(scan, tmp_path
     assert "interrupted" in line and str(out) in line and "rerun the same command" in line, line
 
 
+@pytest.mark.parametrize("image,maps", [("--out", "s.png"), ("--hist", "h.png"), ("--out", "m")])
+def test64_materials_refuses_maps_out_at_or_around_its_image_before_writing(tmp_path, image, maps):
+    png = tmp_path / ("m/s.png" if maps == "m" else maps)
+    r = cli("materials", "--count", "2", "--res", "16", image, png, "--maps-out", tmp_path / maps)
+    line = one_line(refused(r, image, "--maps-out", str(png)))
+    assert line.startswith("error: ") and ("name the same path" in line or "is inside --maps-out" in line), line
+    assert r.stdout == "" and sorted(tmp_path.iterdir()) == []
+
+
+def test65_scan_from_video_onto_its_existing_scan_is_refused_before_the_video_is_read(scan, tmp_path):
+    from mi_svbrdf.io.video import write_video
+    frames = [read_exr(p) for p in sorted((scan / "frames").glob("*.exr"))]
+    gain = [np.array([1.0 + 0.5 * (i % 2), 1.0, 1.0 + 0.5 * (i % 3 == 0)]) * (0.5 + i / len(frames))
+            for i in range(len(frames))]            # auto exposure, auto white balance: warned
+    video = write_video([np.clip(f * g, 0, 1) for f, g in zip(frames, gain)], tmp_path / "v.mp4", fps=10)
+    col = tmp_path / "col.png"
+    write_png(col, read_exr(scan / "collocated.exr"))
+    out = tmp_path / "sc"
+    first = cli("scan-from-video", video, "--collocated", col, "--fov", "60", "--out", out)
+    assert first.returncode == 0 and (out / MARKER).is_file(), first.stderr[-2000:]
+    assert "warning:" in first.stderr, first.stderr[-2000:]
+    before = tree(tmp_path)
+    t = time.time()
+    r = cli("scan-from-video", video, "--collocated", col, "--fov", "60", "--out", out)
+    line = one_line(refused(r, "--out", str(out), "already exists", "--overwrite"))
+    assert line.startswith("error: ") and "warning" not in r.stderr and r.stdout == "", r.stderr
+    assert time.time() - t < 30 and tree(tmp_path) == before
+
+
+def test66_train_init_names_a_truncated_cache_shard_and_how_to_render_it_again(tmp_path):
+    from mi_svbrdf.initializers.learned.data import KEYS, TRAIN_POOL_SEED, VAL_POOL_SEED, shard_path
+    from mi_svbrdf.io.guard import write_marker
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    write_marker(cache, "train-init")
+    for seed, shard in ((TRAIN_POOL_SEED, 0), (VAL_POOL_SEED, 0), (VAL_POOL_SEED, 1)):
+        np.savez(shard_path(cache, seed, shard), **{k: np.zeros((2, 1)) for k in (*KEYS, "index")})
+    cut = shard_path(cache, VAL_POOL_SEED, 0)
+    with open(cut, "r+b") as f:
+        f.truncate(50)
+    before = tree(tmp_path)
+    for extra in (["--no-generate"], []):       # rendering keeps a shard already there: named up front too
+        r = cli("train-init", "--samples", "16", "--minutes", "0.01", "--no-progress", "--cache", cache,
+                "--log-dir", tmp_path / "log", "--out", tmp_path / "i.pt", *extra)
+        line = one_line(refused(r, str(cut), "not a readable sample shard", "delete it"))
+        assert line.startswith("error: ") and "without --no-generate" in line, line
+        assert tree(tmp_path) == before and not (tmp_path / "log").exists() and not (tmp_path / "i.pt").exists()
+
+
+def test67_ctrl_c_of_train_prior_says_whether_a_state_was_kept_and_how_to_resume(tmp_path):
+    log, state = tmp_path / "log", tmp_path / "log" / "train_state.pt"
+    args = ("train-prior", "--minutes", "3", "--threads", "1", "--no-progress", "--out", tmp_path / "p.pt",
+            "--log-dir", log)
+
+    def interrupt(p, wait):
+        wait()
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=120)
+        assert p.returncode == 130, err[-3000:]
+        return one_line(err)
+
+    p = start(*args, "--steps", "4000")
+    line = interrupt(p, lambda: (_wait_for(log / MARKER, p), time.sleep(1.0)))    # past the imports
+    assert line == "interrupted before the first checkpoint; nothing was kept", line
+    assert not state.exists() and not (tmp_path / "p.pt").exists()
+    r = cli(*args, "--steps", "1")                                                  # a saved state
+    assert r.returncode == 0 and state.is_file(), r.stderr[-2000:]
+    p = start(*args, "--steps", "4000", "--resume")
+    line = interrupt(p, lambda: time.sleep(10.0))          # in the pool's setup or the training loop
+    assert line.startswith("interrupted:") and str(state) in line and "--resume" in line, line
+    assert state.is_file()
+
+
 def test70_export_glb_refuses_a_symlinked_out_even_to_its_own_glb(result_src, tmp_path):
     real, link = tmp_path / "real.glb", tmp_path / "lnk.glb"
     assert cli("export", result_src, "--out", real).returncode == 0
