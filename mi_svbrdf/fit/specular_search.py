@@ -120,7 +120,8 @@ class SpecularSearchConfig:
     every mean error is lower (diff 0.0675 → 0.0582, nrm 3.49° → 2.58°, light 0.042 → 0.024); on
     the wild set, which was not tuned on, 5 of 8 means are lower (nrm 1.87° → 1.71°, relight_wide
     0.0274 → 0.0246, light 6 of 6 objects) and diff and rou are 3.5% higher. It also costs 250
-    iterations less than the polishes it replaces."""
+    iterations less than the polishes it replaces. The metal trials (:attr:`metal_regions`, off)
+    come after it, so with both on their held-back frames are no longer unseen by their start."""
     decision_polish: int = 300
     """With :attr:`refit`, the iterations of the two polishes that the held-back decision compares."""
 
