@@ -3,7 +3,7 @@ setup:
 	./scripts/setup.sh
 # The main job on the bundled default.
 demo: setup
-	.venv/bin/mi-svbrdf demo --out out
+	.venv/bin/mi-svbrdf demo --out out --overwrite
 lint: setup
 	.venv/bin/ruff check .
 test: setup

@@ -1627,3 +1627,57 @@ def test74_render_never_writes_a_png_that_8_bits_make_black(result_src, tmp_path
     assert tree(tmp_path) == before
     r = cli("render", result_src, "--light", "0,0,2", "--intensity", "1e-30", "--spp", "1", "--out", tmp_path / "a.exr")
     assert r.returncode == 0, r.stderr[-2000:]
+
+
+def test75_demo_replaces_an_earlier_demo_only_with_overwrite_and_honours_res(tmp_path):
+    out = tmp_path / "dm"
+    assert cli("demo", "--out", out, "--res", "16", "--iters", "2,2", "--threads", "1").returncode == 0
+    (out / "notes.txt").write_text("mine")
+    before = tree(out)
+    line = one_line(refused(cli("demo", "--out", out, "--res", "32", "--iters", "2,2", "--threads", "1"),
+                            str(out / "result"), "--overwrite"))
+    assert "earlier demo" in line, line
+    assert tree(out) == before
+    r = cli("demo", "--out", out, "--res", "32", "--iters", "2,2", "--threads", "1", "--overwrite")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads((out / "scan" / "scan.json").read_text())["camera"]["width"] == 32
+    assert (out / "notes.txt").read_text() == "mine"
+
+
+def test76_distance_beyond_float32_s_reach_is_refused_at_parse_time(scan, tmp_path):
+    for cmd in (["fit", scan, "--out", tmp_path / "o", "--init", "image", "--distance", "1e30", "--check"],):
+        line = refused(cli(*cmd), "--distance").strip().splitlines()[-1]      # argparse: usage, then the error
+        assert "--distance" in line and "1e30" in line, line
+    assert not (tmp_path / "o").exists()
+
+
+def test77_a_folder_made_where_an_export_writes_a_file_is_refused_before_the_export(result_src, tmp_path):
+    tex = tmp_path / "tex"
+    assert cli("export", result_src, "--format", "textures", "--out", tex).returncode == 0
+    name = sorted(p.name for p in tex.iterdir() if p.suffix == ".png")[0]
+    (tex / name).unlink()
+    (tex / name).mkdir()
+    (tex / name / "n.txt").write_text("keep")
+    before = tree(tmp_path)
+    line = one_line(refused(cli("export", result_src, "--format", "textures", "--out", tex, "--overwrite"),
+                            str(tex / name), "is a folder you made"))
+    assert ".tmp-" not in line, line
+    assert tree(tmp_path) == before
+
+
+def test78_render_names_a_hidden_out_name_and_the_intensity_of_a_black_exr(result_src, tmp_path):
+    line = one_line(refused(cli("render", result_src, "--light", "0,0,2", "--out", tmp_path / ".png"), "no file name"))
+    assert "must end in" not in line, line
+    line = one_line(refused(cli("render", result_src, "--light", "0,0,2", "--intensity", "1e-45", "--spp", "1",
+                                "--out", tmp_path / "a.exr"), "is black", "--intensity"))
+    assert not list(tmp_path.iterdir())
+
+
+def test79_a_native_library_s_messages_during_a_probe_are_dropped(capfd):
+    from mi_svbrdf.io.exr import quiet_native_output
+    with quiet_native_output(keep=False):
+        os.write(2, b"[ERROR] could not open codec h264_v4l2m2m\n")
+    with quiet_native_output():
+        os.write(2, b"kept\n")
+    err = capfd.readouterr().err
+    assert "ERROR" not in err and "kept" in err, err

@@ -7,6 +7,7 @@ interrupted fit leaves its checkpoints in ``.<RESULT>.partial/`` for ``--resume`
 """
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -62,7 +63,7 @@ def add_fit_args(p):
     p.add_argument("--init", default="auto",
                    help="initializer: auto (geometry if the scan has a mesh/depth, else learned) | "
                         "geometry | learned | image")
-    number_arg(p, "--distance", kind=float, lo=0, lo_open=True, default=None,
+    number_arg(p, "--distance", kind=float, lo=0, lo_open=True, hi=1e6, default=None,
                help="camera-to-object distance for --init image (default: the camera's)")
     p.add_argument("--prior", default=None, help="auto-encoder weights (default: shipped)")
     from ..fit.pipeline import SHADOW_POLICIES, FitConfig
@@ -160,6 +161,8 @@ def cmd_demo(sub):
     from .common import number_arg, threads_arg
     number_arg(p, "--res", lo=16, hi=8192, default=128, help="resolution of the demo scan")
     p.add_argument("--iters", default="1500,300", type=iters_type, help="latent,refine iterations")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an earlier demo in --out (its scan is generated again when --res differs)")
     p.add_argument("--variant", default="llvm_ad_rgb")
     threads_arg(p)
 
@@ -177,6 +180,14 @@ def cmd_demo(sub):
         if not (out / guard.MARKER).is_file():
             guard.write_marker(out, "demo")
         scan_dir = out / "scan"
+        earlier = _earlier_demo(out, a.res)
+        if earlier and not a.overwrite:
+            raise guard.OutputError(f"--out {out}: holds an earlier demo ({earlier}); pass --overwrite to replace it, "
+                                    "or name a new --out")
+        if a.overwrite and (scan_dir / "scan.json").is_file() and _scan_width(scan_dir) != a.res:
+            if not guard.is_tool_output(scan_dir):
+                raise guard.OutputError(f"{scan_dir}: was not written by mi-svbrdf; name another --out")
+            shutil.rmtree(scan_dir)             # the demo's own scan, made at another --res
         if not (scan_dir / "scan.json").is_file():
             if scan_dir.exists() and not guard.is_tool_output(scan_dir) and any(scan_dir.iterdir()):
                 raise guard.OutputError(f"{scan_dir}: exists and was not written by mi-svbrdf; "
@@ -187,6 +198,24 @@ def cmd_demo(sub):
         run_fit(scan_dir, out / "result", cfg, overwrite=True, restart=True, command="demo")
         print(f"look at {out / 'result' / 'sheet.png'} (inputs, maps, renders, relit)")
     p.set_defaults(func=run)
+
+
+def _scan_width(scan_dir):
+    from ..io.scan import load_scan
+    try:
+        return int(load_scan(scan_dir).camera.width)
+    except (OSError, ValueError):
+        return None
+
+
+def _earlier_demo(out, res: int) -> str:
+    """What an earlier ``demo`` left in ``out`` that this one would replace or could not reuse
+    (a result; a scan made at another ``--res``), or ``""``."""
+    out = Path(out)
+    if (out / "result").exists():
+        return f"{out / 'result'}"
+    w = _scan_width(out / "scan") if (out / "scan" / "scan.json").is_file() else res
+    return f"{out / 'scan'}, made at --res {w}" if w != res else ""
 
 
 def _is_demo_folder(folder) -> bool:

@@ -327,7 +327,7 @@ def _cmd_scan_from_video(sub):
     number_arg(p, "--fov", kind=float, lo=0, hi=179.9, lo_open=True, default=None, metavar="F",
                help="horizontal field of view of the camera in degrees (required)")
     p.add_argument("--out", required=True, metavar="SCAN", help="scan folder to write")
-    number_arg(p, "--distance", kind=float, lo=0, lo_open=True, default=2.0, metavar="D",
+    number_arg(p, "--distance", kind=float, lo=0, lo_open=True, hi=1e6, default=2.0, metavar="D",
                help="camera-to-object distance in scene units (default 2)")
     p.add_argument("--mask", default=None, metavar="M", help="object mask image (default: from the collocated shot)")
     number_arg(p, "--k", lo=1, default=None, metavar="K",

@@ -93,6 +93,10 @@ def keep_user_files(out, tmp) -> list:
             elif (tmp / rel).exists():
                 raise guard.OutputError(f"{out}: {rel} was added by you, and the new output writes a file "
                                         "of that name: move it out of the folder, then rerun")
+            clash = next((q for q in (tmp / rel).parents if q != tmp and q.is_relative_to(tmp) and q.is_file()), None)
+            if clash is not None:
+                raise guard.OutputError(f"{out}: {clash.relative_to(tmp).as_posix()} is a folder you made where the "
+                                        "new output writes a file: move it out of the folder, then rerun")
             (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(p, tmp / rel, follow_symlinks=False)
             kept.append(rel)

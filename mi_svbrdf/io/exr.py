@@ -42,11 +42,11 @@ def _flush_all():
 
 
 @contextlib.contextmanager
-def quiet_native_output():
+def quiet_native_output(keep: bool = True):
     """Catch what C and C++ libraries (OpenEXR, FFmpeg) print on the process's stdout and stderr
     (file descriptors 1 and 2) during the block: dropped when the block raises, since the
     caller's one-line error says what went wrong; written to stderr when it succeeds, so that
-    nothing is lost."""
+    nothing is lost, unless ``keep`` is False (a probe whose failure the caller handles)."""
     import tempfile
     _flush_all()
     try:
@@ -67,7 +67,7 @@ def quiet_native_output():
             os.dup2(saved[1], 2)
             os.close(saved[0])
             os.close(saved[1])
-            if ok:
+            if ok and keep:
                 cap.seek(0)
                 text = cap.read()
                 if text:
@@ -153,7 +153,8 @@ def check_render(path, img, command: str, emitter: str) -> np.ndarray:
     elif (a < 0).any():
         why = f"{pixels(a < 0)} of {n} pixels have negative radiance (a negative emitter: check {emitter})"
     elif not (a > 0).any():
-        why = "the image is black (the light lights nothing the camera sees: is it inside or behind the object?)"
+        why = (f"the image is black (the light lights nothing the camera sees: is it inside or behind the object, "
+               f"or {emitter} too low for float32?)")
     elif Path(path).suffix.lower() == ".png" and not png_levels(a).any():
         why = (f"the image is black as an 8-bit PNG (its brightest pixel is {float(a.max()):.3g}: is the light too "
                f"far or {emitter} too low?); write .exr to keep it")

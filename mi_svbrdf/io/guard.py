@@ -287,6 +287,9 @@ def check_output_file(out, inputs=(), flag: str = "--out", suffixes=None, overwr
     out = Path(out)
     if not str(out).strip():
         raise OutputError(f"{flag} is empty: name a file")
+    if suffixes and out.suffix == "" and out.name.lower() in suffixes:
+        raise OutputError(f"{flag} {out}: has no file name before {out.name} (a hidden file); name it, e.g. "
+                          f"render{out.name.lower()}")
     if suffixes and out.suffix.lower() not in suffixes:
         raise OutputError(f"{flag} {out}: must end in {' or '.join(suffixes)}")
     if out.is_dir():
@@ -426,6 +429,11 @@ def check_output(out, inputs=(), overwrite: bool = False, resume: bool = False,
             what = (read_marker(out) or {}).get("command") or "mi-svbrdf"
             raise OutputError(f"{flag} {raw}: already exists (written by '{what}'); pass --overwrite to replace it"
                               + (" or" if resume else ", or") + " name a new folder")
+        listed = (marker or {}).get("files")
+        for f in listed if isinstance(listed, list) else ():
+            if (out / f).is_dir() and not (out / f).is_symlink():
+                raise OutputError(f"{flag} {raw}: {out / f} is a folder you made where '{command or 'the command'}' "
+                                  "writes a file; move it out of the folder, then rerun")
     parent = real.parent
     while not parent.exists() and parent != parent.parent:
         parent = parent.parent

@@ -401,7 +401,9 @@ def check_exposure_locked(frames, config: ExposureCheckConfig | None = None,
 # ---------------------------------------------------------------------------------------- writing
 def _writer(path: Path, fourcc: str, fps: float, size: tuple[int, int]):
     import cv2
-    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), float(fps), size)
+    from .exr import quiet_native_output
+    with quiet_native_output(keep=False):   # FFmpeg/OpenCV report each encoder they try and drop
+        w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), float(fps), size)
     if w.isOpened():
         return w
     w.release()
