@@ -1681,3 +1681,13 @@ def test79_a_native_library_s_messages_during_a_probe_are_dropped(capfd):
         os.write(2, b"kept\n")
     err = capfd.readouterr().err
     assert "ERROR" not in err and "kept" in err, err
+
+
+def test80_threads_far_beyond_the_cores_are_warned_about(scan, tmp_path):
+    cores = len(os.sched_getaffinity(0))
+    r = cli("fit", scan, "--out", tmp_path / "o", "--iters", ITERS, "--quiet", "--threads", 4 * cores + 1)
+    assert r.returncode == 0, r.stderr[-2000:]
+    line = one_line(r)
+    assert line.startswith("warning: --threads") and f"{cores} cores" in line, line
+    r = cli("fit", scan, "--out", tmp_path / "p", "--iters", ITERS, "--quiet", "--threads", 1)
+    assert r.returncode == 0 and "warning" not in r.stderr, r.stderr[-2000:]

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import sys
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
@@ -197,6 +198,10 @@ def setup(args):
     """Pick ``args.variant`` and, when ``args.threads`` is set, the Dr.Jit and torch thread counts."""
     mi = set_variant(args.variant)
     if getattr(args, "threads", 0):
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        if args.threads > 4 * cores:
+            print(f"warning: --threads {args.threads} on {cores} cores: that many threads make the run much slower, "
+                  "not faster (the result is the same at any thread count); 0 uses every core", file=sys.stderr)
         import drjit as dr
         import torch
         dr.set_thread_count(args.threads)
