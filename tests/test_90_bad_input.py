@@ -1691,3 +1691,37 @@ def test80_threads_far_beyond_the_cores_are_warned_about(scan, tmp_path):
     assert line.startswith("warning: --threads") and f"{cores} cores" in line, line
     r = cli("fit", scan, "--out", tmp_path / "p", "--iters", ITERS, "--quiet", "--threads", 1)
     assert r.returncode == 0 and "warning" not in r.stderr, r.stderr[-2000:]
+
+
+def test81_export_refuses_an_ior_so_near_1_that_the_specular_factors_blow_up(result_src, tmp_path):
+    line = refused(cli("export", result_src, "--out", tmp_path / "a.glb", "--ior", "1.0000001"),
+                   "--ior").strip().splitlines()[-1]                # argparse: usage, then the error
+    assert "1.05" in line, line
+    assert not list(tmp_path.iterdir())
+    assert "allowed" in cli("export", "--help").stdout.split("--ior IOR")[-1][:300]
+
+
+def test82_a_distance_far_from_the_camera_s_is_warned_about_and_a_nan_frame_names_its_scan(scan, tmp_path):
+    r = cli("fit", scan, "--out", tmp_path / "o", "--init", "image", "--distance", "1e6", "--check")
+    assert r.returncode == 0, r.stderr[-2000:]
+    line = one_line(r)
+    assert line.startswith("warning: --distance") and str(scan / "scan.json") in line, line
+    r = cli("fit", scan, "--out", tmp_path / "o", "--init", "image", "--distance", "2.5", "--check")
+    assert r.returncode == 0 and "warning" not in r.stderr, r.stderr
+    frame = sorted((scan / "frames").glob("*.exr"))[0]
+    write_exr(frame, np.full((RES, RES, 3), np.nan, np.float32), finite=False)
+    one_line(refused(cli("fit", scan, "--out", tmp_path / "o", "--check"), str(frame), "NaN"))
+
+
+@pytest.mark.slow
+def test83_init_rows_of_other_objects_never_replace_an_earlier_table(tmp_path):
+    data = tmp_path / "set"
+    assert cli("generate", "--set", "mini", "--res", "32", "--only", "2", "--out", data).returncode == 0
+    ev = tmp_path / "ev"
+    base = ["evaluate", "--set", "mini", "--data", data, "--init-rows", "--no-fig8", "--threads", "1", "--out", ev]
+    assert cli(*base, "--objects", "0").returncode == 0
+    first = tree(ev)
+    assert cli(*base, "--objects", "1").returncode == 0
+    after = tree(ev)
+    assert all(after.get(k) == v for k, v in first.items() if k.startswith("init_rows")), (first, after)
+    assert {"init_rows_objects-0.json", "init_rows_objects-1.json"} <= set(after)

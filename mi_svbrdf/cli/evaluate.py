@@ -88,10 +88,12 @@ def cmd_evaluate(sub):
             rows = init_rows(cfg)
             out = Path(cfg.out)
             out.mkdir(parents=True, exist_ok=True)
-            write_text(out / "init_rows.json", json_text(rows, indent=1, default=float))
-            write_text(out / "init_rows.md", init_rows_markdown(rows))
+            # one table per object set: a run with other --objects adds its own, never replaces one
+            stem = "init_rows" + ("" if cfg.objects is None else "_objects-" + "-".join(map(str, cfg.objects)))
+            write_text(out / f"{stem}.json", json_text(rows, indent=1, default=float))
+            write_text(out / f"{stem}.md", init_rows_markdown(rows))
             print(init_rows_markdown(rows))
-            print(f"wrote {cfg.out}/init_rows.md, init_rows.json")
+            print(f"wrote {cfg.out}/{stem}.md, {stem}.json")
             if a.json:
                 print(json_text({"init_rows": rows}, default=float))
             return

@@ -14,8 +14,10 @@ def cmd_export(sub):
                    help="glb: one .glb file (default); textures: PNG maps + mesh.obj + material.json "
                         "in a folder; mitsuba: scene.xml + maps + mesh in a folder")
     p.add_argument("--out", required=True, help="output .glb file (glb) or folder (textures, mitsuba)")
-    p.add_argument("--ior", type=float, default=1.5,
-                   help="ior written in KHR_materials_ior; the specular factors keep F0 = k_s (default 1.5)")
+    from ..io.export import IOR_RANGE
+    from .common import number_arg
+    number_arg(p, "--ior", kind=float, lo=IOR_RANGE[0], hi=IOR_RANGE[1], default=1.5,
+               help="ior written in KHR_materials_ior; the specular factors keep F0 = k_s (default 1.5)")
     p.add_argument("--no-camera", action="store_true", help="glb: leave out the capture camera node")
     p.add_argument("--profile", default="specular", choices=("specular", "core"),
                    help="glb material: specular (default): k_s in KHR_materials_specular, exact where "

@@ -282,6 +282,20 @@ def _warn_lights_behind(scan: Scan, L: np.ndarray, centre=None):
               "the sign of the 'light' entries", file=sys.stderr)
 
 
+def _warn_distance(scan: Scan, distance):
+    """Warn (on stderr) about a ``--distance`` far from the camera's own distance to its target
+    (more than 10 times either way): the ``image`` initializer puts the object there, and lights
+    found for an object at the wrong scale make the whole fit wrong, not only its scale."""
+    if distance is None:
+        return
+    cam = scan.camera
+    own = float(np.linalg.norm(np.asarray(cam.target, np.float64) - np.asarray(cam.origin, np.float64)))
+    if own > 0 and not 0.1 <= float(distance) / own <= 10.0:
+        print(f"warning: --distance {distance:g} is {float(distance) / own:.3g} times the camera's distance to its "
+              f"target in {scan.json_path} ({own:.3g}): the initializer puts the object there, and the fit's maps "
+              "and lights follow that scale; check the units", file=sys.stderr)
+
+
 def preflight(scan: Scan, config: FitConfig, method: str = "latent"):
     """Every check a fit makes before its long work, in the fit's order: the frames (NaN,
     negative, black, saturated; sizes), the collocated image, mask and depth, the mesh, the
@@ -295,6 +309,7 @@ def preflight(scan: Scan, config: FitConfig, method: str = "latent"):
     if config.known_lights:
         _check_known_lights(scan, inputs, mesh)
     name = resolve_init(scan, config)
+    _warn_distance(scan, config.distance)
     if check_init(name).needs_geometry and scan.mesh is None and scan.depth is None:
         raise ScanError(f"{scan.json_path}: --init {name} needs a 'mesh' or 'depth' in the scan")
     return inputs, load_weights(scan, config, method)
@@ -328,7 +343,7 @@ def prepare_inputs(scan: Scan, config: FitConfig) -> FitInputs:
         idx = list(range(n))
         frames = scan.load_frames()
     files = [scan.frames[i].file if scan.frames else f"{scan.video}#{i}" for i in idx]
-    _check_frames(frames, files, config.saturation_rule)
+    _check_frames(frames, [str(Path(scan.root) / f) if scan.frames else f for f in files], config.saturation_rule)
     lights = scan.lights()
     lights = lights[idx] if lights is not None else None
     if config.known_lights and lights is None:

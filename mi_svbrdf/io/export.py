@@ -235,11 +235,17 @@ def _need_variant():
 
 
 # ------------------------------------------------------------------------------ mesh + maps
+#: The ``--ior`` an export accepts: real dielectrics' range. Near 1, F0 goes to 0 and the specular
+#: factors that keep F0 = k_s grow without bound (ior 1.0000001 wrote a factor of 4e14).
+IOR_RANGE = (1.05, 4.0)
+
+
 def build_export(result_dir, config: ExportConfig | None = None):
     """The exported mesh and textures of a result folder: ``(ExportMesh, ExportMaps)``."""
     cfg = config or ExportConfig()
-    if not cfg.ior > 1.0:
-        raise ValueError(f"ExportConfig.ior must be > 1, got {cfg.ior}")
+    if not IOR_RANGE[0] <= cfg.ior <= IOR_RANGE[1]:
+        raise ValueError(f"ExportConfig.ior must be in [{IOR_RANGE[0]}, {IOR_RANGE[1]}], got {cfg.ior} (near 1 the "
+                         "specular factors that keep F0 = k_s grow without bound, and float32 readers lose the ior)")
     if cfg.pad < 0:
         raise ValueError(f"ExportConfig.pad must be >= 0, got {cfg.pad}")
     if cfg.layering not in LAYERINGS:
