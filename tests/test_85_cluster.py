@@ -261,9 +261,10 @@ def test05_dead_worker_is_retried_and_a_failing_unit_does_not_stop_the_others(sc
     assert [r["retries"] for r in saved["rows"]] == [1, 0, 0]
     assert "retried 1x" in rep.table()
     # a unit past the per-task timeout is cancelled and reported; the other one completes
-    with RayExecutor(timeout=3.0) as ex:
-        outs = ex.run([Task("slow", sleep_for, (60.0,)), Task("quick", sleep_for, (0.1,))], progress=False)
-    assert not outs[0].ok and "timeout" in outs[0].error and outs[0].seconds < 30
+    # (a 20 s timeout: a fresh worker on a loaded 2-core machine took more than 3 s to start)
+    with RayExecutor(timeout=20.0) as ex:
+        outs = ex.run([Task("slow", sleep_for, (120.0,)), Task("quick", sleep_for, (0.1,))], progress=False)
+    assert not outs[0].ok and "timeout" in outs[0].error and outs[0].seconds < 60
     assert outs[1].ok and outs[1].value == 0.1
 
 
