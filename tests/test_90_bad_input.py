@@ -1725,3 +1725,22 @@ def test83_init_rows_of_other_objects_never_replace_an_earlier_table(tmp_path):
     after = tree(ev)
     assert all(after.get(k) == v for k, v in first.items() if k.startswith("init_rows")), (first, after)
     assert {"init_rows_objects-0.json", "init_rows_objects-1.json"} <= set(after)
+
+
+def test84_a_fit_batch_with_fewer_scans_keeps_the_earlier_results_on_record(scan_src, tmp_path):
+    a, b = tmp_path / "a" / "s", tmp_path / "b" / "s"
+    shutil.copytree(scan_src, a)
+    shutil.copytree(scan_src, b)
+    out = tmp_path / "batch"
+    base = ["--iters", ITERS, "--threads", "1", "--quiet"]
+    assert cli("fit-batch", a, b, "--out", out, *base).returncode == 0
+    first = json.loads((out / "batch.json").read_text())["rows"]
+    assert cli("fit-batch", a, "--out", out, *base).returncode == 0
+    saved = json.loads((out / "batch.json").read_text())
+    recorded = {r["result"] for r in saved["rows"]} | {r["result"] for r in saved.get("other_results", [])}
+    assert {r["result"] for r in first} <= recorded, (first, saved)
+    # b alone (now edited) takes the name that a's result has now: refused, naming the other scan
+    frame = sorted((b / "frames").iterdir())[0]
+    os.utime(frame, (time.time() + 5, time.time() + 5))
+    line = one_line(refused(cli("fit-batch", b, "--out", out, *base), "another scan", str(a.resolve())))
+    assert "--overwrite" in line, line

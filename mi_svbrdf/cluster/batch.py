@@ -148,12 +148,17 @@ def fit_batch(scans, out, config, executor: Executor | None = None, variant: str
     inputs = [p for scan in loaded for p in scan_inputs(scan)]
     out = guard.check_output(out, inputs=inputs, command="fit-batch", into=True, nest=False)
     earlier = _earlier_rows(out / REPORT)
+    others = _other_results(out / REPORT, {str(out / n) for n in names})
     rows, tasks, fps = [], [], {}
     for scan, s, name in zip(loaded, scans, names):
         dest = out / name
         fps[name] = fp = fingerprint.of_scan(scan, settings=config.to_dict())
         state, diff = result_state(dest, fp)
         if state == "different":
+            info = (guard.read_marker(dest) or {}).get("info")
+            other = info.get("scan") if isinstance(info, dict) else None
+            if isinstance(other, str) and other != str(Path(scan.root).resolve()):
+                diff = [f"it is the result of another scan, {other}"]
             if not overwrite:
                 raise FileExistsError(f"{dest}: a result of another fit ({'; '.join(diff[:4])}); pass "
                                       "--overwrite to replace it, or choose another --out")
@@ -198,8 +203,21 @@ def fit_batch(scans, out, config, executor: Executor | None = None, variant: str
             if r["status"] == "pending":
                 r["status"] = "not run"
         report.seconds = time.time() - t0
-        _write_report(out / REPORT, report, config)
+        _write_report(out / REPORT, report, config, others)
     return report
+
+
+def _other_results(path: Path, results: set) -> list:
+    """The rows of an existing ``batch.json`` (its ``rows`` and ``other_results``) for results
+    this run does not touch and that are still there: a run with fewer or other scans keeps them
+    on record instead of dropping them."""
+    try:
+        d = json.loads(path.read_text())
+        rows = [*d.get("rows", []), *d.get("other_results", [])]
+    except (OSError, ValueError, AttributeError, TypeError):
+        return []
+    return [r for r in rows if isinstance(r, dict) and "result" in r and str(r["result"]) not in results
+            and Path(str(r["result"])).is_dir()]
 
 
 def _earlier_rows(path: Path) -> dict:
@@ -220,8 +238,10 @@ def _earlier_rows(path: Path) -> dict:
     return out
 
 
-def _write_report(path: Path, report: BatchReport, config):
+def _write_report(path: Path, report: BatchReport, config, others=()):
     tmp = path.with_name(f".{path.name}.{os.getpid()}")
-    tmp.write_text(json_text({"rows": report.rows, "seconds": round(report.seconds, 3),
-                               "config": settings_of(config)}, indent=1))
+    d = {"rows": report.rows, "seconds": round(report.seconds, 3), "config": settings_of(config)}
+    if others:
+        d["other_results"] = list(others)        # earlier runs' results that this run did not touch
+    tmp.write_text(json_text(d, indent=1))
     os.replace(tmp, path)
