@@ -45,6 +45,12 @@ def seen() -> bool:
     return _state["seen"]
 
 
+def caused(e: BaseException) -> bool:
+    """True when ``e`` is, or came from, a Ctrl-C: a ``KeyboardInterrupt``, or an error raised
+    after a SIGINT arrived (Dr.Jit unwinding from it). The one test of every "interrupted" message."""
+    return isinstance(e, KeyboardInterrupt) or (isinstance(e, Exception) and seen())
+
+
 def check():
     """Raise ``KeyboardInterrupt`` if a Ctrl-C was deferred: call between iterations."""
     if _state["pending"]:

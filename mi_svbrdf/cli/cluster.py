@@ -91,7 +91,7 @@ def add_fit_batch(sub):
                                 overwrite=a.overwrite, progress=not a.quiet)
         except BaseException as e:
             from .. import interrupts
-            if not (isinstance(e, KeyboardInterrupt) or interrupts.seen()):
+            if not interrupts.caused(e):
                 raise
             raise KeyboardInterrupt(f"interrupted: the scans already fitted are kept in {a.out}; rerun the same "
                                     "command to fit the rest (they are skipped; the scan that was running starts "

@@ -180,11 +180,13 @@ def cmd_demo(sub):
         if not (out / guard.MARKER).is_file():
             guard.write_marker(out, "demo")
         scan_dir = out / "scan"
-        earlier = _earlier_demo(out, a.res)
+        width = _scan_width(scan_dir) if (scan_dir / "scan.json").is_file() else None
+        earlier = (str(out / "result") if (out / "result").exists() else
+                   f"{scan_dir}, made at --res {width}" if width not in (None, a.res) else "")
         if earlier and not a.overwrite:
             raise guard.OutputError(f"--out {out}: holds an earlier demo ({earlier}); pass --overwrite to replace it, "
                                     "or name a new --out")
-        if a.overwrite and (scan_dir / "scan.json").is_file() and _scan_width(scan_dir) != a.res:
+        if a.overwrite and width not in (None, a.res):
             if not guard.is_tool_output(scan_dir):
                 raise guard.OutputError(f"{scan_dir}: was not written by mi-svbrdf; name another --out")
             shutil.rmtree(scan_dir)             # the demo's own scan, made at another --res
@@ -206,16 +208,6 @@ def _scan_width(scan_dir):
         return int(load_scan(scan_dir).camera.width)
     except (OSError, ValueError):
         return None
-
-
-def _earlier_demo(out, res: int) -> str:
-    """What an earlier ``demo`` left in ``out`` that this one would replace or could not reuse
-    (a result; a scan made at another ``--res``), or ``""``."""
-    out = Path(out)
-    if (out / "result").exists():
-        return f"{out / 'result'}"
-    w = _scan_width(out / "scan") if (out / "scan" / "scan.json").is_file() else res
-    return f"{out / 'scan'}, made at --res {w}" if w != res else ""
 
 
 def _is_demo_folder(folder) -> bool:

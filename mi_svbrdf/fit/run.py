@@ -139,7 +139,7 @@ def _run_fit(scan_path, out, config, overwrite, resume, progress, quiet, restart
         res = fit_scan(scan, config, progress=progress, state_dir=state)
     except BaseException as e:
         kept = not _drop_if_empty(state)
-        if isinstance(e, KeyboardInterrupt) or (isinstance(e, Exception) and interrupts.seen()):
+        if interrupts.caused(e):
             if not kept:
                 raise FitInterrupted("interrupted before the first checkpoint; nothing was kept") from None
             raise FitInterrupted(f"interrupted: checkpoints kept in {state}; rerun the same command "

@@ -126,13 +126,18 @@ def mark_text(command: str = "") -> str:
     return "written by mi_svbrdf" + (f" command={command}" if command else "")
 
 
+def bad_pixels(bad) -> int:
+    """How many pixels (texels) of the ``(H, W[, C])`` bool array ``bad`` have any channel set."""
+    bad = np.asarray(bad)
+    return int(bad.reshape(bad.shape[0], bad.shape[1], -1).any(-1).sum()) if bad.ndim >= 2 else int(bad.sum())
+
+
 def check_finite(path, arr, what: str = "image") -> np.ndarray:
     """Raise :class:`ImageError` naming ``path`` and the count of bad pixels when ``arr`` holds
     NaN or Inf (nothing non-finite is ever written as data)."""
     a = np.asarray(arr)
     if a.dtype.kind == "f" and not np.isfinite(a).all():
-        bad = ~np.isfinite(a)
-        n = int(bad.reshape(bad.shape[0], bad.shape[1], -1).any(-1).sum()) if a.ndim >= 2 else int(bad.sum())
+        n = bad_pixels(~np.isfinite(a))
         total = int(np.prod(a.shape[:2])) if a.ndim >= 2 else a.size
         raise ImageError(f"{path}: refused to write the {what}: {n} of {total} pixels are NaN or Inf "
                          "(a failed computation upstream; nothing was written)")
@@ -147,11 +152,10 @@ def check_render(path, img, command: str, emitter: str) -> np.ndarray:
     :class:`ImageError` names ``path``, which is not written."""
     a = np.asarray(img)
     n = int(np.prod(a.shape[:2])) if a.ndim >= 2 else a.size
-    pixels = lambda bad: int(bad.reshape(a.shape[0], a.shape[1], -1).any(-1).sum()) if a.ndim >= 2 else int(bad.sum())
     if not np.isfinite(a).all():
-        why = f"{pixels(~np.isfinite(a))} of {n} pixels are NaN or Inf (is {emitter} beyond float32's range?)"
+        why = f"{bad_pixels(~np.isfinite(a))} of {n} pixels are NaN or Inf (is {emitter} beyond float32's range?)"
     elif (a < 0).any():
-        why = f"{pixels(a < 0)} of {n} pixels have negative radiance (a negative emitter: check {emitter})"
+        why = f"{bad_pixels(a < 0)} of {n} pixels have negative radiance (a negative emitter: check {emitter})"
     elif not (a > 0).any():
         why = (f"the image is black (the light lights nothing the camera sees: is it inside or behind the object, "
                f"or {emitter} too low for float32?)")

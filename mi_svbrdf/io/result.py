@@ -32,7 +32,7 @@ import numpy as np
 
 from . import guard
 from .atomic import json_text
-from .exr import linear_to_srgb, swap_in_dir, write_exr, write_mask, write_png
+from .exr import bad_pixels, linear_to_srgb, swap_in_dir, write_exr, write_mask, write_png
 
 MAP_FILES = ("diffuse", "specular", "roughness", "normal", "base_normal", "detail_normal")
 
@@ -392,26 +392,24 @@ def map_value_problem(maps: dict, mask=None) -> tuple | None:
     whichever of its channels is bad (the valid ranges: :data:`mi_svbrdf.model.ALBEDO_MAPS`)."""
     from ..model import ALBEDO_MAPS, ALBEDO_TOLERANCE, NON_NEGATIVE_MAPS
 
-    def count(bad):
-        return int(bad.reshape(bad.shape[0], bad.shape[1], -1).any(-1).sum())
     for k in MAP_FILES:
         if k not in maps:
             continue
         a = np.asarray(maps[k])
         finite = np.isfinite(a)
         if not finite.all():
-            return k, count(~finite), "NaN or Inf"
+            return k, bad_pixels(~finite), "NaN or Inf"
         if k in NON_NEGATIVE_MAPS and (a < 0).any():
-            return k, count(a < 0), f"negative (down to {float(a.min()):.3g})"
+            return k, bad_pixels(a < 0), f"negative (down to {float(a.min()):.3g})"
         above = a > 1.0 + ALBEDO_TOLERANCE
         if k in ALBEDO_MAPS and above.any():
-            return k, count(above), f"above 1 (up to {float(a.max()):.3g}; an albedo is at most 1)"
+            return k, bad_pixels(above), f"above 1 (up to {float(a.max()):.3g}; an albedo is at most 1)"
         if k == "roughness" and mask is not None:
             m = np.asarray(mask, bool)
             if m.shape == a.shape[:2]:
                 zero = (a <= 0) & m.reshape(m.shape + (1,) * (a.ndim - 2))
                 if zero.any():
-                    return k, count(zero), "object texels with a zero roughness"
+                    return k, bad_pixels(zero), "object texels with a zero roughness"
     return None
 
 
@@ -439,13 +437,9 @@ def check_render_light(result_dir, light):
     """Refuse a point light (``render --light``) inside the bounding box of the result's mesh
     (``object.ply``): a light there lights nothing the camera sees, and the render would be black.
     The rule is :func:`mi_svbrdf.render.geometry.inside_bounding_box`, as for ``fit --known-lights``."""
-    import trimesh
-    from ..render.geometry import inside_bounding_box
+    from ..render.geometry import inside_bounding_box, mesh_arrays
     path = Path(result_dir) / "object.ply"
-    try:
-        v = np.asarray(trimesh.load(str(path), force="mesh", process=False).vertices, np.float64)
-    except Exception as e:
-        raise ValueError(f"{path}: not a readable mesh ({' '.join(str(e).split())})") from None
+    v = mesh_arrays(path)[0]                   # GeometryError names the file
     if inside_bounding_box(light, v).any():
         lo, hi = v.min(0), v.max(0)
         raise ValueError(f"--light {list(map(float, light))}: lies inside the object ({path}'s bounding box "

@@ -350,7 +350,7 @@ def train_prior(cfg: TrainConfig) -> dict:
         try:
             return _train_prior(cfg)
         except BaseException as e:
-            if isinstance(e, KeyboardInterrupt) or (isinstance(e, Exception) and interrupts.seen()):
+            if interrupts.caused(e):
                 state = _state_path(cfg)
                 if not state.is_file():
                     raise TrainInterrupted("interrupted before the first checkpoint; nothing was kept") from None
