@@ -1735,12 +1735,103 @@ def test84_a_fit_batch_with_fewer_scans_keeps_the_earlier_results_on_record(scan
     base = ["--iters", ITERS, "--threads", "1", "--quiet"]
     assert cli("fit-batch", a, b, "--out", out, *base).returncode == 0
     first = json.loads((out / "batch.json").read_text())["rows"]
-    assert cli("fit-batch", a, "--out", out, *base).returncode == 0
+    folders = sorted(p.name for p in out.iterdir() if p.is_dir())
+    assert folders == ["a_s", "b_s"], folders
+    # a alone keeps its result's name (a_s, not s): nothing is fitted again
+    r = cli("fit-batch", a, "--out", out, *base)
+    assert r.returncode == 0, r.stderr[-2000:]
     saved = json.loads((out / "batch.json").read_text())
+    assert [(Path(x["result"]).name, x["status"]) for x in saved["rows"]] == [("a_s", "skipped")], saved
     recorded = {r["result"] for r in saved["rows"]} | {r["result"] for r in saved.get("other_results", [])}
     assert {r["result"] for r in first} <= recorded, (first, saved)
-    # b alone (now edited) takes the name that a's result has now: refused, naming the other scan
-    frame = sorted((b / "frames").iterdir())[0]
-    os.utime(frame, (time.time() + 5, time.time() + 5))
-    line = one_line(refused(cli("fit-batch", b, "--out", out, *base), "another scan", str(a.resolve())))
-    assert "--overwrite" in line, line
+    assert sorted(p.name for p in out.iterdir() if p.is_dir()) == folders
+
+
+def test85_a_scan_of_the_same_name_as_another_s_result_gets_its_own_folder(scan_src, tmp_path):
+    a, b = tmp_path / "a" / "s", tmp_path / "b" / "s"
+    shutil.copytree(scan_src, a)
+    shutil.copytree(scan_src, b)
+    out = tmp_path / "batch"
+    base = ["--iters", ITERS, "--threads", "1", "--quiet"]
+    assert cli("fit-batch", a, "--out", out, *base).returncode == 0
+    kept = tree(out / "s")
+    r = cli("fit-batch", b, "--out", out, *base)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert sorted(p.name for p in out.iterdir() if p.is_dir()) == ["b_s", "s"]
+    assert tree(out / "s") == kept
+    marker = json.loads((out / "b_s" / MARKER).read_text())
+    assert marker["info"]["scan"] == str(b.resolve()), marker
+
+
+def test86_a_field_of_view_no_pinhole_has_is_refused_before_the_fit(scan, tmp_path):
+    from mi_svbrdf.render import FOV_MAX_DEG
+    r = cli("scan-from-video", scan / "frames", "--collocated", "x.png", "--fov", FOV_MAX_DEG + 10, "--out",
+            tmp_path / "s")
+    refused(r, "--fov", f"{FOV_MAX_DEG:g}")
+    _edit_scan(scan, lambda d: d["camera"].update(fov_deg=FOV_MAX_DEG + 10))
+    for extra in (["--check"], ["--iters", ITERS, "--quiet"]):
+        line = one_line(refused(cli("fit", scan, "--out", tmp_path / "r", *extra), "camera.fov_deg",
+                                str(scan / "scan.json")))
+        assert f"{FOV_MAX_DEG:g}" in line, line
+    assert not (tmp_path / "r").exists()
+
+
+def test87_a_mask_of_another_object_than_the_mesh_is_refused_naming_both(scan, tmp_path):
+    import cv2
+    d = json.loads((scan / "scan.json").read_text())
+    mask_file, mesh_file = scan / d["mask"], scan / d["mesh"]
+    m = cv2.imread(str(mask_file), cv2.IMREAD_UNCHANGED)
+    ok = cli("fit", scan, "--out", tmp_path / "r", "--check")
+    assert ok.returncode == 0, ok.stderr[-2000:]
+    m[:] = 0
+    m[RES // 2, RES // 2] = 255                                  # one pixel of the object
+    cv2.imwrite(str(mask_file), m)
+    for extra in (["--check"], ["--iters", ITERS, "--quiet"]):
+        line = one_line(refused(cli("fit", scan, "--out", tmp_path / "r", *extra), d["mask"], d["mesh"]))
+        assert "1 object pixels" in line and "overlap" in line, line
+    assert not (tmp_path / "r").exists() and mesh_file.is_file()
+
+
+def test88_export_says_when_it_clamps_alpha_to_the_model_s_range(result_src, tmp_path):
+    import cv2
+    res = tmp_path / "r"
+    shutil.copytree(result_src, res)
+    plain = cli("export", res, "--format", "textures", "--out", tmp_path / "t0")
+    assert plain.returncode == 0 and "alpha outside" not in plain.stderr, plain.stderr[-2000:]
+    img = read_exr(res / "roughness.exr")
+    pick = _object_texels(res, 5)
+    img[pick] = 5.0
+    write_exr(res / "roughness.exr", img)
+    r = cli("export", res, "--format", "textures", "--out", tmp_path / "t")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "5 object texels have an alpha outside" in r.stderr and str(res / "roughness.exr") in r.stderr, r.stderr
+    alpha = cv2.imread(str(tmp_path / "t" / "alpha.png"), cv2.IMREAD_UNCHANGED)
+    assert (alpha[pick] == 65535).all()
+
+
+def test89_ctrl_c_of_materials_leaves_maps_out_as_it_was(tmp_path):
+    out = tmp_path / "mm"
+    assert cli("materials", "--count", "3", "--res", "16", "--maps-out", out).returncode == 0
+    before = tree(out)
+    p = start("materials", "--count", "4000", "--res", "128", "--maps-out", out, "--overwrite")
+    t = time.time()
+    while not any(x.name.startswith(".mm.tmp-") for x in tmp_path.iterdir()):
+        assert p.poll() is None and time.time() - t < 120, p.communicate()[1][-2000:]
+        time.sleep(0.01)
+    time.sleep(1.0)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err[-2000:]
+    assert tree(out) == before
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["mm"]
+
+
+def test90_evaluate_names_an_incomplete_object_folder_and_how_to_regenerate_it(tmp_path):
+    data = tmp_path / "set"
+    assert cli("generate", "--set", "mini", "--res", "32", "--only", "2", "--out", data).returncode == 0
+    obj = next(p for p in data.iterdir() if p.is_dir() and p.name.startswith("01_"))
+    shutil.rmtree(obj / "uniform25")
+    r = cli("evaluate", "--set", "mini", "--data", data, "--objects", "1", "--no-fig8", "--quick", "--threads", "1",
+            "--out", tmp_path / "ev")
+    line = one_line(refused(r, "--data", obj.name, "uniform25"))
+    assert "incomplete" in line and f"remove {obj}" in line, line

@@ -59,6 +59,12 @@ def cmd_export(sub):
             import sys
             print(f"warning: {res / 'normal.exr'}: {info['texels_zero_normal']} object texels have a zero "
                   "normal; exported as the mesh's own normal ((0, 0, 1) in tangent space)", file=sys.stderr)
+        if info.get("texels_roughness_clamped"):
+            import sys
+            from ..model import ALPHA_MAX, ALPHA_MIN
+            print(f"warning: {res / 'roughness.exr'}: {info['texels_roughness_clamped']} object texels have an "
+                  f"alpha outside the model's [{ALPHA_MIN:g}, {ALPHA_MAX:g}]; exported as the nearest bound, as "
+                  "mi-svbrdf renders them", file=sys.stderr)
         print(f"wrote {out} ({a.format}){extra}")
     p.set_defaults(func=run)
 

@@ -129,19 +129,27 @@ def _cmd_materials(sub):
             return generate_material(seed, a.res, a.family)
 
         mats, sampler = [], MapSampler()
-        if a.maps_out:
-            guard.make_dir(a.maps_out)
-            if not (Path(a.maps_out) / guard.MARKER).is_file():
-                guard.write_marker(a.maps_out, "materials")
-        for i in tqdm(range(a.count), desc="materials", disable=a.count < 32):
-            m = draw(a.seed + i)
-            if a.maps_out:
-                name = m.family.replace("composed:", "c-").replace("+", "-")
-                write_material_maps(m, Path(a.maps_out) / f"{i:04d}_{name}")
-            if a.out:
-                mats.append(m)
-            if a.hist:
-                sampler.add(m)
+        staging = None
+        if a.maps_out:              # assembled beside --maps-out, moved into place when complete
+            from mi_svbrdf.io.atomic import swap_in_dir
+            staging = guard.staging_dir(a.maps_out)
+            guard.write_marker(staging, "materials")
+        try:
+            for i in tqdm(range(a.count), desc="materials", disable=a.count < 32):
+                m = draw(a.seed + i)
+                if staging is not None:
+                    name = m.family.replace("composed:", "c-").replace("+", "-")
+                    write_material_maps(m, staging / f"{i:04d}_{name}")
+                if a.out:
+                    mats.append(m)
+                if a.hist:
+                    sampler.add(m)
+            if staging is not None:
+                swap_in_dir(staging, a.maps_out)
+        finally:
+            if staging is not None and staging.exists():
+                import shutil
+                shutil.rmtree(staging, ignore_errors=True)   # interrupted: --maps-out is as it was
         if a.out:
             material_sheet(mats, a.out, labels=[f"{a.seed + i} {m.family}" for i, m in enumerate(mats)],
                            tile=a.tile, command="materials")
@@ -321,10 +329,11 @@ def _cmd_generate(sub):
 
 
 def _cmd_scan_from_video(sub):
+    from ..render.camera import FOV_MAX_DEG
     p = sub.add_parser("scan-from-video", help="a video (or photo folder) + collocated shot -> a scan folder")
     p.add_argument("video", help="video file (.mp4, .mov, ...) or a folder of photos, 8-bit sRGB")
     p.add_argument("--collocated", required=True, metavar="IMG", help="photo lit by a flash at the camera")
-    number_arg(p, "--fov", kind=float, lo=0, hi=179.9, lo_open=True, default=None, metavar="F",
+    number_arg(p, "--fov", kind=float, lo=0, hi=FOV_MAX_DEG, lo_open=True, default=None, metavar="F",
                help="horizontal field of view of the camera in degrees (required)")
     p.add_argument("--out", required=True, metavar="SCAN", help="scan folder to write")
     number_arg(p, "--distance", kind=float, lo=0, lo_open=True, hi=1e6, default=2.0, metavar="D",

@@ -67,18 +67,50 @@ def fit_unit(scan, config) -> dict:
             return pack_folder(tmp / "result")
 
 
-def result_names(scans) -> list:
+def result_names(scans, out=None) -> list:
     """One result folder name per scan: the scan folder's name, prefixed by its parent's when
-    two scans share a name (``00_composed_uniform25``)."""
-    dirs = [Path(s).parent if Path(s).name == "scan.json" else Path(s) for s in scans]
-    names = [d.resolve().name for d in dirs]
-    if len(set(names)) < len(names):
-        names = [f"{d.resolve().parent.name}_{d.resolve().name}" for d in dirs]
+    two scans share a name (``00_composed_uniform25``) or when ``out`` already holds a result of
+    another scan under that name. A scan that ``out`` already holds a result of keeps that
+    result's name, whatever other scans the run has (``batch.json`` stays about the same
+    folders)."""
+    dirs = [(Path(s).parent if Path(s).name == "scan.json" else Path(s)).resolve() for s in scans]
+    held = _results_by_scan(out) if out is not None else {}
+    taken = {name: scan for scan, name in held.items()}
+    short = [d.name for d in dirs]
+    long = [f"{d.parent.name}_{d.name}" for d in dirs]
+    clash = len(set(short)) < len(short)
+    names = []
+    for d, s, l in zip(dirs, short, long):
+        if str(d) in held:
+            names.append(held[str(d)])
+            continue
+        n = l if clash else s
+        if taken.get(n, str(d)) != str(d):      # that folder is another scan's result
+            n = l
+        names.append(n)
     if len(set(names)) < len(names):
         dup = sorted({n for n in names if names.count(n) > 1})
         raise ValueError(f"fit-batch: two scans would write the same result folder ({', '.join(dup)}); "
                          "fit them into different --out folders")
     return names
+
+
+def _results_by_scan(out) -> dict:
+    """``{resolved scan folder: result name}`` of the fit-batch results already in ``out``
+    (their markers name the scan)."""
+    from ..io import guard
+    found = {}
+    out = Path(out)
+    if not out.is_dir():
+        return found
+    for d in sorted(out.iterdir()):
+        if not d.is_dir() or d.is_symlink() or d.name.startswith("."):
+            continue
+        info = (guard.read_marker(d) or {}).get("info")
+        scan = info.get("scan") if isinstance(info, dict) else None
+        if isinstance(scan, str):
+            found.setdefault(scan, d.name)
+    return found
 
 
 @dataclass
@@ -144,9 +176,10 @@ def fit_batch(scans, out, config, executor: Executor | None = None, variant: str
         except ScanError as e:
             msg = str(e)
             raise ScanError(msg if str(Path(scan.root)) in msg else f"{s}: {msg}") from None
-    names = result_names(scans)
+    result_names(scans)                               # two scans of one name: refused before the guard
     inputs = [p for scan in loaded for p in scan_inputs(scan)]
     out = guard.check_output(out, inputs=inputs, command="fit-batch", into=True, nest=False)
+    names = result_names(scans, out)
     earlier = _earlier_rows(out / REPORT)
     others = _other_results(out / REPORT, {str(out / n) for n in names})
     rows, tasks, fps = [], [], {}

@@ -121,10 +121,12 @@ def _key(d: dict) -> str:
 def ensure_objects(cfg: EvalConfig, executor=None, variant: str | None = None, threads: int = 0) -> list:
     """Folders of the chosen objects, generating the missing ones (resumable, atomic); with an
     ``executor`` (:mod:`mi_svbrdf.cluster.executor`) each missing object is a unit of work."""
-    from ..synth.generate import GenerateConfig, generate_object, generate_objects, make_object, set_objects
+    from ..synth.generate import (GenerateConfig, check_set_folder, generate_object, generate_objects, make_object,
+                                  set_objects)
     items = set_objects(cfg.set)
     chosen = items if cfg.objects is None else [items[i] for i in cfg.objects]
     out = Path(cfg.data)
+    check_set_folder(out, {}, [out / f"{index:02d}_{kind}" for index, kind in chosen], flag="--data")
     out.mkdir(parents=True, exist_ok=True)
     if executor is not None:
         return generate_objects(chosen, cfg.seed, out, GenerateConfig(), executor, variant, threads,

@@ -19,7 +19,7 @@ from ..imaging import SaturationRule, area_downsample
 from ..io.scan import Scan, ScanError
 from ..keyframes import KeyframeConfig
 from ..render import Camera, SVBRDFMaps, load_geometry, trace_gbuffer
-from ..render.geometry import inside_bounding_box
+from ..render.geometry import inside_bounding_box, mesh_arrays, silhouette
 from .common import Checkpoint, CheckpointError, StageRecord, StageResult
 from .latent import LatentConfig
 from .lights import LightSearchConfig
@@ -266,6 +266,28 @@ def _check_known_lights(scan: Scan, inputs: FitInputs, mesh=None):
                         "fit without --known-lights")
 
 
+#: The least overlap (intersection over union) of a scan's mask with its mesh's silhouette
+#: that a fit accepts: the fit starts where both agree and writes the silhouette as the result's
+#: mask, so a mask far from the mesh is a mask or a mesh of something else.
+MASK_MESH_MIN_IOU = 0.5
+
+
+def _check_mask_matches_mesh(scan: Scan, inputs: FitInputs, mesh):
+    """Refuse a scan whose mask and mesh describe different objects (their overlap is below
+    :data:`MASK_MESH_MIN_IOU`), naming both files and their pixel counts."""
+    v, f = mesh_arrays(mesh)
+    if len(v) == 0 or not np.isfinite(v).all():
+        return                                          # the mesh's own check names it
+    sil = silhouette(v, f, inputs.camera)
+    m = np.asarray(inputs.mask, bool)
+    both, either = int((sil & m).sum()), int((sil | m).sum())
+    if either and both < MASK_MESH_MIN_IOU * either:
+        raise ScanError(f"mask {scan.mask}: {int(m.sum())} object pixels, the silhouette of mesh {scan.mesh} "
+                        f"{int(sil.sum())}, {both} in both (overlap {both / either:.0%}, at least "
+                        f"{MASK_MESH_MIN_IOU:.0%} needed): the mask and the mesh are of different objects or "
+                        "views: fix one of them")
+
+
 def _warn_lights_behind(scan: Scan, L: np.ndarray, centre=None):
     """Warn (on stderr) about known lights behind the object as the camera sees it: beyond the
     plane through the object's centre (the mesh's bounding-box centre, else the camera's target)
@@ -308,6 +330,8 @@ def preflight(scan: Scan, config: FitConfig, method: str = "latent"):
     mesh = scan.load_mesh() if scan.mesh is not None else None
     if config.known_lights:
         _check_known_lights(scan, inputs, mesh)
+    if mesh is not None and inputs.mask is not None:
+        _check_mask_matches_mesh(scan, inputs, mesh)
     name = resolve_init(scan, config)
     _warn_distance(scan, config.distance)
     if check_init(name).needs_geometry and scan.mesh is None and scan.depth is None:

@@ -120,8 +120,10 @@ class SpecularSearchConfig:
     every mean error is lower (diff 0.0675 → 0.0582, nrm 3.49° → 2.58°, light 0.042 → 0.024); on
     the wild set, which was not tuned on, 5 of 8 means are lower (nrm 1.87° → 1.71°, relight_wide
     0.0274 → 0.0246, light 6 of 6 objects) and diff and rou are 3.5% higher. It also costs 250
-    iterations less than the polishes it replaces. The metal trials (:attr:`metal_regions`, off)
-    come after it, so with both on their held-back frames are no longer unseen by their start."""
+    iterations less than the polishes it replaces. With :attr:`metal_regions`, the metal trials run
+    on the split too, from the decision's maps, before the refit (where the held-back frames are
+    still unseen), and the region they keep is converted in the winner's all-frame probe before
+    its polish."""
     decision_polish: int = 300
     """With :attr:`refit`, the iterations of the two polishes that the held-back decision compares."""
 
@@ -250,11 +252,17 @@ def search_specular(problem, maps, lights, intensity: float,
         if keep_plain:                # the start is the plain one: report its constants
             m, best_lights, best_I = plain, plain_lights, plain_I
             ks, a = float(np.mean(np.asarray(maps.specular))), float(np.mean(np.asarray(maps.roughness)))
+    metal, metal_region = [], None
+    if refit and cfg.metal_regions > 0:    # decided on the split, where the held-back frames are unseen
+        _, metal, metal_region = _metal_trials(problem, train, held, composed(m), best_lights, rc, cfg, best_I,
+                                               known_lights)
     if refit:                      # the winner again, on every frame: its probe (the search's), its polish
         m, best_lights, best_I = maps, lights, intensity
         if not keep_plain:
             r = refine(problem, start_of(best_ks, a, problem), lights, rc, progress=False, intensity=intensity)
             m, best_lights, best_I = composed(r.maps), r.lights, r.intensity
+        if metal_region is not None:          # the kept metal region, converted in the winner's maps
+            m = metal_converted(composed(m), metal_region, cfg.metal_diffuse)
         if cfg.polish > 0:
             r = refine(problem, m, best_lights, replace(rc, iterations=cfg.polish), progress=False,
                        intensity=best_I)
@@ -263,9 +271,8 @@ def search_specular(problem, maps, lights, intensity: float,
         r = refine(problem, composed(m), best_lights, replace(rc, iterations=cfg.all_frames_polish), progress=False,
                    intensity=best_I)
         m, best_lights, best_I = r.maps, r.lights, r.intensity
-    metal = []
-    if cfg.metal_regions > 0:
-        m, metal = _metal_trials(problem, train, held, composed(m), best_lights, rc, cfg, best_I, known_lights)
+    if cfg.metal_regions > 0 and not refit:
+        m, metal, _ = _metal_trials(problem, train, held, composed(m), best_lights, rc, cfg, best_I, known_lights)
     m = composed(m) if cfg.keep_normals else \
         SVBRDFMaps(m.diffuse, m.specular, m.roughness, maps.detail_normal, maps.base_normal)
     return SpecularSearchResult(specular=ks, roughness=a, scores=scores, maps=m, metal=metal, held_back=decision,
@@ -383,6 +390,19 @@ def _score(losses: list, last: int) -> float:
     return float(np.mean(losses[-max(1, min(last, len(losses))):]))
 
 
+def metal_converted(m, sel, metal_diffuse: float):
+    """``m`` with the metal hypothesis in the pixels ``sel`` (``(P,)`` bool): their k_d moved into
+    k_s (capped at 0.95) but for ``metal_diffuse`` of it (:attr:`SpecularSearchConfig.metal_diffuse`)."""
+    import mitsuba as mi
+    from ..render import SVBRDFMaps
+    kd, ks = np.asarray(m.diffuse).T, np.asarray(m.specular).T
+    kd2, ks2 = kd.copy(), ks.copy()
+    ks2[sel] = np.minimum(ks[sel] + (1.0 - metal_diffuse) * kd[sel], 0.95)
+    kd2[sel] = metal_diffuse * kd[sel]
+    return SVBRDFMaps(mi.Color3f(np.ascontiguousarray(kd2.T)), mi.Color3f(np.ascontiguousarray(ks2.T)),
+                      m.roughness, m.detail_normal, m.base_normal)
+
+
 #: A region whose mean k_d is below this is a metal already: no metal trial.
 METAL_DIFFUSE_MIN = 0.03
 
@@ -390,14 +410,13 @@ METAL_DIFFUSE_MIN = 0.03
 def _metal_trials(problem, train, held, m, lights, rc, cfg: SpecularSearchConfig, intensity,
                   known_lights: bool) -> tuple:
     """The metal hypothesis per region of ``m`` (:attr:`SpecularSearchConfig.metal_regions`):
-    (the maps with every accepted region converted, the trials' records).
+    (the maps with the accepted region converted, the trials' records, the accepted region as a
+    ``(P,)`` bool array or None).
 
     Each trial and its reference (the same short refinement from ``m`` unconverted) run on the
     frames of ``train``. With held-back frames (``held``), a trial is kept only when it is better
     on them by more than :attr:`SpecularSearchConfig.held_back_z` standard errors of the paired
     per-frame differences; without them, when its training loss is lower."""
-    import mitsuba as mi
-    from ..render import SVBRDFMaps
     from .refine import refine
     from .sharing import kmeans, material_features
     kd, ks, al = np.asarray(m.diffuse).T, np.asarray(m.specular).T, np.asarray(m.roughness)
@@ -419,14 +438,7 @@ def _metal_trials(problem, train, held, m, lights, rc, cfg: SpecularSearchConfig
         return gain > cfg.held_back_z * noise, gain, noise
 
     def converted(sel):
-        kd2, ks2 = kd.copy(), ks.copy()
-        ks2[sel] = np.minimum(ks[sel] + (1.0 - cfg.metal_diffuse) * kd[sel], 0.95)
-        kd2[sel] = cfg.metal_diffuse * kd[sel]
-        return kd2, ks2
-
-    def with_maps(kd2, ks2):
-        return SVBRDFMaps(mi.Color3f(np.ascontiguousarray(kd2.T)), mi.Color3f(np.ascontiguousarray(ks2.T)),
-                          m.roughness, m.detail_normal, m.base_normal)
+        return metal_converted(m, sel, cfg.metal_diffuse)
 
     def record(share, t, r, verdict):
         held_mean = (lambda x: None if x[1] is None else round(float(np.mean(x[1])), 6))
@@ -441,21 +453,21 @@ def _metal_trials(problem, train, held, m, lights, rc, cfg: SpecularSearchConfig
             continue
         if reference is None:
             reference = run(m)
-        t = run(with_maps(*converted(sel)))
+        t = run(converted(sel))
         verdict = better(t, reference)
         trials.append(record(share, t, reference, verdict))
         if verdict[0]:
             kept.append((-verdict[1], j, t))
     if not kept:
-        return m, trials
+        return m, trials, None
     _, best_j, best_t = min(kept, key=lambda x: (x[0], x[1]))
     chosen = labels == best_j
     if len(kept) > 1:
         # the regions were tried one at a time: their union must beat the best of them
         union = np.isin(labels, [j for _, j, _ in kept])
-        t = run(with_maps(*converted(union)))
+        t = run(converted(union))
         verdict = better(t, best_t)
         trials.append(record(float(union.mean()), t, best_t, verdict))
         if verdict[0]:
             chosen = union
-    return with_maps(*converted(chosen)), trials
+    return converted(chosen), trials, chosen

@@ -67,6 +67,7 @@ from pathlib import Path
 import numpy as np
 
 from . import guard
+from ..model import ALPHA_MAX, ALPHA_MIN
 from .atomic import json_text
 from .exr import atomic_write, linear_to_srgb, swap_in_dir
 from .tangents import (barycentric_2d, interpolated_frame, vertex_normals, vertex_tangents,
@@ -240,6 +241,13 @@ def _need_variant():
 IOR_RANGE = (1.05, 4.0)
 
 
+def roughness_outside_model(roughness, mask) -> int:
+    """How many object texels (``mask``) have an alpha outside the model's ``[ALPHA_MIN,
+    ALPHA_MAX]``: the renderer and the export clamp them to the nearest bound (the CLI warns)."""
+    a = np.asarray(roughness, np.float64)[..., 0][np.asarray(mask, bool)]
+    return int(((a < ALPHA_MIN) | (a > ALPHA_MAX)).sum())
+
+
 def build_export(result_dir, config: ExportConfig | None = None):
     """The exported mesh and textures of a result folder: ``(ExportMesh, ExportMaps)``."""
     cfg = config or ExportConfig()
@@ -331,7 +339,8 @@ def build_export(result_dir, config: ExportConfig | None = None):
     extras = {"faces_in_ply": int(len(F)), "faces_exported": int(len(src)),
               "faces_dropped_at_frame_edge": dropped_frame,
               "mask_texels": int(mask.sum()), "texels_without_face": int((mask & ~covered).sum()),
-              "texels_zero_normal": int(zero.sum())}
+              "texels_zero_normal": int(zero.sum()),
+              "texels_roughness_clamped": roughness_outside_model(res["roughness"], mask)}
     intensity = (res.get("lights") or {}).get("intensity")
     if cfg.light and not (isinstance(intensity, (int, float)) and intensity > 0):
         raise ExportError(f"{Path(result_dir) / 'lights.json'}: no positive 'intensity' for the "
@@ -440,7 +449,7 @@ def texture_images(em: ExportMaps, config: ExportConfig | None = None) -> dict:
     m, pad = em.mask, cfg.pad
     kd = _pad(np.clip(em.maps["diffuse"], 0, 1), m, pad)
     ks = _pad(np.clip(em.maps["specular"], 0, 1), m, pad)
-    alpha = _pad(np.clip(em.maps["roughness"][..., 0], 0, 1), m, pad)
+    alpha = _pad(np.clip(em.maps["roughness"][..., 0], ALPHA_MIN, ALPHA_MAX), m, pad)   # what the model renders
     nts = _pad(em.normal_tangent, m, pad)
     nts /= np.maximum(np.linalg.norm(nts, axis=-1, keepdims=True), 1e-12)
     rough = np.sqrt(np.clip(alpha, 0, 1))

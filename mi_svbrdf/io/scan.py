@@ -59,7 +59,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mi_svbrdf.render.camera import Camera
+from mi_svbrdf.render.camera import FOV_MAX_DEG, Camera
 
 FORMAT_VERSION = 1
 #: Allowed values of ``colorspace``.
@@ -386,8 +386,8 @@ def _camera(v, source) -> Camera:
         if not isinstance(v[k], int) or isinstance(v[k], bool) or v[k] <= 0:
             _fail(source, f"camera.{k}", f"must be a positive integer, got {v[k]!r}")
     fov = v["fov_deg"]
-    if not isinstance(fov, (int, float)) or isinstance(fov, bool) or not 0 < fov < 180:
-        _fail(source, "camera.fov_deg", f"must be a number in (0, 180), got {fov!r}")
+    if not isinstance(fov, (int, float)) or isinstance(fov, bool) or not 0 < fov <= FOV_MAX_DEG:
+        _fail(source, "camera.fov_deg", f"must be a number in (0, {FOV_MAX_DEG:g}] (a pinhole camera), got {fov!r}")
     vecs = {k: _vec3(v[k], source, f"camera.{k}") for k in ("origin", "target", "up")}
     try:
         cam = Camera(float(fov), v["width"], v["height"], **vecs)

@@ -13,6 +13,11 @@ from dataclasses import dataclass
 import numpy as np
 
 
+#: The widest horizontal field of view (degrees) of a :class:`Camera`. Rectilinear lenses end
+#: near 130°; beyond, the pinhole model's frame edge runs off to infinity (a scan at 178° made
+#: the latent stage's loss NaN at its first iteration, 170° still fitted; 2026-12-21).
+FOV_MAX_DEG = 160.0
+
 @dataclass
 class Camera:
     """Capture camera of a scan (the ``camera`` block of ``scan.json``)."""
@@ -34,8 +39,9 @@ class Camera:
         self.origin = tuple(float(x) for x in self.origin)
         self.target = tuple(float(x) for x in self.target)
         self.up = tuple(float(x) for x in self.up)
-        if not (0.0 < float(self.fov_deg) < 180.0):
-            raise ValueError(f"camera.fov_deg must be in (0, 180), got {self.fov_deg}")
+        if not (0.0 < float(self.fov_deg) <= FOV_MAX_DEG):
+            raise ValueError(f"camera.fov_deg must be in (0, {FOV_MAX_DEG:g}], got {self.fov_deg} (a pinhole "
+                             "camera; wider lenses are fisheyes, which it does not describe)")
         if int(self.width) <= 0 or int(self.height) <= 0:
             raise ValueError(f"camera width/height must be positive, got {self.width}x{self.height}")
         self.width, self.height, self.fov_deg = int(self.width), int(self.height), float(self.fov_deg)

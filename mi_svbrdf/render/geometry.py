@@ -60,6 +60,30 @@ def inside_bounding_box(points, vertices) -> np.ndarray:
     return ((P > v.min(0)) & (P < v.max(0))).all(1)
 
 
+def silhouette(vertices, faces, camera: Camera) -> np.ndarray:
+    """``(H, W)`` bool: the pixels of ``camera`` whose centre lies inside a projected triangle
+    of the mesh (numpy and OpenCV, no renderer; occlusion does not change a silhouette).
+    Triangles with a vertex at or behind the camera's plane are left out."""
+    import cv2
+    v = np.asarray(vertices, np.float64).reshape(-1, 3)
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    H, W = camera.height, camera.width
+    out = np.zeros((H, W), np.uint8)
+    if len(f) == 0:
+        return out.astype(bool)
+    _, _, fwd = camera.axes()
+    z = (v - np.asarray(camera.origin)) @ fwd
+    front = (z[f] > 1e-9 * max(1.0, float(np.abs(z).max()))).all(axis=1)
+    uv = camera.project_np(np.where(z[:, None] > 0, v, np.asarray(camera.target, np.float64)))
+    shift = 8                                          # 1/256-pixel vertex precision
+    px = uv[f[front]] * (W, H) - 0.5                   # pixel centres at integers
+    px = np.clip(px, -4.0 * max(H, W), 5.0 * max(H, W))
+    pts = np.round(px * (1 << shift)).astype(np.int32)
+    for tri in pts:                    # one at a time: fillPoly of many XORs their overlaps
+        cv2.fillConvexPoly(out, tri, 1, lineType=cv2.LINE_8, shift=shift)
+    return out.astype(bool)
+
+
 def mitsuba_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "object", bsdf=None):
     """Build an ``mi.Mesh`` from numpy arrays (needs an active variant)."""
     import drjit as dr

@@ -380,11 +380,12 @@ def set_info(name: str, seed: int, config: GenerateConfig) -> dict:
             "family": config.material_family, "video": bool(config.video)}
 
 
-def check_set_folder(out, info: dict, folders, scans=(UNIFORM, DENSE)) -> None:
+def check_set_folder(out, info: dict, folders, scans=(UNIFORM, DENSE), flag: str = "--out") -> None:
     """Refuse (:class:`mi_svbrdf.io.guard.OutputError`) adding to the set folder ``out`` when it
     was made with other settings than ``info`` (its marker, or its objects' resolution and frame
     format), or when an object folder already there is incomplete or broken: objects already
-    there are skipped, so a rerun would otherwise mix settings or keep a broken scan."""
+    there are skipped, so a rerun would otherwise mix settings or keep a broken scan. ``flag``: the
+    option that named ``out``, for the messages."""
     from mi_svbrdf.io import guard
     from mi_svbrdf.io.scan import ScanError, load_scan
     out = Path(out)
@@ -393,7 +394,7 @@ def check_set_folder(out, info: dict, folders, scans=(UNIFORM, DENSE)) -> None:
     old = (guard.read_marker(out) or {}).get("info") or {}
     diff = [f"{SET_FLAGS.get(k, k)} {old[k]!r}, now {v!r}" for k, v in info.items() if k in old and old[k] != v]
     if diff:
-        raise guard.OutputError(f"--out {out}: holds a set made with other settings ({'; '.join(diff)}); "
+        raise guard.OutputError(f"{flag} {out}: holds a set made with other settings ({'; '.join(diff)}); "
                                 "objects already there are never regenerated: name a new folder, or "
                                 "rerun with the set's settings")
     colorspace = {"exr": "linear", "png": "srgb"}.get(info.get("frames"))
@@ -405,14 +406,14 @@ def check_set_folder(out, info: dict, folders, scans=(UNIFORM, DENSE)) -> None:
             try:
                 scan = load_scan(f / s)
             except ScanError as e:
-                raise guard.OutputError(f"--out {out}: the object {f.name} is incomplete or broken ({e}); "
+                raise guard.OutputError(f"{flag} {out}: the object {f.name} is incomplete or broken ({e}); "
                                         f"remove {f} and rerun to regenerate it") from None
             got = {"res": scan.camera.width, "frames": {"linear": "exr", "srgb": "png"}[scan.colorspace]}
             if s != VIDEO:
                 for k, v in got.items():
                     if k in info and info[k] != v and not (k == "frames" and colorspace is None):
                         raise guard.OutputError(
-                            f"--out {out}: the object {f.name} was made with {SET_FLAGS[k]} {v!r}, now "
+                            f"{flag} {out}: the object {f.name} was made with {SET_FLAGS[k]} {v!r}, now "
                             f"{info[k]!r}; objects already there are never regenerated: name a new folder, "
                             "or rerun with the set's settings")
 
