@@ -126,6 +126,15 @@ class SpecularSearchConfig:
     its polish."""
     decision_polish: int = 300
     """With :attr:`refit`, the iterations of the two polishes that the held-back decision compares."""
+    scale_trials: tuple = ()
+    """With :attr:`refit` and held-back frames: ``(k_s factor, α factor)`` pairs tried on the
+    decision's maps before the refit (empty, the default: none). Each scales k_s and α of every
+    pixel (a narrower lobe, a higher specular level), is refined :attr:`metal_iterations` on the
+    frames not held back, and is kept when it beats the same refinement of the unscaled maps on
+    the held-back frames by more than :attr:`held_back_z` standard errors (the best such pair
+    when several do); the refit's all-frame probe is then scaled the same way before its polish.
+    A broad lobe fitted to a glossy surface, or a metal's k_s left at two thirds of its level, are
+    the local minima these reach (docs/accuracy.md, section 13)."""
 
 
 @dataclass
@@ -252,10 +261,13 @@ def search_specular(problem, maps, lights, intensity: float,
         if keep_plain:                # the start is the plain one: report its constants
             m, best_lights, best_I = plain, plain_lights, plain_I
             ks, a = float(np.mean(np.asarray(maps.specular))), float(np.mean(np.asarray(maps.roughness)))
-    metal, metal_region = [], None
+    metal, metal_region, scaling, scale_record = [], None, None, []
     if refit and cfg.metal_regions > 0:    # decided on the split, where the held-back frames are unseen
         _, metal, metal_region = _metal_trials(problem, train, held, composed(m), best_lights, rc, cfg, best_I,
                                                known_lights)
+    if refit and cfg.scale_trials:
+        start = composed(m) if metal_region is None else metal_converted(composed(m), metal_region, cfg.metal_diffuse)
+        scaling, scale_record = _scale_trials(problem, train, held, start, best_lights, rc, cfg, best_I, known_lights)
     if refit:                      # the winner again, on every frame: its probe (the search's), its polish
         m, best_lights, best_I = maps, lights, intensity
         if not keep_plain:
@@ -263,6 +275,8 @@ def search_specular(problem, maps, lights, intensity: float,
             m, best_lights, best_I = composed(r.maps), r.lights, r.intensity
         if metal_region is not None:          # the kept metal region, converted in the winner's maps
             m = metal_converted(composed(m), metal_region, cfg.metal_diffuse)
+        if scaling is not None:               # the kept scaling, in the winner's maps
+            m = scaled_maps(composed(m), *scaling)
         if cfg.polish > 0:
             r = refine(problem, m, best_lights, replace(rc, iterations=cfg.polish), progress=False,
                        intensity=best_I)
@@ -275,6 +289,8 @@ def search_specular(problem, maps, lights, intensity: float,
         m, metal, _ = _metal_trials(problem, train, held, composed(m), best_lights, rc, cfg, best_I, known_lights)
     m = composed(m) if cfg.keep_normals else \
         SVBRDFMaps(m.diffuse, m.specular, m.roughness, maps.detail_normal, maps.base_normal)
+    if decision is not None and cfg.scale_trials:
+        decision = dict(decision, scale_trials=scale_record)
     return SpecularSearchResult(specular=ks, roughness=a, scores=scores, maps=m, metal=metal, held_back=decision,
                                 mean_specular=float(np.mean(np.asarray(m.specular))),
                                 mean_roughness=float(np.mean(np.asarray(m.roughness))))
@@ -401,6 +417,45 @@ def metal_converted(m, sel, metal_diffuse: float):
     kd2[sel] = metal_diffuse * kd[sel]
     return SVBRDFMaps(mi.Color3f(np.ascontiguousarray(kd2.T)), mi.Color3f(np.ascontiguousarray(ks2.T)),
                       m.roughness, m.detail_normal, m.base_normal)
+
+
+def scaled_maps(m, specular: float, roughness: float):
+    """``m`` with k_s × ``specular`` (clipped to [0, 0.95]) and α × ``roughness`` (clipped to
+    the model's range) in every pixel."""
+    import mitsuba as mi
+    from ..model import ALPHA_MAX, ALPHA_MIN
+    from ..render import SVBRDFMaps
+    ks = np.clip(np.asarray(m.specular) * float(specular), 0.0, 0.95).astype(np.float32)
+    al = np.clip(np.asarray(m.roughness) * float(roughness), ALPHA_MIN, ALPHA_MAX).astype(np.float32)
+    return SVBRDFMaps(m.diffuse, mi.Color3f(np.ascontiguousarray(ks)), mi.Float(al), m.detail_normal, m.base_normal)
+
+
+def _scale_trials(problem, train, held, m, lights, rc, cfg: SpecularSearchConfig, intensity,
+                  known_lights: bool) -> tuple:
+    """(the kept ``(k_s factor, α factor)`` of :attr:`SpecularSearchConfig.scale_trials`, or
+    None; the trials' records): each scaled start and the unscaled one are refined alike on the
+    frames of ``train`` and compared on the held-back frames ``held`` (paired test)."""
+    from .refine import refine
+    trial_cfg = replace(rc, iterations=cfg.metal_iterations)
+
+    def run(start):
+        r = refine(train, start, lights, trial_cfg, progress=False, intensity=intensity)
+        return held_back_loss(problem, held, r.maps, r.intensity, known_lights, lights)
+    reference = run(m)
+    records, best = [], None
+    for fs, fa in cfg.scale_trials:
+        f = run(scaled_maps(m, fs, fa))
+        gain, noise = paired_gain(reference, f)          # > 0: the scaled start is lower on held-back frames
+        kept = gain > cfg.held_back_z * noise
+        records.append({"specular": float(fs), "roughness": float(fa), "held_back": round(float(np.mean(f)), 6),
+                        "held_back_reference": round(float(np.mean(reference)), 6), "gain": round(gain, 6),
+                        "noise": round(noise, 6), "kept": False})
+        if kept and (best is None or gain > best[0]):
+            best = (gain, (float(fs), float(fa)), len(records) - 1)
+    if best is None:
+        return None, records
+    records[best[2]]["kept"] = True
+    return best[1], records
 
 
 #: A region whose mean k_d is below this is a metal already: no metal trial.
