@@ -1826,7 +1826,7 @@ def test89_ctrl_c_of_materials_leaves_maps_out_as_it_was(tmp_path):
     assert sorted(x.name for x in tmp_path.iterdir()) == ["mm"]
 
 
-def test90_evaluate_names_an_incomplete_object_folder_and_how_to_regenerate_it(tmp_path):
+def test90_evaluate_names_an_incomplete_object_and_exits_2_when_a_cell_fails(tmp_path):
     data = tmp_path / "set"
     assert cli("generate", "--set", "mini", "--res", "32", "--only", "2", "--out", data).returncode == 0
     obj = next(p for p in data.iterdir() if p.is_dir() and p.name.startswith("01_"))
@@ -1835,3 +1835,12 @@ def test90_evaluate_names_an_incomplete_object_folder_and_how_to_regenerate_it(t
             "--out", tmp_path / "ev")
     line = one_line(refused(r, "--data", obj.name, "uniform25"))
     assert "incomplete" in line and f"remove {obj}" in line, line
+    # a frame of object 0 truncated: its cells fail, named, and the command exits 2 (as fit-batch)
+    zero = next(p for p in data.iterdir() if p.is_dir() and p.name.startswith("00_"))
+    for scan in ("uniform25", "dense400"):                       # every cell fails before its fit
+        frame = sorted((zero / scan / "frames").iterdir())[3]
+        frame.write_bytes(frame.read_bytes()[:100])
+    r = cli("evaluate", "--set", "mini", "--data", data, "--objects", "0", "--no-fig8", "--quick", "--threads", "1",
+            "--out", tmp_path / "ev0")
+    err = refused(r, "cells failed")
+    assert str(frame.name) in r.stdout + err, (r.stdout[-2000:], err[-2000:])

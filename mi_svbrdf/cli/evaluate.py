@@ -103,7 +103,12 @@ def cmd_evaluate(sub):
         print(f"wrote {cfg.out}/table1.md, table1.json, fig6.png" + (", fig8.png" if res["fig8"] else ""))
         if a.json:
             print(json_text({"rows": res["rows"], "failed": res["failed"]}))
-        return 1 if res["failed"] else 0
+        if res["failed"]:                  # as fit-batch: a failed unit is exit 2, named above
+            import sys
+            print(f"error: {len(res['failed'])} cells failed (listed above; their rows are missing from the table); "
+                  "fix their scans and rerun: the other cells are kept", file=sys.stderr)
+            return 2
+        return 0
     p.set_defaults(func=run)
 
 
