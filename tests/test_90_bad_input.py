@@ -1148,8 +1148,9 @@ def test42_training_out_is_never_a_file_of_its_log_dir_and_refusals_write_nothin
         assert main(["train-prior", "--steps", "1", "--minutes", "0.05", "--threads", "1", "--no-progress",
                      "--out", str(out), "--log-dir", str(log)]) == 2
         err = capsys.readouterr().err
-        assert one_line(err).startswith(f"error: --out {out}: is {log / 'train_state.pt'}, a file 'train-prior' "
-                                        "writes in --log-dir")
+        named = log / "train_state.pt"            # an --out through '..' is named as the file it is
+        assert one_line(err).startswith(f"error: --out {named}: is {log / 'train_state.pt'}, a file 'train-prior' "
+                                        "writes in --log-dir"), err
         assert not log.exists()
     # --resume without a state, train-init on an empty cache: refused before a marker is written
     assert main(["train-prior", "--resume", "--minutes", "0.01", "--no-progress", "--out", str(tmp_path / "p.pt"),
@@ -1807,6 +1808,9 @@ def test88_export_says_when_it_clamps_alpha_to_the_model_s_range(result_src, tmp
     assert "5 object texels have an alpha outside" in r.stderr and str(res / "roughness.exr") in r.stderr, r.stderr
     alpha = cv2.imread(str(tmp_path / "t" / "alpha.png"), cv2.IMREAD_UNCHANGED)
     assert (alpha[pick] == 65535).all()
+    r = cli("export", res, "--format", "mitsuba", "--out", tmp_path / "m")     # a copy: said so
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "5 object texels have an alpha outside" in r.stderr and "copied as they are" in r.stderr, r.stderr
 
 
 def test89_ctrl_c_of_materials_leaves_maps_out_as_it_was(tmp_path):
@@ -1844,3 +1848,82 @@ def test90_evaluate_names_an_incomplete_object_and_exits_2_when_a_cell_fails(tmp
             "--out", tmp_path / "ev0")
     err = refused(r, "cells failed")
     assert str(frame.name) in r.stdout + err, (r.stdout[-2000:], err[-2000:])
+
+
+def test91_render_scene_counts_a_texture_named_through_a_param_as_its_input(result_src, tmp_path):
+    res = tmp_path / "r"
+    shutil.copytree(result_src, res)
+    xml = (res / "scene.xml").read_text()
+    assert 'value="diffuse.exr"' in xml
+    i = xml.index(">", xml.index("<scene")) + 1
+    xml = xml[:i] + '\n    <default name="dtex" value="diffuse.exr"/>' + xml[i:].replace('value="diffuse.exr"', 'value="$dtex"')
+    scene = res / "scene.xml"
+    scene.write_text(xml)
+    out = tmp_path / "d3.exr"
+    first = cli("render-scene", scene, "--spp", "1", "--out", out)
+    assert first.returncode == 0, first.stderr[-2000:]
+    before = out.read_bytes()
+    r = cli("render-scene", scene, "--spp", "1", "--param", f"dtex={out}", "--out", out, "--overwrite")
+    one_line(refused(r, str(out), "input"))
+    assert out.read_bytes() == before
+    # the scene's own <default> naming the file counts too
+    scene.write_text(xml.replace('<default name="dtex" value="diffuse.exr"/>', f'<default name="dtex" value="{out}"/>'))
+    r = cli("render-scene", scene, "--spp", "1", "--out", out, "--overwrite")
+    one_line(refused(r, str(out), "input"))
+    assert out.read_bytes() == before
+
+
+def test92_render_refuses_a_result_whose_normals_have_no_direction(result_src, tmp_path):
+    res = tmp_path / "r"
+    shutil.copytree(result_src, res)
+    img = read_exr(res / "base_normal.exr")
+    pick = _object_texels(res, 3)
+    img[pick] = 0.0
+    write_exr(res / "base_normal.exr", img)
+    env = tmp_path / "env.exr"
+    write_exr(env, np.full((8, 16, 3), 0.5, np.float32))
+    for how in (["--light", "0,0,2"], ["--envmap", env]):
+        line = one_line(refused(cli("render", res, *how, "--spp", "1", "--out", tmp_path / "o.exr"),
+                                str(res / "base_normal.exr")))
+        assert "3 object texels have a zero-length normal" in line, line
+    assert not (tmp_path / "o.exr").exists()
+
+
+def test93_generate_refuses_a_set_holding_a_truncated_frame_naming_it(tmp_path):
+    data = tmp_path / "set"
+    base = ["generate", "--set", "mini", "--res", "32", "--only", "2", "--out", data]
+    assert cli(*base).returncode == 0
+    assert cli(*base).returncode == 0                               # complete: nothing to do
+    frame = sorted((data / "00_composed" / "uniform25" / "frames").iterdir())[3]
+    frame.write_bytes(frame.read_bytes()[: frame.stat().st_size // 2])
+    before = tree(data)
+    line = one_line(refused(cli(*base), str(frame), "00_composed"))
+    assert "remove" in line, line
+    assert tree(data) == before
+
+
+def test94_an_out_through_dot_dot_makes_no_stray_folder_and_shares_the_lock(scan, tmp_path):
+    n = tmp_path / "n"
+    n.mkdir()
+    r = cli("fit", scan, "--out", f"{n}/x/../r", "--iters", ITERS, "--quiet", "--threads", "1")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert sorted(p.name for p in n.iterdir()) == ["r"]
+    p = start("fit", scan, "--out", n / "s", "--iters", "3000,0", "--quiet", "--threads", "1")
+    _wait_for(n / ".s.lock", p)
+    try:
+        for extra in (["--check"], ["--iters", ITERS, "--quiet"]):
+            refused(cli("fit", scan, "--out", f"{n}/s/../s", *extra), "is being written by", str(n / ".s.lock"))
+        assert not (n / "s").exists()                      # no stray folder for the running fit to trip on
+    finally:
+        p.send_signal(signal.SIGINT)
+        p.communicate(timeout=120)
+
+
+def test95_a_variant_the_fit_cannot_use_is_refused_by_check_and_by_the_fit(scan, tmp_path):
+    import drjit as dr
+    bad = ["scalar_rgb", "llvm_ad_spectral"] + ([] if dr.has_backend(dr.JitBackend.CUDA) else ["cuda_ad_rgb"])
+    for v in bad:
+        for extra in (["--check"], ["--iters", ITERS, "--quiet"]):
+            line = one_line(refused(cli("fit", scan, "--out", tmp_path / "r", "--variant", v, *extra), "--variant", v))
+            assert "llvm_ad_rgb" in line, line
+    assert not (tmp_path / "r").exists() and not list(tmp_path.glob(".r.*"))

@@ -14,15 +14,27 @@ import argparse
 import math
 import os
 import sys
+from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 def check_variant(name: str):
-    """Refuse a ``--variant`` this Mitsuba build does not have (without selecting it)."""
+    """Refuse a ``--variant`` this Mitsuba build does not have, one that is not an RGB
+    autodiff variant (the fit and the svbrdf plugins need ``*_ad_rgb``), or one whose Dr.Jit
+    backend this machine lacks (``cuda_*`` without a CUDA device), without selecting it."""
+    import drjit as dr
     import mitsuba as mi
+    usable = [v for v in mi.variants() if v.endswith("_ad_rgb")]
     if name not in mi.variants():
-        raise ValueError(f"--variant {name!r}: not available (have: {', '.join(mi.variants())})")
+        raise ValueError(f"--variant {name!r}: not available (have: {', '.join(usable)})")
+    if name not in usable:
+        raise ValueError(f"--variant {name!r}: mi-svbrdf needs an RGB autodiff variant: one of {', '.join(usable)}")
+    backend = dr.JitBackend.CUDA if name.startswith("cuda") else dr.JitBackend.LLVM if name.startswith("llvm") else None
+    if backend is not None and not dr.has_backend(backend):
+        raise ValueError(f"--variant {name!r}: this machine has no {backend.name} backend for Dr.Jit "
+                         f"({'no CUDA device' if backend == dr.JitBackend.CUDA else 'no LLVM library'}); "
+                         "use llvm_ad_rgb")
     return mi
 
 
@@ -221,8 +233,15 @@ def lock_outputs(args, stack):
     (an empty name, a missing or read-only folder, a name too long, a place inside another
     command's output) is left to the guard's message, and no lock file is made there."""
     for key in OUTPUT_OPTIONS:
-        lock_output(getattr(args, key, None), getattr(args, "command", ""), stack,
-                    flag="--" + key.replace("_", "-"))
+        val = getattr(args, key, None)
+        if isinstance(val, str) and ".." in Path(val).parts:
+            # 'a/b/../c' is a/c: named so from here on, so that no command makes the folder 'a/b'
+            # on its way (a stray folder could stop another run writing a/b) and one lock covers both
+            head, tail = os.path.split(val.rstrip(os.sep) or val)
+            val = os.path.realpath(val) if tail in ("", ".", "..") else \
+                os.path.join(os.path.realpath(head or "."), tail)
+            setattr(args, key, val)
+        lock_output(val, getattr(args, "command", ""), stack, flag="--" + key.replace("_", "-"))
 
 
 def lock_output(val, command: str, stack, flag: str = "--out"):

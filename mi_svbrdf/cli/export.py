@@ -63,8 +63,10 @@ def cmd_export(sub):
             import sys
             from ..model import ALPHA_MAX, ALPHA_MIN
             print(f"warning: {res / 'roughness.exr'}: {info['texels_roughness_clamped']} object texels have an "
-                  f"alpha outside the model's [{ALPHA_MIN:g}, {ALPHA_MAX:g}]; exported as the nearest bound, as "
-                  "mi-svbrdf renders them", file=sys.stderr)
+                  f"alpha outside the model's [{ALPHA_MIN:g}, {ALPHA_MAX:g}]; "
+                  + ("copied as they are (the svbrdf plugin renders them at the nearest bound; other "
+                     "readers do not)" if a.format == "mitsuba" else
+                     "exported as the nearest bound, as mi-svbrdf renders them"), file=sys.stderr)
         print(f"wrote {out} ({a.format}){extra}")
     p.set_defaults(func=run)
 

@@ -37,7 +37,7 @@ def _cmd_render_scene(sub):
         if not scene_file.is_file():
             raise FileNotFoundError(f"{scene_file}: scene file not found")
         out = Path(a.out)
-        check_image_out(out, inputs=[scene_file, *scene_files(scene_file)], overwrite=a.overwrite,
+        check_image_out(out, inputs=[scene_file, *scene_files(scene_file, dict(a.param))], overwrite=a.overwrite,
                         command="render-scene")
         mi = set_variant(a.variant)
         from mi_svbrdf.io.exr import check_render, write_exr, write_png

@@ -243,7 +243,9 @@ IOR_RANGE = (1.05, 4.0)
 
 def roughness_outside_model(roughness, mask) -> int:
     """How many object texels (``mask``) have an alpha outside the model's ``[ALPHA_MIN,
-    ALPHA_MAX]``: the renderer and the export clamp them to the nearest bound (the CLI warns)."""
+    ALPHA_MAX]``: the renderer clamps them to the nearest bound, and so do the ``glb`` and
+    ``textures`` exports; a ``mitsuba`` export copies the map as it is (the plugin clamps). The
+    CLI warns."""
     a = np.asarray(roughness, np.float64)[..., 0][np.asarray(mask, bool)]
     return int(((a < ALPHA_MIN) | (a > ALPHA_MAX)).sum())
 
@@ -824,10 +826,11 @@ def export_mitsuba(result_dir, out, overwrite: bool = False) -> dict:
     from .result import MAP_FILES, read_lights
     try:
         mask = read_mask(result_dir / "mask.png")
-        check_finite_maps(result_dir, {k: read_exr(result_dir / f"{k}.exr") for k in MAP_FILES
-                                       if f"{k}.exr" in MITSUBA_FILES}, mask)
+        maps = {k: read_exr(result_dir / f"{k}.exr") for k in MAP_FILES if f"{k}.exr" in MITSUBA_FILES}
+        check_finite_maps(result_dir, maps, mask)
     except ImageError as e:
         raise ExportError(str(e)) from None
+    clamped = roughness_outside_model(maps["roughness"], mask) if maps["roughness"].shape[:2] == mask.shape else 0
     try:
         lights = read_lights(result_dir)
     except ValueError as e:
@@ -841,7 +844,7 @@ def export_mitsuba(result_dir, out, overwrite: bool = False) -> dict:
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
-    return {"out": str(out), "files": list(MITSUBA_FILES)}
+    return {"out": str(out), "files": list(MITSUBA_FILES), "texels_roughness_clamped": clamped}
 
 
 def check_mitsuba_files(result_dir, lights: dict):

@@ -454,6 +454,15 @@ def check_result_files(result_dir):
     maps = {k: read_exr(d / f"{k}.exr") for k in MAP_FILES}      # ImageError names the file
     mask = read_mask(d / "mask.png") if (d / "mask.png").is_file() else None
     check_map_values(d, maps, mask, doing="render")
+    for k in ("base_normal", "detail_normal"):     # the plugin's shading frame is built from them
+        n = np.linalg.norm(np.asarray(maps[k], np.float64).reshape(maps[k].shape[:2] + (-1,)), axis=-1)
+        zero = n < 1e-6
+        if mask is not None and mask.shape == zero.shape:
+            zero &= mask
+        if zero.any():
+            raise ValueError(f"{d / (k + '.exr')}: {bad_pixels(zero)} object texels have a zero-length normal (no "
+                             "direction to shade with); refusing to render the result (refit the scan, or restore "
+                             "the file)")
     lj = d / "lights.json"
     if not lj.is_file():
         raise FileNotFoundError(f"{lj}: file not found (not a complete fit result)")

@@ -289,6 +289,21 @@ class Scan:
             raise ScanError(f"{self._json()}: mesh: {p}: not a readable mesh ({e})") from None
 
     # ------------------------------------------------------------------ (de)serialisation
+    def read_all(self) -> None:
+        """Read every file the scan names (frames, test frames, the collocated image, mask, depth,
+        ground-truth maps, mesh) and discard them: a truncated or unreadable file raises
+        :class:`ScanError` naming its key and path."""
+        images = (".exr", ".png", ".jpg", ".jpeg", ".tif", ".tiff")
+        for key, rel in self.files():
+            if key.startswith(("frames[", "test[", "collocated")) and Path(rel).suffix.lower() in images:
+                self._load_image(rel, key)
+        self.load_mask()
+        self.load_depth()
+        if self.gt:
+            self.load_gt()
+        if self.mesh is not None:
+            self.load_mesh()
+
     def files(self) -> list:
         """``(key, relative path)`` of every file the scan names, in ``scan.json`` order."""
         out = [(f"frames[{i}].file", f.file) for i, f in enumerate(self.frames)]

@@ -10,23 +10,39 @@ class SceneError(ValueError):
     """A scene XML Mitsuba's parser refused; the message names the file."""
 
 
-def scene_files(path) -> list:
-    """Every file a scene XML names (``<string value=...>`` resolved against the XML's folder,
-    ``<include>`` files too) that exists: the inputs a render of the scene reads."""
+def scene_files(path, params: dict | None = None, _seen=None) -> list:
+    """Every file a scene XML names that exists: ``<string value=...>`` resolved against the
+    XML's folder, with its ``$name`` references filled in from the scene's ``<default>`` entries
+    and ``params`` (``render-scene --param``, which override them), and every ``<include>``d
+    file, with the files it names in turn: the inputs a render of the scene reads."""
+    import re
     import xml.etree.ElementTree as ET
     path = Path(path)
+    seen = set() if _seen is None else _seen
+    key = os.path.realpath(path)
+    if key in seen:
+        return []
+    seen.add(key)
     try:
         root = ET.parse(path).getroot()
     except (ET.ParseError, OSError):
         return []
+    values = {**{el.get("name"): el.get("value") or "" for el in root.iter("default") if el.get("name")},
+              **{str(k): str(v) for k, v in (params or {}).items()}}
+    fill = lambda v: re.sub(r"\$\{(\w+)\}|\$(\w+)", lambda m: values.get(m.group(1) or m.group(2), m.group(0)), v)
     found = []
     for el in root.iter():
         v = el.get("filename") if el.tag == "include" else (el.get("value") if el.tag == "string" else None)
-        if not v or "$" in v:
+        if not v:
+            continue
+        v = fill(v)
+        if "$" in v:                                   # a reference nothing fills: Mitsuba refuses it
             continue
         p = Path(v) if os.path.isabs(v) else path.parent / v
         if p.is_file():
             found.append(p)
+            if el.tag == "include":
+                found += scene_files(p, values, seen)     # the including scene's values apply
     return found
 
 

@@ -380,12 +380,15 @@ def set_info(name: str, seed: int, config: GenerateConfig) -> dict:
             "family": config.material_family, "video": bool(config.video)}
 
 
-def check_set_folder(out, info: dict, folders, scans=(UNIFORM, DENSE), flag: str = "--out") -> None:
+def check_set_folder(out, info: dict, folders, scans=(UNIFORM, DENSE), flag: str = "--out",
+                     read: bool = False) -> None:
     """Refuse (:class:`mi_svbrdf.io.guard.OutputError`) adding to the set folder ``out`` when it
     was made with other settings than ``info`` (its marker, or its objects' resolution and frame
     format), or when an object folder already there is incomplete or broken: objects already
     there are skipped, so a rerun would otherwise mix settings or keep a broken scan. ``flag``: the
-    option that named ``out``, for the messages."""
+    option that named ``out``, for the messages. ``read``: also read every file of the objects already
+    there (a truncated frame is found; slower: ``generate`` does it, ``evaluate``'s cells report
+    such a file themselves)."""
     from mi_svbrdf.io import guard
     from mi_svbrdf.io.scan import ScanError, load_scan
     out = Path(out)
@@ -405,6 +408,8 @@ def check_set_folder(out, info: dict, folders, scans=(UNIFORM, DENSE), flag: str
         for s in tuple(scans) + ((VIDEO,) if info.get("video") else ()):
             try:
                 scan = load_scan(f / s)
+                if read:
+                    scan.read_all()
             except ScanError as e:
                 raise guard.OutputError(f"{flag} {out}: the object {f.name} is incomplete or broken ({e}); "
                                         f"remove {f} and rerun to regenerate it") from None
@@ -479,7 +484,7 @@ def generate_set(name: str = "benchmark", seed: int = 0, out="data/synth",
         items = items[:only]
     out = guard.check_output(out, command="generate", into=True, recognise=is_set_folder)
     info = set_info(name, seed, config)
-    check_set_folder(out, info, [out / f"{index:02d}_{kind}" for index, kind in items])
+    check_set_folder(out, info, [out / f"{index:02d}_{kind}" for index, kind in items], read=True)
     out.mkdir(parents=True, exist_ok=True)
     if not (out / guard.MARKER).is_file():
         guard.write_marker(out, "generate", info)
