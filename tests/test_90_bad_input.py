@@ -1856,7 +1856,8 @@ def test91_render_scene_counts_a_texture_named_through_a_param_as_its_input(resu
     xml = (res / "scene.xml").read_text()
     assert 'value="diffuse.exr"' in xml
     i = xml.index(">", xml.index("<scene")) + 1
-    xml = xml[:i] + '\n    <default name="dtex" value="diffuse.exr"/>' + xml[i:].replace('value="diffuse.exr"', 'value="$dtex"')
+    body = xml[i:].replace('value="diffuse.exr"', 'value="$dtex"')
+    xml = xml[:i] + '\n    <default name="dtex" value="diffuse.exr"/>' + body
     scene = res / "scene.xml"
     scene.write_text(xml)
     out = tmp_path / "d3.exr"
