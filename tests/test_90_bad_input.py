@@ -1928,3 +1928,38 @@ def test95_a_variant_the_fit_cannot_use_is_refused_by_check_and_by_the_fit(scan,
             line = one_line(refused(cli("fit", scan, "--out", tmp_path / "r", "--variant", v, *extra), "--variant", v))
             assert "llvm_ad_rgb" in line, line
     assert not (tmp_path / "r").exists() and not list(tmp_path.glob(".r.*"))
+
+
+def test96_a_mesh_with_nan_vertices_is_refused_naming_the_scan_and_the_file(scan, tmp_path):
+    import trimesh
+    d = json.loads((scan / "scan.json").read_text())
+    ply = scan / d["mesh"]
+    m = trimesh.load(str(ply), process=False)
+    v = np.array(m.vertices)
+    v[3] = np.nan
+    m.vertices = v
+    m.export(str(ply))
+    for extra in (["--check"], ["--iters", ITERS, "--quiet"]):
+        line = one_line(refused(cli("fit", scan, "--out", tmp_path / "r", *extra), str(scan / "scan.json"), str(ply)))
+        assert "NaN" in line, line
+
+
+def test97_materials_removes_a_killed_run_s_staging_folder(tmp_path):
+    stale = tmp_path / ".mm.tmp-dead"
+    stale.mkdir()
+    (stale / "0000_x").mkdir()
+    r = cli("materials", "--count", "2", "--res", "16", "--maps-out", tmp_path / "mm")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mm"]
+
+
+def test98_overwrite_says_when_it_discards_the_checkpoints_of_an_interrupted_fit(scan, tmp_path):
+    out = tmp_path / "r"
+    p = start("fit", scan, "--out", out, "--iters", "3000,0", "--quiet", "--threads", "1")
+    _wait_for(tmp_path / ".r.partial" / "stage_lights.npz", p)
+    p.send_signal(signal.SIGINT)
+    p.communicate(timeout=120)
+    assert any(x.name != "fingerprint.json" for x in (tmp_path / ".r.partial").iterdir())
+    r = cli("fit", scan, "--out", out, "--iters", ITERS, "--quiet", "--threads", "1", "--overwrite")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "discarding the checkpoints" in r.stderr and "--resume" in r.stderr, r.stderr

@@ -132,6 +132,7 @@ def _cmd_materials(sub):
         staging = None
         if a.maps_out:              # assembled beside --maps-out, moved into place when complete
             from mi_svbrdf.io.atomic import swap_in_dir
+            guard.clean_leftovers(a.maps_out)       # a killed run's staging folder (its lock is free)
             staging = guard.staging_dir(a.maps_out)
             guard.write_marker(staging, "materials")
         try:

@@ -328,6 +328,8 @@ def preflight(scan: Scan, config: FitConfig, method: str = "latent"):
         raise ScanError(f"collocated image: size {inputs.collocated.shape[:2]} does not match the "
                         f"frames' {inputs.frames.shape[1:3]}")
     mesh = scan.load_mesh() if scan.mesh is not None else None
+    if mesh is not None:                                 # NaN vertices, no faces: named up front
+        mesh_arrays(mesh, name=f"{scan.json_path}: mesh {scan.path(scan.mesh)}")
     if config.known_lights:
         _check_known_lights(scan, inputs, mesh)
     if mesh is not None and inputs.mask is not None:

@@ -76,6 +76,10 @@ def prepare_state(scan, out, config, resume=False, restart=False, overwrite=Fals
     from ..io import fingerprint, guard
     state = guard.partial_dir(out)
     fp = check_checkpoints(scan, config, out, resume, restart, overwrite)
+    if overwrite and not (resume or restart) and state.is_dir() and \
+            any(p.name != fingerprint.FILENAME for p in state.iterdir()):
+        print(f"note: --overwrite: discarding the checkpoints of an interrupted fit in {state} (--resume "
+              "continues them instead)", file=sys.stderr)
     guard.clean_leftovers(out, keep_partial=resume and not restart)
     state.mkdir(parents=True, exist_ok=True)
     fingerprint.save(state, fp)

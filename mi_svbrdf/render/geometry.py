@@ -27,11 +27,12 @@ def _read_mesh(path: Path):
     return mesh
 
 
-def mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
-    """(vertices (V,3) float32, faces (F,3) uint32) of a trimesh or a path to OBJ/PLY."""
-    name = "mesh"
+def mesh_arrays(mesh, name: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (V,3) float32, faces (F,3) uint32) of a trimesh or a path to OBJ/PLY; ``name``
+    (default: the path, or "mesh") starts the message of a mesh that is refused."""
+    name = name or "mesh"
     if isinstance(mesh, (str, Path)):
-        name = str(mesh)
+        name = name if name != "mesh" else str(mesh)
         mesh = _read_mesh(Path(mesh))
     return checked_arrays(mesh.vertices, mesh.faces, name)
 
