@@ -318,7 +318,9 @@ def test10_kill_during_the_final_write_then_the_next_run_succeeds_without_leftov
         pytest.fail("never caught the final write")
     assert p.returncode == -signal.SIGKILL and not out.exists()
     assert list(tmp_path.glob(".r.tmp-*"))                      # the kill left a staging folder
-    (tmp_path / ".r.old-999999999").mkdir()                      # and an older dead run its trash
+    trash = tmp_path / ".r.old-999999999"                        # and an older dead run its trash:
+    trash.mkdir()                                                # the output it was replacing
+    (trash / MARKER).write_text(json.dumps({"command": "fit"}))
     r = cli("fit", scan, "--out", out, "--iters", ITERS, "--quiet", "--threads", "1", "--resume")
     assert r.returncode == 0, r.stderr[-2000:]
     assert (out / "summary.json").is_file()
@@ -1945,7 +1947,7 @@ def test96_a_mesh_with_nan_vertices_is_refused_naming_the_scan_and_the_file(scan
 
 
 def test97_materials_removes_a_killed_run_s_staging_folder(tmp_path):
-    stale = tmp_path / ".mm.tmp-dead"
+    stale = tmp_path / ".mm.tmp-k3j9x0qa"                       # staging_dir's 8 random characters
     stale.mkdir()
     (stale / "0000_x").mkdir()
     r = cli("materials", "--count", "2", "--res", "16", "--maps-out", tmp_path / "mm")
@@ -1963,3 +1965,26 @@ def test98_overwrite_says_when_it_discards_the_checkpoints_of_an_interrupted_fit
     r = cli("fit", scan, "--out", out, "--iters", ITERS, "--quiet", "--threads", "1", "--overwrite")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "discarding the checkpoints" in r.stderr and "--resume" in r.stderr, r.stderr
+
+
+def test99_files_named_like_leftovers_or_locks_but_not_ours_are_never_removed(scan, tmp_path):
+    n = tmp_path / "n"
+    n.mkdir()
+    mine = {n / ".w.tmp-backup" / "notes.txt": "a", n / ".w.old-2024" / "keep.txt": "b"}
+    for f, text in mine.items():
+        f.parent.mkdir()
+        f.write_text(text)
+    r = cli("fit", scan, "--out", n / "w", "--iters", ITERS, "--quiet", "--threads", "1")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert all(f.read_text() == t for f, t in mine.items())
+    (n / ".y.partial").mkdir()
+    (n / ".y.partial" / "notes.txt").write_text("mine")
+    for extra in ([], ["--restart"], ["--overwrite"]):
+        line = one_line(refused(cli("fit", scan, "--out", n / "y", "--iters", ITERS, "--quiet", *extra),
+                                str(n / ".y.partial")))
+        assert "did not make it" in line, line
+    assert (n / ".y.partial" / "notes.txt").read_text() == "mine"
+    (n / ".z.lock").write_text("my notes")
+    line = one_line(refused(cli("fit", scan, "--out", n / "z", "--iters", ITERS, "--quiet"), str(n / ".z.lock")))
+    assert "did not write it" in line, line
+    assert (n / ".z.lock").read_text() == "my notes"

@@ -53,6 +53,10 @@ def check_checkpoints(scan, config, out, resume=False, restart=False, overwrite=
     from .common import Checkpoint
     check_resume_flags(resume, restart)
     state = guard.partial_dir(out)
+    if (state.exists() or state.is_symlink()) and not guard.is_checkpoint_folder(state):
+        raise guard.OutputError(f"{state}: has the name of the checkpoint folder of a fit into {out}, but "
+                                "mi-svbrdf did not make it (no fingerprint.json, or another output); move it "
+                                "out of the way, then rerun")
     fp = fingerprint.of_scan(scan, settings=config.to_dict())
     has_ckpt = state.is_dir() and any(p.name != fingerprint.FILENAME for p in state.iterdir())
     if has_ckpt and resume:

@@ -770,6 +770,7 @@ def export_textures(result_dir, out, config: ExportConfig | None = None,
     out = _check_folder_out(out, result_dir, overwrite)
     mesh, em = build_export(result_dir, cfg)
     tex = texture_images(em, cfg)
+    guard.clean_leftovers(out)          # a killed export's staging folder (the lock is ours)
     tmp = guard.staging_dir(out)
     try:
         files = {"base_color.png": tex["base_color"], "roughness.png": tex["roughness"],
@@ -836,6 +837,7 @@ def export_mitsuba(result_dir, out, overwrite: bool = False) -> dict:
     except ValueError as e:
         raise ExportError(str(e)) from None
     check_mitsuba_files(result_dir, lights)
+    guard.clean_leftovers(out)          # a killed export's staging folder (the lock is ours)
     tmp = guard.staging_dir(out)
     try:
         for f in MITSUBA_FILES:

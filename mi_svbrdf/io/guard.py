@@ -117,21 +117,42 @@ def staging_dir(out) -> Path:
 
 
 def leftovers(out, include_partial: bool = True) -> list:
-    """Leftovers of earlier runs into ``out``: ``.OUT.tmp-*``, ``.OUT.old-*`` (and
-    ``.OUT.partial`` when ``include_partial``), whose writer is no longer running."""
+    """Leftovers of earlier runs into ``out`` whose writer is no longer running, recognised by
+    more than their name: ``.OUT.tmp-XXXXXXXX`` (a staging folder, :func:`staging_dir`'s eight
+    random characters), ``.OUT.old-PID`` (an output a dead process was replacing: it holds a
+    marker) and, when ``include_partial``, ``.OUT.partial`` when it is a checkpoint folder
+    (:func:`is_checkpoint_folder`). A file or
+    folder of those names that mi-svbrdf did not make is never counted (nor removed)."""
+    import re
     out = Path(out)
     parent = out.parent
     if not parent.is_dir():
         return []
+    name = re.escape(out.name)
+    ours = (re.compile(rf"\.{name}\.tmp-[a-z0-9_]{{8}}"), re.compile(rf"\.{name}\.old-(\d+)"))
     found = []
-    for pat in (f".{out.name}.tmp-*", f".{out.name}.old-*"):
+    for pat, rx in zip((f".{out.name}.tmp-*", f".{out.name}.old-*"), ours):
         for p in parent.glob(pat):
-            if p.name.startswith(f".{out.name}.old-") and _pid_alive(p.name.rsplit("-", 1)[-1]):
+            m = rx.fullmatch(p.name)
+            if m is None or p.is_symlink() or not p.is_dir():
                 continue
+            if m.groups() and (_pid_alive(m.group(1)) or not (p / MARKER).is_file()):
+                continue                    # running, or not a replaced output (ours hold a marker)
             found.append(p)
-    if include_partial and partial_dir(out).exists():
+    if include_partial and is_checkpoint_folder(partial_dir(out)):
         found.append(partial_dir(out))
     return sorted(found)
+
+
+def is_checkpoint_folder(path) -> bool:
+    """``path`` is a checkpoint folder a fit made (``.OUT.partial``): a real folder holding the
+    fit's ``fingerprint.json`` (or nothing, a fit stopped as it made it) and no marker of a
+    command's output."""
+    p = Path(path)
+    if not p.is_dir() or p.is_symlink() or (p / MARKER).exists():
+        return False
+    names = {q.name for q in p.iterdir()}
+    return not names or "fingerprint.json" in names
 
 
 def _pid_alive(text: str) -> bool:

@@ -110,6 +110,15 @@ def acquire(out, command: str = "", flag: str = "--out", quiet: bool = False, re
     else:
         raise LockError(f"{flag} {out}: cannot take the lock {path} (it keeps being replaced)")
     old = os.read(fd, 4096)
+    if old.strip():
+        try:
+            prev_ok = isinstance(json.loads(old), dict) and "pid" in json.loads(old)
+        except ValueError:
+            prev_ok = False
+        if not prev_ok:             # a file of that name that is not ours: never truncated
+            os.close(fd)
+            raise LockError(f"{flag} {out}: {path} has the name of its lock file, but mi-svbrdf did not "
+                            "write it; move it out of the way, then rerun")
     if not record:
         _HELD[key] = [fd, 1, path]
         return key
