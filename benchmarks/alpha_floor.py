@@ -31,54 +31,23 @@ import common  # noqa: E402
 def floor_rows(scan_dir, res: int, iters: int, share) -> dict:
     """``{"truth": row, "flat_alpha": row}`` for one scan (see the module's docstring)."""
     import numpy as np
-    from mi_svbrdf.evaluation import metrics
-    from mi_svbrdf.fit.pipeline import FitConfig, prepare_inputs
-    from mi_svbrdf.fit.problem import build_problem
     from mi_svbrdf.fit.refine import RefineConfig, refine
     from mi_svbrdf.fit.sharing import SharingConfig
-    from mi_svbrdf.imaging import area_downsample
-    from mi_svbrdf.io.scan import load_scan
-    from mi_svbrdf.render import SVBRDFMaps, load_geometry, mesh_arrays
-    from mi_svbrdf.synth.protocol import compose_normal_np
-    scan = load_scan(scan_dir)
-    if scan.mesh is None or not scan.gt:
-        raise SystemExit(f"{scan_dir}: needs a mesh and ground truth")
-    res = min(res, scan.camera.width)
-    inp = prepare_inputs(scan, FitConfig(resolution=res, known_lights=True))
-    v, f = mesh_arrays(scan.load_mesh())
-    scene = load_geometry(vertices=v, faces=f)
-    images = np.concatenate([inp.frames, inp.collocated[None]], 0)
-    fixed = np.arange(len(images)) == len(images) - 1
-    prob = build_problem(scene, inp.camera, images, scan.intensity, True, fixed_lights=fixed)
+    scan, inp, prob, gt, L, _ = common.truth_start(scan_dir, res)
     gb = prob.gbuffer
-    fac = scan.camera.width // res
-    gt = {k: area_downsample(np.asarray(x, np.float32).reshape(x.shape[0], x.shape[1], -1)[None], fac)[0]
-          for k, x in scan.load_gt().items()}
-    for k in ("normal", "base_normal", "detail_normal"):
-        gt[k] /= np.maximum(np.linalg.norm(gt[k], axis=-1, keepdims=True), 1e-8)
     m = gb.mask
     alpha = gt["roughness"][..., 0]
-    L = np.concatenate([inp.lights_gt, np.asarray(inp.camera.origin)[None]], 0)
     rc = RefineConfig(iterations=iters, optimize_lights=False)
     if share is not None:
         rc = RefineConfig(iterations=iters, optimize_lights=False, sharing=SharingConfig(materials=share))
     rows = {}
     for name, a0 in (("truth", alpha), ("flat_alpha", np.full_like(alpha, float(alpha[m].mean())))):
         t = time.time()
-        m0 = SVBRDFMaps.from_images(gb, gt["diffuse"], gt["specular"], a0, gt["detail_normal"],
-                                    np.where(m[..., None], gt["base_normal"], [0, 0, 1.0]))
-        fit = refine(prob, m0, L, rc, progress=False)
-        o = fit.maps.to_images(gb)
-        r = o["roughness"][..., 0] if o["roughness"].ndim == 3 else o["roughness"]
-        rows[name] = {
-            "diff": metrics.map_rmse(o["diffuse"], gt["diffuse"], m),
-            "rou": metrics.map_rmse(r, alpha, m),
-            "spe": metrics.map_rmse(o["specular"], gt["specular"], m),
-            "rou_corr": metrics.pearson(r, alpha, m),
-            "nrm": metrics.normal_error_deg(compose_normal_np(o["base_normal"], o["detail_normal"]), gt["normal"], m),
-            "alpha_std_truth": float(alpha[m].std()),
-            "loss_start": float(fit.record.losses[0]), "loss_end": float(fit.record.losses[-1]),
-            "seconds": round(time.time() - t, 1)}
+        fit = refine(prob, common.truth_maps(gb, gt, a0), L, rc, progress=False)
+        rows[name] = {**common.map_errors(fit.maps.to_images(gb), gt, m),
+                      "alpha_std_truth": float(alpha[m].std()),
+                      "loss_start": float(fit.record.losses[0]), "loss_end": float(fit.record.losses[-1]),
+                      "seconds": round(time.time() - t, 1)}
     return rows
 
 

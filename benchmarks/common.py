@@ -144,3 +144,57 @@ def finish_roundtrip(work, report: dict, rows: list, title: str, sheet_to, as_js
             for tag, rec in e["profiles"].items():
                 print(line(kind, tag, rec))
     return report
+
+
+def truth_start(scan_dir, res: int):
+    """What a refinement from the ground truth with the lights known needs, for one scan with a
+    mesh and ``gt/``: ``(scan, inputs, problem, gt, lights, (vertices, faces))``. ``gt`` holds the
+    true maps area-averaged to ``res`` (normals renormalised); ``lights`` the frames' true lights
+    plus the collocated one (the last image, kept fixed)."""
+    import numpy as np
+    from mi_svbrdf.fit.pipeline import FitConfig, prepare_inputs
+    from mi_svbrdf.fit.problem import build_problem
+    from mi_svbrdf.imaging import area_downsample
+    from mi_svbrdf.io.scan import load_scan
+    from mi_svbrdf.render import load_geometry, mesh_arrays
+    scan = load_scan(scan_dir)
+    if scan.mesh is None or not scan.gt:
+        raise SystemExit(f"{scan_dir}: needs a mesh and ground truth")
+    res = min(res, scan.camera.width)
+    inp = prepare_inputs(scan, FitConfig(resolution=res, known_lights=True))
+    v, f = mesh_arrays(scan.load_mesh())
+    images = np.concatenate([inp.frames, inp.collocated[None]], 0)
+    fixed = np.arange(len(images)) == len(images) - 1
+    prob = build_problem(load_geometry(vertices=v, faces=f), inp.camera, images, scan.intensity, True,
+                         fixed_lights=fixed)
+    fac = scan.camera.width // res
+    gt = {k: area_downsample(np.asarray(x, np.float32).reshape(x.shape[0], x.shape[1], -1)[None], fac)[0]
+          for k, x in scan.load_gt().items()}
+    for k in ("normal", "base_normal", "detail_normal"):
+        gt[k] /= np.maximum(np.linalg.norm(gt[k], axis=-1, keepdims=True), 1e-8)
+    lights = np.concatenate([inp.lights_gt, np.asarray(inp.camera.origin)[None]], 0)
+    return scan, inp, prob, gt, lights, (v, f)
+
+
+def truth_maps(gbuffer, gt: dict, alpha):
+    """The true maps as a fit's starting point, with roughness ``alpha`` (H, W) in place of the
+    true one; base normals outside the mask are +z."""
+    import numpy as np
+    from mi_svbrdf.render import SVBRDFMaps
+    return SVBRDFMaps.from_images(gbuffer, gt["diffuse"], gt["specular"], alpha, gt["detail_normal"],
+                                  np.where(gbuffer.mask[..., None], gt["base_normal"], [0, 0, 1.0]))
+
+
+def map_errors(images: dict, gt: dict, mask) -> dict:
+    """diff / rou / spe RMSE, α's Pearson correlation and the composed normal's mean angle of
+    fitted map images (``SVBRDFMaps.to_images``) against ``gt``."""
+    from mi_svbrdf.evaluation import metrics
+    from mi_svbrdf.synth.protocol import compose_normal_np
+    r = images["roughness"][..., 0] if images["roughness"].ndim == 3 else images["roughness"]
+    alpha = gt["roughness"][..., 0]
+    return {"diff": metrics.map_rmse(images["diffuse"], gt["diffuse"], mask),
+            "rou": metrics.map_rmse(r, alpha, mask),
+            "spe": metrics.map_rmse(images["specular"], gt["specular"], mask),
+            "rou_corr": metrics.pearson(r, alpha, mask),
+            "nrm": metrics.normal_error_deg(compose_normal_np(images["base_normal"], images["detail_normal"]),
+                                            gt["normal"], mask)}

@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np
 
+import common  # noqa: E402
 from common import setup  # noqa: E402
 
 #: Configurations of the shared / per-pixel comparison (refinement settings).
@@ -115,52 +116,25 @@ def exp_gtstart(out, objs):
     (the fit's renders against the truth's, the evaluation's wide light grid) is what the data
     allows near the truth: the floor the issue's relight_wide target is compared with."""
     from types import SimpleNamespace
-    from mi_svbrdf.evaluation import metrics
     from mi_svbrdf.evaluation.errors import relight_wide_error
-    from mi_svbrdf.imaging import area_downsample
-    from mi_svbrdf.fit.pipeline import FitConfig, prepare_inputs
-    from mi_svbrdf.fit.problem import build_problem
     from mi_svbrdf.fit.refine import RefineConfig, refine
     from mi_svbrdf.fit.sharing import SharingConfig
-    from mi_svbrdf.io.scan import load_scan
-    from mi_svbrdf.render import SVBRDFMaps, load_geometry, mesh_arrays
-    from mi_svbrdf.synth.protocol import compose_normal_np
     for f in objs:
         for v, K in VARIANTS.items():
             path = out / f"gtstart_{f.name}_{v}.json"
             if path.is_file():
                 continue
-            scan = load_scan(f / "uniform25")
-            inp = prepare_inputs(scan, FitConfig(resolution=128, known_lights=True))
-            v_, f_ = mesh_arrays(scan.load_mesh())
-            scene = load_geometry(vertices=v_, faces=f_)
-            images = np.concatenate([inp.frames, inp.collocated[None]], 0)
-            fixed = np.arange(len(images)) == len(images) - 1
-            prob = build_problem(scene, inp.camera, images, scan.intensity, True, fixed_lights=fixed)
+            scan, inp, prob, gt, L, geometry = common.truth_start(f / "uniform25", 128)
             gb = prob.gbuffer
-            fac = scan.camera.width // 128
-            gt = {k: area_downsample(np.asarray(x, np.float32).reshape(x.shape[0], x.shape[1], -1)[None], fac)[0]
-                  for k, x in scan.load_gt().items()}
-            for k in ("normal", "base_normal", "detail_normal"):
-                gt[k] /= np.maximum(np.linalg.norm(gt[k], axis=-1, keepdims=True), 1e-8)
-            m0 = SVBRDFMaps.from_images(gb, gt["diffuse"], gt["specular"], gt["roughness"][..., 0],
-                                        gt["detail_normal"],
-                                        np.where(gb.mask[..., None], gt["base_normal"], [0, 0, 1.0]))
-            L = np.concatenate([inp.lights_gt, np.asarray(inp.camera.origin)[None]], 0)
+            m0 = common.truth_maps(gb, gt, gt["roughness"][..., 0])
             fit = refine(prob, m0, L, RefineConfig(iterations=1000, optimize_lights=False,
                                                    sharing=SharingConfig(materials=K)), progress=False)
-            maps, rec = fit.maps, fit.record
-            o = maps.to_images(gb)
+            o = fit.maps.to_images(gb)
             r = o["roughness"][..., 0] if o["roughness"].ndim == 3 else o["roughness"]
             m = gb.mask
-            row = {"diff": metrics.map_rmse(o["diffuse"], gt["diffuse"], m),
-                   "rou": metrics.map_rmse(r, gt["roughness"][..., 0], m),
-                   "spe": metrics.map_rmse(o["specular"], gt["specular"], m),
-                   "rou_corr": metrics.pearson(r, gt["roughness"][..., 0], m),
-                   "nrm": metrics.normal_error_deg(compose_normal_np(o["base_normal"], o["detail_normal"]),
-                                                   gt["normal"], m),
-                   "loss_at_truth": rec.losses[0], "loss_end": rec.losses[-1]}
-            fitted = SimpleNamespace(geometry=(v_, f_), camera=inp.camera, intensity=scan.intensity,
+            row = {**common.map_errors(o, gt, m),
+                   "loss_at_truth": fit.record.losses[0], "loss_end": fit.record.losses[-1]}
+            fitted = SimpleNamespace(geometry=geometry, camera=inp.camera, intensity=scan.intensity,
                                      maps={**o, "roughness": r[..., None]})
             row["relight_wide"] = relight_wide_error(fitted, gt, m, scan.intensity)
             path.write_text(json.dumps({"row": row}, indent=1))

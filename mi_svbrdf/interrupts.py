@@ -1,5 +1,8 @@
 """Ctrl-C that never lands inside a Dr.Jit kernel.
 
+SIGTERM (``kill``, a batch system's time limit) is handled as Ctrl-C is: the same messages
+(what is kept, how to resume), and the exit status 143 instead of 130 (:func:`exit_code`).
+
 A ``KeyboardInterrupt`` raised while Dr.Jit is inside a frozen function or a kernel launch can
 surface as a Dr.Jit ``RuntimeError`` (``FlatVariables::assign()`` ...) and leave its state
 half-updated. Entry points (the CLI) call :func:`install`; from then on SIGINT
@@ -19,11 +22,12 @@ from __future__ import annotations
 import signal
 from contextlib import contextmanager
 
-_state = {"installed": False, "depth": 0, "pending": False, "seen": False}
+_state = {"installed": False, "depth": 0, "pending": False, "seen": False, "signum": signal.SIGINT}
 
 
 def _handler(signum, frame):
     _state["seen"] = True
+    _state["signum"] = signum
     if _state["depth"] > 0 and not _state["pending"]:
         _state["pending"] = True
         return
@@ -37,11 +41,18 @@ def install():
     """Route SIGINT through this module, forgetting earlier interrupts (call from the main thread
     of an entry point, at the start of each run)."""
     signal.signal(signal.SIGINT, _handler)
-    _state.update(installed=True, pending=False, seen=False)
+    if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, _handler):   # never another tool's handler
+        signal.signal(signal.SIGTERM, _handler)
+    _state.update(installed=True, pending=False, seen=False, signum=signal.SIGINT)
+
+
+def exit_code() -> int:
+    """The exit status of a run that was interrupted: 128 + the signal (130 Ctrl-C, 143 SIGTERM)."""
+    return 128 + int(_state["signum"])
 
 
 def seen() -> bool:
-    """True once a SIGINT has arrived since :func:`install`."""
+    """True once a SIGINT (or SIGTERM) has arrived since :func:`install`."""
     return _state["seen"]
 
 

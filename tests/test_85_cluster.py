@@ -27,6 +27,9 @@ from mi_svbrdf.io.scan import load_scan
 from mi_svbrdf.synth.generate import GenerateConfig, generate_scan, generate_set
 from mi_svbrdf.synth.protocol import ProtocolConfig
 
+#: In a child pytest (tests/conftest.py): a crash of Ray's driver threads cannot end the suite.
+pytestmark = pytest.mark.own_process
+
 RES = 32
 OBJECT_STORE = 200 * 1024 ** 2
 FIT = FitConfig(latent=LatentConfig(iterations=4), refine=RefineConfig(iterations=4),

@@ -1730,12 +1730,18 @@ def test83_init_rows_of_other_objects_never_replace_an_earlier_table(tmp_path):
     assert {"init_rows_objects-0.json", "init_rows_objects-1.json"} <= set(after)
 
 
-def test84_a_fit_batch_with_fewer_scans_keeps_the_earlier_results_on_record(scan_src, tmp_path):
+@pytest.fixture
+def same_named_scans(scan_src, tmp_path):
+    """Two copies of the scan, both named ``s`` (tmp/a/s and tmp/b/s), and fit-batch's flags."""
     a, b = tmp_path / "a" / "s", tmp_path / "b" / "s"
     shutil.copytree(scan_src, a)
     shutil.copytree(scan_src, b)
+    return a, b, ["--iters", ITERS, "--threads", "1", "--quiet"]
+
+
+def test84_a_fit_batch_with_fewer_scans_keeps_the_earlier_results_on_record(same_named_scans, tmp_path):
+    a, b, base = same_named_scans
     out = tmp_path / "batch"
-    base = ["--iters", ITERS, "--threads", "1", "--quiet"]
     assert cli("fit-batch", a, b, "--out", out, *base).returncode == 0
     first = json.loads((out / "batch.json").read_text())["rows"]
     folders = sorted(p.name for p in out.iterdir() if p.is_dir())
@@ -1750,12 +1756,9 @@ def test84_a_fit_batch_with_fewer_scans_keeps_the_earlier_results_on_record(scan
     assert sorted(p.name for p in out.iterdir() if p.is_dir()) == folders
 
 
-def test85_a_scan_of_the_same_name_as_another_s_result_gets_its_own_folder(scan_src, tmp_path):
-    a, b = tmp_path / "a" / "s", tmp_path / "b" / "s"
-    shutil.copytree(scan_src, a)
-    shutil.copytree(scan_src, b)
+def test85_a_scan_of_the_same_name_as_another_s_result_gets_its_own_folder(same_named_scans, tmp_path):
+    a, b, base = same_named_scans
     out = tmp_path / "batch"
-    base = ["--iters", ITERS, "--threads", "1", "--quiet"]
     assert cli("fit-batch", a, "--out", out, *base).returncode == 0
     kept = tree(out / "s")
     r = cli("fit-batch", b, "--out", out, *base)
@@ -1988,3 +1991,77 @@ def test99_files_named_like_leftovers_or_locks_but_not_ours_are_never_removed(sc
     line = one_line(refused(cli("fit", scan, "--out", n / "z", "--iters", ITERS, "--quiet"), str(n / ".z.lock")))
     assert "did not write it" in line, line
     assert (n / ".z.lock").read_text() == "my notes"
+
+
+@pytest.mark.parametrize("cmd", [
+    ["render", "{res}", "--light", "0,0,2", "--intensity", "1e30"],
+    ["render-scene", "{res}/scene.xml", "--param", "intensity=1e30"],
+])
+def test100_a_png_that_8_bits_make_white_is_refused_and_an_exr_keeps_the_radiance(result_src, tmp_path, cmd):
+    from mi_svbrdf.io.exr import png_clipped
+    before = tree(tmp_path)
+    args = [c.format(res=result_src) for c in cmd] + ["--spp", "1"]
+    line = one_line(refused(cli(*args, "--out", tmp_path / "a.png"), "white as an 8-bit PNG", ".exr"))
+    assert line.startswith(f"error: {cmd[0]}:") and "not written" in line, line
+    assert tree(tmp_path) == before
+    r = cli(*args, "--out", tmp_path / "a.exr")
+    assert r.returncode == 0, r.stderr[-2000:]
+    img = read_exr(tmp_path / "a.exr")
+    assert np.isfinite(img).all() and png_clipped(img) == 1.0 and img.max() > 1e20
+    r = cli(*args[:-4], "--spp", "1", "--out", tmp_path / "b.png")
+    assert r.returncode == 0, r.stderr[-2000:]                  # the default light: a PNG as usual
+
+
+@pytest.mark.parametrize("res", ["20000", "100000000"])
+def test101_a_film_larger_than_8192_squared_is_refused_before_rendering(result_src, tmp_path, res):
+    from mi_svbrdf.render.scene_file import FILM_MAX_SIDE
+    line = one_line(refused(cli("render-scene", result_src / "scene.xml", "--param", f"res={res}", "--spp", "1",
+                                "--out", tmp_path / "a.exr"), f"{res}x{res} pixels", f"{FILM_MAX_SIDE}x{FILM_MAX_SIDE}",
+                            "--param res="))
+    assert str(result_src / "scene.xml") in line and not (tmp_path / "a.exr").exists()
+
+
+@pytest.mark.parametrize("case", ["nan_frame", "corrupt_marker"])
+def test102_generate_adds_nothing_to_a_set_with_a_nan_frame_or_an_unreadable_marker(tmp_path, case):
+    data = tmp_path / "set"
+    base = ["generate", "--set", "mini", "--res", "32", "--only", "1", "--out", data]
+    assert cli(*base).returncode == 0
+    if case == "nan_frame":
+        named = sorted((data / "00_composed" / "uniform25" / "frames").iterdir())[2]
+        write_exr(named, np.full((32, 32, 3), np.nan, np.float32), finite=False)
+        why = "NaN or Inf"
+    else:
+        named = data / MARKER
+        named.write_text('{"tool": "mi_svbrdf", "comm')                  # truncated
+        why = "unreadable"
+    before = tree(data)
+    line = one_line(refused(cli(*base[:-3], "2", "--out", data), str(named), why))
+    assert "internal error" not in line, line
+    assert tree(data) == before                                     # no object added, nothing changed
+
+
+def test103_sigterm_mid_fit_says_what_is_kept_like_ctrl_c_and_exits_143(scan, tmp_path):
+    out = tmp_path / "r"
+    p = start("fit", scan, "--out", out, "--iters", "3000,10", "--quiet", "--threads", "1")
+    _wait_for(tmp_path / ".r.partial" / "stage_lights.npz", p)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 143, err[-3000:]
+    line = one_line(err)
+    assert "interrupted" in line and str(tmp_path / ".r.partial") in line and "--resume" in line, line
+    assert not out.exists()
+
+
+def test104_a_folder_where_a_file_belongs_and_an_unreadable_fingerprint_are_named_as_such(scan, result_src,
+                                                                                            tmp_path):
+    line = one_line(refused(cli("render-scene", result_src, "--out", tmp_path / "a.exr"), str(result_src)))
+    assert "is a folder, not a scene file" in line, line
+    state = _state_for(scan, tmp_path / "r")
+    np.savez(state / "stage_lights.npz", x=np.zeros(1))
+    (state / "fingerprint.json").write_text('{"settings": ')
+    line = one_line(refused(cli("fit", scan, "--out", tmp_path / "r", "--iters", ITERS, "--resume", "--quiet"),
+                            str(state)))
+    assert "fingerprint.json is unreadable" in line and "--restart" in line, line
+    _edit_scan(scan, lambda d: d["frames"][0].update(file="frames"))
+    line = one_line(refused(cli("fit", scan, "--check", "--out", tmp_path / "x"), "frames[0].file"))
+    assert "is a folder, not a file" in line, line

@@ -34,6 +34,9 @@ def _cmd_render_scene(sub):
         from pathlib import Path
         from ..render.scene_file import load_scene_file, scene_files
         scene_file = Path(a.scene)
+        if scene_file.is_dir():
+            raise FileNotFoundError(f"{scene_file}: is a folder, not a scene file (name its .xml file, "
+                                    "e.g. a result's scene.xml)")
         if not scene_file.is_file():
             raise FileNotFoundError(f"{scene_file}: scene file not found")
         out = Path(a.out)
@@ -426,7 +429,8 @@ def describe_error(e: BaseException) -> str:
 
 
 def main(argv=None) -> int:
-    """Run the CLI; returns the exit code (0 done, 2 bad input, 130 interrupted, 1 a bug)."""
+    """Run the CLI; returns the exit code (0 done, 2 bad input, 130 interrupted by Ctrl-C, 143 by
+    SIGTERM, 1 a bug)."""
     import traceback
     from .. import interrupts
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -449,13 +453,13 @@ def main(argv=None) -> int:
         if debug:
             traceback.print_exc()
         print(str(e) if str(e) else "interrupted", file=sys.stderr)
-        return 130
+        return interrupts.exit_code()
     except BaseException as e:  # one line per error, the traceback only with --debug
         if debug:
             traceback.print_exc()
         if interrupts.seen():
             print("interrupted", file=sys.stderr)
-            return 130
+            return interrupts.exit_code()
         if isinstance(e, INPUT_ERRORS):
             print(f"error: {describe_error(e)}", file=sys.stderr)
             return 2
@@ -470,10 +474,10 @@ def entry():
     process ends at once (``os._exit``): Dr.Jit, interrupted inside native code, may not survive
     the interpreter's shutdown, and nothing is left to clean up (outputs are atomic)."""
     code = main()
-    if code == 130:
+    if code in (130, 143):
         sys.stdout.flush()
         sys.stderr.flush()
-        os._exit(130)
+        os._exit(code)
     sys.exit(code)
 
 

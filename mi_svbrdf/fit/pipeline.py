@@ -272,12 +272,10 @@ def _check_known_lights(scan: Scan, inputs: FitInputs, mesh=None):
 MASK_MESH_MIN_IOU = 0.5
 
 
-def _check_mask_matches_mesh(scan: Scan, inputs: FitInputs, mesh):
-    """Refuse a scan whose mask and mesh describe different objects (their overlap is below
-    :data:`MASK_MESH_MIN_IOU`), naming both files and their pixel counts."""
-    v, f = mesh_arrays(mesh)
-    if len(v) == 0 or not np.isfinite(v).all():
-        return                                          # the mesh's own check names it
+def _check_mask_matches_mesh(scan: Scan, inputs: FitInputs, v: np.ndarray, f: np.ndarray):
+    """Refuse a scan whose mask and mesh (vertices ``v``, faces ``f``, already checked finite
+    and non-empty) describe different objects (their overlap is below :data:`MASK_MESH_MIN_IOU`),
+    naming both files and their pixel counts."""
     sil = silhouette(v, f, inputs.camera)
     m = np.asarray(inputs.mask, bool)
     both, either = int((sil & m).sum()), int((sil | m).sum())
@@ -329,11 +327,11 @@ def preflight(scan: Scan, config: FitConfig, method: str = "latent"):
                         f"frames' {inputs.frames.shape[1:3]}")
     mesh = scan.load_mesh() if scan.mesh is not None else None
     if mesh is not None:                                 # NaN vertices, no faces: named up front
-        mesh_arrays(mesh, name=f"{scan.json_path}: mesh {scan.path(scan.mesh)}")
+        v, f = mesh_arrays(mesh, name=f"{scan.json_path}: mesh {scan.path(scan.mesh)}")
     if config.known_lights:
         _check_known_lights(scan, inputs, mesh)
     if mesh is not None and inputs.mask is not None:
-        _check_mask_matches_mesh(scan, inputs, mesh)
+        _check_mask_matches_mesh(scan, inputs, v, f)
     name = resolve_init(scan, config)
     _warn_distance(scan, config.distance)
     if check_init(name).needs_geometry and scan.mesh is None and scan.depth is None:

@@ -162,6 +162,11 @@ def check_render(path, img, command: str, emitter: str) -> np.ndarray:
     elif Path(path).suffix.lower() == ".png" and not png_levels(a).any():
         why = (f"the image is black as an 8-bit PNG (its brightest pixel is {float(a.max()):.3g}: is the light too "
                f"far or {emitter} too low?); write .exr to keep it")
+    elif Path(path).suffix.lower() == ".png" and png_clipped(a) >= PNG_CLIPPED_MAX:
+        rgb = _as_rgb(a)[..., :3]
+        darkest = float(rgb.max(-1)[(rgb > 0).any(-1)].min())
+        why = (f"the image is white as an 8-bit PNG ({png_clipped(a):.0%} of its lit pixels clip at 255; the "
+               f"darkest is {darkest:.3g}: is {emitter} too high?); lower it, or write .exr to keep the radiance")
     else:
         return a
     raise ImageError(f"{command}: {why}; {path} not written")
@@ -226,6 +231,22 @@ def write_png(path, arr, srgb: bool = True, command: str = "") -> Path:
     check_finite(path, a)
     u8 = png_levels(a, srgb)[..., ::-1]
     return atomic_write(path, lambda tmp: _imwrite(tmp, u8, path, mark_text(command)))
+
+
+#: The share of a render's lit pixels that may clip to white in every channel of an 8-bit PNG
+#: before ``render`` and ``render-scene`` refuse it (:func:`check_render`): such an image shows a
+#: silhouette, not the object.
+PNG_CLIPPED_MAX = 0.99
+
+
+def png_clipped(arr) -> float:
+    """The share of ``arr``'s lit pixels (any channel above 0) that an 8-bit PNG writes as
+    (255, 255, 255); 0 when nothing is lit."""
+    lv = png_levels(arr)
+    a = _as_rgb(arr)
+    lit = (a[..., :3] > 0).any(-1)
+    n = int(lit.sum())
+    return float(((lv == 255).all(-1) & lit).sum()) / n if n else 0.0
 
 
 def png_levels(arr, srgb: bool = True) -> np.ndarray:

@@ -110,9 +110,11 @@ def check(state_dir, current: dict, flags: dict | None = None, restart_hint: str
     """Raise :class:`ResumeError` unless the checkpoints in ``state_dir`` were written with the
     fingerprint ``current``. The message names every differing setting and input."""
     saved = load(state_dir)
-    if saved is None:
-        raise ResumeError(f"{state_dir}: the checkpoints have no {FILENAME} (an older or foreign run); "
-                          f"cannot tell what they were computed from: pass {restart_hint} to start over")
+    if not isinstance(saved, dict):
+        why = (f"their {FILENAME} is unreadable (truncated or not JSON)" if (Path(state_dir) / FILENAME).exists()
+               else f"the checkpoints have no {FILENAME} (an older or foreign run)")
+        raise ResumeError(f"{state_dir}: {why}; cannot tell what they were computed from: pass {restart_hint} "
+                          "to start over")
     diff = differences(saved, current, flags)
     if diff:
         raise ResumeError(f"{state_dir}: cannot resume, the checkpoints were made with other settings: "

@@ -440,6 +440,10 @@ def check_output(out, inputs=(), overwrite: bool = False, resume: bool = False,
         why = (f"its {MARKER} is unreadable or not mi-svbrdf's" if (out / MARKER).exists()
                else f"no {MARKER}")
         if into:
+            if marker is None and (out / MARKER).exists():     # corrupt or foreign: never built on
+                raise OutputError(f"{flag} {raw}: {out / MARKER} is unreadable or not mi-svbrdf's, so what "
+                                  f"the folder holds is unknown; '{command or 'the command'}' adds nothing to it: "
+                                  "name a new folder (or restore the file)")
             if not (mine or empty or known):
                 raise OutputError(f"{flag} {raw}: exists and was not written by mi-svbrdf ({why}); "
                                   "name a new or empty folder")

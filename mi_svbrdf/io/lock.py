@@ -110,24 +110,21 @@ def acquire(out, command: str = "", flag: str = "--out", quiet: bool = False, re
     else:
         raise LockError(f"{flag} {out}: cannot take the lock {path} (it keeps being replaced)")
     old = os.read(fd, 4096)
+    prev = None
     if old.strip():
         try:
-            prev_ok = isinstance(json.loads(old), dict) and "pid" in json.loads(old)
+            prev = json.loads(old)
         except ValueError:
-            prev_ok = False
-        if not prev_ok:             # a file of that name that is not ours: never truncated
+            prev = None
+        if not (isinstance(prev, dict) and "pid" in prev):   # not ours: never truncated
             os.close(fd)
             raise LockError(f"{flag} {out}: {path} has the name of its lock file, but mi-svbrdf did not "
                             "write it; move it out of the way, then rerun")
     if not record:
         _HELD[key] = [fd, 1, path]
         return key
-    if old.strip() and not quiet:
-        try:
-            prev = json.loads(old)
-        except ValueError:
-            prev = None
-        print(f"note: took over the lock of {_describe(prev if isinstance(prev, dict) else None)} "
+    if prev is not None and not quiet:
+        print(f"note: took over the lock of {_describe(prev)} "
               f"on {out}: that process is no longer running", file=sys.stderr)
     line = shlex.join(["mi-svbrdf", *sys.argv[1:]] if command else sys.argv)
     info = {"pid": os.getpid(), "command": line if len(line) <= 300 else line[:297] + "...",

@@ -158,6 +158,8 @@ class Scan:
     def _load_image(self, rel: str, what: str) -> np.ndarray:
         from mi_svbrdf.io.exr import ImageError, read_exr, read_ldr
         p = self.path(rel)
+        if p.is_dir():
+            raise ScanError(f"{self._json()}: {what}: {p} is a folder, not an image file")
         if not p.is_file():
             raise ScanError(f"{self._json()}: {what}: file not found: {p}")
         try:
@@ -169,6 +171,12 @@ class Scan:
             raise ScanError(f"{self._json()}: {what}: {e}") from None
         self._check_shape(img, p, what)
         return self._check_negative(img, p, what).astype(np.float32, copy=False)
+
+    def _check_finite(self, img, rel: str, what: str):
+        bad = ~np.isfinite(img)
+        if bad.any():
+            n = int(bad.reshape(bad.shape[0], bad.shape[1], -1).any(-1).sum()) if bad.ndim >= 2 else int(bad.sum())
+            raise ScanError(f"{self._json()}: {what}: {self.path(rel)}: {n} pixels are NaN or Inf")
 
     def _check_negative(self, img, p, what):
         """Refuse values below :data:`NEGATIVE_FLOOR`; clip the noise floor above it to 0."""
@@ -291,16 +299,17 @@ class Scan:
     # ------------------------------------------------------------------ (de)serialisation
     def read_all(self) -> None:
         """Read every file the scan names (frames, test frames, the collocated image, mask, depth,
-        ground-truth maps, mesh) and discard them: a truncated or unreadable file raises
-        :class:`ScanError` naming its key and path."""
+        ground-truth maps, mesh) and discard them: a truncated or unreadable file, and a frame or
+        ground-truth map with NaN or Inf pixels, raise :class:`ScanError` naming its key and path."""
         images = (".exr", ".png", ".jpg", ".jpeg", ".tif", ".tiff")
         for key, rel in self.files():
             if key.startswith(("frames[", "test[", "collocated")) and Path(rel).suffix.lower() in images:
-                self._load_image(rel, key)
+                self._check_finite(self._load_image(rel, key), rel, key)
         self.load_mask()
         self.load_depth()
         if self.gt:
-            self.load_gt()
+            for name, img in self.load_gt().items():
+                self._check_finite(img, self.gt[name], f"gt.{name}")
         if self.mesh is not None:
             self.load_mesh()
 
@@ -511,6 +520,8 @@ def load_scan(path, check_files: bool = True) -> Scan:
     if check_files:
         for key, rel in scan.files():
             f = scan.path(rel)
+            if f.is_dir():
+                raise ScanError(f"{p}: key '{key}': {f} is a folder, not a file")
             if not f.is_file():
                 raise ScanError(f"{p}: key '{key}': file not found: {f}")
     return scan

@@ -75,11 +75,22 @@ def load_scene_file(mi, path, **params):
         raise SceneError(f"{path}: cannot load the scene: {plugin_message(e)}") from None
     for sensor in scene.sensors():
         size = [int(x) for x in sensor.film().size()]
+        given = ", ".join(f"{k}={v}" for k, v in params.items() if k in ("res", "res_h")) or "its defaults"
         if min(size) < 1:
-            given = ", ".join(f"{k}={v}" for k, v in params.items() if k in ("res", "res_h")) or "its defaults"
             raise SceneError(f"{path}: the film is {size[0]}x{size[1]} pixels ({given}); give a resolution "
                              ">= 1 (--param res=N)")
+        if size[0] * size[1] > FILM_MAX_PIXELS:
+            raise SceneError(f"{path}: the film is {size[0]}x{size[1]} pixels ({given}), more than the "
+                             f"{FILM_MAX_SIDE}x{FILM_MAX_SIDE} a render may have; give a smaller resolution "
+                             "(--param res=N)")
     return scene
+
+
+#: The largest film a scene file may have, as a square's side: 8192 is the largest ``--res``
+#: the commands take; a film beyond it (``--param res=20000`` writes a 1.5 GB EXR, a larger one
+#: exhausts memory) is a typo, not a render.
+FILM_MAX_SIDE = 8192
+FILM_MAX_PIXELS = FILM_MAX_SIDE * FILM_MAX_SIDE
 
 
 def plugin_message(e: BaseException) -> str:
