@@ -307,3 +307,19 @@ def test07_generate_on_local_ray_writes_the_same_objects(tmp_path, local_ray):
     differ = [str(f) for f in fa if f.name != ".mi_svbrdf.json"
               and (tmp_path / "a" / f).read_bytes() != (tmp_path / "b" / f).read_bytes()]
     assert differ == []
+
+
+def wraps_the_alarm():
+    """A unit whose native code turns the timeout's exception into its own (as Dr.Jit's frozen
+    function recording does)."""
+    try:
+        time.sleep(5.0)
+    except Exception as e:
+        raise RuntimeError("record(): error encountered while recording a frozen function") from e
+
+
+def test08_a_timeout_wrapped_by_native_code_is_still_reported_as_the_timeout():
+    outs = InProcessExecutor(timeout=0.3).run([Task("w", wraps_the_alarm), Task("q", sleep_for, (0.01,))],
+                                              progress=False)
+    assert not outs[0].ok and "timeout of 0.3 s" in outs[0].error and "record()" not in outs[0].error
+    assert outs[1].ok

@@ -2065,3 +2065,9 @@ def test104_a_folder_where_a_file_belongs_and_an_unreadable_fingerprint_are_name
     _edit_scan(scan, lambda d: d["frames"][0].update(file="frames"))
     line = one_line(refused(cli("fit", scan, "--check", "--out", tmp_path / "x"), "frames[0].file"))
     assert "is a folder, not a file" in line, line
+
+
+def test105_a_fit_of_no_iterations_writes_its_result_without_a_library_warning(scan, tmp_path):
+    r = cli("fit", scan, "--out", tmp_path / "r", "--iters", "0,0", "--quiet", "--threads", "1")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "Warning" not in r.stderr and (tmp_path / "r" / "loss.png").is_file(), r.stderr[-2000:]

@@ -208,12 +208,22 @@ class InProcessExecutor(Executor):
         if not alarm:
             return task.fn(*args, **task.kwargs)
 
+        why = f"ran past the timeout of {self.timeout:g} s"
+        fired = []
+
         def on_alarm(signum, frame):
-            raise TaskTimeout(f"ran past the timeout of {self.timeout:g} s")
+            fired.append(True)
+            raise TaskTimeout(why)
         old = signal.signal(signal.SIGALRM, on_alarm)
         signal.setitimer(signal.ITIMER_REAL, float(self.timeout))
         try:
             return task.fn(*args, **task.kwargs)
+        except TaskTimeout:
+            raise
+        except Exception as e:          # the timeout, wrapped by native code it landed in (Dr.Jit's
+            if fired:                   # frozen-function recording): still the timeout
+                raise TaskTimeout(why) from e
+            raise
         finally:
             signal.setitimer(signal.ITIMER_REAL, 0)
             signal.signal(signal.SIGALRM, old)

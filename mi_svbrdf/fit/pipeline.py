@@ -557,7 +557,7 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
         lights = np.concatenate([np.asarray(lights0, np.float64),
                                  np.asarray(inputs.camera.origin, np.float64)[None]], 0)
     # ---- the starting k_s and α (a try-and-compare search, like the lights')
-    start_maps, search = init_maps, None
+    start_maps, search, after_latent = init_maps, None, None
     # a probe never runs longer than the stages it prepares
     stages = (cfg.latent.iterations, cfg.refine.iterations) if method == "latent" else (cfg.classic.iterations,)
     probe = min(cfg.specular_search.iterations, max(stages))
@@ -600,6 +600,15 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
             def run_latent(c, checkpoint):
                 return latent_stage(problem, weights["prior"], start_maps, lights, c, progress, checkpoint)
             stage("latent", run_latent, cfg.latent)
+        sc = cfg.specular_search
+        if sc.scale_after_latent and sc.scale_trials and cfg.refine.iterations > 0 and search is not None:
+            from .specular_search import scale_after_latent
+            t = time.time()
+            rc = replace(cfg.refine, optimize_lights=opt_lights and cfg.refine.optimize_lights,
+                         optimize_intensity=opt_I)
+            maps, after_latent = scale_after_latent(problem, maps, lights, intensity, rc, sc, cfg.known_lights)
+            seconds["scale_trials"] = time.time() - t
+            interrupts.check()
         if cfg.refine.iterations > 0:
             stage("refine", lambda c, checkpoint: refine(problem, maps, lights, c, progress, checkpoint,
                                                          intensity=intensity), cfg.refine)
@@ -618,4 +627,5 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
                      frame_files=inputs.frame_files, frame_indices=inputs.frame_indices,
                      records=records, seconds=seconds, geometry=geometry, frames=inputs.frames,
                      config=cfg.to_dict(), confidence=confidence,
-                     specular_search=None if search is None else search.summary())
+                     specular_search=None if search is None else dict(
+                         search.summary(), **({} if after_latent is None else {"scale_after_latent": after_latent})))

@@ -135,6 +135,12 @@ class SpecularSearchConfig:
     when several do); the refit's all-frame probe is then scaled the same way before its polish.
     A broad lobe fitted to a glossy surface, or a metal's k_s left at two thirds of its level, are
     the local minima these reach (docs/accuracy.md, section 13)."""
+    scale_after_latent: bool = False
+    """Run :attr:`scale_trials` after the latent stage instead (on its maps and lights, with the
+    refinement's settings, before the refinement; :func:`scale_after_latent`), not in the search.
+    By then the lights and normals are those of the latent stage, closer to the truth than the
+    search's; the latent stage has seen the held-back frames too, which favours the unscaled maps,
+    so a scaling kept there is one the data prefers despite that bias. Off by default."""
 
 
 @dataclass
@@ -265,7 +271,7 @@ def search_specular(problem, maps, lights, intensity: float,
     if refit and cfg.metal_regions > 0:    # decided on the split, where the held-back frames are unseen
         _, metal, metal_region = _metal_trials(problem, train, held, composed(m), best_lights, rc, cfg, best_I,
                                                known_lights)
-    if refit and cfg.scale_trials:
+    if refit and cfg.scale_trials and not cfg.scale_after_latent:
         start = composed(m) if metal_region is None else metal_converted(composed(m), metal_region, cfg.metal_diffuse)
         scaling, scale_record = _scale_trials(problem, train, held, start, best_lights, rc, cfg, best_I, known_lights)
     if refit:                      # the winner again, on every frame: its probe (the search's), its polish
@@ -289,7 +295,7 @@ def search_specular(problem, maps, lights, intensity: float,
         m, metal, _ = _metal_trials(problem, train, held, composed(m), best_lights, rc, cfg, best_I, known_lights)
     m = composed(m) if cfg.keep_normals else \
         SVBRDFMaps(m.diffuse, m.specular, m.roughness, maps.detail_normal, maps.base_normal)
-    if decision is not None and cfg.scale_trials:
+    if decision is not None and cfg.scale_trials and not cfg.scale_after_latent:
         decision = dict(decision, scale_trials=scale_record)
     return SpecularSearchResult(specular=ks, roughness=a, scores=scores, maps=m, metal=metal, held_back=decision,
                                 mean_specular=float(np.mean(np.asarray(m.specular))),
@@ -428,6 +434,20 @@ def scaled_maps(m, specular: float, roughness: float):
     ks = np.clip(np.asarray(m.specular) * float(specular), 0.0, 0.95).astype(np.float32)
     al = np.clip(np.asarray(m.roughness) * float(roughness), ALPHA_MIN, ALPHA_MAX).astype(np.float32)
     return SVBRDFMaps(m.diffuse, mi.Color3f(np.ascontiguousarray(ks)), mi.Float(al), m.detail_normal, m.base_normal)
+
+
+def scale_after_latent(problem, maps, lights, intensity: float, refine_config, cfg: SpecularSearchConfig,
+                       known_lights: bool) -> tuple:
+    """``(maps, record)``: the latent stage's ``maps`` scaled by the :attr:`~SpecularSearchConfig.scale_trials`
+    pair that the held-back frames prefer (:attr:`~SpecularSearchConfig.scale_after_latent`), or
+    unchanged; ``record`` lists every trial (None without held-back frames or trials). The
+    trials refine with ``refine_config`` for :attr:`~SpecularSearchConfig.metal_iterations`."""
+    held = held_back_frames(problem, cfg.held_back)
+    if held is None or not cfg.scale_trials:
+        return maps, None
+    train = with_frames_held_back(problem, held)
+    scaling, record = _scale_trials(problem, train, held, maps, lights, refine_config, cfg, intensity, known_lights)
+    return (maps if scaling is None else scaled_maps(maps, *scaling)), record
 
 
 def _scale_trials(problem, train, held, m, lights, rc, cfg: SpecularSearchConfig, intensity,

@@ -111,10 +111,13 @@ def _loss_plot(records, path):
         x = np.arange(off, off + len(rec.losses))
         ax.plot(x, rec.losses, lw=0.8, label=f"{rec.name} ({len(rec.losses)} it, {rec.seconds:.0f} s)")
         off += len(rec.losses)
-    ax.set_yscale("log")
     ax.set_xlabel("iteration")
     ax.set_ylabel("log-L1 loss")
-    ax.legend(fontsize=8)
+    if off:
+        ax.set_yscale("log")
+        ax.legend(fontsize=8)
+    else:                               # --iters 0,0: no optimisation ran
+        ax.text(0.5, 0.5, "no iterations ran", ha="center", va="center", transform=ax.transAxes)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path)
