@@ -1686,13 +1686,24 @@ def test79_a_native_library_s_messages_during_a_probe_are_dropped(capfd):
     assert "ERROR" not in err and "kept" in err, err
 
 
-def test80_threads_far_beyond_the_cores_are_warned_about(scan, tmp_path):
+def test80_threads_far_beyond_the_cores_are_warned_about(scan, tmp_path, capsys, variant):
+    import argparse
+    import drjit as dr
+    import torch
+    from mi_svbrdf.cli.common import setup
     cores = len(os.sched_getaffinity(0))
-    r = cli("fit", scan, "--out", tmp_path / "o", "--iters", ITERS, "--quiet", "--threads", 4 * cores + 1)
-    assert r.returncode == 0, r.stderr[-2000:]
+    before = dr.thread_count(), torch.get_num_threads()
+    try:                                          # the fit's own setup warns
+        setup(argparse.Namespace(variant=variant, threads=4 * cores + 1))
+    finally:
+        dr.set_thread_count(before[0])
+        torch.set_num_threads(before[1])
+    assert capsys.readouterr().err.startswith("warning: --threads")
+    r = cli("fit", scan, "--out", tmp_path / "o", "--iters", ITERS, "--check", "--threads", 4 * cores + 1)
+    assert r.returncode == 0, r.stderr[-2000:]                  # --check warns as the fit does (setup())
     line = one_line(r)
     assert line.startswith("warning: --threads") and f"{cores} cores" in line, line
-    r = cli("fit", scan, "--out", tmp_path / "p", "--iters", ITERS, "--quiet", "--threads", 1)
+    r = cli("fit", scan, "--out", tmp_path / "p", "--iters", ITERS, "--check", "--threads", 4 * cores)
     assert r.returncode == 0 and "warning" not in r.stderr, r.stderr[-2000:]
 
 

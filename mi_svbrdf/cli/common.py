@@ -206,14 +206,21 @@ def check_weights_out(out, command: str, fmt: str, overwrite: bool = False, flag
     return p
 
 
-def setup(args):
-    """Pick ``args.variant`` and, when ``args.threads`` is set, the Dr.Jit and torch thread counts."""
-    mi = set_variant(args.variant)
+def warn_threads(args):
+    """Warn (on stderr) about ``--threads`` beyond 4 times the cores this process may use."""
     if getattr(args, "threads", 0):
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
         if args.threads > 4 * cores:
             print(f"warning: --threads {args.threads} on {cores} cores: that many threads make the run much slower, "
                   "not faster (the result is the same at any thread count); 0 uses every core", file=sys.stderr)
+
+
+def setup(args):
+    """Pick ``args.variant`` and, when ``args.threads`` is set, the Dr.Jit and torch thread counts
+    (warning about too many: :func:`warn_threads`)."""
+    mi = set_variant(args.variant)
+    if getattr(args, "threads", 0):
+        warn_threads(args)
         import drjit as dr
         import torch
         dr.set_thread_count(args.threads)

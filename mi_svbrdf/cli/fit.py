@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..fit.run import MAX_ITERS, parse_iters
-from .common import check_variant, setup
+from .common import check_variant, setup, warn_threads
 
 
 def iters_type(text):
@@ -101,6 +101,7 @@ def cmd_fit(sub):
         check_output(scan, cfg, a.out, overwrite=a.overwrite, resume=a.resume, restart=a.restart)
         if a.check:
             check_variant(a.variant)
+            warn_threads(a)
             inputs = check_fit_inputs(scan, cfg, a.out, resume=a.resume, restart=a.restart,
                                       overwrite=a.overwrite)
             print(f"ok: {scan.root} can be fitted into {a.out} ({len(inputs.frames)} frames at "
