@@ -7,6 +7,6 @@ demo: setup
 lint: setup
 	.venv/bin/ruff check .
 test: setup
-	.venv/bin/python -m pytest -q -rs --durations=25 tests
+	.venv/bin/python -m pytest -q -rs --durations=25 -n 2 --dist loadgroup tests
 bench: setup
 	.venv/bin/python benchmarks/bench_render.py

@@ -24,7 +24,7 @@ if ! .venv/bin/python -c "import torch, sys; sys.exit(0 if torch.__version__.sta
     echo "[setup] installing torch==2.13.0 (CPU)"
     .venv/bin/pip install -q torch==2.13.0
 fi
-if ! .venv/bin/python -c "import mi_svbrdf, pytest, nbclient, ray" 2>/dev/null || [ pyproject.toml -nt .venv/.mi_svbrdf_installed ]; then
+if ! .venv/bin/python -c "import mi_svbrdf, pytest, xdist, nbclient, ray" 2>/dev/null || [ pyproject.toml -nt .venv/.mi_svbrdf_installed ]; then
     echo "[setup] installing mi_svbrdf (editable)"
     .venv/bin/pip install -q -e '.[test]'
     touch .venv/.mi_svbrdf_installed

@@ -32,6 +32,8 @@ OBJECT_STORE = 200 * 1024 ** 2
 FIT = FitConfig(latent=LatentConfig(iterations=4), refine=RefineConfig(iterations=4),
                 classic=ClassicConfig(iterations=4))
 WORKER_ENV = {"OMP_WAIT_POLICY": "PASSIVE"}
+# one pytest-xdist worker runs this file's tests, one after another (Ray instances never overlap)
+pytestmark = pytest.mark.xdist_group("ray")
 
 
 @pytest.fixture(scope="module")
