@@ -104,6 +104,7 @@ def _run_child(config, nodeids: list) -> tuple[dict, object]:
                *nodeids]
         try:
             proc = subprocess.run(cmd, cwd=config.rootpath, env=env, capture_output=True, text=True,
+                                  stdin=subprocess.DEVNULL,  # an xdist worker talks to its controller on stdin
                                   timeout=CHILD_TIMEOUT_S)
         except subprocess.TimeoutExpired as e:
             proc = subprocess.CompletedProcess(cmd, -9, e.stdout or "", (e.stderr or "") +

@@ -27,16 +27,15 @@ from mi_svbrdf.io.scan import load_scan
 from mi_svbrdf.synth.generate import GenerateConfig, generate_scan, generate_set
 from mi_svbrdf.synth.protocol import ProtocolConfig
 
-#: In a child pytest (tests/conftest.py): a crash of Ray's driver threads cannot end the suite.
-pytestmark = pytest.mark.own_process
+#: In a child pytest (tests/conftest.py), so that a crash of Ray's driver threads cannot end the
+#: suite; and on one pytest-xdist worker, one after another (Ray instances never overlap).
+pytestmark = [pytest.mark.own_process, pytest.mark.xdist_group("ray")]
 
 RES = 32
 OBJECT_STORE = 200 * 1024 ** 2
 FIT = FitConfig(latent=LatentConfig(iterations=4), refine=RefineConfig(iterations=4),
                 classic=ClassicConfig(iterations=4))
 WORKER_ENV = {"OMP_WAIT_POLICY": "PASSIVE"}
-# one pytest-xdist worker runs this file's tests, one after another (Ray instances never overlap)
-pytestmark = pytest.mark.xdist_group("ray")
 
 
 @pytest.fixture(scope="module")

@@ -2082,3 +2082,47 @@ def test105_a_fit_of_no_iterations_writes_its_result_without_a_library_warning(s
     r = cli("fit", scan, "--out", tmp_path / "r", "--iters", "0,0", "--quiet", "--threads", "1")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "Warning" not in r.stderr and (tmp_path / "r" / "loss.png").is_file(), r.stderr[-2000:]
+
+
+def test106_8_bit_frames_in_a_linear_scan_are_refused_naming_the_frame(scan, tmp_path):
+    frames = sorted((scan / "frames").glob("*.exr"))
+    for f in frames:                                  # the frames as 8-bit PNGs, colorspace still "linear"
+        write_png(f.with_suffix(".png"), read_exr(f))
+    _edit_scan(scan, lambda d: [x.update(file=x["file"].replace(".exr", ".png")) for x in d["frames"]])
+    for extra in (["--check"], ["--iters", ITERS, "--quiet", "--threads", "1"]):
+        line = one_line(refused(cli("fit", scan, "--out", tmp_path / "r", *extra), str(frames[0].with_suffix(".png"))))
+        assert "8-bit" in line and '"colorspace": "srgb"' in line, line
+    assert not (tmp_path / "r").exists()
+    _edit_scan(scan, lambda d: d.update(colorspace="srgb"))
+    assert cli("fit", scan, "--out", tmp_path / "r", "--check").returncode == 0
+
+
+def test107_render_scene_takes_the_scene_s_samples_and_refuses_a_count_out_of_range(result_src, tmp_path):
+    for spp in ("0", "100000000"):
+        line = one_line(refused(cli("render-scene", result_src / "scene.xml", "--param", f"spp={spp}",
+                                    "--out", tmp_path / "a.exr"), f"spp={spp}", "1 to 65536"))
+        assert "--spp" in line, line
+    assert not (tmp_path / "a.exr").exists()
+    for name, extra in (("p1", ["--param", "spp=1"]), ("s1", ["--spp", "1"]), ("p2", ["--param", "spp=2"])):
+        assert cli("render-scene", result_src / "scene.xml", *extra, "--out", tmp_path / f"{name}.exr").returncode == 0
+    img = {k: read_exr(tmp_path / f"{k}.exr") for k in ("p1", "s1", "p2")}
+    assert np.array_equal(img["p1"], img["s1"]) and not np.array_equal(img["p1"], img["p2"])
+
+
+def test108_a_folder_or_nothing_where_a_file_or_result_belongs_is_named_as_such(scan, tmp_path):
+    from mi_svbrdf.evaluation.table1 import failed_advice
+    (scan / "scan.json").rename(scan / "scan.txt")
+    (scan / "scan.json").mkdir()
+    one_line(refused(cli("fit", scan, "--out", tmp_path / "r", "--check"), "is a folder, not the scan's JSON file"))
+    (scan / "scan.json").rmdir()
+    (scan / "scan.txt").rename(scan / "scan.json")
+    (tmp_path / "somedir").mkdir()
+    one_line(refused(cli("fit", scan, "--out", tmp_path / "r", "--iters", ITERS, "--quiet", "--prior",
+                         tmp_path / "somedir"), "--prior", "is a folder, not a weights file"))
+    for cmd in (["export", tmp_path / "nothere", "--out", tmp_path / "n.glb"],
+                ["render", tmp_path / "nothere", "--light", "0,0,2", "--out", tmp_path / "n.png"]):
+        one_line(refused(cli(*cmd), f"{tmp_path / 'nothere'}: folder not found"))
+    advice = failed_advice({"Opt_2/00": "TaskTimeout: ran past the timeout of 1 s"})
+    assert "raise --timeout" in advice and "fix their scans" not in advice
+    advice = failed_advice({"a": "ScanError: x", "b": "TaskTimeout: ran past the timeout of 1 s"})
+    assert "fix their scans (1 ran past --timeout" in advice

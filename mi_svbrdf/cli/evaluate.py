@@ -105,8 +105,8 @@ def cmd_evaluate(sub):
             print(json_text({"rows": res["rows"], "failed": res["failed"]}))
         if res["failed"]:                  # as fit-batch: a failed unit is exit 2, named above
             import sys
-            print(f"error: {len(res['failed'])} cells failed (listed above; their rows are missing from the table); "
-                  "fix their scans and rerun: the other cells are kept", file=sys.stderr)
+            from ..evaluation.table1 import failed_advice
+            print(f"error: {failed_advice(res['failed'])}", file=sys.stderr)
             return 2
         return 0
     p.set_defaults(func=run)

@@ -36,9 +36,8 @@ def cmd_export(sub):
     def run(a):
         from ..io import guard
         from ..io.export import ExportConfig, check_glb_output, export
-        res, out = Path(a.result), Path(a.out)
-        if not (res / "lights.json").is_file():
-            raise FileNotFoundError(f"{res}: not a fit result (no lights.json)")
+        from ..io.result import check_result_folder
+        res, out = check_result_folder(a.result), Path(a.out)
         if not a.ior > 1.0:
             raise ValueError(f"--ior must be > 1, got {a.ior}")
         # the output rules, before any work

@@ -130,10 +130,8 @@ def cmd_render(sub):
     def run(a):
         from .common import check_image_out
         from ..io.exr import check_render, write_exr, write_png
-        from ..io.result import check_envmap, check_render_light, check_result_files, relight
-        res = Path(a.result)
-        if not (res / "scene.xml").is_file():
-            raise FileNotFoundError(f"{res}: not a fit result (no scene.xml)")
+        from ..io.result import check_envmap, check_render_light, check_result_files, check_result_folder, relight
+        res = check_result_folder(a.result, needs="scene.xml")
         if a.light is None and a.envmap is None:
             raise ValueError("give --light X,Y,Z or --envmap FILE")
         if a.envmap and (a.light is not None or a.intensity is not None):

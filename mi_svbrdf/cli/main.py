@@ -15,6 +15,10 @@ from .common import (MAX_THREADS, Parser, check_image_out, describe_range,  # no
                      number_arg, param_type, set_variant, threads_arg, vec3_type)
 
 
+#: The most samples per pixel ``render`` and ``render-scene`` take.
+SPP_MAX = 1 << 16
+
+
 def _variant_arg(p):
     p.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant (default llvm_ad_rgb)")
 
@@ -23,7 +27,9 @@ def _cmd_render_scene(sub):
     p = sub.add_parser("render-scene", help="render a Mitsuba scene XML (with the svbrdf plugins registered)")
     p.add_argument("scene", help="scene XML file")
     p.add_argument("--out", required=True, help="output image (.exr or .png)")
-    number_arg(p, "--spp", lo=1, hi=1 << 16, default=64, help="samples per pixel")
+    number_arg(p, "--spp", lo=1, hi=SPP_MAX, default=None,
+               help="samples per pixel (default: the scene's own sample count, e.g. --param spp=N of a "
+                    "result's scene.xml, 64 by default)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", type=param_type,
                    help="override an XML <default> (repeatable)")
     p.add_argument("--overwrite", action="store_true",
@@ -45,7 +51,14 @@ def _cmd_render_scene(sub):
         mi = set_variant(a.variant)
         from mi_svbrdf.io.exr import check_render, write_exr, write_png
         scene = load_scene_file(mi, scene_file, **dict(a.param))
-        img = check_render(out, mi.render(scene, spp=a.spp).numpy(), "render-scene", "the scene's emitters and --param")
+        spp = a.spp
+        if spp is None:                  # the scene's own sampler (its $spp, --param spp=N)
+            spp = int(scene.sensors()[0].sampler().sample_count())
+            if not 1 <= spp <= SPP_MAX:
+                raise ValueError(f"{scene_file}: the scene's sampler takes {spp} samples per pixel "
+                                 f"({', '.join(f'{k}={v}' for k, v in a.param if k == 'spp') or 'its default'}); "
+                                 f"give 1 to {SPP_MAX} (--param spp=N or --spp N)")
+        img = check_render(out, mi.render(scene, spp=spp).numpy(), "render-scene", "the scene's emitters and --param")
         (write_exr if out.suffix.lower() == ".exr" else write_png)(out, img, command="render-scene")
         print(f"wrote {out}")
     p.set_defaults(func=run)

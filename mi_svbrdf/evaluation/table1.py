@@ -475,6 +475,16 @@ def failed_markdown(failed: dict) -> str:
             "".join(f"- {k}: {v}\n" for k, v in failed.items()))
 
 
+def failed_advice(failed: dict) -> str:
+    """One line for cells that failed: how many, and what to do (a cell past ``--timeout`` needs a
+    longer one, not a fixed scan)."""
+    timed_out = sum("timeout" in str(v) for v in failed.values())
+    fix = ("raise --timeout (or leave it out)" if timed_out == len(failed) else
+           "fix their scans" + (f" ({timed_out} ran past --timeout: raise it)" if timed_out else ""))
+    return (f"{len(failed)} cells failed (listed above; their rows are missing from the table); {fix} and "
+            "rerun: the other cells are kept")
+
+
 def table_markdown(rows: dict) -> str:
     """Table 1 as markdown, ours beside the paper's."""
     lines = ["| Error | " + " | ".join(TITLES[c] for c in COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]

@@ -236,6 +236,8 @@ def load_weights(scan: Scan, config: FitConfig, method: str = "latent") -> dict:
                              f"initializer ({type(e).__name__}); reinstall the package or retrain it") from None
     if method == "latent" and config.latent.iterations > 0:
         from ..prior.autoencoder import load_prior
+        if config.prior is not None and Path(config.prior).is_dir():
+            raise FileNotFoundError(f"--prior {config.prior}: is a folder, not a weights file (.pt)")
         if config.prior is not None and not Path(config.prior).is_file():
             raise FileNotFoundError(f"--prior {config.prior}: file not found")
         out["prior"] = load_prior(config.prior)

@@ -816,9 +816,8 @@ def export_mitsuba(result_dir, out, overwrite: bool = False) -> dict:
     folder: ``mi.load_file(out / "scene.xml")`` works from any working directory (with
     ``mi_svbrdf.register()``).
     """
-    result_dir, out = Path(result_dir), Path(out)
-    if not (result_dir / "lights.json").is_file():
-        raise FileNotFoundError(f"{result_dir}: not a mi_svbrdf result (no lights.json)")
+    from .result import check_result_folder
+    result_dir, out = check_result_folder(result_dir), Path(out)
     missing = [f for f in MITSUBA_FILES if not (result_dir / f).is_file()]
     if missing:
         raise ExportError(f"{result_dir}: missing {', '.join(missing)}")

@@ -214,6 +214,12 @@ def read_ldr(path, linearize: bool = True) -> np.ndarray:
     return srgb_to_linear(img) if linearize else img
 
 
+def ldr_bits(path) -> int:
+    """The bits per channel of a PNG/JPG/TIFF (8 or 16)."""
+    _, img = _imread(path)
+    return 16 if img.dtype == np.uint16 else 8
+
+
 def read_image(path, linearize_ldr: bool = True) -> np.ndarray:
     """Read an EXR (linear) or an 8-bit image (sRGB, linearised) as float32 RGB."""
     p = Path(path)

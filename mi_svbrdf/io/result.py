@@ -295,12 +295,23 @@ def render_result(result, relit_lights=None, shadows: bool = True):
     return np.clip(renders, 0, 1), np.clip(relit, 0, 1), np.asarray(relit_lights)
 
 
+def check_result_folder(folder, needs: str = "lights.json") -> Path:
+    """``folder`` as a Path, or FileNotFoundError saying what it is instead of a result folder
+    holding ``needs``: missing, a file, or a folder without it."""
+    folder = Path(folder)
+    if not folder.exists():
+        raise FileNotFoundError(f"{folder}: folder not found")
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: is a file, not a result folder")
+    if not (folder / needs).is_file():
+        raise FileNotFoundError(f"{folder}: not a mi_svbrdf result (no {needs})")
+    return folder
+
+
 def load_result(folder) -> dict:
     """Read a result folder: maps, mask, lights.json and summary.json (no variant needed)."""
     from .exr import read_exr, read_mask
-    folder = Path(folder)
-    if not (folder / "lights.json").is_file():
-        raise FileNotFoundError(f"{folder}: not a mi_svbrdf result (no lights.json)")
+    folder = check_result_folder(folder)
     out = {k: read_exr(folder / f"{k}.exr") for k in MAP_FILES}
     out["mask"] = read_mask(folder / "mask.png")
     out["lights"] = read_lights(folder)

@@ -156,13 +156,17 @@ class Scan:
 
     # ------------------------------------------------------------------ loaders
     def _load_image(self, rel: str, what: str) -> np.ndarray:
-        from mi_svbrdf.io.exr import ImageError, read_exr, read_ldr
+        from mi_svbrdf.io.exr import ImageError, ldr_bits, read_exr, read_ldr
         p = self.path(rel)
         if p.is_dir():
             raise ScanError(f"{self._json()}: {what}: {p} is a folder, not an image file")
         if not p.is_file():
             raise ScanError(f"{self._json()}: {what}: file not found: {p}")
         try:
+            if self.colorspace == "linear" and p.suffix.lower() != ".exr" and ldr_bits(p) == 8:
+                raise ScanError(f"{self._json()}: {what}: {p} is an 8-bit image, but the scan's colorspace is "
+                                "'linear' (float EXR frames): 8-bit frames hold sRGB-encoded values; set "
+                                "\"colorspace\": \"srgb\" in scan.json (or give EXR frames)")
             if self.colorspace == "linear" or p.suffix.lower() == ".exr":
                 img = read_exr(p) if p.suffix.lower() == ".exr" else read_ldr(p, linearize=False)
             else:
@@ -502,6 +506,8 @@ def load_scan(path, check_files: bool = True) -> Scan:
     p = Path(path)
     if p.is_dir():
         p = p / "scan.json"
+    if p.is_dir():
+        raise ScanError(f"{p}: is a folder, not the scan's JSON file")
     if not p.is_file():
         raise ScanError(f"{p}: file not found")
     text = None

@@ -354,8 +354,10 @@ def train_prior(cfg: TrainConfig) -> dict:
                 state = _state_path(cfg)
                 if not state.is_file():
                     raise TrainInterrupted("interrupted before the first checkpoint; nothing was kept") from None
-                raise TrainInterrupted(f"interrupted: the training state is kept in {state}; rerun the same "
-                                       "command with --resume to continue") from None
+                weights = (f", and the weights of its last checkpoint (not the finished training) in {cfg.out}"
+                           if Path(cfg.out).is_file() else "")
+                raise TrainInterrupted(f"interrupted: the training state is kept in {state}{weights}; rerun the "
+                                       "same command with --resume to continue") from None
             raise
 
 
