@@ -413,7 +413,7 @@ COMMANDS = [_cmd_render_scene, _cmd_materials, _cmd_train_prior, _cmd_prior_eval
 
 
 EPILOG = """exit codes: 0 done, 2 bad input (one line naming the file or flag), 130 interrupted
-(Ctrl-C), 1 internal error. --debug (anywhere on the line) shows the traceback of an error."""
+(Ctrl-C), 143 terminated (SIGTERM), 1 internal error. --debug (anywhere on the line) shows the traceback of an error."""
 
 
 def build_parser() -> argparse.ArgumentParser:
