@@ -307,7 +307,7 @@ def test08_cli_exports_all_formats_and_never_overwrites_silently(result, tmp_pat
     assert (tmp_path / "t" / "material.json").is_file() and (tmp_path / "m" / "scene.xml").is_file()
     # bad input: clear errors naming the file, nothing written
     assert cli_main(["export", str(tmp_path), "--out", str(tmp_path / "x.glb")]) == 2
-    assert "not a fit result" in capsys.readouterr().err
+    assert "not a mi_svbrdf result (no lights.json)" in capsys.readouterr().err
     assert cli_main(["export", str(result), "--out", str(tmp_path / "x.gltf")]) == 2
     assert not (tmp_path / "x.glb").exists() and not (tmp_path / "x.gltf").exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
