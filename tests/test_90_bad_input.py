@@ -1864,6 +1864,7 @@ def test90_evaluate_names_an_incomplete_object_and_exits_2_when_a_cell_fails(tmp
             "--out", tmp_path / "ev0")
     err = refused(r, "cells failed")
     assert str(frame.name) in r.stdout + err, (r.stdout[-2000:], err[-2000:])
+    assert ("fig6.png" in r.stdout) == (tmp_path / "ev0" / "fig6.png").is_file(), r.stdout[-500:]   # says what it wrote
 
 
 def test91_render_scene_counts_a_texture_named_through_a_param_as_its_input(result_src, tmp_path):
@@ -2122,6 +2123,8 @@ def test108_a_folder_or_nothing_where_a_file_or_result_belongs_is_named_as_such(
     for cmd in (["export", tmp_path / "nothere", "--out", tmp_path / "n.glb"],
                 ["render", tmp_path / "nothere", "--light", "0,0,2", "--out", tmp_path / "n.png"]):
         one_line(refused(cli(*cmd), f"{tmp_path / 'nothere'}: folder not found"))
+    one_line(refused(cli("scan-from-video", scan / "frames", "--collocated", scan / "frames", "--fov", "60", "--out",
+                         tmp_path / "sv"), "is a folder, not an image file"))
     advice = failed_advice({"Opt_2/00": "TaskTimeout: ran past the timeout of 1 s"})
     assert "raise --timeout" in advice and "fix their scans" not in advice
     advice = failed_advice({"a": "ScanError: x", "b": "TaskTimeout: ran past the timeout of 1 s"})

@@ -393,10 +393,13 @@ def run_evaluation(cfg: EvalConfig, executor=None, variant: str | None = None, t
               "failed": failed, "seconds": time.time() - t0}
     write_text(out / "table1.json", json_text(result, indent=1, default=float))
     write_text(out / "table1.md", table_markdown(rows) + failed_markdown(failed))
+    result["figures"] = []
     if curves:
         plot_fig6(curves, out / "fig6.png")
+        result["figures"].append("fig6.png")
     if fig8:
         plot_fig8(fig8, out / "fig8.png")
+        result["figures"].append("fig8.png")
     return result
 
 

@@ -149,6 +149,8 @@ def read_ldr8(path, what: str = "image") -> np.ndarray:
     """
     import cv2
     p = Path(path)
+    if p.is_dir():
+        raise CaptureError(f"{what} {p}: is a folder, not an image file")
     if not p.is_file():
         raise CaptureError(f"{what} {p}: file not found")
     if p.suffix.lower() == ".exr":
