@@ -53,9 +53,10 @@ def variant_caches_flushed():
 # worker, seen once in CI) would end the whole suite with no test named. Modules marked
 # ``own_process`` therefore run in a child pytest: their results are reported here as usual, and
 # a child killed by a signal is run once more for the tests it did not finish, with the crash
-# shown in the summary. A test that fails is never rerun.
+# shown as a warning (in the warnings summary, also under pytest-xdist). A test that fails is
+# never rerun.
 
-#: Set in the child: the file its reports go to, one JSON line each (see ``_child_logreport``).
+#: Set in the child: the file its reports go to, one JSON line each (``pytest_runtest_logreport``).
 REPORT_LOG = "MI_SVBRDF_TEST_REPORT_LOG"
 #: The most seconds one child may run.
 CHILD_TIMEOUT_S = 1800
@@ -65,11 +66,9 @@ def pytest_configure(config):
     config.addinivalue_line("markers", "own_process: the module's tests run in a child pytest, whose crash "
                                        "cannot end the suite (see tests/conftest.py)")
     config.stash[_RESULTS] = {}
-    config.stash[_CRASHES] = []
 
 
 _RESULTS = pytest.StashKey[dict]()
-_CRASHES = pytest.StashKey[list]()
 
 
 @pytest.hookimpl(trylast=True)
@@ -142,7 +141,11 @@ def pytest_runtest_protocol(item, nextitem):
         got, proc = _run_child(config, ids)
         left = [i for i in ids if not _finished(got.get(i, []))]
         if left and proc.returncode < 0:        # killed by a signal: once more for the rest
-            config.stash[_CRASHES].append((left[0], proc.returncode, _crash_excerpt(proc.stdout + proc.stderr)))
+            import warnings
+            warnings.warn(pytest.PytestWarning(
+                f"{left[0]}: the child pytest died of signal {-proc.returncode}; the tests it had not finished "
+                f"ran again in a fresh child. Its output around the crash:\n"
+                f"{_crash_excerpt(proc.stdout + proc.stderr)}"), stacklevel=2)
             for i in left:
                 got.pop(i, None)
             again, proc = _run_child(config, left)
@@ -164,10 +167,3 @@ def pytest_runtest_protocol(item, nextitem):
     item.ihook.pytest_runtest_logfinish(nodeid=item.nodeid, location=item.location)
     return True
 
-
-def pytest_terminal_summary(terminalreporter):
-    for nodeid, rc, tail in terminalreporter.config.stash.get(_CRASHES, []):
-        terminalreporter.write_sep("=", "a child pytest crashed and was rerun", yellow=True)
-        terminalreporter.write_line(f"{nodeid}: the child died of signal {-rc}; the tests it had not finished "
-                                    "ran again in a fresh child. Its output around the crash:")
-        terminalreporter.write_line(tail)
