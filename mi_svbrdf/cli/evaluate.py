@@ -100,7 +100,7 @@ def cmd_evaluate(sub):
         with executor_from_args(a) as ex:
             res = run_evaluation(cfg, ex, variant=a.variant, threads=unit_threads(a))
         print(table_markdown(res["rows"]) + failed_markdown(res["failed"]))
-        print(f"wrote {cfg.out}/" + ", ".join(["table1.md", "table1.json", *res["figures"]]))   # what this run drew
+        print(f"wrote {cfg.out}/" + ", ".join(["table1.md", "table1.json", *res.get("figures", [])]))   # what it drew
         if a.json:
             print(json_text({"rows": res["rows"], "failed": res["failed"]}))
         if res["failed"]:                  # as fit-batch: a failed unit is exit 2, named above
