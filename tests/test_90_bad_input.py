@@ -277,13 +277,20 @@ def test08_ctrl_c_is_one_line_and_exit_130_wherever_it_lands(scan, tmp_path, del
     assert not out.exists()
 
 
+def _interrupted_fit(scan, out, iters="3000,0", sig=signal.SIGINT):
+    """``(exit status, stderr)`` of a fit into ``out`` stopped by ``sig`` once its light search
+    has written its checkpoint (``.OUT.partial/stage_lights.npz``)."""
+    p = start("fit", scan, "--out", out, "--iters", iters, "--quiet", "--threads", "1")
+    _wait_for(out.parent / f".{out.name}.partial" / "stage_lights.npz", p)
+    p.send_signal(sig)
+    _, err = p.communicate(timeout=120)
+    return p.returncode, err
+
+
 def test09_resume_refuses_other_settings_and_restart_starts_over(scan, tmp_path):
     out = tmp_path / "r"
-    p = start("fit", scan, "--out", out, "--iters", "3000,0", "--quiet", "--threads", "1")
-    _wait_for(tmp_path / ".r.partial" / "stage_lights.npz", p)
-    p.send_signal(signal.SIGINT)
-    p.communicate(timeout=120)
-    assert p.returncode == 130
+    rc, _ = _interrupted_fit(scan, out)
+    assert rc == 130
     state = tmp_path / ".r.partial"
     kept = tree(state)
     base = ["fit", scan, "--out", out, "--quiet", "--threads", "1"]
@@ -1972,10 +1979,7 @@ def test97_materials_removes_a_killed_run_s_staging_folder(tmp_path):
 
 def test98_overwrite_says_when_it_discards_the_checkpoints_of_an_interrupted_fit(scan, tmp_path):
     out = tmp_path / "r"
-    p = start("fit", scan, "--out", out, "--iters", "3000,0", "--quiet", "--threads", "1")
-    _wait_for(tmp_path / ".r.partial" / "stage_lights.npz", p)
-    p.send_signal(signal.SIGINT)
-    p.communicate(timeout=120)
+    _interrupted_fit(scan, out)
     assert any(x.name != "fingerprint.json" for x in (tmp_path / ".r.partial").iterdir())
     r = cli("fit", scan, "--out", out, "--iters", ITERS, "--quiet", "--threads", "1", "--overwrite")
     assert r.returncode == 0, r.stderr[-2000:]
@@ -2054,11 +2058,8 @@ def test102_generate_adds_nothing_to_a_set_with_a_nan_frame_or_an_unreadable_mar
 
 def test103_sigterm_mid_fit_says_what_is_kept_like_ctrl_c_and_exits_143(scan, tmp_path):
     out = tmp_path / "r"
-    p = start("fit", scan, "--out", out, "--iters", "3000,10", "--quiet", "--threads", "1")
-    _wait_for(tmp_path / ".r.partial" / "stage_lights.npz", p)
-    p.send_signal(signal.SIGTERM)
-    _, err = p.communicate(timeout=120)
-    assert p.returncode == 143, err[-3000:]
+    rc, err = _interrupted_fit(scan, out, iters="3000,10", sig=signal.SIGTERM)
+    assert rc == 143, err[-3000:]
     line = one_line(err)
     assert "interrupted" in line and str(tmp_path / ".r.partial") in line and "--resume" in line, line
     assert not out.exists()

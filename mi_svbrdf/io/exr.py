@@ -152,6 +152,7 @@ def check_render(path, img, command: str, emitter: str) -> np.ndarray:
     :class:`ImageError` names ``path``, which is not written."""
     a = np.asarray(img)
     n = int(np.prod(a.shape[:2])) if a.ndim >= 2 else a.size
+    png = Path(path).suffix.lower() == ".png"
     if not np.isfinite(a).all():
         why = f"{bad_pixels(~np.isfinite(a))} of {n} pixels are NaN or Inf (is {emitter} beyond float32's range?)"
     elif (a < 0).any():
@@ -159,13 +160,13 @@ def check_render(path, img, command: str, emitter: str) -> np.ndarray:
     elif not (a > 0).any():
         why = (f"the image is black (the light lights nothing the camera sees: is it inside or behind the object, "
                f"or {emitter} too low for float32?)")
-    elif Path(path).suffix.lower() == ".png" and not png_levels(a).any():
+    elif png and not png_levels(a).any():
         why = (f"the image is black as an 8-bit PNG (its brightest pixel is {float(a.max()):.3g}: is the light too "
                f"far or {emitter} too low?); write .exr to keep it")
-    elif Path(path).suffix.lower() == ".png" and png_clipped(a) >= PNG_CLIPPED_MAX:
+    elif png and (clipped := png_clipped(a)) >= PNG_CLIPPED_MAX:
         rgb = _as_rgb(a)[..., :3]
         darkest = float(rgb.max(-1)[(rgb > 0).any(-1)].min())
-        why = (f"the image is white as an 8-bit PNG ({png_clipped(a):.0%} of its lit pixels clip at 255; the "
+        why = (f"the image is white as an 8-bit PNG ({clipped:.0%} of its lit pixels clip at 255; the "
                f"darkest is {darkest:.3g}: is {emitter} too high?); lower it, or write .exr to keep the radiance")
     else:
         return a
