@@ -302,3 +302,24 @@ def test13_estimated_geometry_casts_no_shadows_unless_asked(scan48, monkeypatch)
     args = build_parser().parse_args(["fit", str(scan48), "--out", "unused", "--shadows", "off"])
     assert build_fit_config(args).shadows == "off"
     assert build_fit_config(build_parser().parse_args(["fit", str(scan48), "--out", "unused"])).shadows == "auto"
+
+
+@pytest.mark.slow
+def test14_scale_trials_after_the_latent_stage_are_recorded_and_leave_the_maps_alone_unless_kept(scan48):
+    # SpecularSearchConfig.scale_after_latent: an identity scaling can never beat the unscaled
+    # maps (gain 0), so the fit must equal the same fit without trials, byte for byte, and the
+    # trial is on record in the search's summary.
+    scan = load_scan(scan48)
+
+    def fit(**search):
+        cfg = FitConfig(latent=LatentConfig(iterations=20), refine=RefineConfig(iterations=20),
+                        specular_search=SpecularSearchConfig(iterations=8, polish=8, metal_iterations=10, **search))
+        return fit_scan(scan, cfg, progress=False)
+    plain = fit()
+    trial = fit(scale_trials=((1.0, 1.0),), scale_after_latent=True)
+    rec = trial.specular_search["scale_after_latent"]
+    assert len(rec) == 1 and rec[0]["roughness"] == 1.0 and rec[0]["kept"] is False and rec[0]["gain"] == 0.0
+    assert "scale_after_latent" not in plain.specular_search
+    for k, v in plain.maps.items():
+        assert np.array_equal(np.asarray(v), np.asarray(trial.maps[k])), k
+    assert np.array_equal(plain.lights, trial.lights)
