@@ -323,3 +323,26 @@ def test14_scale_trials_after_the_latent_stage_are_recorded_and_leave_the_maps_a
     for k, v in plain.maps.items():
         assert np.array_equal(np.asarray(v), np.asarray(trial.maps[k])), k
     assert np.array_equal(plain.lights, trial.lights)
+
+
+def test15_latent_stage_stops_when_its_loss_stalls_and_is_unchanged_without_patience(scan48):
+    """``LatentConfig.patience``: the latent stage ends at the first iteration where its loss
+    stalled (the baseline's rule, :func:`loss_stalled`), and its maps then equal those of a fit
+    run for exactly that many iterations; ``patience`` 0 runs every iteration."""
+    from mi_svbrdf.fit.common import loss_stalled
+    assert not loss_stalled([3.0, 2.0, 1.0], 2, 0.1)                      # fewer than 2 windows
+    assert loss_stalled([1.0, 1.0, 0.999, 0.999], 2, 1e-2)                # 0.1% better: stalled
+    assert not loss_stalled([1.0, 1.0, 0.5, 0.5], 2, 1e-2)                # 50% better
+    assert not loss_stalled([1.0] * 10, 0, 1e-2)                          # 0: never
+    scan = load_scan(scan48)
+    base = dict(specular_search=SpecularSearchConfig(iterations=0), refine=RefineConfig(iterations=0))
+    stopped = fit_scan(scan, FitConfig(latent=LatentConfig(iterations=400, patience=15, min_improvement=0.02),
+                                       **base), progress=False)
+    rec = stopped.records[0]
+    assert rec.name == "latent" and 30 <= rec.iterations < 400, rec.iterations
+    assert loss_stalled(rec.losses, 15, 0.02) and not any(
+        loss_stalled(rec.losses[:i], 15, 0.02) for i in range(1, rec.iterations))
+    exact = fit_scan(scan, FitConfig(latent=LatentConfig(iterations=rec.iterations), **base), progress=False)
+    assert exact.records[0].iterations == rec.iterations
+    for k in ("diffuse", "specular", "roughness", "base_normal"):
+        np.testing.assert_array_equal(stopped.maps[k], exact.maps[k], err_msg=k)

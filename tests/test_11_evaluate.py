@@ -16,6 +16,10 @@ TINY_BOUNDS = {"diff": (0.0183, 0.111), "rou": (0.0244, 0.427), "spe": (0.0105, 
                "render": (0.0156, 0.110)}
 TINY_LIGHT_MAX = 0.233
 
+# one worker for the module under pytest-xdist, so that the tiny evaluation below (about 40 s) is
+# computed once, not once per worker
+pytestmark = pytest.mark.xdist_group("evaluate")
+
 
 @pytest.fixture(scope="module")
 def tiny_eval(tmp_path_factory):
@@ -108,3 +112,36 @@ def test05_evaluate_cli_takes_a_prior_file(tmp_path, capsys):
     assert main(["evaluate", "--prior", str(tmp_path / "bad.pt"), "--out", str(tmp_path / "o2"),
                  "--data", str(tmp_path / "d2")]) == 2
     assert "bad.pt" in capsys.readouterr().err and not (tmp_path / "o2").exists()
+
+
+@pytest.mark.slow
+def test06_table_from_committed_cells(tiny_eval, tmp_path, capsys):
+    """A table built in parts: the cell files alone (copied elsewhere, as committed under docs/)
+    give the table ``run_evaluation`` gave, and a folder that mixes code is refused."""
+    import shutil
+    from pathlib import Path
+    from mi_svbrdf.evaluation.table1 import table_from_runs
+    cfg, res = tiny_eval
+    runs = tmp_path / "runs"
+    shutil.copytree(Path(cfg.out) / "runs", runs)
+    t = table_from_runs(runs)
+    for r in ROWS:
+        for c in COLUMNS:
+            assert t["rows"][r][c] == res["rows"][r][c], (r, c)
+    assert t["complete"] == ["15_bunny"] and t["counts"]["Opt_3"] == 1 and t["counts"]["Init"] == 1
+    assert t["code"] is not None
+    # the benchmark script prints the same table
+    import importlib.util
+    script = Path(__file__).parents[1] / "benchmarks" / "full_table.py"
+    spec = importlib.util.spec_from_file_location("full_table", script)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    mod.main(["--runs", str(runs), "--json"])
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["rows"] == json.loads(json.dumps(t["rows"]))
+    # a cell of other code is refused, naming both files
+    f = next(p for p in runs.rglob("Opt_1*.json"))
+    cell = json.loads(f.read_text())
+    cell["spec"]["code"] = "0" * 16
+    f.write_text(json.dumps(cell))
+    with pytest.raises(ValueError, match="other code"):
+        table_from_runs(runs)

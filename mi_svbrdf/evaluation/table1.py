@@ -267,6 +267,54 @@ def mean_rows(rows: list) -> dict:
     return out
 
 
+def table_from_runs(runs, modes=("Opt_1", "Opt_2", "Opt_3", "Classic")) -> dict:
+    """Table 1 from the cell files under the ``runs`` folders (each ``<object>/<cell>.json``, as
+    :func:`run_cells` writes them), computing nothing: the way a table built in parts over
+    several sessions or machines is read back.
+
+    Every cell must come from the same code and weights (``spec["code"]``, ``spec["prior_sha1"]``)
+    and, per mode, the same fit settings; a folder that mixes them raises ``ValueError`` naming
+    two files that differ. Fig. 8 cells are skipped. Returns ``rows`` (means over the objects that
+    have the cell; Init from Opt_2), ``per_object`` (``{object: {row: metrics}}``), ``counts``
+    (objects per row), ``complete`` (objects with every mode), ``code``, ``prior_sha1`` and
+    ``seconds`` (summed cell time per mode)."""
+    files = sorted(f for r in ([runs] if isinstance(runs, (str, Path)) else runs)
+                   for f in Path(r).glob("*/*.json"))
+    first, per, seconds = {}, {}, {m: 0.0 for m in modes}
+    for f in files:
+        try:
+            cell = json.loads(f.read_text())
+            spec, row = cell["spec"], cell["row"]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise ValueError(f"{f}: not a cell of mi-svbrdf evaluate ({type(e).__name__}: {e})") from None
+        mode = spec["mode"]
+        if mode not in modes:
+            continue
+        for what, value in (("code", spec.get("code")), ("prior_sha1", spec.get("prior_sha1")),
+                            (f"{mode} settings", spec.get("fit"))):
+            if what == "prior_sha1" and spec.get("method") != "latent":
+                continue
+            seen = first.setdefault(what, (value, f))
+            if seen[0] != value:
+                raise ValueError(f"{f} and {seen[1]}: cells of other {what.replace('_sha1', ' weights')}; "
+                                 "a table is built from the cells of one code, weights and settings")
+        obj = spec["scan"].split("/")[0]
+        entry = per.setdefault(obj, {})
+        if mode in entry:
+            raise ValueError(f"{f}: a second {mode} cell of {obj}")
+        entry[mode] = row
+        if mode == "Opt_2" and cell.get("init") is not None:
+            entry["Init"] = cell["init"]
+        seconds[mode] += float(cell.get("seconds", 0.0))
+    names = ("Init",) + tuple(modes)
+    rows = {r: mean_rows([per[o].get(r) for o in per]) for r in names}
+    return {"rows": rows, "per_object": {o: per[o] for o in sorted(per)},
+            "counts": {r: sum(r in per[o] for o in per) for r in names},
+            "complete": sorted(o for o in per if all(m in per[o] for m in modes)),
+            "code": first.get("code", (None,))[0], "prior_sha1": first.get("prior_sha1", (None,))[0],
+            "seconds": seconds}
+
+
 def table_cells(cfg: EvalConfig, folders) -> list:
     """The Table 1 cells of every object: Opt_1, Opt_2, Opt_3 and Classic."""
     cells = []

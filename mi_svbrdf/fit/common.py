@@ -192,6 +192,17 @@ class Checkpoint:
         return out
 
 
+def loss_stalled(losses, window: int, min_improvement: float) -> bool:
+    """The stopping rule of a stage that runs until its loss stops improving: True when the mean
+    loss of the last ``window`` iterations improved by less than ``min_improvement`` (relative)
+    over the mean of the ``window`` before (False while there are fewer than ``2 window`` losses,
+    and always for ``window`` 0)."""
+    if window <= 0 or len(losses) < 2 * window:
+        return False
+    a, b = float(np.mean(losses[-2 * window:-window])), float(np.mean(losses[-window:]))
+    return (a - b) < min_improvement * a
+
+
 def run_loop(rec: StageRecord, cfg: StageConfig, start: int, step, lights, refresh_shadows=None,
              checkpoint: "Checkpoint | None" = None, state=None, progress: bool = True, stop=None) -> StageRecord:
     """The iteration loop every stage runs, from iteration ``start`` to ``cfg.iterations``.

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..render import SVBRDFMaps
-from .common import Checkpoint, StageConfig, StageRecord, StageResult, run_loop
+from .common import Checkpoint, StageConfig, StageRecord, StageResult, loss_stalled, run_loop
 from .problem import FitProblem
 
 
@@ -27,6 +27,13 @@ class LatentConfig(StageConfig):
     paper: the shipped auto-encoder's codes are wider than that (docs/defaults.md)."""
     threads: int = 0
     """torch intra-op threads during the stage (0: leave torch's setting); restored afterwards."""
+    patience: int = 0
+    """Stop before ``iterations`` when the loss has stopped improving: when the mean loss of the
+    last ``patience`` iterations improved by less than ``min_improvement`` (relative) over the
+    window before (:func:`~mi_svbrdf.fit.common.loss_stalled`, the baseline's rule). 0: run every
+    iteration."""
+    min_improvement: float = 1e-3
+    """Relative improvement below which the loss counts as stalled (with ``patience``)."""
     decode_crop: bool = True
     """Optimise and decode only the cells of z within the decoder's reach
     (:meth:`SVBRDFAutoencoder.decoder_reach`) of the object's bounding box. Object pixels decode
@@ -155,7 +162,8 @@ def _latent_stage(problem, model, maps_img, lights, cfg: LatentConfig, progress,
                 "intensity": I.detach().numpy(), "opt": np.frombuffer(buf.getvalue(), np.uint8)}
 
     run_loop(rec, cfg, start, step, lambda: L.detach().numpy().copy(),
-             refresh_shadows if cfg.optimize_lights else None, checkpoint, state, progress)
+             refresh_shadows if cfg.optimize_lights else None, checkpoint, state, progress,
+             stop=lambda losses: loss_stalled(losses, cfg.patience, cfg.min_improvement))
     import mitsuba as mi
     with torch.no_grad():
         m, n = decode()

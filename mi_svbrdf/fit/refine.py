@@ -14,7 +14,7 @@ import numpy as np
 
 from ..model import ALPHA_MAX, ALPHA_MIN, clamp_alpha
 from ..render import SVBRDFMaps, as_points
-from .common import (Checkpoint, StageConfig, StageRecord, StageResult, clamp01, clamp_positive,
+from .common import (Checkpoint, StageConfig, StageRecord, StageResult, clamp01, clamp_positive, loss_stalled,
                      run_loop, unit, unit_up)
 from .optim import Adam
 from .confidence import own_lobe_coverage
@@ -220,11 +220,7 @@ def classic(problem: FitProblem, maps: SVBRDFMaps, lights: np.ndarray, config: C
     make = lambda o: SVBRDFMaps(o["diffuse"], o["specular"], o["roughness"], flat, o["normal"])
 
     def stalled(losses):
-        w = cfg.patience
-        if len(losses) < 2 * w:
-            return False
-        a, b = np.mean(losses[-2 * w:-w]), np.mean(losses[-w:])
-        return (a - b) < cfg.min_improvement * a
+        return loss_stalled(losses, cfg.patience, cfg.min_improvement)
 
     opt, rec = _run(problem, params, project, {"lights": cfg.light_lr_scale}, make, cfg, "classic",
                     L, progress, checkpoint, stop=stalled, renames={"normal": "base_normal"})
