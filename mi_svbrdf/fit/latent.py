@@ -27,6 +27,9 @@ class LatentConfig(StageConfig):
     paper: the shipped auto-encoder's codes are wider than that (docs/defaults.md)."""
     threads: int = 0
     """torch intra-op threads during the stage (0: leave torch's setting); restored afterwards."""
+    lr_final: float = 1.0
+    """Learning rate of the last iteration as a fraction of the first, reached by a cosine decay
+    over ``iterations`` (every parameter group alike). 1: constant, the paper's Adam."""
     patience: int = 0
     """Stop before ``iterations`` when the loss has stopped improving: when the mean loss of the
     last ``patience`` iterations improved by less than ``min_improvement`` (relative) over the
@@ -112,6 +115,7 @@ def _latent_stage(problem, model, maps_img, lights, cfg: LatentConfig, progress,
         groups.append({"params": [L], "lr": cfg.lr * cfg.light_lr_scale})
     if cfg.optimize_intensity:
         groups.append({"params": [I], "lr": cfg.lr})
+    base_lr = [g["lr"] for g in groups]           # (before a checkpoint's state replaces them)
     opt = torch.optim.Adam(groups, betas=(cfg.beta1, 0.999))
     rec = StageRecord("latent")
     start = 0
@@ -141,7 +145,15 @@ def _latent_stage(problem, model, maps_img, lights, cfg: LatentConfig, progress,
         # (not F.normalize: its reduction over dim 0 costs 6 ms here, this 0.2 ms)
         return m, nb * torch.rsqrt((nb * nb).sum(0, keepdim=True).clamp_min(1e-12))
 
+    import math
+    done = [start]
+
     def step():
+        if cfg.lr_final != 1.0:
+            f = cfg.lr_final + (1.0 - cfg.lr_final) * 0.5 * (1.0 + math.cos(math.pi * done[0] / max(cfg.iterations, 1)))
+            for g, lr in zip(opt.param_groups, base_lr):
+                g["lr"] = lr * f
+        done[0] += 1
         opt.zero_grad(set_to_none=True)
         m, n = decode()
         loss = render_loss(m, n, L, I)
