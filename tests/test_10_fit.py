@@ -1,6 +1,7 @@
 """The scan pipeline (issue 5): light search, stages, result folder, resume, bad input."""
 import json
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -346,3 +347,31 @@ def test15_latent_stage_stops_when_its_loss_stalls_and_is_unchanged_without_pati
     assert exact.records[0].iterations == rec.iterations
     for k in ("diffuse", "specular", "roughness", "base_normal"):
         np.testing.assert_array_equal(stopped.maps[k], exact.maps[k], err_msg=k)
+
+
+def test16_a_resumed_stage_goes_on_exactly_and_a_decayed_learning_rate_changes_the_fit(scan48, tmp_path):
+    """A latent stage (with ``LatentConfig.lr_final``'s cosine decay) and a refinement (with the
+    shared basis' gate), each resumed from its checkpoint at 40 of 50 iterations while the lights
+    move and their shadows are refreshed every 20, give the maps of an uninterrupted run byte for
+    byte: the checkpoint keeps the lights the shadows were computed for, and the refresh at the
+    resumed iteration happens as it would have. Before, a resumed latent stage differed by up to
+    0.003 in k_d. The decay changes the fit (a constant learning rate gives other maps)."""
+    scan = load_scan(scan48)
+    off = SpecularSearchConfig(iterations=0)
+    lat = LatentConfig(iterations=50, lr=3e-3, lr_final=0.05, checkpoint_every=20, shadow_every=20)
+    cases = {"latent": FitConfig(specular_search=off, latent=lat, refine=RefineConfig(iterations=0)),
+             "refine": FitConfig(specular_search=off, latent=LatentConfig(iterations=0),
+                                 refine=RefineConfig(iterations=50, checkpoint_every=20, shadow_every=20))}
+    for stage, cfg in cases.items():
+        whole = fit_scan(scan, cfg, progress=False)
+        state = tmp_path / stage
+        fit_scan(scan, cfg, progress=False, state_dir=state)
+        assert (state / f"ckpt_{stage}.npz").is_file()
+        (state / f"stage_{stage}.npz").unlink()            # as if stopped after the checkpoint at 40
+        resumed = fit_scan(scan, cfg, progress=False, state_dir=state)
+        assert resumed.records[-1].iterations == 50
+        for k in ("diffuse", "specular", "roughness", "base_normal"):
+            np.testing.assert_array_equal(resumed.maps[k], whole.maps[k], err_msg=f"{stage} {k}")
+        if stage == "latent":
+            constant = fit_scan(scan, replace(cfg, latent=replace(lat, lr_final=1.0)), progress=False)
+            assert np.abs(constant.maps["diffuse"] - whole.maps["diffuse"]).max() > 1e-4

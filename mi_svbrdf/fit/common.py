@@ -210,7 +210,8 @@ def run_loop(rec: StageRecord, cfg: StageConfig, start: int, step, lights, refre
     ``step()`` does one optimiser step and returns the loss (a float); ``lights()`` gives the
     current ``(N, 3)`` light positions (recorded :attr:`StageConfig.light_samples` times);
     ``refresh_shadows()`` recomputes the visibility every :attr:`StageConfig.shadow_every`
-    iterations after the first (pass it only while the lights move); ``state()`` gives the arrays
+    iterations after the first, counted from iteration 0 also when resumed (pass it only while
+    the lights move); ``state()`` gives the arrays
     a checkpoint saves every :attr:`StageConfig.checkpoint_every` iterations; ``stop(losses)``
     ends the loop early. Fills and returns ``rec`` (losses, sampled lights, seconds, iterations).
     """
@@ -220,7 +221,8 @@ def run_loop(rec: StageRecord, cfg: StageConfig, start: int, step, lights, refre
     bar = progress_bar(cfg.iterations, rec.name, progress, initial=start)
     try:
         for it in range(start, cfg.iterations):
-            if refresh_shadows is not None and it % cfg.shadow_every == 0 and it > start:
+            # (also at a resumed start on the schedule: the uninterrupted stage refreshed there)
+            if refresh_shadows is not None and it % cfg.shadow_every == 0 and it > 0:
                 refresh_shadows()
             lv = step()
             if not np.isfinite(lv):

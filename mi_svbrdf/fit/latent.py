@@ -118,9 +118,10 @@ def _latent_stage(problem, model, maps_img, lights, cfg: LatentConfig, progress,
     base_lr = [g["lr"] for g in groups]           # (before a checkpoint's state replaces them)
     opt = torch.optim.Adam(groups, betas=(cfg.beta1, 0.999))
     rec = StageRecord("latent")
-    start = 0
+    start, vis_lights = 0, None
     if checkpoint is not None and (ck := checkpoint.load()) is not None:
         start, arrays, rec.losses = ck
+        vis_lights = arrays.get("vis_lights")     # the lights of the visibility in use (older files: none)
         if tuple(arrays["z"].shape) != tuple(z.shape):
             raise ValueError(f"{checkpoint.path}: latent of shape {tuple(arrays['z'].shape)}, this fit "
                              f"needs {tuple(z.shape)} (written with another decode_crop or resolution?)")
@@ -136,7 +137,9 @@ def _latent_stage(problem, model, maps_img, lights, cfg: LatentConfig, progress,
             raise ValueError(f"{checkpoint.path}: not a mi_svbrdf checkpoint (its optimiser state: "
                              f"{type(e).__name__}); pass --restart to start over") from None
     fixed = None if problem.fixed_lights is None else torch.from_numpy(np.asarray(problem.fixed_lights, bool))
-    vis = VisibilityHolder(problem.visibility(L.detach().numpy()))
+    # shadows of the lights they were last computed for, so that a resumed stage goes on exactly
+    vis_at = [L.detach().numpy().copy() if vis_lights is None else np.array(vis_lights, np.float32)]
+    vis = VisibilityHolder(problem.visibility(vis_at[0]))
     render_loss = make_render_loss(problem.renderer, problem.target, vis)
 
     def decode():
@@ -164,14 +167,16 @@ def _latent_stage(problem, model, maps_img, lights, cfg: LatentConfig, progress,
         return float(loss.detach()[0])
 
     def refresh_shadows():
-        vis.vis = problem.visibility(L.detach().numpy())
+        vis_at[0] = L.detach().numpy().copy()
+        vis.vis = problem.visibility(vis_at[0])
 
     def state():
         import io
         buf = io.BytesIO()
         torch.save(opt.state_dict(), buf)
         return {"z": z.detach().numpy(), "nb": nb.detach().numpy(), "lights": L.detach().numpy(),
-                "intensity": I.detach().numpy(), "opt": np.frombuffer(buf.getvalue(), np.uint8)}
+                "intensity": I.detach().numpy(), "opt": np.frombuffer(buf.getvalue(), np.uint8),
+                "vis_lights": vis_at[0]}
 
     run_loop(rec, cfg, start, step, lambda: L.detach().numpy().copy(),
              refresh_shadows if cfg.optimize_lights else None, checkpoint, state, progress,

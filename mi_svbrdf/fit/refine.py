@@ -98,9 +98,10 @@ def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_
     r, target = problem.renderer, problem.target
     opt = Adam(params, lr=cfg.lr, beta1=cfg.beta1, lr_scale=lr_scale, project=project)
     rec = StageRecord(name)
-    start = 0
+    start, vis_lights = 0, None
     if checkpoint is not None and (ck := checkpoint.load()) is not None:
         start, arrays, rec.losses = ck
+        vis_lights = arrays.get("vis_lights")     # the lights of the visibility in use (older files: none)
         opt.load_state_dict({"t": int(arrays["t"]),
                              "params": {k[2:]: v for k, v in arrays.items() if k.startswith("p_")},
                              "m": {k[2:]: v for k, v in arrays.items() if k.startswith("m_")},
@@ -110,7 +111,11 @@ def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_
     lights_of = lambda: opt["lights"] if "lights" in opt.params else lights_key_known
     known_intensity = dr.opaque(mi.Float, problem.intensity if intensity is None else intensity)
     intensity_of = lambda: opt["intensity"] if "intensity" in opt.params else known_intensity
-    vis = problem.visibility(np.asarray(lights_of()).T)
+    # shadows of the lights they were last computed for, and the gate a checkpoint restored, so
+    # that a resumed stage goes on exactly as an uninterrupted one
+    vis_at = [np.asarray(lights_of()).T.copy() if vis_lights is None else np.array(vis_lights)]
+    vis = problem.visibility(vis_at[0])
+    gate_kept = shared is not None and vis_lights is not None
     renames = dict(renames or {})
     wrt = {renames.get(k, k): k for k in opt.params}
     if shared is not None:
@@ -121,7 +126,7 @@ def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_
     it = [start]                                  # the iteration the next step() runs
 
     def step():
-        if shared is not None and (it[0] - start) % cfg.shadow_every == 0:
+        if shared is not None and (it[0] % cfg.shadow_every == 0 or (it[0] == start and not gate_kept)):
             shared.set_gate(own_lobe_coverage(r, make_maps(opt), np.asarray(lights_of()).T, vis,
                                               level=shared.cfg.gate_level))
         maps_now = make_maps(opt)
@@ -142,11 +147,12 @@ def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_
 
     def refresh_shadows():
         nonlocal vis
-        vis = problem.visibility(np.asarray(opt["lights"]).T)
+        vis_at[0] = np.asarray(opt["lights"]).T.copy()
+        vis = problem.visibility(vis_at[0])
 
     def state():
         st = opt.state_dict()
-        arrays = {"t": np.int64(st["t"])}
+        arrays = {"t": np.int64(st["t"]), "vis_lights": vis_at[0]}
         for kind in ("params", "m", "v"):
             arrays.update({f"{kind[0]}_{k}": v for k, v in st[kind].items()})
         if shared is not None:
