@@ -7,6 +7,7 @@ loss. torch's Adam (lr 1e-3, β1 0.5, as in the paper) updates every parameter.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -148,8 +149,7 @@ def _latent_stage(problem, model, maps_img, lights, cfg: LatentConfig, progress,
         # (not F.normalize: its reduction over dim 0 costs 6 ms here, this 0.2 ms)
         return m, nb * torch.rsqrt((nb * nb).sum(0, keepdim=True).clamp_min(1e-12))
 
-    import math
-    done = [start]
+    done = [start]                          # the iteration the next step() runs
 
     def step():
         if cfg.lr_final != 1.0:
