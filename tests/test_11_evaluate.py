@@ -16,12 +16,13 @@ TINY_BOUNDS = {"diff": (0.0183, 0.111), "rou": (0.0244, 0.427), "spe": (0.0105, 
                "render": (0.0156, 0.110)}
 TINY_LIGHT_MAX = 0.233
 
-# one worker for the module under pytest-xdist, so that the tiny evaluation below (about 40 s) is
-# computed once, not once per worker
+# one worker for the module under pytest-xdist, and the tiny evaluation below (about 35 s) a
+# session fixture, so that it is computed once: not once per worker, nor again whenever that
+# worker returns to this module after tests of another (a module fixture is then set up anew)
 pytestmark = pytest.mark.xdist_group("evaluate")
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def tiny_eval(tmp_path_factory):
     root = tmp_path_factory.mktemp("eval")
     cfg = EvalConfig(objects=(15,), data=str(root / "data"), out=str(root / "out"), res=32,

@@ -65,7 +65,9 @@ def one_line(r):
     return lines[0]
 
 
-@pytest.fixture(scope="module")
+# session fixtures (read-only sources that the tests copy): under pytest-xdist a module fixture is
+# set up anew each time a worker comes back to this module after tests of another
+@pytest.fixture(scope="session")
 def scan_src(tmp_path_factory):
     from mi_svbrdf.synth.generate import generate_scan
     return generate_scan(0, tmp_path_factory.mktemp("src") / "scan", res=RES)
@@ -79,7 +81,7 @@ def scan(tmp_path, scan_src):
     return d
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def result_src(tmp_path_factory, scan_src):
     out = tmp_path_factory.mktemp("res") / "result"
     r = cli("fit", scan_src, "--out", out, "--iters", ITERS, "--quiet", "--threads", "1")
