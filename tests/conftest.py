@@ -129,6 +129,18 @@ def _finished(reports: list) -> bool:
     return any(r.get("when") == "teardown" for r in reports)
 
 
+def _plain_id(item) -> str:
+    """The node id a child pytest knows ``item`` by: pytest-xdist's ``--dist loadgroup`` appends
+    ``@<group>`` of an ``xdist_group`` mark to the id, which a fresh pytest cannot collect."""
+    nid = item.nodeid
+    mark = item.get_closest_marker("xdist_group")
+    if mark is not None:
+        group = mark.args[0] if mark.args else mark.kwargs.get("name", "")
+        if group and nid.endswith("@" + group):
+            return nid[:-len(group) - 1]
+    return nid
+
+
 @pytest.hookimpl(tryfirst=True)
 def pytest_runtest_protocol(item, nextitem):
     if os.environ.get(REPORT_LOG) or item.get_closest_marker("own_process") is None:
@@ -136,9 +148,12 @@ def pytest_runtest_protocol(item, nextitem):
     config = item.config
     results = config.stash[_RESULTS]
     if item.nodeid not in results:               # the first of its module: run them all at once
-        ids = [i.nodeid for i in item.session.items
-               if i.path == item.path and i.get_closest_marker("own_process") is not None]
-        got, proc = _run_child(config, ids)
+        mine = [i for i in item.session.items
+                if i.path == item.path and i.get_closest_marker("own_process") is not None]
+        ids = [i.nodeid for i in mine]
+        child = {_plain_id(i): i.nodeid for i in mine}
+        got, proc = _run_child(config, list(child))
+        got = {child.get(k, k): v for k, v in got.items()}
         left = [i for i in ids if not _finished(got.get(i, []))]
         if left and proc.returncode < 0:        # killed by a signal: once more for the rest
             import warnings
@@ -148,14 +163,16 @@ def pytest_runtest_protocol(item, nextitem):
                 f"{_crash_excerpt(proc.stdout + proc.stderr)}"), stacklevel=2)
             for i in left:
                 got.pop(i, None)
-            again, proc = _run_child(config, left)
-            got.update(again)
+            plain = {v: k for k, v in child.items()}
+            again, proc = _run_child(config, [plain[i] for i in left])
+            got.update({child.get(k, k): v for k, v in again.items()})
         for i in ids:
             results[i] = (got.get(i, []), proc)
     reports, proc = results[item.nodeid]
     item.ihook.pytest_runtest_logstart(nodeid=item.nodeid, location=item.location)
     for data in reports:
         rep = config.hook.pytest_report_from_serializable(config=config, data=data)
+        rep.nodeid = item.nodeid                 # (the child's id lacks xdist's @group)
         if isinstance(rep.longrepr, list):       # a skip's (path, line, reason), a list after JSON
             rep.longrepr = tuple(rep.longrepr)
         item.ihook.pytest_runtest_logreport(report=rep)

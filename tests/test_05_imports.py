@@ -30,7 +30,7 @@ NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 #: module ``name`` alone, not what lies below it: a package whose ``__init__`` imports nothing).
 #: A module may import its own layer and the layers below it, never one above.
 LAYERS = [
-    ("leaf utilities", ["version", "imaging", "interrupts", "threads", "training", "segment",
+    ("leaf utilities", ["version", "provenance", "imaging", "interrupts", "threads", "training", "segment",
                         "io", "io.atomic", "io.exr", "io.fingerprint", "io.guard", "io.tangents",
                         "io.video", "=evaluation", "evaluation.metrics", "cluster", "cluster.executor"]),
     ("model", ["model"]),

@@ -146,3 +146,40 @@ def test06_table_from_committed_cells(tiny_eval, tmp_path, capsys):
     f.write_text(json.dumps(cell))
     with pytest.raises(ValueError, match="other code"):
         table_from_runs(runs)
+
+
+@pytest.mark.slow
+def test07_classic_reuses_opt2s_specular_search_bit_for_bit(tiny_eval, tmp_path):
+    """Opt_2 and Classic search the same start (same frames, lights and settings): the Classic
+    cell takes Opt_2's stored search, and its row equals, to the last bit, the row of the same
+    cell computed without the store. The cells of other inputs do not reuse it, and a stored
+    file that cannot be read is computed again."""
+    from pathlib import Path
+    from mi_svbrdf.evaluation.table1 import cell_spec, compute_cell, starts_folder
+    from mi_svbrdf.fit.start_cache import StartCache
+    cfg, res = tiny_eval
+    runs = Path(cfg.out) / "runs" / "15_bunny"
+    cells = {p.name.split("_latent")[0].split("_classic")[0]: json.loads(p.read_text())
+             for p in runs.glob("*.json") if not p.name.startswith("Fig8")}
+    assert set(cells) == {"Opt_1", "Opt_2", "Opt_3", "Classic"}
+    assert cells["Classic"]["search_reused"] is True
+    assert not any(cells[m]["search_reused"] for m in ("Opt_1", "Opt_2", "Opt_3"))
+    # the Classic cell without the store: the same search, computed
+    scan_dir = Path(cfg.data) / "15_bunny" / "uniform25"
+    spec, fc, _ = cell_spec(scan_dir, cfg, "Classic", method="classic")
+    fresh = compute_cell(scan_dir, spec, fc, "Classic", method="classic")
+    assert fresh["search_reused"] is False
+    assert fresh["row"] == cells["Classic"]["row"]
+    # an unreadable stored search is absent (and rewritten by the next fit)
+    folder = Path(starts_folder(cfg))
+    stored = sorted(folder.glob("specular_search_*.npz"))
+    assert len(stored) >= 3                          # Opt_1, Opt_2 (= Classic), Opt_3 at least
+    key = stored[0].stem.split("_")[-1]
+    bad = StartCache(tmp_path)
+    bad.path(key).write_bytes(b"not an npz")
+    assert bad.load(key) is None
+    good = StartCache(folder).load(key)
+    assert good is not None and good.maps is not None
+    # a file under another key's name is refused
+    bad.path("0" * 32).write_bytes(stored[0].read_bytes())
+    assert bad.load("0" * 32) is None

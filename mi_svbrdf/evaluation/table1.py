@@ -192,8 +192,8 @@ def cell_spec(scan_dir, cfg: EvalConfig, mode: str, k: int | None = None, method
     """``(spec, FitConfig, cache file)`` of one cell: the cache is keyed by the spec's content,
     the scan named by its object and scan folder (not its absolute path: the same data elsewhere
     reuses the cell; :func:`run_cells` checks the scan's files), the settings and the digest of
-    the code that computes it (:func:`~mi_svbrdf.evaluation.provenance.code_digest`)."""
-    from .provenance import code_digest
+    the code that computes it (:func:`~mi_svbrdf.provenance.code_digest`)."""
+    from ..provenance import code_digest
     iters = tuple(iters or cfg.iters)
     known = mode == "Opt_1"
     fc = _fit_config(cfg, known, k, iters)
@@ -212,19 +212,26 @@ def run_one(scan_dir, cfg: EvalConfig, mode: str, k: int | None = None, method: 
     spec, fc, cache = cell_spec(scan_dir, cfg, mode, k, method, iters)
     if cache.is_file():
         return json.loads(cache.read_text())
-    out = compute_cell(scan_dir, spec, fc, mode, method, cfg.progress)
+    out = compute_cell(scan_dir, spec, fc, mode, method, cfg.progress, start_cache=starts_folder(cfg))
     _store_cell(cache, out)
     return out
 
 
+def starts_folder(cfg: EvalConfig) -> str:
+    """The evaluation's store of specular start searches (:mod:`mi_svbrdf.fit.start_cache`):
+    the Opt_2 and Classic cells of an object run the same search, and the second reuses it."""
+    return str((Path(cfg.out) / "starts").resolve())
+
+
 def compute_cell(scan, spec: dict, fc, mode: str, method: str = "latent", progress: bool = False,
-                 keep_maps: bool = False) -> dict:
+                 keep_maps: bool = False, start_cache=None) -> dict:
     """The unit of work of a benchmark cell: fit ``scan`` (a folder, or a packed scan from
     :func:`mi_svbrdf.cluster.folders.pack_scan`) with ``fc`` and return the cell's cache
-    content; with ``keep_maps`` also its fitted maps under ``"maps"`` (arrays)."""
+    content; with ``keep_maps`` also its fitted maps under ``"maps"`` (arrays). ``start_cache``:
+    the folder of shared specular start searches (:func:`starts_folder`; None: none)."""
     from ..cluster.folders import local_scan
     with local_scan(scan) as scan_dir:
-        return _compute_cell(scan_dir, spec, fc, mode, method, progress, keep_maps)
+        return _compute_cell(scan_dir, spec, fc, mode, method, progress, keep_maps, start_cache)
 
 
 def _store_cell(cache: Path, out: dict):
@@ -234,14 +241,14 @@ def _store_cell(cache: Path, out: dict):
     write_text(cache, json_text(out, indent=1, default=float))
 
 
-def _compute_cell(scan_dir, spec, fc, mode, method, progress, keep_maps) -> dict:
+def _compute_cell(scan_dir, spec, fc, mode, method, progress, keep_maps, start_cache) -> dict:
     from .errors import result_errors
     from ..fit.pipeline import fit_scan
     from ..io.scan import load_scan
     known = mode == "Opt_1"
     scan = load_scan(scan_dir)
     t = time.time()
-    res = fit_scan(scan, fc, progress=progress, method=method)
+    res = fit_scan(scan, fc, progress=progress, method=method, start_cache=start_cache)
     row = result_errors(res, scan)
     if known:
         row["light"] = None
@@ -251,7 +258,8 @@ def _compute_cell(scan_dir, spec, fc, mode, method, progress, keep_maps) -> dict
         init_row["light"] = None
     out = {"row": row, "init": init_row, "seconds": time.time() - t, "fit_seconds": res.seconds,
            "lights_curve": _light_curve(res, scan.lights()), "spec": spec,
-           "frame_indices": list(map(int, res.frame_indices))}
+           "frame_indices": list(map(int, res.frame_indices)),
+           "search_reused": bool((res.specular_search or {}).get("reused"))}
     if keep_maps:
         out["maps"] = {k: np.asarray(v) for k, v in res.maps.items()}
         out["maps"]["lights"] = np.asarray(res.lights)
@@ -374,7 +382,7 @@ def run_cells(cfg: EvalConfig, cells, executor=None, variant: str | None = None,
             arg = c.scan_dir
         caches[c.name] = (cache, files_of(c.scan_dir))
         tasks.append(Task(c.name, run_unit, (compute_cell, variant, threads, arg, spec, fc, c.mode,
-                                             c.method, False, cfg.keep_maps),
+                                             c.method, False, cfg.keep_maps, starts_folder(cfg)),
                           num_cpus=max(threads, 1), num_gpus=gpu))
 
     def store(task, outcome):

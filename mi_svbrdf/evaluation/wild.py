@@ -103,7 +103,7 @@ def run_wild(cfg: WildEvalConfig) -> dict:
     from ..synth.generate import UNIFORM
     out = Path(cfg.out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
-    from .provenance import code_digest
+    from ..provenance import code_digest
     digest = code_digest()
     rows = {c: {} for c in cfg.cells}
     extra = {c: {} for c in cfg.cells}

@@ -170,7 +170,8 @@ class FitResult:
     config: dict
     """The :class:`FitConfig` used."""
     specular_search: dict | None = None
-    """The starting-specular search: chosen k_s and α and every candidate's score (or None)."""
+    """The starting-specular search: chosen k_s and α, every candidate's score, and whether it was
+    ``reused`` from a stored search with the same inputs (or None without a search)."""
     confidence: np.ndarray | None = None
     """``(H, W, 3)`` how well k_s and α were observed (:func:`mi_svbrdf.fit.confidence.confidence_map`)."""
 
@@ -461,7 +462,7 @@ def initial_maps(gb, init) -> dict:
 def _save_stage(state_dir, name, gb, maps: SVBRDFMaps, lights, intensity, rec: StageRecord | None):
     if state_dir is None:
         return
-    arrays = {f"map_{k}": np.asarray(v) for k, v in maps.items()}
+    arrays = {f"map_{k}": v for k, v in maps.to_arrays().items()}
     arrays.update(lights=np.asarray(lights), intensity=np.float64(intensity))
     if rec is not None:
         arrays.update(losses=np.asarray(rec.losses), rec_lights=np.asarray(rec.lights),
@@ -478,12 +479,9 @@ def _load_stage(state_dir, name):
     ck = Checkpoint(Path(state_dir) / f"stage_{name}.npz").load()
     if ck is None:
         return None
-    import mitsuba as mi
     _, a, _ = ck
-    T = {"diffuse": mi.Color3f, "specular": mi.Color3f, "roughness": mi.Float,
-         "detail_normal": mi.Vector3f, "base_normal": mi.Vector3f}
     try:
-        maps = SVBRDFMaps(**{k: T[k](a[f"map_{k}"]) for k in T})
+        maps = SVBRDFMaps.from_arrays({k[4:]: v for k, v in a.items() if k.startswith("map_")})
         rec = None
         if "losses" in a:
             rec = StageRecord(name, list(a["losses"]), list(a["rec_lights"]), float(a["seconds"]),
@@ -498,18 +496,22 @@ def _load_stage(state_dir, name):
 
 
 def fit_scan(scan: Scan, config: FitConfig | None = None, progress: bool = True,
-             state_dir=None, method: str = "latent") -> FitResult:
+             state_dir=None, method: str = "latent", start_cache=None) -> FitResult:
     """Fit a scan. ``method`` is ``latent`` (the paper's pipeline) or ``classic`` (eq. 6).
 
-    With ``state_dir``, finished stages and checkpoints are kept there and reused on a rerun.
+    With ``state_dir``, finished stages and checkpoints are kept there and reused on a rerun
+    (the specular start search too). ``start_cache``: a folder of specular start searches shared
+    between fits (:mod:`mi_svbrdf.fit.start_cache`): a fit whose search has exactly the inputs of
+    one stored there reuses it, bit for bit, and stores its own otherwise (default: ``state_dir``).
     """
     from ..threads import torch_threads
     cfg = config or FitConfig()
     with torch_threads(cfg.torch_threads):
-        return _fit_scan(scan, cfg, progress, state_dir, method)
+        return _fit_scan(scan, cfg, progress, state_dir, method,
+                         start_cache if start_cache is not None else state_dir)
 
 
-def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str) -> FitResult:
+def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str, start_cache) -> FitResult:
     from .problem import build_problem
     from .lights import search_lights
     from .refine import classic, refine
@@ -563,15 +565,25 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
     # a probe never runs longer than the stages it prepares
     stages = (cfg.latent.iterations, cfg.refine.iterations) if method == "latent" else (cfg.classic.iterations,)
     probe = min(cfg.specular_search.iterations, max(stages))
+    reused = False
     if probe > 0:
         from .specular_search import search_specular
         t = time.time()
-        search = search_specular(problem, maps0, lights, init.intensity,
-                                 replace(cfg.specular_search, iterations=probe,
-                                         polish=min(cfg.specular_search.polish, max(stages)),
-                                         decision_polish=min(cfg.specular_search.decision_polish, max(stages)),
-                                         all_frames_polish=min(cfg.specular_search.all_frames_polish, max(stages))),
-                                 known_lights=cfg.known_lights)
+        sc = replace(cfg.specular_search, iterations=probe,
+                     polish=min(cfg.specular_search.polish, max(stages)),
+                     decision_polish=min(cfg.specular_search.decision_polish, max(stages)),
+                     all_frames_polish=min(cfg.specular_search.all_frames_polish, max(stages)))
+        cache = key = None
+        if start_cache is not None:
+            from .start_cache import StartCache, search_key
+            cache = StartCache(start_cache)
+            key = search_key(problem, maps0, lights, init.intensity, sc, cfg.known_lights, geometry)
+            search = cache.load(key)
+            reused = search is not None
+        if search is None:
+            search = search_specular(problem, maps0, lights, init.intensity, sc, known_lights=cfg.known_lights)
+            if cache is not None:
+                cache.store(key, search)
         maps = search.maps
         kept = ("diffuse", "specular", "roughness") + \
             (("base_normal", "detail_normal") if cfg.specular_search.keep_normals else ())
@@ -630,4 +642,5 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
                      records=records, seconds=seconds, geometry=geometry, frames=inputs.frames,
                      config=cfg.to_dict(), confidence=confidence,
                      specular_search=None if search is None else dict(
-                         search.summary(), **({} if after_latent is None else {"scale_after_latent": after_latent})))
+                         search.summary(), reused=reused,
+                         **({} if after_latent is None else {"scale_after_latent": after_latent})))

@@ -108,3 +108,16 @@ class SVBRDFMaps:
 
     def items(self):
         return [(f.name, getattr(self, f.name)) for f in fields(self)]
+
+    def to_arrays(self) -> dict:
+        """numpy copies of every field (``(3, P)`` or ``(P,)``), for saving; :meth:`from_arrays`
+        restores the same bits."""
+        return {name: np.asarray(v) for name, v in self.items()}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict) -> "SVBRDFMaps":
+        """The maps saved by :meth:`to_arrays` (a ``KeyError`` names a missing field)."""
+        import mitsuba as mi
+        T = {"diffuse": mi.Color3f, "specular": mi.Color3f, "roughness": mi.Float,
+             "detail_normal": mi.Vector3f, "base_normal": mi.Vector3f}
+        return cls(**{f.name: T[f.name](arrays[f.name]) for f in fields(cls)})

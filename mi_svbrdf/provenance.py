@@ -1,5 +1,6 @@
-"""What an evaluation cell's result depends on besides its settings: the package's code and
-weights, as one digest stored in (and checked against) every cached cell."""
+"""What a cached result (an evaluation cell, a shared specular start search) depends on besides
+its inputs and settings: the package's code and weights, as one digest stored in (and checked
+against) every cached result."""
 from __future__ import annotations
 
 import functools
@@ -12,7 +13,7 @@ def code_digest() -> str:
     """sha1 (16 hex digits) of the package's Python sources and shipped weights, by their paths
     inside the package (so the same code in another folder or on another machine has the same
     digest)."""
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parent
     h = hashlib.sha1()
     for f in sorted([*root.rglob("*.py"), *root.rglob("weights/*.pt")]):
         h.update(f.relative_to(root).as_posix().encode())
