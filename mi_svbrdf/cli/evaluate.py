@@ -33,6 +33,9 @@ def cmd_evaluate(sub):
     p.add_argument("--json", action="store_true", help="print the table as JSON on the last line")
     p.add_argument("--keep-maps", action="store_true",
                    help="also keep each cell's fitted maps as runs/<object>/<cell>.npz")
+    p.add_argument("--no-share-starts", action="store_true",
+                   help="run every cell's specular start search anew instead of reusing a stored one "
+                        "with the same inputs from <out>/starts (the same results; for timing)")
     p.add_argument("--variant", default="llvm_ad_rgb")
     p.add_argument("--prior", default=None, metavar="FILE",
                    help="auto-encoder weights of the latent stage (default: the shipped prior; e.g. "
@@ -62,7 +65,7 @@ def cmd_evaluate(sub):
         from ..synth.generate import is_set_folder, set_objects
         kw = dict(set=a.set, data=a.data, out=a.out, init=a.init, fig8=not a.no_fig8,
                   progress=not a.json, keep_maps=a.keep_maps, share=a.share, saturated=a.saturated,
-                  prior=a.prior)
+                  prior=a.prior, share_starts=not a.no_share_starts)
         if a.prior is not None:
             from ..prior.autoencoder import load_checkpoint
             load_checkpoint(a.prior)      # missing or unreadable: an error naming it, before any work

@@ -95,6 +95,10 @@ class EvalConfig:
     """Show progress bars."""
     keep_maps: bool = False
     """Also keep every cell's fitted maps (and lights) as ``runs/<object>/<cell>.npz``."""
+    share_starts: bool = True
+    """Store every cell's specular start search in ``<out>/starts`` and reuse it in the cells
+    whose search has the same inputs (:mod:`mi_svbrdf.fit.start_cache`: an object's Classic
+    cell reuses its Opt_2 search); the results are the same bits either way."""
 
     @classmethod
     def quick(cls, **kw) -> "EvalConfig":
@@ -217,10 +221,11 @@ def run_one(scan_dir, cfg: EvalConfig, mode: str, k: int | None = None, method: 
     return out
 
 
-def starts_folder(cfg: EvalConfig) -> str:
+def starts_folder(cfg: EvalConfig) -> str | None:
     """The evaluation's store of specular start searches (:mod:`mi_svbrdf.fit.start_cache`):
-    the Opt_2 and Classic cells of an object run the same search, and the second reuses it."""
-    return str((Path(cfg.out) / "starts").resolve())
+    the Opt_2 and Classic cells of an object run the same search, and the second reuses it
+    (None with :attr:`EvalConfig.share_starts` off)."""
+    return str((Path(cfg.out) / "starts").resolve()) if cfg.share_starts else None
 
 
 def compute_cell(scan, spec: dict, fc, mode: str, method: str = "latent", progress: bool = False,
