@@ -20,25 +20,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from mi_svbrdf.evaluation.table1 import (COLUMNS, PAPER_TABLE1, ROWS, TITLES,  # noqa: E402
-                                         table_from_runs)
-
-
-def _fmt(v, col):
-    return "-" if v is None else (f"{v:.2f}" if col == "nrm" else f"{v:.4f}")
+from mi_svbrdf.evaluation.table1 import (COLUMNS, ROWS, TITLES, format_value,  # noqa: E402
+                                         table_from_runs, table_markdown)
 
 
 def markdown(t: dict) -> str:
-    head = "| Error | objects | " + " | ".join(TITLES[c] for c in COLUMNS) + " |"
-    lines = [head, "|---" * (len(COLUMNS) + 2) + "|"]
-    for r in ROWS:
-        if t["counts"].get(r):
-            lines.append(f"| {r} (ours) | {t['counts'][r]} | " +
-                         " | ".join(_fmt(t["rows"][r][c], c) for c in COLUMNS) + " |")
-        if r in PAPER_TABLE1:
-            lines.append(f"| {r} (paper) | 21 | " +
-                         " | ".join(_fmt(PAPER_TABLE1[r].get(c), c) for c in COLUMNS) + " |")
-    return "\n".join(lines) + "\n"
+    """The table, with how many objects each row averages."""
+    return table_markdown(t["rows"], t["counts"])
 
 
 def per_object_markdown(t: dict) -> str:
@@ -47,7 +35,7 @@ def per_object_markdown(t: dict) -> str:
     for obj, rows in t["per_object"].items():
         for r in ROWS:
             if r in rows:
-                lines.append(f"| {obj} | {r} | " + " | ".join(_fmt(rows[r].get(c), c) for c in COLUMNS) + " |")
+                lines.append(f"| {obj} | {r} | " + " | ".join(format_value(rows[r].get(c), c) for c in COLUMNS) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -139,6 +139,10 @@ def test06_table_from_committed_cells(tiny_eval, tmp_path, capsys):
     spec.loader.exec_module(mod)
     mod.main(["--runs", str(runs), "--json"])
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["rows"] == json.loads(json.dumps(t["rows"]))
+    md = mod.markdown(t)           # the rows with their object counts, the paper's over 21
+    assert "| Error | objects | diff |" in md and "| Opt_3 (ours) | 1 | " in md and "| Opt_3 (paper) | 21 | " in md
+    assert md.replace("| 1 | ", "| ").replace("| 21 | ", "| ").replace("| objects ", "").replace(
+        "|---|---", "|---", 1) == table_markdown(t["rows"])
     # a cell of other code is refused, naming both files
     f = next(p for p in runs.rglob("Opt_1*.json"))
     cell = json.loads(f.read_text())

@@ -531,6 +531,12 @@ def _fmt(v, nd=4):
     return "-" if v is None else (f"{v:.2f}" if nd == 2 else f"{v:.4f}")
 
 
+def format_value(v, column: str) -> str:
+    """A Table 1 entry as the tables print it: degrees with 2 decimals, the rest with 4, "-" for
+    None."""
+    return _fmt(v, 2 if column == "nrm" else 4)
+
+
 def failed_markdown(failed: dict) -> str:
     """The failed cells under the table (empty when none failed)."""
     if not failed:
@@ -549,18 +555,22 @@ def failed_advice(failed: dict) -> str:
             "rerun: the other cells are kept")
 
 
-def table_markdown(rows: dict) -> str:
-    """Table 1 as markdown, ours beside the paper's."""
-    lines = ["| Error | " + " | ".join(TITLES[c] for c in COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]
+def table_markdown(rows: dict, counts: dict | None = None) -> str:
+    """Table 1 as markdown, ours beside the paper's. With ``counts`` (``{row: objects}``, as
+    :func:`table_from_runs` gives), an "objects" column says how many objects each row averages,
+    and rows of no object are left out."""
+    n = "" if counts is None else "objects | "
+    lines = [f"| Error | {n}" + " | ".join(TITLES[c] for c in COLUMNS) + " |",
+             "|---" * (len(COLUMNS) + 1 + (counts is not None)) + "|"]
     for r in ROWS:
-        if r not in rows:
+        if r not in rows or (counts is not None and not counts.get(r)):
             continue
-        v = rows[r]
-        lines.append(f"| {r} (ours) | " + " | ".join(_fmt(v[c], 2 if c == "nrm" else 4) for c in COLUMNS) + " |")
+        ours = "" if counts is None else f"{counts[r]} | "
+        lines.append(f"| {r} (ours) | {ours}" + " | ".join(format_value(rows[r][c], c) for c in COLUMNS) + " |")
         if r in PAPER_TABLE1:
-            p = PAPER_TABLE1[r]
-            lines.append(f"| {r} (paper) | " + " | ".join(_fmt(p.get(c), 2 if c == "nrm" else 4)
-                                                          for c in COLUMNS) + " |")
+            paper = "" if counts is None else "21 | "
+            lines.append(f"| {r} (paper) | {paper}" + " | ".join(format_value(PAPER_TABLE1[r].get(c), c)
+                                                                 for c in COLUMNS) + " |")
     return "\n".join(lines) + "\n"
 
 
