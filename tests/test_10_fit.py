@@ -355,23 +355,32 @@ def test16_a_resumed_stage_goes_on_exactly_and_a_decayed_learning_rate_changes_t
     move and their shadows are refreshed every 20, give the maps of an uninterrupted run byte for
     byte: the checkpoint keeps the lights the shadows were computed for, and the refresh at the
     resumed iteration happens as it would have. Before, a resumed latent stage differed by up to
-    0.003 in k_d. The decay changes the fit (a constant learning rate gives other maps)."""
+    0.003 in k_d. The decay changes the fit (a constant learning rate gives other maps). A fit
+    with a specular start search resumes with the search it stored in its state folder."""
     scan = load_scan(scan48)
     off = SpecularSearchConfig(iterations=0)
     lat = LatentConfig(iterations=50, lr=3e-3, lr_final=0.05, checkpoint_every=20, shadow_every=20)
     cases = {"latent": FitConfig(specular_search=off, latent=lat, refine=RefineConfig(iterations=0)),
              "refine": FitConfig(specular_search=off, latent=LatentConfig(iterations=0),
+                                 refine=RefineConfig(iterations=50, checkpoint_every=20, shadow_every=20)),
+             # the same with a (short) specular start search: the resumed fit reads it from the state
+             "search": FitConfig(specular_search=SpecularSearchConfig(iterations=5, polish=5, decision_polish=5),
+                                 latent=LatentConfig(iterations=0),
                                  refine=RefineConfig(iterations=50, checkpoint_every=20, shadow_every=20))}
-    for stage, cfg in cases.items():
+    for case, cfg in cases.items():
+        stage = "refine" if case == "search" else case
         whole = fit_scan(scan, cfg, progress=False)
-        state = tmp_path / stage
-        fit_scan(scan, cfg, progress=False, state_dir=state)
+        state = tmp_path / case
+        first = fit_scan(scan, cfg, progress=False, state_dir=state)
         assert (state / f"ckpt_{stage}.npz").is_file()
         (state / f"stage_{stage}.npz").unlink()            # as if stopped after the checkpoint at 40
         resumed = fit_scan(scan, cfg, progress=False, state_dir=state)
         assert resumed.records[-1].iterations == 50
+        if case == "search":
+            assert first.specular_search["reused"] is False and resumed.specular_search["reused"] is True
+            assert len(list(state.glob("specular_search_*.npz"))) == 1
         for k in ("diffuse", "specular", "roughness", "base_normal"):
-            np.testing.assert_array_equal(resumed.maps[k], whole.maps[k], err_msg=f"{stage} {k}")
+            np.testing.assert_array_equal(resumed.maps[k], whole.maps[k], err_msg=f"{case} {k}")
         if stage == "latent":
             constant = fit_scan(scan, replace(cfg, latent=replace(lat, lr_final=1.0)), progress=False)
             assert np.abs(constant.maps["diffuse"] - whole.maps["diffuse"]).max() > 1e-4

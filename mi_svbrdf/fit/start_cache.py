@@ -64,8 +64,10 @@ def search_key(problem, maps: SVBRDFMaps, lights, intensity: float, config: Spec
 
 
 class StartCache:
-    """A folder of stored searches, one ``specular_search_<key>.npz`` each (written atomically;
-    a file that cannot be read is treated as absent and rewritten)."""
+    """A folder of stored searches, one ``specular_search_<key>.npz`` each, written atomically as a
+    :class:`~mi_svbrdf.fit.common.Checkpoint` (so that ``fit --resume``, which checks every
+    checkpoint of its folder, accepts it; in a folder with a fit's fingerprint it also records
+    that fit as its owner). A file that cannot be read is treated as absent and rewritten."""
 
     def __init__(self, folder):
         self.folder = Path(folder)
@@ -75,32 +77,31 @@ class StartCache:
 
     def load(self, key: str) -> SpecularSearchResult | None:
         """The search stored under ``key``, or None."""
-        p = self.path(key)
-        if not p.is_file():
-            return None
+        from .common import Checkpoint, CheckpointError
         try:
-            with np.load(p, allow_pickle=False) as f:
-                arrays = {k: f[k] for k in f.files}
+            got = Checkpoint(self.path(key)).load()
+            if got is None:
+                return None
+            arrays = dict(got[1])
             meta = json.loads(arrays.pop("meta").tobytes().decode())
             if meta.pop("key") != key:
                 return None
             maps = SVBRDFMaps.from_arrays({k[4:]: v for k, v in arrays.items() if k.startswith("map_")})
-        except (OSError, ValueError, KeyError, EOFError, TypeError):
-            return None
-        except Exception:  # noqa: BLE001 - zipfile.BadZipFile and the like: recompute
+        except (CheckpointError, ValueError, KeyError, TypeError, AttributeError):
             return None
         meta["scores"] = [tuple(s) for s in meta["scores"]]
         return SpecularSearchResult(maps=maps, **meta)
 
     def store(self, key: str, result: SpecularSearchResult) -> Path:
         """Write ``result`` under ``key``."""
-        from ..io.atomic import atomic_write
+        from .common import Checkpoint
         meta = {"key": key, "specular": result.specular, "roughness": result.roughness,
                 "scores": [list(s) for s in result.scores], "mean_specular": result.mean_specular,
                 "mean_roughness": result.mean_roughness, "metal": result.metal, "held_back": result.held_back}
         blob = np.frombuffer(json.dumps(meta, default=_plain).encode(), np.uint8)
         arrays = {f"map_{k}": v for k, v in result.maps.to_arrays().items()}
-        return atomic_write(self.path(key), lambda tmp: np.savez(tmp, meta=blob, **arrays))
+        Checkpoint(self.path(key)).save(0, dict(meta=blob, **arrays), [])
+        return self.path(key)
 
 
 def _plain(x):
