@@ -558,15 +558,16 @@ def failed_advice(failed: dict) -> str:
 def table_markdown(rows: dict, counts: dict | None = None) -> str:
     """Table 1 as markdown, ours beside the paper's. With ``counts`` (``{row: objects}``, as
     :func:`table_from_runs` gives), an "objects" column says how many objects each row averages,
-    and rows of no object are left out."""
+    and our rows of no object are left out (the paper's stay)."""
     n = "" if counts is None else "objects | "
     lines = [f"| Error | {n}" + " | ".join(TITLES[c] for c in COLUMNS) + " |",
              "|---" * (len(COLUMNS) + 1 + (counts is not None)) + "|"]
     for r in ROWS:
-        if r not in rows or (counts is not None and not counts.get(r)):
+        if counts is None and r not in rows:
             continue
-        ours = "" if counts is None else f"{counts[r]} | "
-        lines.append(f"| {r} (ours) | {ours}" + " | ".join(format_value(rows[r][c], c) for c in COLUMNS) + " |")
+        if r in rows and (counts is None or counts.get(r)):
+            ours = "" if counts is None else f"{counts[r]} | "
+            lines.append(f"| {r} (ours) | {ours}" + " | ".join(format_value(rows[r][c], c) for c in COLUMNS) + " |")
         if r in PAPER_TABLE1:
             paper = "" if counts is None else "21 | "
             lines.append(f"| {r} (paper) | {paper}" + " | ".join(format_value(PAPER_TABLE1[r].get(c), c)

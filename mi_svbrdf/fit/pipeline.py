@@ -583,7 +583,11 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
         if search is None:
             search = search_specular(problem, maps0, lights, init.intensity, sc, known_lights=cfg.known_lights)
             if cache is not None:
-                cache.store(key, search)
+                try:                    # a store that cannot be written (a Ray node without the
+                    cache.store(key, search)        # driver's folder) costs only the reuse
+                except OSError as e:
+                    print(f"warning: the specular start search was not stored in {start_cache} "
+                          f"({type(e).__name__}: {e}); later fits compute it again", file=sys.stderr)
         maps = search.maps
         kept = ("diffuse", "specular", "roughness") + \
             (("base_normal", "detail_normal") if cfg.specular_search.keep_normals else ())
