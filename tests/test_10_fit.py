@@ -349,7 +349,7 @@ def test15_latent_stage_stops_when_its_loss_stalls_and_is_unchanged_without_pati
         np.testing.assert_array_equal(stopped.maps[k], exact.maps[k], err_msg=k)
 
 
-def test16_a_resumed_stage_goes_on_exactly_and_a_decayed_learning_rate_changes_the_fit(scan48, tmp_path):
+def test16_a_resumed_stage_goes_on_exactly_and_a_decayed_learning_rate_changes_the_fit(scan48, tmp_path, capsys):
     """A latent stage (with ``LatentConfig.lr_final``'s cosine decay) and a refinement (with the
     shared basis' gate), each resumed from its checkpoint at 40 of 50 iterations while the lights
     move and their shadows are refreshed every 20, give the maps of an uninterrupted run byte for
@@ -379,6 +379,12 @@ def test16_a_resumed_stage_goes_on_exactly_and_a_decayed_learning_rate_changes_t
         if case == "search":
             assert first.specular_search["reused"] is False and resumed.specular_search["reused"] is True
             assert len(list(state.glob("specular_search_*.npz"))) == 1
+            # a store that cannot be written (here a file, not a folder) warns; the fit goes on
+            blocked = tmp_path / "not_a_folder"
+            blocked.write_text("")
+            unstored = fit_scan(scan, cfg, progress=False, start_cache=blocked)
+            assert "was not stored" in capsys.readouterr().err
+            np.testing.assert_array_equal(unstored.maps["specular"], whole.maps["specular"])
         for k in ("diffuse", "specular", "roughness", "base_normal"):
             np.testing.assert_array_equal(resumed.maps[k], whole.maps[k], err_msg=f"{case} {k}")
         if stage == "latent":
