@@ -28,7 +28,7 @@ def search_key(problem, maps: SVBRDFMaps, lights, intensity: float, config: Spec
                known_lights: bool, geometry) -> str:
     """sha256 (32 hex digits) of the inputs of ``search_specular(problem, maps, lights, intensity,
     config, known_lights)``; ``geometry`` is the ``(vertices, faces)`` the problem's scene was
-    built from (its shadow casters)."""
+    built from (its shadow casters, and what the held-back frames' light search traces)."""
     from ..provenance import code_digest
     h = hashlib.sha256()
 
@@ -49,9 +49,9 @@ def search_key(problem, maps: SVBRDFMaps, lights, intensity: float, config: Spec
     add("positions", np.asarray(gb.positions_np(), np.float32))
     add("normals", np.asarray(gb.normals_np(), np.float32))
     add("shadows", bool(problem.cast_shadows))
-    if problem.cast_shadows:
-        add("vertices", np.asarray(geometry[0], np.float32))
-        add("faces", np.asarray(geometry[1], np.int64))
+    # the geometry always counts: the held-back decision's light search traces it anew
+    add("vertices", np.asarray(geometry[0], np.float32))
+    add("faces", np.asarray(geometry[1], np.int64))
     add("saturation", asdict(problem.saturation))
     add("fixed", None if problem.fixed_lights is None else np.asarray(problem.fixed_lights, bool))
     add("intensity", [float(intensity), float(problem.intensity), bool(problem.intensity_known)])
