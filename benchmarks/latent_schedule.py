@@ -59,18 +59,17 @@ def main(argv=None):
     _, fc, _ = cell_spec(str(scan_dir), ec, a.mode, 25 if a.mode == "Opt_3" else None)
     scan = load_scan(scan_dir)
     out = {}
-    starts = tempfile.TemporaryDirectory(prefix="latent_schedule_")
-    for n in ns:
-        c = replace(fc, latent=replace(fc.latent, iterations=n, lr=a.lr, lr_final=a.lr_final, beta1=a.beta1))
-        t = time.time()
-        res = fit_scan(scan, c, progress=not a.json, start_cache=starts.name)
-        row = result_errors(res, scan)
-        if a.mode == "Opt_1":
-            row["light"] = None
-        out[n] = {"row": row, "latent_seconds": res.seconds.get("latent"), "seconds": time.time() - t}
-        print(f"{a.object} {a.mode} N={n} lr={a.lr:g} lr_final={a.lr_final:g} beta1={a.beta1:g}: " +
-              " ".join(f"{k} {v:.4f}" for k, v in row.items() if v is not None), flush=True)
-    starts.cleanup()
+    with tempfile.TemporaryDirectory(prefix="latent_schedule_") as starts:
+        for n in ns:
+            c = replace(fc, latent=replace(fc.latent, iterations=n, lr=a.lr, lr_final=a.lr_final, beta1=a.beta1))
+            t = time.time()
+            res = fit_scan(scan, c, progress=not a.json, start_cache=starts)
+            row = result_errors(res, scan)
+            if a.mode == "Opt_1":
+                row["light"] = None
+            out[n] = {"row": row, "latent_seconds": res.seconds.get("latent"), "seconds": time.time() - t}
+            print(f"{a.object} {a.mode} N={n} lr={a.lr:g} lr_final={a.lr_final:g} beta1={a.beta1:g}: " +
+                  " ".join(f"{k} {v:.4f}" for k, v in row.items() if v is not None), flush=True)
     if a.json:
         print(json.dumps(out, default=float))
 

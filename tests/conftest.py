@@ -150,8 +150,8 @@ def pytest_runtest_protocol(item, nextitem):
     if item.nodeid not in results:               # the first of its module: run them all at once
         mine = [i for i in item.session.items
                 if i.path == item.path and i.get_closest_marker("own_process") is not None]
-        ids = [i.nodeid for i in mine]
-        child = {_plain_id(i): i.nodeid for i in mine}
+        child = {_plain_id(i): i.nodeid for i in mine}      # child's id -> ours
+        ids = list(child.values())
         got, proc = _run_child(config, list(child))
         got = {child.get(k, k): v for k, v in got.items()}
         left = [i for i in ids if not _finished(got.get(i, []))]

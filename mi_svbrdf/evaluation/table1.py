@@ -398,7 +398,7 @@ def run_cells(cfg: EvalConfig, cells, executor=None, variant: str | None = None,
         _store_cell(cache, outcome.value)
         if cfg.progress:
             r = outcome.value["row"]
-            tqdm.write(f"{task.key:28s} " + " ".join(f"{c} {_fmt(r.get(c), 2 if c == 'nrm' else 4)}"
+            tqdm.write(f"{task.key:28s} " + " ".join(f"{c} {format_value(r.get(c), c)}"
                                                    for c in COLUMNS) + f"  ({outcome.seconds:.0f} s)")
     outs = executor.run(tasks, on_done=store, progress=cfg.progress, desc="evaluate", keep_values=False)
     return {o.key: o.error for o in outs if not o.ok}
@@ -503,10 +503,10 @@ def init_rows(cfg: EvalConfig, folders=None, names=None) -> dict:
 def init_rows_markdown(rows: dict) -> str:
     lines = ["| Init | diff | rou | spe | nrm [deg] | Render |", "|---|---|---|---|---|---|"]
     for name, v in rows.items():
-        lines.append(f"| {name} | " + " | ".join(_fmt(v[c], 2 if c == "nrm" else 4)
+        lines.append(f"| {name} | " + " | ".join(format_value(v[c], c)
                                                  for c in ("diff", "rou", "spe", "nrm", "render")) + " |")
     p = PAPER_TABLE1["Init"]
-    lines.append("| paper (Li et al.) | " + " | ".join(_fmt(p[c], 2 if c == "nrm" else 4)
+    lines.append("| paper (Li et al.) | " + " | ".join(format_value(p[c], c)
                                                     for c in ("diff", "rou", "spe", "nrm", "render")) + " |")
     return "\n".join(lines) + "\n"
 
@@ -527,14 +527,10 @@ def run_fig8(cfg: EvalConfig, folders, cell=None) -> dict:
     return out
 
 
-def _fmt(v, nd=4):
-    return "-" if v is None else (f"{v:.2f}" if nd == 2 else f"{v:.4f}")
-
-
 def format_value(v, column: str) -> str:
     """A Table 1 entry as the tables print it: degrees with 2 decimals, the rest with 4, "-" for
     None."""
-    return _fmt(v, 2 if column == "nrm" else 4)
+    return "-" if v is None else (f"{v:.2f}" if column == "nrm" else f"{v:.4f}")
 
 
 def failed_markdown(failed: dict) -> str:
