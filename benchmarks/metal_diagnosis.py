@@ -8,7 +8,8 @@ pixel from the initializer's normals and the true lights, per candidate α, agai
 
 ``fit``: the quick protocol's fit (lights unknown, 1000 + 1000 iterations, ``image`` initializer)
 with ``--search`` overriding :class:`~mi_svbrdf.fit.specular_search.SpecularSearchConfig` fields
-(JSON), its errors and the mean fitted and true maps, and the search's record.
+and ``--refine`` :class:`~mi_svbrdf.fit.refine.RefineConfig` fields (JSON), its errors, the light
+error after each stage and the mean fitted and true maps, and the search's record.
 
     .venv/bin/python benchmarks/metal_diagnosis.py level data/wild/03_composed_metal_phone/uniform25
     .venv/bin/python benchmarks/metal_diagnosis.py linear SCAN [--ridge 1e-4]
@@ -126,7 +127,7 @@ def fit(a) -> dict:
     from mi_svbrdf.io.scan import load_scan
     scan = load_scan(a.scan)
     cfg = FitConfig(init="image", resolution=a.res, latent=LatentConfig(iterations=a.fit_iters[0]),
-                    refine=RefineConfig(iterations=a.fit_iters[1]),
+                    refine=RefineConfig(iterations=a.fit_iters[1], **json.loads(a.refine)),
                     specular_search=SpecularSearchConfig(**json.loads(a.search)))
     t = time.time()
     res = fit_scan(scan, cfg, progress=False)
@@ -134,8 +135,14 @@ def fit(a) -> dict:
     mk = np.asarray(res.mask).astype(bool)
     means = {k: {"fit": _mean(res.maps[k], mk), "true": _mean(g[k], mk)}
              for k in ("diffuse", "specular", "roughness") if k in g}
+    curve = None
+    if scan.lights() is not None:  # mean light error after the search and after each stage (Fig. 6)
+        gl = scan.lights()[res.frame_indices]
+        curve = [("search", round(float(np.linalg.norm(res.lights_init - gl, axis=1).mean()), 5))]
+        curve += [(r.name, round(float(np.linalg.norm(np.asarray(r.lights[-1]) - gl, axis=1).mean()), 5))
+                  for r in res.records if r.lights]
     return {"errors": result_errors(res, scan), "means": means, "search": res.specular_search,
-            "seconds": round(time.time() - t, 1)}
+            "lights_curve": curve, "seconds": round(time.time() - t, 1)}
 
 
 def main(argv=None):
@@ -147,6 +154,7 @@ def main(argv=None):
     ap.add_argument("--alphas", type=float, nargs="+", default=[0.03, 0.1, 0.25, 0.5], help="linear: α candidates")
     ap.add_argument("--ridge", type=float, default=0.05, help="linear: linear_albedo's ridge")
     ap.add_argument("--search", default="{}", help="fit: SpecularSearchConfig fields as JSON")
+    ap.add_argument("--refine", default="{}", help="fit: RefineConfig fields as JSON (e.g. optimize_lights)")
     ap.add_argument("--fit-iters", type=int, nargs=2, default=[1000, 1000], help="fit: latent and refine")
     ap.add_argument("--res", type=int, default=None, help="fit: resolution (the quick Table 1 fits at 128)")
     ap.add_argument("--threads", type=int, default=2)

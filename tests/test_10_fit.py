@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from mi_svbrdf.fit.run import run_fit
+from mi_svbrdf.fit.common import cosine_factor
 from mi_svbrdf.fit.latent import LatentConfig
 from mi_svbrdf.fit.lights import LightSearchConfig, search_lights
 from mi_svbrdf.fit.pipeline import FitConfig, fit_scan
@@ -351,18 +352,20 @@ def test15_latent_stage_stops_when_its_loss_stalls_and_is_unchanged_without_pati
 
 def test16_a_resumed_stage_goes_on_exactly_and_a_decayed_learning_rate_changes_the_fit(scan48, tmp_path, capsys):
     """A latent stage (with ``LatentConfig.lr_final``'s cosine decay) and a refinement (with the
-    shared basis' gate), each resumed from its checkpoint at 40 of 50 iterations while the lights
-    move and their shadows are refreshed every 20, give the maps of an uninterrupted run byte for
-    byte: the checkpoint keeps the lights the shadows were computed for, and the refresh at the
-    resumed iteration happens as it would have. Before, a resumed latent stage differed by up to
-    0.003 in k_d. The decay changes the fit (a constant learning rate gives other maps). A fit
-    with a specular start search resumes with the search it stored in its state folder."""
+    shared basis' gate and ``RefineConfig.lr_final``), each resumed from its checkpoint at 40 of 50
+    iterations while the lights move and their shadows are refreshed every 20, give the maps of an
+    uninterrupted run byte for byte: the checkpoint keeps the lights the shadows were computed
+    for, and the refresh at the resumed iteration happens as it would have. Before, a resumed
+    latent stage differed by up to 0.003 in k_d. The decays change the fit (a constant learning
+    rate gives other maps). A fit with a specular start search resumes with
+    the search it stored in its state folder."""
     scan = load_scan(scan48)
     off = SpecularSearchConfig(iterations=0)
     lat = LatentConfig(iterations=50, lr=3e-3, lr_final=0.05, checkpoint_every=20, shadow_every=20)
     cases = {"latent": FitConfig(specular_search=off, latent=lat, refine=RefineConfig(iterations=0)),
              "refine": FitConfig(specular_search=off, latent=LatentConfig(iterations=0),
-                                 refine=RefineConfig(iterations=50, checkpoint_every=20, shadow_every=20)),
+                                 refine=RefineConfig(iterations=50, lr_final=0.05, checkpoint_every=20,
+                                                     shadow_every=20)),
              # the same with a (short) specular start search: the resumed fit reads it from the state
              "search": FitConfig(specular_search=SpecularSearchConfig(iterations=5, polish=5, decision_polish=5),
                                  latent=LatentConfig(iterations=0),
@@ -390,3 +393,8 @@ def test16_a_resumed_stage_goes_on_exactly_and_a_decayed_learning_rate_changes_t
         if stage == "latent":
             constant = fit_scan(scan, replace(cfg, latent=replace(lat, lr_final=1.0)), progress=False)
             assert np.abs(constant.maps["diffuse"] - whole.maps["diffuse"]).max() > 1e-4
+        if case == "refine":                  # the refinement's decay changes its fit too
+            constant = fit_scan(scan, replace(cfg, refine=replace(cfg.refine, lr_final=1.0)), progress=False)
+            assert np.abs(constant.maps["diffuse"] - whole.maps["diffuse"]).max() > 1e-4
+            assert np.abs(constant.maps["specular"] - whole.maps["specular"]).max() > 1e-4
+    assert cosine_factor(0, 50, 0.05) == 1.0 and abs(cosine_factor(50, 50, 0.05) - 0.05) < 1e-12

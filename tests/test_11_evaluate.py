@@ -187,3 +187,47 @@ def test07_classic_reuses_opt2s_specular_search_bit_for_bit(tiny_eval, tmp_path)
     # a file under another key's name is refused
     bad.path("0" * 32).write_bytes(stored[0].read_bytes())
     assert bad.load("0" * 32) is None
+
+
+@pytest.mark.slow
+def test08_cells_are_keyed_by_the_scans_content_not_its_folder_or_times(tiny_eval, tmp_path):
+    """The same data in another folder, copied without its modification times (as on another
+    machine), reuses every cell; a cell recorded with modification times (older caches) is
+    reused while they match; one changed byte in a frame changes that file's digest (and so
+    makes the cells of that scan stale)."""
+    import shutil
+    from dataclasses import replace
+    from pathlib import Path
+    from mi_svbrdf.io import fingerprint
+    from mi_svbrdf.io.scan import load_scan
+    cfg, _ = tiny_eval
+    data, out = tmp_path / "data", tmp_path / "out"
+    shutil.copytree(cfg.data, data, copy_function=shutil.copyfile)     # new times, same bytes
+    shutil.copytree(Path(cfg.out) / "runs", out / "runs")
+    runs = sorted((out / "runs").rglob("*.json"))
+    for f in runs:
+        inputs = json.loads(f.read_text())["inputs"]
+        assert fingerprint.by_content(inputs) and next(iter(inputs.values()))[1].startswith("sha256:")
+    mtimes = {p: p.stat().st_mtime_ns for p in runs}
+    run_evaluation(replace(cfg, data=str(data), out=str(out)))
+    assert all(p.stat().st_mtime_ns == t for p, t in mtimes.items())
+    # older cells (times, not digests) are reused while the times match
+    for f in runs:
+        cell = json.loads(f.read_text())
+        cell["inputs"] = fingerprint.of_scan(load_scan(data / cell["spec"]["scan"]), {})["inputs"]
+        assert not fingerprint.by_content(cell["inputs"])
+        f.write_text(json.dumps(cell))
+    mtimes = {p: p.stat().st_mtime_ns for p in runs}
+    run_evaluation(replace(cfg, data=str(data), out=str(out)))
+    assert all(p.stat().st_mtime_ns == t for p, t in mtimes.items())
+    # the digest sees a changed byte, and only in that file
+    scan_dir = data / json.loads(runs[0].read_text())["spec"]["scan"]
+    fresh = fingerprint.of_scan(load_scan(scan_dir), {}, content=True)["inputs"]
+    frame = scan_dir / "frames" / "000.exr"
+    raw = bytearray(frame.read_bytes())
+    raw[-1] ^= 1
+    frame.write_bytes(bytes(raw))
+    changed = fingerprint.of_scan(load_scan(scan_dir), {}, content=True)["inputs"]
+    assert changed["frames/000.exr"] != fresh["frames/000.exr"]
+    assert {k: v for k, v in changed.items() if k != "frames/000.exr"} == \
+        {k: v for k, v in fresh.items() if k != "frames/000.exr"}

@@ -356,9 +356,11 @@ def run_cells(cfg: EvalConfig, cells, executor=None, variant: str | None = None,
     in-process, one after another) and write each cache file as it arrives. Returns
     ``{cell name: error}`` of the cells that failed (the others are run regardless).
 
-    A cache is keyed by the cell's settings; it also records the fingerprint of the scan's files
-    (:func:`mi_svbrdf.io.fingerprint.of_scan`, the check of ``fit --resume``), and a cache whose
-    scan files changed since is computed again."""
+    A cache is keyed by the cell's settings; it also records the SHA-256 of every scan file
+    (:func:`mi_svbrdf.io.fingerprint.of_scan` with ``content``), and a cache whose scan files
+    changed since is computed again. The same data in another folder or on another machine
+    reuses it; older caches, which recorded the files' modification times, are reused while
+    those match."""
     from tqdm import tqdm
     from ..cluster.executor import InProcessExecutor, Shared, Task
     from ..cluster.folders import pack_scan
@@ -369,17 +371,18 @@ def run_cells(cfg: EvalConfig, cells, executor=None, variant: str | None = None,
     gpu = 1 if (variant or "").startswith("cuda") else 0
     shared, caches, tasks, inputs = {}, {}, [], {}
 
-    def files_of(scan_dir):
-        if scan_dir not in inputs:
-            inputs[scan_dir] = fingerprint.of_scan(load_scan(scan_dir), {})["inputs"]
-        return inputs[scan_dir]
+    def files_of(scan_dir, content=True):
+        if (scan_dir, content) not in inputs:
+            inputs[scan_dir, content] = fingerprint.of_scan(load_scan(scan_dir), {}, content)["inputs"]
+        return inputs[scan_dir, content]
     for c in cells:
         spec, fc, cache = cell_spec(c.scan_dir, cfg, c.mode, c.k, c.method, c.iters)
         if c.name in caches:
             continue
         if cache.is_file():
             saved = json.loads(cache.read_text()).get("inputs")
-            if saved is None or saved == files_of(c.scan_dir):    # (older caches have none)
+            # (older caches have none, or the files' modification times instead of their digests)
+            if saved is None or saved == files_of(c.scan_dir, fingerprint.by_content(saved)):
                 continue
         if executor.ships_files:      # the scan (and its ../gt) travels once per scan folder
             arg = shared.setdefault(c.scan_dir, Shared(lambda p=c.scan_dir: pack_scan(p)))

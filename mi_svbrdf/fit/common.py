@@ -2,6 +2,7 @@
 checkpoints, the per-stage record and the iteration loop itself."""
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -190,6 +191,12 @@ class Checkpoint:
                 raise CheckpointError(f"{self.path}: {int((~np.isfinite(v)).sum())} values of {k!r} are NaN "
                                       f"or Inf (a checkpoint of a failed run); {fix}")
         return out
+
+
+def cosine_factor(iteration: int, iterations: int, final: float) -> float:
+    """The learning-rate factor of ``iteration`` (0-based) in a cosine decay from 1 at the first
+    iteration to ``final`` after ``iterations`` (``final`` = 1: constant)."""
+    return final + (1.0 - final) * 0.5 * (1.0 + math.cos(math.pi * iteration / max(iterations, 1)))
 
 
 def loss_stalled(losses, window: int, min_improvement: float) -> bool:

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..render import SVBRDFMaps
-from .common import Checkpoint, StageConfig, StageRecord, StageResult, loss_stalled, run_loop
+from .common import Checkpoint, StageConfig, StageRecord, StageResult, cosine_factor, loss_stalled, run_loop
 from .problem import FitProblem
 
 
@@ -72,7 +72,6 @@ def latent_crop(model, mask: np.ndarray, cells: tuple, crop: bool = True) -> tup
     """Latent cells ``(r0, r1, c0, c1)`` to optimise: the object's bounding box in cells of 8
     pixels plus the decoder's reach, clipped to the latent of ``cells`` (h, w); everything when
     ``crop`` is False."""
-    import math
     h, w = int(cells[0]), int(cells[1])
     rr, cc = np.nonzero(mask)
     if not crop or rr.size == 0:
@@ -153,7 +152,7 @@ def _latent_stage(problem, model, maps_img, lights, cfg: LatentConfig, progress,
 
     def step():
         if cfg.lr_final != 1.0:
-            f = cfg.lr_final + (1.0 - cfg.lr_final) * 0.5 * (1.0 + math.cos(math.pi * done[0] / max(cfg.iterations, 1)))
+            f = cosine_factor(done[0], cfg.iterations, cfg.lr_final)
             for g, lr in zip(opt.param_groups, base_lr):
                 g["lr"] = lr * f
         done[0] += 1

@@ -14,8 +14,8 @@ import numpy as np
 
 from ..model import ALPHA_MAX, ALPHA_MIN, clamp_alpha
 from ..render import SVBRDFMaps, as_points
-from .common import (Checkpoint, StageConfig, StageRecord, StageResult, clamp01, clamp_positive, loss_stalled,
-                     run_loop, unit, unit_up)
+from .common import (Checkpoint, StageConfig, StageRecord, StageResult, clamp01, clamp_positive, cosine_factor,
+                     loss_stalled, run_loop, unit, unit_up)
 from .optim import Adam
 from .confidence import own_lobe_coverage
 from .problem import FitProblem
@@ -37,6 +37,11 @@ class RefineConfig(StageConfig):
     sharing: SharingConfig = field(default_factory=SharingConfig)
     """k_s and α shared between the pixels of a material through a basis
     (:mod:`mi_svbrdf.fit.sharing`); ``sharing.materials = 0`` keeps them per pixel."""
+    lr_final: float = 1.0
+    """Learning rate of the last iteration as a fraction of ``lr``, reached by a cosine decay over
+    ``iterations``, for every parameter and the shared basis alike (1: constant, the paper's Adam).
+    A constant rate leaves the last iterate jittering by about one step around the minimum, the
+    light positions by ``lr · light_lr_scale``."""
     specular_chroma: float = 0.0
     """Weight of a grey-specular prior (:func:`specular_chroma_term`): the chroma of log k_s,
     weighted per pixel by how dielectric it looks (k_d's share of the albedo), is added to the
@@ -126,6 +131,11 @@ def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_
     it = [start]                                  # the iteration the next step() runs
 
     def step():
+        if cfg.lr_final != 1.0:
+            f = cosine_factor(it[0], cfg.iterations, cfg.lr_final)
+            opt.lr = cfg.lr * f
+            if shared is not None:
+                shared.set_lr(cfg.lr * f)
         if shared is not None and (it[0] % cfg.shadow_every == 0 or (it[0] == start and not gate_kept)):
             shared.set_gate(own_lobe_coverage(r, make_maps(opt), np.asarray(lights_of()).T, vis,
                                               level=shared.cfg.gate_level))

@@ -356,6 +356,11 @@ class SharedSpecular:
         dr.eval(grads)
         return grads
 
+    def set_lr(self, lr: float):
+        """The learning rate of the next steps (the stage's schedule; the factors stay)."""
+        self.lr = float(lr)
+        self._opt.lr = self.lr
+
     def step(self, g_specular, g_roughness):
         """One Adam step from the loss gradients of the per-pixel k_s and α (Dr.Jit
         ``Color3f``/``Float``, or numpy ``(P, 3)``/``(P,)``). The basis steps on the gradients of

@@ -16,6 +16,7 @@ input file that differs::
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -41,26 +42,41 @@ def flatten(d: dict, prefix: str = "") -> dict:
     return out
 
 
-def of_files(root, files) -> dict:
+def of_files(root, files, content: bool = False) -> dict:
     """``{relative path: [size, mtime_ns]}`` of ``files`` (relative to ``root``); a missing file
-    is recorded as None."""
+    is recorded as None. With ``content``, ``[size, "sha256:<hex>"]`` instead: the same bytes in
+    another folder, copied or generated on another machine, give the same fingerprint."""
     root = Path(root)
     out = {}
     for rel in files:
         try:
             st = os.stat(root / rel)
-            out[str(rel)] = [int(st.st_size), int(st.st_mtime_ns)]
+            out[str(rel)] = [int(st.st_size), _sha256(root / rel) if content else int(st.st_mtime_ns)]
         except OSError:
             out[str(rel)] = None
     return out
 
 
-def of_scan(scan, settings: dict) -> dict:
+def _sha256(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return "sha256:" + h.hexdigest()
+
+
+def by_content(inputs: dict) -> bool:
+    """Whether an ``inputs`` fingerprint holds content digests (:func:`of_files` with
+    ``content``) rather than modification times."""
+    return any(v is not None and isinstance(v[1], str) for v in inputs.values())
+
+
+def of_scan(scan, settings: dict, content: bool = False) -> dict:
     """The fingerprint of a fit of ``scan`` (a :class:`~mi_svbrdf.io.scan.Scan` loaded from a
     folder) with ``settings`` (a nested dict of everything that shapes the arrays or the
-    result, e.g. ``FitConfig.to_dict()``)."""
+    result, e.g. ``FitConfig.to_dict()``); ``content``: see :func:`of_files`."""
     files = ["scan.json"] + [rel for _, rel in scan.files()]
-    return {"inputs": of_files(scan.root, files), "settings": flatten(settings)}
+    return {"inputs": of_files(scan.root, files, content), "settings": flatten(settings)}
 
 
 def save(state_dir, fp: dict) -> Path:
