@@ -26,15 +26,20 @@ def setup(threads: int = 2, torch_threads: bool = True):
 
 
 def machine() -> str:
-    model = platform.processor() or "cpu"
+    """CPU model, widest vector extension, cores and kernel. The vector extension matters: Dr.Jit
+    compiles its kernels for it, and a fit on an AVX-512 machine differs in the last bits (and so,
+    after thousands of iterations, in its maps) from the same fit on an AVX2 one."""
+    model, isa = platform.processor() or "cpu", ""
     try:
         for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
+            if line.startswith("model name") and model in ("cpu", platform.processor()):
                 model = line.split(":", 1)[1].strip()
-                break
+            elif line.startswith("flags") and not isa:
+                flags = set(line.split(":", 1)[1].split())
+                isa = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else ""
     except OSError:
         pass
-    return f"{model}, {os.cpu_count()} cores, {platform.system()} {platform.release()}"
+    return f"{model}{f' ({isa})' if isa else ''}, {os.cpu_count()} cores, {platform.system()} {platform.release()}"
 
 
 def load_average() -> str:

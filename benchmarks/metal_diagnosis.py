@@ -7,8 +7,9 @@ short refinement from each (per pixel, or with the shared basis) and where its k
 pixel from the initializer's normals and the true lights, per candidate α, against the truth.
 
 ``fit``: the quick protocol's fit (lights unknown, 1000 + 1000 iterations, ``image`` initializer)
-with ``--search`` overriding :class:`~mi_svbrdf.fit.specular_search.SpecularSearchConfig` fields
-and ``--refine`` :class:`~mi_svbrdf.fit.refine.RefineConfig` fields (JSON), its errors, the light
+with ``--search`` overriding :class:`~mi_svbrdf.fit.specular_search.SpecularSearchConfig` fields,
+``--latent`` :class:`~mi_svbrdf.fit.latent.LatentConfig` and ``--refine``
+:class:`~mi_svbrdf.fit.refine.RefineConfig` fields (JSON), its errors, the light
 error after each stage and the mean fitted and true maps, and the search's record.
 
     .venv/bin/python benchmarks/metal_diagnosis.py level data/wild/03_composed_metal_phone/uniform25
@@ -126,7 +127,8 @@ def fit(a) -> dict:
     from mi_svbrdf.fit.specular_search import SpecularSearchConfig
     from mi_svbrdf.io.scan import load_scan
     scan = load_scan(a.scan)
-    cfg = FitConfig(init="image", resolution=a.res, latent=LatentConfig(iterations=a.fit_iters[0]),
+    cfg = FitConfig(init="image", resolution=a.res,
+                    latent=LatentConfig(iterations=a.fit_iters[0], **json.loads(a.latent)),
                     refine=RefineConfig(iterations=a.fit_iters[1], **json.loads(a.refine)),
                     specular_search=SpecularSearchConfig(**json.loads(a.search)))
     t = time.time()
@@ -154,6 +156,7 @@ def main(argv=None):
     ap.add_argument("--alphas", type=float, nargs="+", default=[0.03, 0.1, 0.25, 0.5], help="linear: α candidates")
     ap.add_argument("--ridge", type=float, default=0.05, help="linear: linear_albedo's ridge")
     ap.add_argument("--search", default="{}", help="fit: SpecularSearchConfig fields as JSON")
+    ap.add_argument("--latent", default="{}", help="fit: LatentConfig fields as JSON (e.g. lr, lr_final, beta1)")
     ap.add_argument("--refine", default="{}", help="fit: RefineConfig fields as JSON (e.g. optimize_lights)")
     ap.add_argument("--fit-iters", type=int, nargs=2, default=[1000, 1000], help="fit: latent and refine")
     ap.add_argument("--res", type=int, default=None, help="fit: resolution (the quick Table 1 fits at 128)")
