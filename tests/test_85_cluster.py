@@ -234,16 +234,28 @@ def test04_local_ray_evaluate_equals_in_process_bit_for_bit(objects, tmp_path, l
         assert set(ma.files) >= {"diffuse", "specular", "roughness", "normal", "lights"}
         for k in ma.files:
             assert np.array_equal(ma[k], mb[k]), (fa.name, k)
-    # resume check: a rerun reuses every cell, except those whose scan files changed since
+    # resume check: a rerun reuses every cell, also after a file was touched (the cells are keyed
+    # by the files' content), and computes again those whose scan files changed since
+    from mi_svbrdf.io.exr import read_exr, write_exr
     runs = sorted((tmp_path / "inproc" / "runs").rglob("*.json"))
     before = {p: p.stat().st_mtime_ns for p in runs}
     frame = next(objects.glob("00_*")) / "uniform25" / "frames" / "000.exr"
     os.utime(frame, ns=(frame.stat().st_atime_ns, frame.stat().st_mtime_ns + 10 ** 9))
     again = run_evaluation(EvalConfig(out=str(tmp_path / "inproc"), **kw), InProcessExecutor(),
                            variant="llvm_ad_rgb", threads=1)
+    assert all(p.stat().st_mtime_ns == before[p] for p in runs)
+    assert again["rows"] == ref["rows"]
+    original = frame.read_bytes()
+    img = read_exr(frame)
+    img[0, 0] += 1e-3
+    write_exr(frame, img)
+    try:
+        run_evaluation(EvalConfig(out=str(tmp_path / "inproc"), **kw), InProcessExecutor(),
+                       variant="llvm_ad_rgb", threads=1)
+    finally:
+        frame.write_bytes(original)              # the module's scans stay as they were
     redone = sorted(p.name.split("_")[0] + "/" + p.parent.name for p in runs if p.stat().st_mtime_ns != before[p])
     assert redone == ["Classic/00_composed", "Opt/00_composed", "Opt/00_composed"]
-    assert again["rows"] == ref["rows"]               # same inputs (only the mtime moved), same numbers
 
 
 def test05_dead_worker_is_retried_and_a_failing_unit_does_not_stop_the_others(scans, in_process, tmp_path, local_ray):
