@@ -41,7 +41,8 @@ class RefineConfig(StageConfig):
     """Learning rate of the last iteration as a fraction of ``lr``, reached by a cosine decay over
     ``iterations``, for every parameter and the shared basis alike (1: constant, the paper's Adam).
     A constant rate leaves the last iterate jittering by about one step around the minimum, the
-    light positions by ``lr · light_lr_scale``."""
+    light positions by ``lr · light_lr_scale``; at the quick protocol a decay to 0.05 had no
+    effect beyond the fits' own spread (docs/accuracy.md, section 15)."""
     specular_chroma: float = 0.0
     """Weight of a grey-specular prior (:func:`specular_chroma_term`): the chroma of log k_s,
     weighted per pixel by how dielectric it looks (k_d's share of the albedo), is added to the

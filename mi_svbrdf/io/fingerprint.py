@@ -6,6 +6,9 @@ A fingerprint is a JSON-able dict::
     {"inputs": {"scan.json": [size, mtime_ns], "frames/000.exr": [size, mtime_ns], ...},
      "settings": {"frames": 25, "resolution": 128, "latent.iterations": 1000, ...}}
 
+(or, with ``content=True``, ``[size, "sha256:<hex>"]`` per file: what ``evaluate`` records in
+its cells, so that the same data in another folder or on another machine matches).
+
 :func:`save` writes it into a checkpoint folder; :func:`check` compares the one there with the
 current run's and raises :class:`ResumeError` naming every setting (by its flag when known) and
 input file that differs::
@@ -68,7 +71,8 @@ def _sha256(path) -> str:
 def by_content(inputs: dict) -> bool:
     """Whether an ``inputs`` fingerprint holds content digests (:func:`of_files` with
     ``content``) rather than modification times."""
-    return any(v is not None and isinstance(v[1], str) for v in inputs.values())
+    return isinstance(inputs, dict) and any(isinstance(v, list) and len(v) == 2 and isinstance(v[1], str)
+                                            for v in inputs.values())
 
 
 def of_scan(scan, settings: dict, content: bool = False) -> dict:
