@@ -231,3 +231,31 @@ def test08_cells_are_keyed_by_the_scans_content_not_its_folder_or_times(tiny_eva
     assert changed["frames/000.exr"] != fresh["frames/000.exr"]
     assert {k: v for k, v in changed.items() if k != "frames/000.exr"} == \
         {k: v for k, v in fresh.items() if k != "frames/000.exr"}
+
+
+def test09_perturbation_floor_statistics():
+    """``benchmarks/perturbation_floor.py``'s summary: per object the mean and spread over the
+    copies, the spread of one fit's mean over the objects, and the paired variant − default
+    difference with its standard error (known values)."""
+    import importlib.util
+    from pathlib import Path
+    script = Path(__file__).parents[1] / "benchmarks" / "perturbation_floor.py"
+    spec = importlib.util.spec_from_file_location("perturbation_floor", script)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    row = lambda v: {c: v for c in mod.COLUMNS}
+    fits = {("default", "a", 0): row(1.0), ("default", "a", 1): row(3.0),      # mean 2, std √2
+            ("default", "b", 0): row(4.0), ("default", "b", 1): row(4.0),      # mean 4, std 0
+            ("variant", "a", 0): row(2.0), ("variant", "a", 1): row(4.0),      # +1
+            ("variant", "b", 0): row(5.0), ("variant", "b", 1): row(5.0)}      # +1
+    out = mod.summarise(fits, ["default", "variant"], ["a", "b"])
+    a = out["per_object"]["default"]["a"]["diff"]
+    assert a["mean"] == 2.0 and a["std"] == pytest.approx(np.sqrt(2)) and a["n"] == 2
+    m = out["mean"]["default"]["diff"]
+    assert m["mean"] == 3.0
+    assert m["one_fit_spread"] == pytest.approx(np.sqrt(2) / 2)            # √(2 + 0) / 2 objects
+    assert m["std_error"] == pytest.approx(np.sqrt(2 / 2) / 2)             # √(2/2 + 0) / 2
+    p = out["paired"]["diff"]
+    assert p["difference"] == pytest.approx(1.0) and p["relative"] == pytest.approx(1 / 3)
+    assert p["std_error"] == pytest.approx(np.sqrt(1 + 1) / 2)             # (2/2 + 2/2 + 0 + 0) per pair
+    assert p["z"] == pytest.approx(1.0 / (np.sqrt(2) / 2))
