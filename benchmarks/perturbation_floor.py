@@ -169,9 +169,21 @@ def main(argv=None):
         iters = ()
     if len(iters) != 2 or min(iters) < 0:
         ap.error(f"--iters: two counts, latent and refinement (e.g. 1000,1000), got {a.iters!r}")
-    variant = json.loads(a.variant) if a.variant else None
+    try:
+        variant = json.loads(a.variant) if a.variant else None
+    except ValueError as e:
+        ap.error(f"--variant: not JSON ({e})")
     if variant is not None and (not isinstance(variant, dict) or set(variant) - {"latent", "refine", "search"}):
         ap.error("--variant: a JSON object with the keys latent, refine and/or search")
+    if variant is not None:                 # unknown fields fail here, before any copy or fit
+        from mi_svbrdf.fit.latent import LatentConfig
+        from mi_svbrdf.fit.refine import RefineConfig
+        from mi_svbrdf.fit.specular_search import SpecularSearchConfig
+        for key, cls in (("latent", LatentConfig), ("refine", RefineConfig), ("search", SpecularSearchConfig)):
+            try:
+                cls(**variant.get(key, {}))
+            except TypeError as e:
+                ap.error(f"--variant {key}: {e}")
     for s in a.scans:
         if not (Path(s) / "scan.json").is_file():
             ap.error(f"{s}: not a scan folder (no scan.json)")
