@@ -6,11 +6,11 @@ short refinement from each (per pixel, or with the shared basis) and where its k
 ``linear``: the k_d and k_s that :func:`mi_svbrdf.fit.specular_search.linear_albedo` solves per
 pixel from the initializer's normals and the true lights, per candidate α, against the truth.
 
-``fit``: the quick protocol's fit (lights unknown, 1000 + 1000 iterations, ``image`` initializer)
-with ``--search`` overriding :class:`~mi_svbrdf.fit.specular_search.SpecularSearchConfig` fields,
-``--latent`` :class:`~mi_svbrdf.fit.latent.LatentConfig` and ``--refine``
-:class:`~mi_svbrdf.fit.refine.RefineConfig` fields (JSON), its errors, the light
-error after each stage and the mean fitted and true maps, and the search's record.
+``fit``: the quick protocol's fit (lights unknown, 1000 + 1000 iterations, ``image`` initializer),
+with ``--search``, ``--latent`` and ``--refine`` overriding fields (JSON) of
+:class:`~mi_svbrdf.fit.specular_search.SpecularSearchConfig`, :class:`~mi_svbrdf.fit.latent.LatentConfig`
+and :class:`~mi_svbrdf.fit.refine.RefineConfig`. It reports the errors, the light error after each
+stage, the mean fitted and true maps, and the search's record.
 
     .venv/bin/python benchmarks/metal_diagnosis.py level data/wild/03_composed_metal_phone/uniform25
     .venv/bin/python benchmarks/metal_diagnosis.py linear SCAN [--ridge 1e-4]
