@@ -29,17 +29,32 @@ def machine() -> str:
     """CPU model, widest vector extension, cores and kernel. The vector extension matters: Dr.Jit
     compiles its kernels for it, and a fit on an AVX-512 machine differs in the last bits (and so,
     after thousands of iterations, in its maps) from the same fit on an AVX2 one."""
-    model, isa = platform.processor() or "cpu", ""
+    model, isa = None, ""
     try:
         for line in open("/proc/cpuinfo"):
-            if line.startswith("model name") and model in ("cpu", platform.processor()):
+            if line.startswith("model name") and model is None:
                 model = line.split(":", 1)[1].strip()
             elif line.startswith("flags") and not isa:
                 flags = set(line.split(":", 1)[1].split())
                 isa = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else ""
     except OSError:
         pass
+    model = model or platform.processor() or "cpu"
     return f"{model}{f' ({isa})' if isa else ''}, {os.cpu_count()} cores, {platform.system()} {platform.release()}"
+
+
+def quick_fit_config(res=None, iters=(1000, 1000), latent=None, refine=None, search=None):
+    """The quick protocol's :class:`~mi_svbrdf.fit.pipeline.FitConfig` (``image`` initializer,
+    lights unknown, ``iters`` latent + refinement iterations, fitting resolution ``res``), with
+    ``latent``, ``refine`` and ``search`` (dicts) overriding fields of the stage configs."""
+    from mi_svbrdf.fit.latent import LatentConfig
+    from mi_svbrdf.fit.pipeline import FitConfig
+    from mi_svbrdf.fit.refine import RefineConfig
+    from mi_svbrdf.fit.specular_search import SpecularSearchConfig
+    return FitConfig(init="image", resolution=res,
+                     latent=LatentConfig(iterations=iters[0], **(latent or {})),
+                     refine=RefineConfig(iterations=iters[1], **(refine or {})),
+                     specular_search=SpecularSearchConfig(**(search or {})))
 
 
 def load_average() -> str:

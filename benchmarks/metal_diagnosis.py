@@ -121,16 +121,11 @@ def fit(a) -> dict:
     import time
     import numpy as np
     from mi_svbrdf.evaluation.errors import gt_at_fit_resolution, result_errors
-    from mi_svbrdf.fit.latent import LatentConfig
-    from mi_svbrdf.fit.pipeline import FitConfig, fit_scan
-    from mi_svbrdf.fit.refine import RefineConfig
-    from mi_svbrdf.fit.specular_search import SpecularSearchConfig
+    from mi_svbrdf.fit.pipeline import fit_scan
     from mi_svbrdf.io.scan import load_scan
     scan = load_scan(a.scan)
-    cfg = FitConfig(init="image", resolution=a.res,
-                    latent=LatentConfig(iterations=a.fit_iters[0], **json.loads(a.latent)),
-                    refine=RefineConfig(iterations=a.fit_iters[1], **json.loads(a.refine)),
-                    specular_search=SpecularSearchConfig(**json.loads(a.search)))
+    cfg = common.quick_fit_config(a.res, a.fit_iters, json.loads(a.latent), json.loads(a.refine),
+                                  json.loads(a.search))
     t = time.time()
     res = fit_scan(scan, cfg, progress=False)
     g = gt_at_fit_resolution(res, scan)

@@ -53,6 +53,9 @@ def perturbed_copy(scan_dir: Path, dest: Path, eps: float, seed: int) -> Path:
     final = dest / obj.name / scan_dir.name
     if (dest / obj.name / ".complete").is_file():
         return final
+    if (dest / obj.name).exists():
+        raise FileExistsError(f"{dest / obj.name}: not a copy this script finished (no .complete); "
+                              "remove it or choose another --out")
     tmp = dest / f".{obj.name}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -69,7 +72,6 @@ def perturbed_copy(scan_dir: Path, dest: Path, eps: float, seed: int) -> Path:
         moved = (a * (1.0 + eps * rng.standard_normal(a.shape))).astype(np.float32)
         write_exr(path, np.where(a >= keep, a, np.minimum(moved, np.nextafter(np.float32(keep), np.float32(0)))))
     (tmp / ".complete").write_text(json.dumps({"source": str(scan_dir.resolve()), "eps": eps, "seed": seed}))
-    shutil.rmtree(dest / obj.name, ignore_errors=True)
     os.replace(tmp, dest / obj.name)
     return final
 
@@ -79,16 +81,11 @@ def fit_one(scan_dir: str, res, iters: tuple, overrides: dict, out_file: str) ->
     common.setup(1)
     import time
     from mi_svbrdf.evaluation.errors import result_errors
-    from mi_svbrdf.fit.latent import LatentConfig
-    from mi_svbrdf.fit.pipeline import FitConfig, fit_scan
-    from mi_svbrdf.fit.refine import RefineConfig
-    from mi_svbrdf.fit.specular_search import SpecularSearchConfig
+    from mi_svbrdf.fit.pipeline import fit_scan
     from mi_svbrdf.io.scan import load_scan
     scan = load_scan(scan_dir)
-    cfg = FitConfig(init="image", resolution=res,
-                    latent=LatentConfig(iterations=iters[0], **overrides.get("latent", {})),
-                    refine=RefineConfig(iterations=iters[1], **overrides.get("refine", {})),
-                    specular_search=SpecularSearchConfig(**overrides.get("search", {})))
+    cfg = common.quick_fit_config(res, iters, overrides.get("latent"), overrides.get("refine"),
+                                  overrides.get("search"))
     t = time.time()
     res_ = fit_scan(scan, cfg, progress=False)
     out = {"scan": scan_dir, "overrides": overrides, "errors": result_errors(res_, scan),
@@ -176,18 +173,19 @@ def main(argv=None):
     if variant is not None and (not isinstance(variant, dict) or set(variant) - {"latent", "refine", "search"}):
         ap.error("--variant: a JSON object with the keys latent, refine and/or search")
     if variant is not None:                 # unknown fields fail here, before any copy or fit
-        from mi_svbrdf.fit.latent import LatentConfig
-        from mi_svbrdf.fit.refine import RefineConfig
-        from mi_svbrdf.fit.specular_search import SpecularSearchConfig
-        for key, cls in (("latent", LatentConfig), ("refine", RefineConfig), ("search", SpecularSearchConfig)):
-            try:
-                cls(**variant.get(key, {}))
-            except TypeError as e:
-                ap.error(f"--variant {key}: {e}")
+        try:
+            common.quick_fit_config(a.res, iters, variant.get("latent"), variant.get("refine"),
+                                    variant.get("search"))
+        except TypeError as e:
+            ap.error(f"--variant: {e}")
     for s in a.scans:
         if not (Path(s) / "scan.json").is_file():
             ap.error(f"{s}: not a scan folder (no scan.json)")
     out = Path(a.out)
+    for s in a.scans:
+        obj = Path(s).resolve().parent
+        if out.resolve() == obj or obj in out.resolve().parents:
+            ap.error(f"--out {out}: inside the input {obj}; choose a folder outside the scans")
     settings = {"copies": a.copies, "eps": a.eps, "res": a.res, "iters": list(iters), "variant": variant}
     saved = out / "settings.json"
     if saved.is_file():
@@ -205,7 +203,10 @@ def main(argv=None):
         obj = Path(s).parent.name
         objects.append(obj)
         for k in range(a.copies):
-            scan_k = str(s) if k == 0 else str(perturbed_copy(Path(s), out / "copies" / f"p{k}", a.eps, k))
+            try:
+                scan_k = str(s) if k == 0 else str(perturbed_copy(Path(s), out / "copies" / f"p{k}", a.eps, k))
+            except FileExistsError as e:
+                ap.error(str(e))
             for name in names:
                 f = out / "fits" / f"{name}__{obj}__p{k}.json"
                 jobs.append((name, obj, k, scan_k, variant if name == "variant" else {}, str(f)))
