@@ -16,7 +16,9 @@ the spread (standard deviation) over the copies, and per column the spread of th
 objects. With ``--variant JSON`` (``{"latent": {...}, "refine": {...}, "search": {...}}``, config
 fields) every copy is fitted a second time with those overrides, and the report adds the paired
 difference of the object means (variant − default) with its standard error: a difference
-within about two standard errors is not a measured effect.
+within about two standard errors is not a measured effect. One ``--out`` holds any number of
+variants: the copies and the default fits are made once, and each variant's fits are named by
+the digest of its JSON (listed in ``DIR/settings.json``).
 
     .venv/bin/python benchmarks/perturbation_floor.py SCAN [SCAN ...] --out DIR [--copies 3]
         [--res 128] [--variant '{"refine": {"lr_final": 0.05}}'] [--jobs 2] [--json]
@@ -89,11 +91,18 @@ def fit_one(scan_dir: str, res, iters: tuple, overrides: dict, out_file: str) ->
     t = time.time()
     res_ = fit_scan(scan, cfg, progress=False)
     out = {"scan": scan_dir, "overrides": overrides, "errors": result_errors(res_, scan),
-           "seconds": round(time.time() - t, 1)}
+           "seconds": round(time.time() - t, 1),
+           "light_decision": next((r.light_decision for r in res_.records if r.light_decision), None)}
     tmp = out_file + ".tmp"
     Path(tmp).write_text(json.dumps(out))
     os.replace(tmp, out_file)
     return out
+
+
+def variant_digest(variant: dict) -> str:
+    """12 hex digits naming a ``--variant`` (its fits are ``variant-<digest>__<object>__p<k>.json``)."""
+    import hashlib
+    return hashlib.sha1(json.dumps(variant, sort_keys=True).encode()).hexdigest()[:12]
 
 
 def _stats(values):
@@ -186,17 +195,27 @@ def main(argv=None):
         obj = Path(s).resolve().parent
         if out.resolve() == obj or obj in out.resolve().parents:
             ap.error(f"--out {out}: inside the input {obj}; choose a folder outside the scans")
-    settings = {"copies": a.copies, "eps": a.eps, "res": a.res, "iters": list(iters), "variant": variant}
+    # one folder serves every variant: the copies and the default fits are shared, each variant's
+    # fits are named by its digest
+    settings = {"copies": a.copies, "eps": a.eps, "res": a.res, "iters": list(iters)}
     saved = out / "settings.json"
+    variants = {}
     if saved.is_file():
         before = json.loads(saved.read_text())
         other = {k: v for k, v in settings.items() if k != "copies" and before.get(k) != v}
         if other:
             ap.error(f"{out}: holds fits made with other settings ({', '.join(sorted(other))}); "
                      "choose another --out")
+        variants = before.get("variants") or {}
+    vname = None
+    if variant is not None:
+        vname = "variant-" + variant_digest(variant)
+        variants[vname] = variant
     (out / "fits").mkdir(parents=True, exist_ok=True)
-    saved.write_text(json.dumps(settings))
-    names = ["default"] + (["variant"] if variant is not None else [])
+    tmp = saved.with_name(".settings.json.tmp")
+    tmp.write_text(json.dumps(dict(settings, variants=variants)))
+    os.replace(tmp, saved)
+    names = ["default"] + ([vname] if variant is not None else [])
     jobs, objects = [], []
     from tqdm import tqdm
     for s in tqdm(a.scans, desc="copies", disable=not sys.stderr.isatty()):
@@ -209,7 +228,7 @@ def main(argv=None):
                 ap.error(str(e))
             for name in names:
                 f = out / "fits" / f"{name}__{obj}__p{k}.json"
-                jobs.append((name, obj, k, scan_k, variant if name == "variant" else {}, str(f)))
+                jobs.append((name, obj, k, scan_k, variant if name == vname else {}, str(f)))
     todo = [j for j in jobs if not Path(j[5]).is_file()]
     if todo:
         import multiprocessing as mp

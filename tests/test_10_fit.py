@@ -398,3 +398,37 @@ def test16_a_resumed_stage_goes_on_exactly_and_a_decayed_learning_rate_changes_t
             assert np.abs(constant.maps["diffuse"] - whole.maps["diffuse"]).max() > 1e-4
             assert np.abs(constant.maps["specular"] - whole.maps["specular"]).max() > 1e-4
     assert cosine_factor(0, 50, 0.05) == 1.0 and abs(cosine_factor(50, 50, 0.05) - 0.05) < 1e-12
+
+
+def test17_the_refinements_light_decision_is_on_record_and_holds_the_lights_when_it_says_so(scan48, tmp_path,
+                                                                                           monkeypatch):
+    """``RefineConfig.light_trial``: the held-back decision (:func:`decide_light_motion`) runs
+    between the latent stage and the refinement, its record is the refine stage's (and in
+    ``summary.json``), and a resumed fit reads it from the saved stage. When it says "held", the
+    refinement ends at the latent stage's lights exactly; with the lights known it is not run."""
+    import importlib
+    refine_mod = importlib.import_module("mi_svbrdf.fit.refine")
+    from mi_svbrdf.io.result import write_result
+    scan = load_scan(scan48)
+    off = SpecularSearchConfig(iterations=0)
+    cfg = FitConfig(specular_search=off, latent=LatentConfig(iterations=20),
+                    refine=RefineConfig(iterations=20, light_trial=10))
+    state = tmp_path / "state"
+    res = fit_scan(scan, cfg, progress=False, state_dir=state)
+    rec = res.records[-1].light_decision
+    assert res.records[-1].name == "refine" and rec["iterations"] == 10 and rec["lights"] in ("free", "held"), rec
+    assert "light_decision" in res.seconds
+    again = fit_scan(scan, cfg, progress=False, state_dir=state)      # every stage read back
+    assert again.records[-1].light_decision == rec and "light_decision" not in again.seconds
+    summary = json.loads((write_result(res, tmp_path / "out") / "summary.json").read_text())
+    assert summary["stages"][-1]["light_decision"] == rec
+    # a decision to hold: the refinement's lights are the latent stage's, to the bit
+    latent_only = fit_scan(scan, replace(cfg, refine=RefineConfig(iterations=0)), progress=False)
+    monkeypatch.setattr(refine_mod, "decide_light_motion", lambda *a, **k: (False, {"lights": "held"}))
+    held = fit_scan(scan, cfg, progress=False)
+    assert held.records[-1].light_decision == {"lights": "held"}
+    np.testing.assert_array_equal(held.lights, latent_only.lights)
+    assert not np.array_equal(res.lights, latent_only.lights) or rec["lights"] == "held"
+    monkeypatch.undo()
+    known = fit_scan(scan, replace(cfg, known_lights=True), progress=False)
+    assert known.records[-1].light_decision is None

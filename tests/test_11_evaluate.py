@@ -259,3 +259,6 @@ def test09_perturbation_floor_statistics():
     assert p["difference"] == pytest.approx(1.0) and p["relative"] == pytest.approx(1 / 3)
     assert p["std_error"] == pytest.approx(np.sqrt(1 + 1) / 2)             # (2/2 + 2/2 + 0 + 0) per pair
     assert p["z"] == pytest.approx(1.0 / (np.sqrt(2) / 2))
+    # one folder holds several variants: each is named by its JSON's digest, whatever the key order
+    v1, v2 = {"refine": {"lr_final": 0.05, "iterations": 10}}, {"refine": {"iterations": 10, "lr_final": 0.05}}
+    assert mod.variant_digest(v1) == mod.variant_digest(v2) != mod.variant_digest({"refine": {"lr_final": 0.1}})

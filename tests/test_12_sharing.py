@@ -435,7 +435,8 @@ def test14_held_back_frames_decide_between_the_search_and_the_plain_start():
     lobe (0.4, 0.5), the plain start at the truth wins on the held-back frames and is kept; when
     the plain start is the broad lobe and the candidates hold the truth, the search's pick is
     kept. Either way the returned α is the sharp one."""
-    from mi_svbrdf.fit.specular_search import SpecularSearchConfig, held_back_frames, search_specular
+    from mi_svbrdf.fit.held_back import held_back_frames
+    from mi_svbrdf.fit.specular_search import SpecularSearchConfig, search_specular
     from mi_svbrdf.render import DeferredRenderer
     cam, scene, gb, _, lights, (kd, _, _) = two_material_sphere(lights_n=5)
     H, W = kd.shape[:2]
@@ -460,7 +461,7 @@ def test14_held_back_frames_decide_between_the_search_and_the_plain_start():
         assert res.mean_roughness < 0.1, res.summary()
     assert plain_wins.summary()["held_back"]["frames"] == [2, 6, 10, 14, 18, 22]
     # a tie within the per-frame noise keeps the search; a consistent gain switches
-    from mi_svbrdf.fit.specular_search import paired_gain
+    from mi_svbrdf.fit.held_back import paired_gain
     gain, noise = paired_gain([0.101, 0.099, 0.103, 0.097], [0.1, 0.1, 0.1, 0.1])
     assert abs(gain) <= 2.0 * noise
     gain, noise = paired_gain([0.12, 0.13, 0.125, 0.118], [0.1, 0.1, 0.101, 0.099])
@@ -489,7 +490,8 @@ def test15_linear_albedo_solves_kd_and_ks_from_the_frames(kind):
     close to the camera the two terms are nearly collinear: the default ridge (0.05) stays near
     the start (measured: the metal's k_s 0.13 instead of 0.7), so it is a damped step there.
     Frames out of the loss (held back) do not count: spoiling one changes nothing."""
-    from mi_svbrdf.fit.specular_search import linear_albedo, with_frames_held_back
+    from mi_svbrdf.fit.held_back import with_frames_held_back
+    from mi_svbrdf.fit.specular_search import linear_albedo
     kd, ks = ((0.01, 0.01, 0.01), (0.7, 0.45, 0.3)) if kind == "metal" else ((0.6, 0.3, 0.15), (0.04,) * 3)
     cam, scene, gb, lights, imgs, kd_t, ks_t = _one_material_sphere(kd, ks, 0.3)
     problem = build_problem(scene, cam, imgs, 5.0, True)
@@ -516,7 +518,8 @@ def test16_all_frames_polish_refines_the_kept_start_on_every_frame():
     frames, so dimming those frames leaves the search's maps unchanged to the bit (the decision
     being the same); with an all-frames polish after the decision, the kept start is refined on
     them too and the maps change. A negative count is refused."""
-    from mi_svbrdf.fit.specular_search import SpecularSearchConfig, held_back_frames, search_specular
+    from mi_svbrdf.fit.held_back import held_back_frames
+    from mi_svbrdf.fit.specular_search import SpecularSearchConfig, search_specular
     from mi_svbrdf.render import DeferredRenderer
     cam, scene, gb, _, lights, (kd, _, _) = two_material_sphere(lights_n=5)
     H, W = kd.shape[:2]
@@ -575,3 +578,34 @@ def test17_refit_decides_on_the_split_then_fits_the_winner_on_every_frame():
     assert maps(other) == maps(refit)
     with pytest.raises(ValueError, match="decision_polish"):
         run(refit=True, decision_polish=-1)
+
+
+def test18_held_back_frames_decide_whether_the_refinement_moves_the_lights():
+    """:func:`decide_light_motion`: a sphere at its true maps, but every light of the start 0.5
+    off in x (lights unknown). Held at the wrong lights, the refinement can only bend the maps to
+    them, so the held-back frames (their lights searched for each trial's maps) prefer the trial
+    that moved the lights, by far more than the paired noise: the lights move. Started at the
+    true lights, the held trial is the better one and is kept when no margin is asked. The record names
+    the held-back frames and both mean losses; bad settings are refused by name."""
+    from mi_svbrdf.fit.held_back import held_back_frames
+    from mi_svbrdf.fit.refine import decide_light_motion
+    from mi_svbrdf.render import DeferredRenderer
+    cam, scene, gb, gt, lights, _ = two_material_sphere(lights_n=5)
+    imgs = np.clip(DeferredRenderer(scene, gb).render_images(gt, lights, 5.0), 0, 1)
+    problem = build_problem(scene, cam, imgs, 5.0, True)
+    wrong = lights + np.array([0.5, 0.0, 0.0])
+    cfg = RefineConfig(iterations=200, light_trial=60, sharing=SharingConfig(materials=2))
+    move, rec = decide_light_motion(problem, gt, wrong, cfg, 4, intensity=5.0)
+    assert move and rec["lights"] == "free", rec
+    assert rec["frames"] == [int(i) for i in held_back_frames(problem, 4)] and rec["iterations"] == 60
+    assert rec["free"] < rec["held"] and -rec["gain"] > 2.0 * rec["noise"], rec
+    # at the true lights, moving them can only drift: the held trial is lower on the held-back
+    # frames (measured: 0.0022 against 0.0028), and with no margin asked (z 0) the lights are held
+    move, rec = decide_light_motion(problem, gt, lights, replace(cfg, light_trial_z=0.0), 4, intensity=5.0)
+    assert not move and rec["lights"] == "held" and rec["held"] < rec["free"], rec
+    # with no frame to hold back, nothing is decided and the lights move
+    assert decide_light_motion(problem, gt, wrong, cfg, 0, intensity=5.0) == (True, None)
+    with pytest.raises(ValueError, match="light_trial_z"):
+        decide_light_motion(problem, gt, wrong, replace(cfg, light_trial_z=-1.0), 4)
+    with pytest.raises(ValueError, match="light_trial"):
+        decide_light_motion(problem, gt, wrong, replace(cfg, light_trial=0), 4)

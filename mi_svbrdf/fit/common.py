@@ -57,6 +57,9 @@ class StageRecord:
     """The shared specular basis at the end of the stage (:meth:`SharedSpecular.summary`)."""
     blend: np.ndarray | None = None
     """``(K, P)`` blending weights of the shared basis at the end of the stage (or None)."""
+    light_decision: dict | None = None
+    """The held-back decision whether the stage moved the unknown lights
+    (:func:`mi_svbrdf.fit.refine.decide_light_motion`), or None when none was made."""
 
 
 @dataclass(frozen=True)

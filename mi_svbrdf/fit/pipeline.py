@@ -470,6 +470,9 @@ def _save_stage(state_dir, name, gb, maps: SVBRDFMaps, lights, intensity, rec: S
         if rec.blend is not None:
             import json
             arrays.update(blend=rec.blend, sharing=np.frombuffer(json.dumps(rec.sharing).encode(), np.uint8))
+        if rec.light_decision is not None:
+            import json
+            arrays.update(light_decision=np.frombuffer(json.dumps(rec.light_decision).encode(), np.uint8))
     Checkpoint(Path(state_dir) / f"stage_{name}.npz").save(0, arrays, [])
 
 
@@ -489,6 +492,9 @@ def _load_stage(state_dir, name):
             if "blend" in a:
                 import json
                 rec.blend, rec.sharing = a["blend"], json.loads(a["sharing"].tobytes().decode())
+            if "light_decision" in a:
+                import json
+                rec.light_decision = json.loads(a["light_decision"].tobytes().decode())
         return StageResult(maps, a["lights"], float(a["intensity"]), rec)
     except (KeyError, ValueError, TypeError, RuntimeError) as e:
         raise CheckpointError(f"{Path(state_dir) / f'stage_{name}.npz'}: not a mi_svbrdf checkpoint of this "
@@ -628,8 +634,21 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
             seconds["scale_trials"] = time.time() - t
             interrupts.check()
         if cfg.refine.iterations > 0:
-            stage("refine", lambda c, checkpoint: refine(problem, maps, lights, c, progress, checkpoint,
-                                                         intensity=intensity), cfg.refine)
+            rc, decision = cfg.refine, None
+            if rc.light_trial > 0 and opt_lights and rc.optimize_lights and _load_stage(state_dir, "refine") is None:
+                from .refine import decide_light_motion
+                t = time.time()
+                move, decision = decide_light_motion(problem, maps, lights, replace(rc, optimize_intensity=opt_I),
+                                                     sc.held_back, intensity=intensity)
+                rc = replace(rc, optimize_lights=move)
+                seconds["light_decision"] = time.time() - t
+                interrupts.check()
+
+            def run_refine(c, checkpoint):
+                st = refine(problem, maps, lights, c, progress, checkpoint, intensity=intensity)
+                st.record.light_decision = decision
+                return st
+            stage("refine", run_refine, rc)
     else:
         stage("classic", lambda c, checkpoint: classic(problem, maps, lights, c, progress, checkpoint),
               cfg.classic)

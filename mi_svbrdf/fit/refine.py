@@ -8,7 +8,7 @@ Both optimise per-pixel parameters directly in Dr.Jit with the fused Adam of :mo
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -43,6 +43,16 @@ class RefineConfig(StageConfig):
     A constant rate leaves the last iterate jittering by about one step around the minimum, the
     light positions by ``lr · light_lr_scale``; at the quick protocol a decay to 0.05 had no
     effect beyond the fits' own spread (docs/accuracy.md, section 15)."""
+    light_trial: int = 0
+    """Let the data decide whether the refinement moves the unknown lights
+    (:func:`decide_light_motion`): two trial refinements of this many iterations from the latent
+    stage's result, one with the lights free and one with them held, are fitted to the frames
+    that are not held back (every ``SpecularSearchConfig.held_back``-th is) and scored on the
+    held-back ones; the refinement then runs on every frame, with the lights held when the
+    held-back frames prefer that by more than :attr:`light_trial_z` standard errors. 0: off, the
+    lights move (the paper)."""
+    light_trial_z: float = 2.0
+    """How many standard errors of the paired held-back losses the held lights must win by."""
     specular_chroma: float = 0.0
     """Weight of a grey-specular prior (:func:`specular_chroma_term`): the chroma of log k_s,
     weighted per pixel by how dielectric it looks (k_d's share of the albedo), is added to the
@@ -212,6 +222,41 @@ def refine(problem: FitProblem, maps: SVBRDFMaps, lights: np.ndarray, config: Re
         rec.sharing = shared.summary()
         rec.blend = shared.weights().astype(np.float32)
     return StageResult(make(opt), out_lights, I, rec)
+
+
+def decide_light_motion(problem: FitProblem, maps: SVBRDFMaps, lights: np.ndarray, config: RefineConfig,
+                        step: int, intensity: float | None = None) -> tuple:
+    """``(move, record)``: whether the refinement ``config`` should move the unknown lights
+    (:attr:`RefineConfig.light_trial`), decided on held-back frames (:mod:`.held_back`, every
+    ``step``-th frame whose light is not fixed), and the decision's record (None, and ``move``
+    True, when too few frames are left to hold any back).
+
+    Both trials refine ``maps`` for ``config.light_trial`` iterations on the other frames, one
+    with the lights free and one with them held; each trial's maps are then scored on the
+    held-back frames, whose lights are searched for those maps. Moving the lights is the default;
+    they are held only when the held-back losses are lower with them held by more than
+    ``config.light_trial_z`` standard errors of the paired differences."""
+    from .held_back import held_back_frames, held_back_loss, paired_gain, with_frames_held_back
+    if config.light_trial < 1:
+        raise ValueError(f"RefineConfig.light_trial: expected iterations >= 1, got {config.light_trial}")
+    if not config.light_trial_z >= 0:
+        raise ValueError(f"RefineConfig.light_trial_z: expected >= 0, got {config.light_trial_z}")
+    held = held_back_frames(problem, step)
+    if held is None:
+        return True, None
+    I0 = problem.intensity if intensity is None else float(intensity)
+    train = with_frames_held_back(problem, held)
+    trial = replace(config, iterations=config.light_trial, light_trial=0)
+    losses = {}
+    for name, move in (("free", True), ("held", False)):
+        r = refine(train, maps, lights, replace(trial, optimize_lights=move), progress=False, intensity=I0)
+        losses[name] = held_back_loss(problem, held, r.maps, r.intensity, False, lights)
+    gain, noise = paired_gain(losses["free"], losses["held"])       # > 0: lower with the lights held
+    hold = gain > config.light_trial_z * noise
+    record = {"frames": [int(i) for i in held], "iterations": int(config.light_trial),
+              "free": round(float(np.mean(losses["free"])), 6), "held": round(float(np.mean(losses["held"])), 6),
+              "gain": round(gain, 6), "noise": round(noise, 6), "lights": "held" if hold else "free"}
+    return not hold, record
 
 
 def classic(problem: FitProblem, maps: SVBRDFMaps, lights: np.ndarray, config: ClassicConfig | None = None,

@@ -260,7 +260,9 @@ def write_result(result, out, overwrite: bool = False, renders=None, relit=None,
             "seconds": {k: round(float(s), 3) for k, s in result.seconds.items()},
             "seconds_total": round(float(sum(result.seconds.values())), 3),
             "stages": [{"name": r.name, "iterations": r.iterations, "seconds": round(r.seconds, 3),
-                        "final_loss": (float(r.losses[-1]) if r.losses else None)} for r in result.records],
+                        "final_loss": (float(r.losses[-1]) if r.losses else None),
+                        **({"light_decision": r.light_decision} if getattr(r, "light_decision", None) else {})}
+                       for r in result.records],
             "final_loss": (float(result.records[-1].losses[-1])
                            if result.records and result.records[-1].losses else None),
             "camera": result.camera.to_dict(),
