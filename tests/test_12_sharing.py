@@ -41,6 +41,10 @@ METAL_KS_GAIN = 0.85
 #: linear_albedo at the true α and normals, lights known, noise-free frames, ridge 1e-4: largest
 #: mean per-channel error of k_d and k_s (measured 0.019 on the metal, 0.011 on the dielectric).
 LINEAR_TOL = 0.03
+#: polish_lights: bound on the held-back lights' mean error after 150 steps from 0.135 off (measured 0.0054)
+POLISH_150 = 0.02
+#: polish_lights: the held-back loss after the search falls by at least this factor (measured 2.8)
+POLISH_LOSS_FACTOR = 1.8
 
 
 def two_material_sphere(res=48, intensity=5.0, lights_n=3, ks=(0.35, 0.12), alpha=(0.08, 0.3)):
@@ -609,3 +613,25 @@ def test18_held_back_frames_decide_whether_the_refinement_moves_the_lights():
         decide_light_motion(problem, gt, wrong, replace(cfg, light_trial_z=-1.0), 4)
     with pytest.raises(ValueError, match="light_trial"):
         decide_light_motion(problem, gt, wrong, replace(cfg, light_trial=0), 4)
+
+
+def test19_the_held_back_frames_searched_lights_are_polished_towards_the_truth():
+    """:func:`polish_lights`: the held-back frames' lights, 0.135 off on average (seeded), come to
+    within POLISH_150 of the truth in 150 steps at the true maps (measured 0.0054) and closer
+    still in 300 (0.0006); 0 steps returns them unchanged. Their held-back loss after the search
+    falls by POLISH_LOSS_FACTOR or more with the polish (measured 0.00103 → 0.00037)."""
+    from mi_svbrdf.fit.held_back import held_back_frames, held_back_loss, polish_lights
+    from mi_svbrdf.render import DeferredRenderer
+    cam, scene, gb, gt, lights, _ = two_material_sphere(lights_n=5)
+    imgs = np.clip(DeferredRenderer(scene, gb).render_images(gt, lights, 5.0), 0, 1)
+    problem = build_problem(scene, cam, imgs, 5.0, True)
+    held = held_back_frames(problem, 4)
+    off = lights[held] + np.random.default_rng(0).normal(0, 0.1, (len(held), 3))
+    err = lambda x: float(np.linalg.norm(x - lights[held], axis=1).mean())
+    assert np.array_equal(polish_lights(problem, held, gt, off, 5.0, 0), off)
+    e150 = err(polish_lights(problem, held, gt, off, 5.0, 150))
+    e300 = err(polish_lights(problem, held, gt, off, 5.0, 300))
+    assert e150 < POLISH_150 < err(off) and e300 < e150, (err(off), e150, e300)
+    searched = held_back_loss(problem, held, gt, 5.0, False, lights).mean()
+    polished = held_back_loss(problem, held, gt, 5.0, False, lights, light_polish=150).mean()
+    assert polished * POLISH_LOSS_FACTOR < searched, (searched, polished)

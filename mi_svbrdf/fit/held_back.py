@@ -49,10 +49,44 @@ def paired_gain(search, plain) -> tuple:
     return float(d.mean()), se
 
 
-def held_back_loss(problem, held, maps, intensity: float, known_lights: bool, lights) -> np.ndarray:
+#: Adam step of :func:`polish_lights`, in units of the mean G-buffer depth d̄.
+POLISH_STEP = 1e-3
+
+
+def polish_lights(problem, held, maps, lights, intensity: float, iterations: int) -> np.ndarray:
+    """``lights`` (``(len(held), 3)``, one per frame of ``held``) refined by ``iterations`` Adam
+    steps (:data:`POLISH_STEP` · d̄ each) on those frames' loss under ``maps``, which stay fixed.
+
+    The paper's grid search scores candidates at 64 pixels across with an RMSE; on a
+    full-protocol fit of benchmark object 00 it leaves the held-back frames' lights 0.042 from
+    the truth (the fitted frames': 0.009), and that error, not the maps, then dominates their
+    loss. 150 steps bring it to 0.010–0.015 (docs/accuracy.md, section 16)."""
+    import drjit as dr
+    import mitsuba as mi
+    from ..render import as_points
+    from .optim import Adam
+    r = problem.renderer
+    lh = np.asarray(lights, np.float64)
+    if iterations <= 0 or len(lh) == 0:
+        return lh
+    gb = problem.gbuffer
+    dbar = float(gb.depth_np()[gb.mask].mean())
+    target = r.make_target(problem.images[held], problem.saturation)
+    vis = problem.visibility(lh)
+    opt = Adam({"lights": as_points(lh)}, lr=POLISH_STEP * dbar)
+    I = dr.opaque(mi.Float, float(intensity))
+    for _ in range(int(iterations)):
+        _, g = r.loss_grad(maps, opt["lights"], I, target, vis, wrt=("lights",))
+        opt.step(grads={"lights": g["lights"]})
+    return np.asarray(opt["lights"]).T.astype(np.float64)
+
+
+def held_back_loss(problem, held, maps, intensity: float, known_lights: bool, lights,
+                   light_polish: int = 0) -> np.ndarray:
     """The fit's loss on each of the frames ``held`` under ``maps`` (an array, one per frame):
-    their lights are searched for these maps (the paper's light search), or taken from
-    ``lights`` when the lights are known."""
+    their lights are searched for these maps (the paper's light search), then refined for
+    ``light_polish`` steps with the maps fixed (:func:`polish_lights`), or taken from ``lights``
+    when the lights are known."""
     import drjit as dr
     from .lights import LightSearchConfig, search_lights
     r = problem.renderer
@@ -63,6 +97,7 @@ def held_back_loss(problem, held, maps, intensity: float, known_lights: bool, li
         img = {k: v for k, v in maps.to_images(problem.gbuffer).items()}
         lh = search_lights(problem.scene, problem.camera, images, img, float(intensity),
                            LightSearchConfig(), saturation=problem.saturation).lights
+        lh = polish_lights(problem, held, maps, lh, intensity, light_polish)
     out = []
     with dr.suspend_grad():
         for i in range(len(held)):

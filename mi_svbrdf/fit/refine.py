@@ -53,6 +53,9 @@ class RefineConfig(StageConfig):
     lights move (the paper)."""
     light_trial_z: float = 2.0
     """How many standard errors of the paired held-back losses the held lights must win by."""
+    light_trial_polish: int = 150
+    """Adam steps that refine the held-back frames' searched lights for each trial's maps before
+    they are scored (:func:`mi_svbrdf.fit.held_back.polish_lights`; 0: the search's lights)."""
     specular_chroma: float = 0.0
     """Weight of a grey-specular prior (:func:`specular_chroma_term`): the chroma of log k_s,
     weighted per pixel by how dielectric it looks (k_d's share of the albedo), is added to the
@@ -233,7 +236,8 @@ def decide_light_motion(problem: FitProblem, maps: SVBRDFMaps, lights: np.ndarra
 
     Both trials refine ``maps`` for ``config.light_trial`` iterations on the other frames, one
     with the lights free and one with them held; each trial's maps are then scored on the
-    held-back frames, whose lights are searched for those maps. Moving the lights is the default;
+    held-back frames, whose lights are searched for those maps and refined with the maps fixed
+    (``config.light_trial_polish``). Moving the lights is the default;
     they are held only when the held-back losses are lower with them held by more than
     ``config.light_trial_z`` standard errors of the paired differences."""
     from .held_back import held_back_frames, held_back_loss, paired_gain, with_frames_held_back
@@ -250,10 +254,11 @@ def decide_light_motion(problem: FitProblem, maps: SVBRDFMaps, lights: np.ndarra
     losses = {}
     for name, move in (("free", True), ("held", False)):
         r = refine(train, maps, lights, replace(trial, optimize_lights=move), progress=False, intensity=I0)
-        losses[name] = held_back_loss(problem, held, r.maps, r.intensity, False, lights)
+        losses[name] = held_back_loss(problem, held, r.maps, r.intensity, False, lights, config.light_trial_polish)
     gain, noise = paired_gain(losses["free"], losses["held"])       # > 0: lower with the lights held
     hold = gain > config.light_trial_z * noise
     record = {"frames": [int(i) for i in held], "iterations": int(config.light_trial),
+              "polish": int(config.light_trial_polish),
               "free": round(float(np.mean(losses["free"])), 6), "held": round(float(np.mean(losses["held"])), 6),
               "gain": round(gain, 6), "noise": round(noise, 6), "lights": "held" if hold else "free"}
     return not hold, record
