@@ -404,7 +404,8 @@ def test17_the_refinements_light_decision_is_on_record_and_holds_the_lights_when
                                                                                            monkeypatch):
     """``RefineConfig.light_trial``: the held-back decision (:func:`decide_light_motion`) runs
     between the latent stage and the refinement, its record is the refine stage's (and in
-    ``summary.json``), and a resumed fit reads it from the saved stage. When it says "held", the
+    ``summary.json``), its trials capped at the refinement's iterations (30 asked, 20 run), and
+    a resumed fit reads it from the saved stage. When it says "held", the
     refinement ends at the latent stage's lights exactly; with the lights known it is not run."""
     import importlib
     refine_mod = importlib.import_module("mi_svbrdf.fit.refine")
@@ -412,11 +413,11 @@ def test17_the_refinements_light_decision_is_on_record_and_holds_the_lights_when
     scan = load_scan(scan48)
     off = SpecularSearchConfig(iterations=0)
     cfg = FitConfig(specular_search=off, latent=LatentConfig(iterations=20),
-                    refine=RefineConfig(iterations=20, light_trial=10))
+                    refine=RefineConfig(iterations=20, light_trial=30))
     state = tmp_path / "state"
     res = fit_scan(scan, cfg, progress=False, state_dir=state)
     rec = res.records[-1].light_decision
-    assert res.records[-1].name == "refine" and rec["iterations"] == 10 and rec["lights"] in ("free", "held"), rec
+    assert res.records[-1].name == "refine" and rec["iterations"] == 20 and rec["lights"] in ("free", "held"), rec
     assert "light_decision" in res.seconds
     again = fit_scan(scan, cfg, progress=False, state_dir=state)      # every stage read back
     assert again.records[-1].light_decision == rec and "light_decision" not in again.seconds

@@ -638,8 +638,9 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
             if rc.light_trial > 0 and opt_lights and rc.optimize_lights and _load_stage(state_dir, "refine") is None:
                 from .refine import decide_light_motion
                 t = time.time()
-                move, decision = decide_light_motion(problem, maps, lights, replace(rc, optimize_intensity=opt_I),
-                                                     sc.held_back, intensity=intensity)
+                # (a trial never runs longer than the refinement it decides)
+                trial = replace(rc, optimize_intensity=opt_I, light_trial=min(rc.light_trial, rc.iterations))
+                move, decision = decide_light_motion(problem, maps, lights, trial, sc.held_back, intensity=intensity)
                 rc = replace(rc, optimize_lights=move)
                 seconds["light_decision"] = time.time() - t
                 interrupts.check()
