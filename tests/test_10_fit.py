@@ -406,7 +406,8 @@ def test17_the_refinements_light_decision_is_on_record_and_holds_the_lights_when
     between the latent stage and the refinement, its record is the refine stage's (and in
     ``summary.json``), its trials capped at the refinement's iterations (30 asked, 20 run), and
     a resumed fit reads it from the saved stage. When it says "held", the
-    refinement ends at the latent stage's lights exactly; with the lights known it is not run."""
+    refinement ends at the latent stage's lights exactly; with the lights known it is not run.
+    Negative settings are refused when the FitConfig is made, before any work."""
     import importlib
     refine_mod = importlib.import_module("mi_svbrdf.fit.refine")
     from mi_svbrdf.io.result import write_result
@@ -433,3 +434,6 @@ def test17_the_refinements_light_decision_is_on_record_and_holds_the_lights_when
     monkeypatch.undo()
     known = fit_scan(scan, replace(cfg, known_lights=True), progress=False)
     assert known.records[-1].light_decision is None
+    for bad in ({"light_trial": -1}, {"light_trial_polish": -5}, {"light_trial_z": -1.0}):
+        with pytest.raises(ValueError, match="FitConfig.refine: light_trial"):     # before any work
+            FitConfig(refine=RefineConfig(**bad))

@@ -60,7 +60,7 @@ def polish_lights(problem, held, maps, lights, intensity: float, iterations: int
     The paper's grid search scores candidates at 64 pixels across with an RMSE; on a
     full-protocol fit of benchmark object 00 it leaves the held-back frames' lights 0.042 from
     the truth (the fitted frames': 0.009), and that error, not the maps, then dominates their
-    loss. 150 steps bring it to 0.010–0.015 (docs/accuracy.md, section 16)."""
+    loss. 150 light-only steps brought it to 0.010–0.015 there (docs/accuracy.md, section 16)."""
     import drjit as dr
     import mitsuba as mi
     from ..render import as_points

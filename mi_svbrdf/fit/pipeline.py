@@ -99,6 +99,10 @@ class FitConfig:
             SaturationRule(linear=self.saturation, mode=self.saturated)
         except ValueError as e:
             raise ValueError(f"FitConfig.saturation / FitConfig.saturated: {e}") from None
+        r = self.refine
+        if r.light_trial < 0 or r.light_trial_polish < 0 or not r.light_trial_z >= 0:
+            raise ValueError(f"FitConfig.refine: light_trial and light_trial_polish must be iterations >= 0 and "
+                             f"light_trial_z >= 0; got {r.light_trial}, {r.light_trial_polish}, {r.light_trial_z}")
 
     @property
     def saturation_rule(self) -> SaturationRule:
