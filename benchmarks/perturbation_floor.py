@@ -18,7 +18,9 @@ fields) every copy is fitted a second time with those overrides, and the report 
 difference of the object means (variant − default) with its standard error: a difference
 within about two standard errors is not a measured effect. One ``--out`` holds any number of
 variants: the copies and the default fits are made once, and each variant's fits are named by
-the digest of its JSON (listed in ``DIR/settings.json``).
+the digest of its JSON (listed in ``DIR/settings.json``). Every fit records the code digest
+that made it; the report lists the reused fits made by other code (``fits_from_other_code``) and
+says so on stderr, since a folder outlives commits.
 
     .venv/bin/python benchmarks/perturbation_floor.py SCAN [SCAN ...] --out DIR [--copies 3]
         [--res 128] [--variant '{"refine": {"lr_final": 0.05}}'] [--jobs 2] [--json]
@@ -84,6 +86,7 @@ def fit_one(scan_dir: str, res, iters: tuple, overrides: dict, out_file: str) ->
     import time
     from mi_svbrdf.evaluation.errors import result_errors
     from mi_svbrdf.fit.pipeline import fit_scan
+    from mi_svbrdf.provenance import code_digest
     from mi_svbrdf.io.scan import load_scan
     scan = load_scan(scan_dir)
     cfg = common.quick_fit_config(res, iters, overrides.get("latent"), overrides.get("refine"),
@@ -92,7 +95,8 @@ def fit_one(scan_dir: str, res, iters: tuple, overrides: dict, out_file: str) ->
     res_ = fit_scan(scan, cfg, progress=False)
     out = {"scan": scan_dir, "overrides": overrides, "errors": result_errors(res_, scan),
            "seconds": round(time.time() - t, 1),
-           "light_decision": next((r.light_decision for r in res_.records if r.light_decision), None)}
+           "light_decision": next((r.light_decision for r in res_.records if r.light_decision), None),
+           "code": code_digest()}
     tmp = out_file + ".tmp"
     Path(tmp).write_text(json.dumps(out))
     os.replace(tmp, out_file)
@@ -237,8 +241,19 @@ def main(argv=None):
             futs = [ex.submit(fit_one, j[3], a.res, iters, j[4], j[5]) for j in todo]
             for fut in tqdm(as_completed(futs), total=len(futs), desc="fits"):
                 fut.result()
-    fits = {(n, o, k): json.loads(Path(f).read_text())["errors"] for n, o, k, _, _, f in jobs}
+    stored = {(n, o, k): json.loads(Path(f).read_text()) for n, o, k, _, _, f in jobs}
+    fits = {key: v["errors"] for key, v in stored.items()}
     report = summarise(fits, names, objects)
+    # reused fits may come from older code (a folder outlives commits): say which, never hide it
+    from mi_svbrdf.provenance import code_digest
+    now = code_digest()
+    older = sorted({f"{n}__{o}__p{k}" for (n, o, k), v in stored.items() if v.get("code") != now})
+    report["code"] = now
+    report["fits_from_other_code"] = older
+    if older:
+        print(f"note: {len(older)} of {len(stored)} fits were made by other code than {now} "
+              f"(or before fits recorded it), e.g. {older[0]}; rerun them in a new --out to be sure",
+              file=sys.stderr)
     report.update(copies=a.copies, eps=a.eps, res=a.res, iters=list(iters), variant=variant, objects=objects,
                   machine=common.machine(), date=common.today())
     if a.json:
