@@ -639,7 +639,8 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
             interrupts.check()
         if cfg.refine.iterations > 0:
             rc, decision = cfg.refine, None
-            if rc.light_trial > 0 and opt_lights and rc.optimize_lights and _load_stage(state_dir, "refine") is None:
+            saved = state_dir is not None and (Path(state_dir) / "stage_refine.npz").is_file()
+            if rc.light_trial > 0 and opt_lights and rc.optimize_lights and not saved:   # a saved stage has it
                 from .refine import decide_light_motion
                 t = time.time()
                 # (a trial never runs longer than the refinement it decides)
