@@ -3,7 +3,10 @@
 ``--write`` updates BENCHMARKS.md.
 
     .venv/bin/python benchmarks/bench_fit.py [--scan data/synth/00_composed/uniform25]
-        [--iters 6000,1000] [--res 256] [--prior FILE] [--json] [--write]
+        [--iters 6000,1000] [--res 256] [--prior FILE] [--latent JSON] [--json] [--write]
+
+``--latent '{"coarse_iterations": 4000}'`` times a coarse-to-fine schedule (any
+:class:`LatentConfig` field; ``iterations`` comes from ``--iters``).
 """
 from __future__ import annotations
 
@@ -26,6 +29,7 @@ def main(argv=None):
     ap.add_argument("--res", type=int, default=None)
     ap.add_argument("--init", default="geometry")
     ap.add_argument("--prior", default=None, help="auto-encoder weights (default: shipped)")
+    ap.add_argument("--latent", default="{}", help="LatentConfig fields as JSON (e.g. coarse_iterations)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--write", action="store_true")
     a = ap.parse_args(argv)
@@ -37,7 +41,8 @@ def main(argv=None):
     from mi_svbrdf.io.scan import load_scan
     li, ri = parse_iters(a.iters)
     scan = load_scan(a.scan)
-    cfg = FitConfig(init=a.init, resolution=a.res, prior=a.prior, latent=LatentConfig(iterations=li),
+    lat = LatentConfig(**{**json.loads(a.latent), "iterations": li})
+    cfg = FitConfig(init=a.init, resolution=a.res, prior=a.prior, latent=lat,
                     refine=RefineConfig(iterations=ri))
     t = time.perf_counter()
     res = fit_scan(scan, cfg, progress=not a.json)
@@ -47,9 +52,9 @@ def main(argv=None):
     out = {"total_s": total, "seconds": res.seconds, "stages": stages, "frames": len(res.frame_indices),
            "res": res.camera.width, "iters": [li, ri], "machine": common.machine(),
            "load_average": common.load_average(), "date": common.today(), "peak_rss_mb": common.peak_rss_mb(),
-           "prior": a.prior or "shipped"}
+           "prior": a.prior or "shipped", "latent": json.loads(a.latent)}
     lat, ref = stages.get("latent"), stages.get("refine")
-    if lat and ref:
+    if lat and ref and "latent_coarse" not in stages:
         # what a 6000 + 1000 fit costs at the measured per-iteration rates (labelled as such)
         out["projected_full_protocol_s"] = (6000 * lat["ms_per_iter"] + 1000 * ref["ms_per_iter"]) / 1000 + \
             sum(v for k, v in res.seconds.items() if k not in ("latent", "refine"))
@@ -64,6 +69,7 @@ def main(argv=None):
         proj = out.get("projected_full_protocol_s")
         res_flag = f" --res {a.res}" if a.res else ""
         prior_flag = f" --prior {a.prior}" if a.prior else ""
+        prior_flag += f" --latent '{a.latent}'" if json.loads(a.latent) else ""
         cmd = (f".venv/bin/python benchmarks/bench_fit.py --scan {a.scan} --iters {a.iters}{res_flag}"
                f"{prior_flag} --write")
         body = f"""Command: `{cmd}`
@@ -74,7 +80,7 @@ Scan `{a.scan}` ({out['frames']} frames, fitted at {out['res']}²), init `{a.ini
 |---|---|---|---|
 {rows}
 """ + (f"\nThis is the full protocol (6000 + 1000 iterations), run: {total / 60:.1f} minutes of wall time; "
-       f"target ≤ 4 minutes (issue 14).\n" if [li, ri] == [6000, 1000] else
+       f"target ≤ 4 minutes (issue 14).\n" if [li, ri] == [6000, 1000] and "latent_coarse" not in stages else
        f"\nAt these per-iteration rates a full-protocol fit (6000 + 1000 iterations) would take "
        f"{proj / 60:.1f} minutes (projected from the measured rates, not run); "
        f"target ≤ 4 minutes (issue 14).\n" if proj else "")

@@ -437,3 +437,90 @@ def test17_the_refinements_light_decision_is_on_record_and_holds_the_lights_when
     for bad in ({"light_trial": -1}, {"light_trial_polish": -5}, {"light_trial_z": -1.0}):
         with pytest.raises(ValueError, match="FitConfig.refine: light_trial"):     # before any work
             FitConfig(refine=RefineConfig(**bad))
+
+
+def test18_a_coarse_to_fine_latent_schedule_hands_its_lights_and_maps_on_and_resumes(scan48, tmp_path):
+    """``LatentConfig.coarse_iterations``: a coarse fit at 1/2 of the resolution (24² here) runs
+    the light search, the specular start search and its latent iterations; the full-resolution
+    fit goes on from its lights unchanged and its maps upsampled (:mod:`mi_svbrdf.fit.coarse`),
+    with the stages on record (``latent_coarse``) and the search's resolution named. With no
+    full-resolution iterations the result is the coarse fit's, handed on to the bit. A rerun
+    from the state folder reads every stage back and gives the same bytes. A factor that does
+    not divide the scan is refused naming the setting."""
+    from mi_svbrdf.fit.coarse import upsample_maps
+    scan = load_scan(scan48)
+    search = SpecularSearchConfig(iterations=8, polish=8)
+    cfg = FitConfig(specular_search=search, latent=LatentConfig(iterations=10, coarse_iterations=20),
+                    refine=RefineConfig(iterations=10))
+    state = tmp_path / "state"
+    res = fit_scan(scan, cfg, progress=False, state_dir=state)
+    assert [r.name for r in res.records] == ["latent_coarse", "latent", "refine"]
+    assert res.specular_search["resolution"] == 24 and res.maps["diffuse"].shape == (48, 48, 3)
+    assert "coarse_latent" in res.seconds and "coarse_specular_search" in res.seconds
+    assert "specular_search" not in res.seconds and "light_search" not in res.seconds
+    again = fit_scan(scan, cfg, progress=False, state_dir=state)
+    assert "coarse_latent" in again.seconds
+    for k in res.maps:
+        np.testing.assert_array_equal(again.maps[k], res.maps[k], err_msg=k)
+    np.testing.assert_array_equal(again.lights, res.lights)
+    # the handover alone: no full-resolution iterations
+    alone = FitConfig(specular_search=search, resolution=24, latent=LatentConfig(iterations=20),
+                      refine=RefineConfig(iterations=0))
+    coarse = fit_scan(scan, alone, progress=False)
+    handed = fit_scan(scan, replace(cfg, latent=LatentConfig(iterations=0, coarse_iterations=20),
+                                    refine=RefineConfig(iterations=0)), progress=False)
+    np.testing.assert_array_equal(handed.lights, coarse.lights)
+    assert handed.intensity == coarse.intensity
+    want = upsample_maps(coarse.maps, coarse.init_maps, coarse.mask, handed.init_maps, handed.mask)
+    m = handed.mask
+    for k in ("diffuse", "specular", "roughness"):
+        np.testing.assert_allclose(handed.maps[k][m], want[k][m], rtol=0, atol=1e-6, err_msg=k)
+    with pytest.raises(ValueError, match="latent.coarse_factor 5"):
+        fit_scan(scan, replace(cfg, latent=LatentConfig(iterations=0, coarse_iterations=5, coarse_factor=5)),
+                 progress=False)
+    for bad in ({"coarse_iterations": -1}, {"coarse_factor": 1}, {"coarse_factor": 2.5}):
+        with pytest.raises(ValueError, match="FitConfig.latent: coarse_iterations"):
+            FitConfig(latent=LatentConfig(**bad))
+
+
+#: bilinear upsampling reproduces a linear ramp away from the clamped border, to float32 rounding
+UPSAMPLE_RAMP_ATOL = 1e-5
+
+
+def test19_the_coarse_fits_maps_upsample_without_inventing_values():
+    """:func:`mi_svbrdf.fit.coarse.upsample` inverts an area downsampling of a linear ramp
+    (pixel centres aligned) away from the border; :func:`fill_background` gives every pixel off
+    the mask its nearest object pixel's value; :func:`upsample_maps` keeps the full-resolution
+    base normal where the coarse fit did not correct its own, and replaces the other maps."""
+    from mi_svbrdf.fit.coarse import fill_background, upsample, upsample_maps
+    from mi_svbrdf.imaging import area_downsample
+    yy, xx = np.mgrid[0:32, 0:32].astype(np.float32)
+    ramp = np.stack([0.01 * xx + 0.02 * yy, 0.5 - 0.01 * yy, np.full_like(xx, 0.3)], -1)
+    up = upsample(area_downsample(ramp[None], 2)[0], (32, 32))
+    np.testing.assert_allclose(up[1:-1, 1:-1], ramp[1:-1, 1:-1], rtol=0, atol=UPSAMPLE_RAMP_ATOL)
+    assert up.shape == (32, 32, 3)
+    with pytest.raises(ValueError, match="integer factor"):
+        upsample(ramp, (48, 40))
+    mask = np.zeros((6, 6), bool)
+    mask[1, 1] = mask[4, 4] = True
+    img = np.zeros((6, 6, 1), np.float32)
+    img[1, 1], img[4, 4] = 1.0, 2.0
+    filled = fill_background(img, mask)[..., 0]
+    assert filled[0, 0] == 1.0 and filled[5, 5] == 2.0 and filled[1, 2] == 1.0 and filled[4, 3] == 2.0
+    assert set(np.unique(filled)) == {1.0, 2.0}
+    # maps: a coarse fit that did not move its base normal leaves the fine one as it was
+    fmask = np.ones((8, 8), bool)
+    cmask = np.ones((4, 4), bool)
+    rng = np.random.default_rng(0)
+    nb = rng.normal(size=(8, 8, 3)).astype(np.float32) + [0, 0, 3]
+    nb /= np.linalg.norm(nb, axis=-1, keepdims=True)
+    cn = np.tile(np.float32([0, 0, 1]), (4, 4, 1))
+    coarse = {"diffuse": np.full((4, 4, 3), 0.2, np.float32), "specular": np.full((4, 4, 3), 0.1, np.float32),
+              "roughness": np.full((4, 4, 3), 0.4, np.float32), "detail_normal": cn, "base_normal": cn}
+    fine = {"diffuse": np.zeros((8, 8, 3), np.float32), "specular": np.zeros((8, 8, 3), np.float32),
+            "roughness": np.zeros((8, 8, 3), np.float32), "detail_normal": np.tile(cn[:1, :1], (8, 8, 1)),
+            "base_normal": nb, "normal": nb}
+    out = upsample_maps(coarse, {"base_normal": cn}, cmask, fine, fmask)
+    np.testing.assert_allclose(out["base_normal"], nb, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(out["diffuse"], 0.2, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(out["roughness"], 0.4, rtol=0, atol=1e-6)

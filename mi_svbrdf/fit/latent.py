@@ -43,6 +43,16 @@ class LatentConfig(StageConfig):
     (:meth:`SVBRDFAutoencoder.decoder_reach`) of the object's bounding box. Object pixels decode
     exactly as from the whole z (the other cells cannot influence them), and the decoder, most of
     an iteration's cost, runs on less area."""
+    coarse_iterations: int = 0
+    """Latent iterations of a coarse fit at 1/``coarse_factor`` of the fitting resolution, run
+    before this stage (with the light search and the specular start search, at that resolution);
+    this stage then starts from its maps, upsampled, and its lights
+    (:mod:`mi_svbrdf.fit.coarse`), and runs ``iterations`` more at full resolution. A coarse
+    iteration decodes and renders 1/``coarse_factor``² of the pixels. 0: off (the paper's
+    schedule)."""
+    coarse_factor: int = 2
+    """Downsampling factor of the coarse fit (an integer ≥ 2 whose quotient divides the scan's
+    width)."""
 
 
 def _pad8(x):

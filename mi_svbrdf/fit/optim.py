@@ -11,6 +11,8 @@ from typing import Callable
 
 import numpy as np
 
+from ..render.frozen import call_frozen
+
 
 class Adam:
     """Adam (Kingma & Ba) over named Dr.Jit arrays.
@@ -77,7 +79,7 @@ class Adam:
         sub = lambda d: {k: d[k] for k in keys}
         det = {k: type(self.params[k])(dr.detach(self.params[k])) for k in keys}
         masks = {k: masks[k] for k in keys if k in masks} if masks else {}
-        new, m, v = self._update(det, sub(self.m), sub(self.v), g, scale, masks)
+        new, m, v = call_frozen(self._update, det, sub(self.m), sub(self.v), g, scale, masks)
         self.params.update(new)
         self.m.update(m)
         self.v.update(v)

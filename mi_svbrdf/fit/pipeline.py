@@ -103,6 +103,10 @@ class FitConfig:
         if r.light_trial < 0 or r.light_trial_polish < 0 or not r.light_trial_z >= 0:
             raise ValueError(f"FitConfig.refine: light_trial and light_trial_polish must be iterations >= 0 and "
                              f"light_trial_z >= 0; got {r.light_trial}, {r.light_trial_polish}, {r.light_trial_z}")
+        lat = self.latent
+        if lat.coarse_iterations < 0 or int(lat.coarse_factor) != lat.coarse_factor or lat.coarse_factor < 2:
+            raise ValueError(f"FitConfig.latent: coarse_iterations must be >= 0 and coarse_factor an integer >= 2; "
+                             f"got {lat.coarse_iterations}, {lat.coarse_factor}")
 
     @property
     def saturation_rule(self) -> SaturationRule:
@@ -550,9 +554,14 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
     gb = problem.gbuffer
     init_maps = initial_maps(gb, init)
     maps0 = problem.maps_from_images(init_maps)
+    coarse = None
+    if method == "latent" and cfg.latent.coarse_iterations > 0:
+        coarse = _coarse_fit(scan, cfg, inputs, progress, state_dir, start_cache)
     # ---- lights
     t = time.time()
-    if cfg.known_lights:
+    if coarse is not None:
+        lights0 = coarse.lights_init                 # the coarse fit searched them
+    elif cfg.known_lights:
         lights0 = np.asarray(inputs.lights_gt, np.float64)
     else:
         st = _load_stage(state_dir, "lights")
@@ -563,19 +572,30 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
                                     replace(cfg.lights, shadows=cfg.lights.shadows and shadows),
                                     saturation=cfg.saturation_rule).lights
             _save_stage(state_dir, "lights", gb, maps0, lights0, init.intensity, None)
-    seconds["light_search"] = time.time() - t
+    if coarse is None:
+        seconds["light_search"] = time.time() - t
     interrupts.check()
     records = []
     maps, lights, intensity = maps0, lights0, init.intensity
+    if coarse is not None:                           # the coarse fit's lights, intensity and records
+        lights, intensity = coarse.lights, coarse.intensity
+        for rec in coarse.records:
+            rec.name = f"{rec.name}_coarse"
+            records.append(rec)
+        seconds.update({f"coarse_{k}": v for k, v in coarse.seconds.items()})
     if cfg.collocated_frame:
-        lights = np.concatenate([np.asarray(lights0, np.float64),
+        lights = np.concatenate([np.asarray(lights, np.float64),
                                  np.asarray(inputs.camera.origin, np.float64)[None]], 0)
     # ---- the starting k_s and α (a try-and-compare search, like the lights')
     start_maps, search, after_latent = init_maps, None, None
     # a probe never runs longer than the stages it prepares
     stages = (cfg.latent.iterations, cfg.refine.iterations) if method == "latent" else (cfg.classic.iterations,)
-    probe = min(cfg.specular_search.iterations, max(stages))
+    probe = 0 if coarse is not None else min(cfg.specular_search.iterations, max(stages))
     reused = False
+    if coarse is not None:                           # its maps, upsampled, are the start
+        from .coarse import upsample_maps
+        start_maps = upsample_maps(coarse.maps, coarse.init_maps, coarse.mask, init_maps, gb.mask)
+        maps = problem.maps_from_images(start_maps)
     if probe > 0:
         from .specular_search import search_specular
         t = time.time()
@@ -670,6 +690,29 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
                      frame_files=inputs.frame_files, frame_indices=inputs.frame_indices,
                      records=records, seconds=seconds, geometry=geometry, frames=inputs.frames,
                      config=cfg.to_dict(), confidence=confidence,
-                     specular_search=None if search is None else dict(
-                         search.summary(), reused=reused,
-                         **({} if after_latent is None else {"scale_after_latent": after_latent})))
+                     specular_search=_search_summary(search, reused, after_latent, coarse))
+
+
+def _search_summary(search, reused: bool, after_latent, coarse) -> dict | None:
+    """:attr:`FitResult.specular_search`: the search's summary, or the coarse fit's (marked with
+    its resolution) when a coarse fit ran it."""
+    if coarse is not None:
+        return None if coarse.specular_search is None else dict(coarse.specular_search,
+                                                                 resolution=int(coarse.camera.width))
+    if search is None:
+        return None
+    extra = {} if after_latent is None else {"scale_after_latent": after_latent}
+    return dict(search.summary(), reused=reused, **extra)
+
+
+def _coarse_fit(scan: Scan, cfg: FitConfig, inputs: FitInputs, progress: bool, state_dir, start_cache) -> FitResult:
+    """The coarse fit of ``cfg.latent.coarse_iterations`` (:mod:`mi_svbrdf.fit.coarse`), at
+    1/``coarse_factor`` of ``inputs``' width; its stages are kept in ``state_dir/coarse``."""
+    from .coarse import coarse_config, coarse_resolution
+    width = coarse_resolution(inputs.camera.width, scan.camera.width, cfg.latent.coarse_factor)
+    sub = None if state_dir is None else Path(state_dir) / "coarse"
+    if sub is not None:
+        sub.mkdir(parents=True, exist_ok=True)
+    # a start cache of its own unless the caller shares one between fits (not just the state folder)
+    own = start_cache is None or (state_dir is not None and Path(start_cache) == Path(state_dir))
+    return _fit_scan(scan, coarse_config(cfg, width), progress, sub, "latent", sub if own else start_cache)

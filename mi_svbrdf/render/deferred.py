@@ -26,6 +26,7 @@ from ..imaging import SaturationRule
 from ..model import compose_normal, shade_point_light
 from .gbuffer import GBuffer
 from .maps import SVBRDFMaps
+from .frozen import call_frozen
 
 #: Offset of shadow-ray origins along the geometric normal, relative to the scene's extent.
 SHADOW_EPS = 1e-4
@@ -303,8 +304,8 @@ class DeferredRenderer:
             if vis is not None:
                 vis += [pad["zero"]] * (chunks * C - n)
         offsets = self._offsets(chunks)
-        loss, grads = fn(wrt, params, vis, self.gb.positions, self.camera_origin, self._zero_index,
-                         offsets, shifted, weight, target.norm)
+        loss, grads = call_frozen(fn, wrt, params, vis, self.gb.positions, self.camera_origin, self._zero_index,
+                                  offsets, shifted, weight, target.norm)
         return loss, grads
 
     def _padding(self):
