@@ -475,7 +475,7 @@ def test18_a_coarse_to_fine_latent_schedule_hands_its_lights_and_maps_on_and_res
     m = handed.mask
     for k in ("diffuse", "specular", "roughness"):
         np.testing.assert_allclose(handed.maps[k][m], want[k][m], rtol=0, atol=1e-6, err_msg=k)
-    with pytest.raises(ValueError, match="latent.coarse_factor 5"):
+    with pytest.raises(ValueError, match=r"latent.coarse_factor \(--coarse-factor\) 5"):
         fit_scan(scan, replace(cfg, latent=LatentConfig(iterations=0, coarse_iterations=5, coarse_factor=5)),
                  progress=False)
     for bad in ({"coarse_iterations": -1}, {"coarse_factor": 1}, {"coarse_factor": 2.5}):

@@ -34,7 +34,8 @@ def build_fit_config(args):
     return FitConfig(init=args.init, frames=args.frames, known_lights=args.known_lights,
                      resolution=args.res, distance=args.distance, prior=args.prior,
                      saturated=args.saturated, shadows=getattr(args, "shadows", FitConfig.shadows),
-                     latent=LatentConfig(iterations=latent),
+                     latent=LatentConfig(iterations=latent, coarse_iterations=getattr(args, "coarse", 0),
+                                         coarse_factor=getattr(args, "coarse_factor", LatentConfig.coarse_factor)),
                      refine=RefineConfig(iterations=refine, sharing=SharingConfig(materials=args.share)))
 
 
@@ -58,6 +59,14 @@ def add_fit_args(p):
     p.add_argument("--iters", default="6000,1000", metavar="LATENT,REFINE", type=iters_type,
                    help="iterations of the latent and refinement stages "
                         f"(default 6000,1000; allowed: each in [0, {MAX_ITERS}])")
+    from ..fit.latent import LatentConfig
+    number_arg(p, "--coarse", lo=0, hi=MAX_ITERS, default=0, metavar="N",
+               help="first run N latent iterations at 1/F of the resolution (with the light and specular "
+                    "searches there), then the LATENT iterations of --iters at full resolution from that "
+                    "fit (a coarse-to-fine schedule; default 0: off)")
+    number_arg(p, "--coarse-factor", lo=2, hi=16, default=LatentConfig.coarse_factor, metavar="F",
+               help=f"downsampling factor of --coarse (default {LatentConfig.coarse_factor}; F must leave a width "
+                    "that divides the scan's)")
     number_arg(p, "--res", lo=8, hi=16384, default=None, metavar="R",
                help="fit at width R; must divide the scan's width (never rounded)")
     p.add_argument("--init", default="auto",

@@ -28,8 +28,9 @@ def coarse_resolution(fine_width: int, scan_width: int, factor: int) -> int:
     scan's width is not an integer multiple of it."""
     w = int(fine_width) // int(factor)
     if w < 8 or scan_width % w or (scan_width // w) * w != scan_width:
-        raise ValueError(f"latent.coarse_factor {factor}: the coarse width {fine_width} // {factor} = {w} must be "
-                         f"at least 8 and divide the scan's width {scan_width}; choose another factor or --res")
+        raise ValueError(f"latent.coarse_factor (--coarse-factor) {factor}: the coarse width {fine_width} // {factor} "
+                         f"= {w} must be at least 8 and divide the scan's width {scan_width}; choose another factor "
+                         "or --res")
     return w
 
 

@@ -343,6 +343,9 @@ def preflight(scan: Scan, config: FitConfig, method: str = "latent"):
         _check_known_lights(scan, inputs, mesh)
     if mesh is not None and inputs.mask is not None:
         _check_mask_matches_mesh(scan, inputs, v, f)
+    if method == "latent" and config.latent.coarse_iterations > 0:
+        from .coarse import coarse_resolution
+        coarse_resolution(inputs.camera.width, scan.camera.width, config.latent.coarse_factor)
     name = resolve_init(scan, config)
     _warn_distance(scan, config.distance)
     if check_init(name).needs_geometry and scan.mesh is None and scan.depth is None:
