@@ -350,7 +350,8 @@ def test15_latent_stage_stops_when_its_loss_stalls_and_is_unchanged_without_pati
         np.testing.assert_array_equal(stopped.maps[k], exact.maps[k], err_msg=k)
 
 
-def test16_a_resumed_stage_goes_on_exactly_and_a_decayed_learning_rate_changes_the_fit(scan48, tmp_path, capsys):
+def test16_a_resumed_stage_goes_on_exactly_and_a_decayed_learning_rate_changes_the_fit(scan48, tmp_path, capsys,
+                                                                                      monkeypatch):
     """A latent stage (with ``LatentConfig.lr_final``'s cosine decay) and a refinement (with the
     shared basis' gate and ``RefineConfig.lr_final``), each resumed from its checkpoint at 40 of 50
     iterations while the lights move and their shadows are refreshed every 20, give the maps of an
@@ -358,7 +359,8 @@ def test16_a_resumed_stage_goes_on_exactly_and_a_decayed_learning_rate_changes_t
     for, and the refresh at the resumed iteration happens as it would have. Before, a resumed
     latent stage differed by up to 0.003 in k_d. The decays change the fit (a constant learning
     rate gives other maps). A fit with a specular start search resumes with
-    the search it stored in its state folder."""
+    the search it stored in its state folder, also when the package's code changed since (the
+    search is one of the fit's stages; the shared start cache, keyed by the code, is not asked)."""
     scan = load_scan(scan48)
     off = SpecularSearchConfig(iterations=0)
     lat = LatentConfig(iterations=50, lr=3e-3, lr_final=0.05, checkpoint_every=20, shadow_every=20)
@@ -382,6 +384,15 @@ def test16_a_resumed_stage_goes_on_exactly_and_a_decayed_learning_rate_changes_t
         if case == "search":
             assert first.specular_search["reused"] is False and resumed.specular_search["reused"] is True
             assert len(list(state.glob("specular_search_*.npz"))) == 1
+            assert (state / "stage_specular_search.npz").is_file()
+            import mi_svbrdf.provenance as provenance
+            monkeypatch.setattr(provenance, "code_digest", lambda: "another-code-version")
+            (state / "stage_refine.npz").unlink()
+            later = fit_scan(scan, cfg, progress=False, state_dir=state)
+            monkeypatch.undo()
+            assert later.specular_search["reused"] is True
+            assert len(list(state.glob("specular_search_*.npz"))) == 1
+            np.testing.assert_array_equal(later.maps["specular"], whole.maps["specular"])
             # a store that cannot be written (here a file, not a folder) warns; the fit goes on
             blocked = tmp_path / "not_a_folder"
             blocked.write_text("")

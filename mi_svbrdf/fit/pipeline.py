@@ -606,13 +606,16 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
                      polish=min(cfg.specular_search.polish, max(stages)),
                      decision_polish=min(cfg.specular_search.decision_polish, max(stages)),
                      all_frames_polish=min(cfg.specular_search.all_frames_polish, max(stages)))
+        from .start_cache import StartCache, load_search, save_search, search_key
         cache = key = None
-        if start_cache is not None:
-            from .start_cache import StartCache, search_key
+        own = None if state_dir is None else Path(state_dir) / "stage_specular_search.npz"
+        if own is not None:             # this fit's own search: reused as its other stages are,
+            search = load_search(own)   # whatever code saved it (a resume checks the settings)
+        if search is None and start_cache is not None:
             cache = StartCache(start_cache)
             key = search_key(problem, maps0, lights, init.intensity, sc, cfg.known_lights, geometry)
             search = cache.load(key)
-            reused = search is not None
+        reused = search is not None
         if search is None:
             search = search_specular(problem, maps0, lights, init.intensity, sc, known_lights=cfg.known_lights)
             if cache is not None:
@@ -621,6 +624,8 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
                 except OSError as e:
                     print(f"warning: the specular start search was not stored in {start_cache} "
                           f"({type(e).__name__}: {e}); later fits compute it again", file=sys.stderr)
+        if own is not None and not own.is_file():
+            save_search(own, search, key or "")
         maps = search.maps
         kept = ("diffuse", "specular", "roughness") + \
             (("base_normal", "detail_normal") if cfg.specular_search.keep_normals else ())

@@ -77,31 +77,43 @@ class StartCache:
 
     def load(self, key: str) -> SpecularSearchResult | None:
         """The search stored under ``key``, or None."""
-        from .common import Checkpoint, CheckpointError
-        try:
-            got = Checkpoint(self.path(key)).load()
-            if got is None:
-                return None
-            arrays = dict(got[1])
-            meta = json.loads(arrays.pop("meta").tobytes().decode())
-            if meta.pop("key") != key:
-                return None
-            maps = SVBRDFMaps.from_arrays({k[4:]: v for k, v in arrays.items() if k.startswith("map_")})
-        except (CheckpointError, ValueError, KeyError, TypeError, AttributeError):
-            return None
-        meta["scores"] = [tuple(s) for s in meta["scores"]]
-        return SpecularSearchResult(maps=maps, **meta)
+        return load_search(self.path(key), key)
 
     def store(self, key: str, result: SpecularSearchResult) -> Path:
         """Write ``result`` under ``key``."""
-        from .common import Checkpoint
-        meta = {"key": key, "specular": result.specular, "roughness": result.roughness,
-                "scores": [list(s) for s in result.scores], "mean_specular": result.mean_specular,
-                "mean_roughness": result.mean_roughness, "metal": result.metal, "held_back": result.held_back}
-        blob = np.frombuffer(json.dumps(meta, default=_plain).encode(), np.uint8)
-        arrays = {f"map_{k}": v for k, v in result.maps.to_arrays().items()}
-        Checkpoint(self.path(key)).save(0, dict(meta=blob, **arrays), [])
-        return self.path(key)
+        return save_search(self.path(key), result, key)
+
+
+def load_search(path, key: str | None = None) -> SpecularSearchResult | None:
+    """The search saved in ``path`` (by :func:`save_search`), or None when there is none, it
+    cannot be read, or it was saved under another ``key`` (None: any key, for a fit's own saved
+    search, which a resumed fit reuses like its other stages)."""
+    from .common import Checkpoint, CheckpointError
+    try:
+        got = Checkpoint(path).load()
+        if got is None:
+            return None
+        arrays = dict(got[1])
+        meta = json.loads(arrays.pop("meta").tobytes().decode())
+        if meta.pop("key") != key and key is not None:
+            return None
+        maps = SVBRDFMaps.from_arrays({k[4:]: v for k, v in arrays.items() if k.startswith("map_")})
+    except (CheckpointError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+    meta["scores"] = [tuple(s) for s in meta["scores"]]
+    return SpecularSearchResult(maps=maps, **meta)
+
+
+def save_search(path, result: SpecularSearchResult, key: str) -> Path:
+    """Write ``result`` (with the ``key`` of its inputs) to ``path``, atomically."""
+    from .common import Checkpoint
+    meta = {"key": key, "specular": result.specular, "roughness": result.roughness,
+            "scores": [list(s) for s in result.scores], "mean_specular": result.mean_specular,
+            "mean_roughness": result.mean_roughness, "metal": result.metal, "held_back": result.held_back}
+    blob = np.frombuffer(json.dumps(meta, default=_plain).encode(), np.uint8)
+    arrays = {f"map_{k}": v for k, v in result.maps.to_arrays().items()}
+    Checkpoint(Path(path)).save(0, dict(meta=blob, **arrays), [])
+    return Path(path)
 
 
 def _plain(x):
