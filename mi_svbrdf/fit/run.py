@@ -61,7 +61,7 @@ def check_checkpoints(scan, config, out, resume=False, restart=False, overwrite=
     has_ckpt = state.is_dir() and any(p.name != fingerprint.FILENAME for p in state.iterdir())
     if has_ckpt and resume:
         fingerprint.check(state, fp, flags=RESUME_FLAGS)
-        for p in sorted(state.glob("*.npz")):
+        for p in sorted(state.rglob("*.npz")):     # (the coarse fit's too, in coarse/)
             if not p.name.startswith("."):   # a dead write's temporary file is never read
                 Checkpoint(p).load()         # a truncated, foreign or other fit's file is refused
     elif has_ckpt and not (restart or overwrite):
