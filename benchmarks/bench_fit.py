@@ -69,9 +69,9 @@ def main(argv=None):
         proj = out.get("projected_full_protocol_s")
         res_flag = f" --res {a.res}" if a.res else ""
         prior_flag = f" --prior {a.prior}" if a.prior else ""
-        prior_flag += f" --latent '{a.latent}'" if json.loads(a.latent) else ""
+        latent_flag = f" --latent '{a.latent}'" if json.loads(a.latent) else ""
         cmd = (f".venv/bin/python benchmarks/bench_fit.py --scan {a.scan} --iters {a.iters}{res_flag}"
-               f"{prior_flag} --write")
+               f"{prior_flag}{latent_flag} --write")
         body = f"""Command: `{cmd}`
 — {out['date']}, {out['machine']}, load average at the end {out['load_average']}.
 Scan `{a.scan}` ({out['frames']} frames, fitted at {out['res']}²), init `{a.init}`. Total {total:.1f} s ({other}).

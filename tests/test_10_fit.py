@@ -503,7 +503,11 @@ def test19_the_coarse_fits_maps_upsample_without_inventing_values():
     (pixel centres aligned) away from the border; :func:`fill_background` gives every pixel off
     the mask its nearest object pixel's value; :func:`upsample_maps` keeps the full-resolution
     base normal where the coarse fit did not correct its own, and replaces the other maps."""
-    from mi_svbrdf.fit.coarse import fill_background, upsample, upsample_maps
+    from mi_svbrdf.fit.coarse import coarse_resolution, fill_background, upsample, upsample_maps
+    assert coarse_resolution(256, 192, 2) == 128 and coarse_resolution(60, 60, 3) == 20
+    for w, h, f in ((60, 60, 7), (64, 48, 5), (64, 50, 4), (48, 48, 8)):   # a side not a multiple; < 8 left
+        with pytest.raises(ValueError, match=rf"coarse_factor \(--coarse-factor\) {f}: the fit's {w}x{h}"):
+            coarse_resolution(w, h, f)
     from mi_svbrdf.imaging import area_downsample
     yy, xx = np.mgrid[0:32, 0:32].astype(np.float32)
     ramp = np.stack([0.01 * xx + 0.02 * yy, 0.5 - 0.01 * yy, np.full_like(xx, 0.3)], -1)

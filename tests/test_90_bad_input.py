@@ -2135,9 +2135,9 @@ def test108_a_folder_or_nothing_where_a_file_or_result_belongs_is_named_as_such(
 
 
 def test109_a_coarse_factor_that_does_not_divide_the_scan_is_refused_by_fit_check(scan, tmp_path):
-    # the 32² scan: 32 // 3 = 10 does not divide 32; 32 // 2 = 16 does
+    # the 32² scan: 3 does not divide 32 (the coarse maps would not upsample back); 2 does
     line = one_line(refused(cli("fit", scan, "--out", tmp_path / "r", "--coarse", "10", "--coarse-factor", "3",
-                                "--check"), "--coarse-factor", "divide the scan's width 32"))
+                                "--check"), "--coarse-factor", "the fit's 32x32 must be a multiple of it"))
     assert "32 // 3 = 10" in line, line
     assert not (tmp_path / "r").exists()
     assert cli("fit", scan, "--out", tmp_path / "r", "--coarse", "10", "--check").returncode == 0

@@ -23,15 +23,17 @@ import numpy as np
 UPSAMPLED = ("diffuse", "specular", "roughness", "detail_normal")
 
 
-def coarse_resolution(fine_width: int, scan_width: int, factor: int) -> int:
-    """The coarse fit's width, ``fine_width // factor``; refused (naming the setting) when the
-    scan's width is not an integer multiple of it."""
-    w = int(fine_width) // int(factor)
-    if w < 8 or scan_width % w or (scan_width // w) * w != scan_width:
-        raise ValueError(f"latent.coarse_factor (--coarse-factor) {factor}: the coarse width {fine_width} // {factor} "
-                         f"= {w} must be at least 8 and divide the scan's width {scan_width}; choose another factor "
-                         "or --res")
-    return w
+def coarse_resolution(width: int, height: int, factor: int) -> int:
+    """The coarse fit's width, ``width // factor``, for a fit at ``width`` x ``height`` (itself an
+    integer fraction of the scan, so the coarse fit is one too); refused, naming the setting,
+    unless ``factor`` divides both sides and leaves at least 8 pixels across (the maps then
+    upsample back by exactly ``factor``)."""
+    w, h, f = int(width), int(height), int(factor)
+    if width % f or height % f or w // f < 8:
+        raise ValueError(f"latent.coarse_factor (--coarse-factor) {f}: the fit's {w}x{h} must be a multiple of it "
+                         f"on both sides, with at least 8 pixels left across ({w} // {f} = {w // f}); choose another "
+                         "factor or --res")
+    return w // f
 
 
 def coarse_config(cfg, width: int):
@@ -75,12 +77,13 @@ def upsample(img: np.ndarray, shape: tuple) -> np.ndarray:
     f = H // h
 
     def axis(n_out, n_in):
+        # source position of each output pixel centre; past either edge, the edge pixel alone
+        # (weight exactly 0 or 1, so the edge value is copied, not re-rounded)
         x = (np.arange(n_out, dtype=np.float64) + 0.5) / f - 0.5
-        i0 = np.clip(np.floor(x).astype(np.int64), 0, n_in - 1)
-        i1 = np.clip(i0 + 1, 0, n_in - 1)
-        t = np.clip(x - np.floor(x), 0.0, 1.0)
-        t = np.where(x < 0, 0.0, np.where(x > n_in - 1, 1.0, t))
-        return i0, i1, t.astype(np.float32)
+        i = np.floor(x)
+        t = np.where(x < 0, 0.0, np.where(x > n_in - 1, 1.0, x - i))
+        return (np.clip(i, 0, n_in - 1).astype(np.int64), np.clip(i + 1, 0, n_in - 1).astype(np.int64),
+                t.astype(np.float32))
     r0, r1, tr = axis(H, h)
     c0, c1, tc = axis(W, w)
     a = np.asarray(img, np.float32)
@@ -102,16 +105,10 @@ def upsample_maps(coarse_maps: dict, coarse_init: dict, coarse_mask: np.ndarray,
     shape = np.asarray(fine_mask).shape
     inside = np.asarray(fine_mask, bool)[..., None]
     out = dict(fine_init)
-    for k in UPSAMPLED:
-        a = np.asarray(coarse_maps[k], np.float32)
-        a = a[..., None] if a.ndim == 2 else a
-        up = upsample(fill_background(a, coarse_mask), shape)
-        if k == "detail_normal":
-            up = _unit(up)
-        init = np.asarray(fine_init[k], np.float32)
-        up = np.broadcast_to(up, init.shape) if init.ndim == 3 and up.shape[-1] == 1 else up
-        out[k] = np.where(inside, up, init).astype(np.float32) if init.ndim == 3 else \
-            np.where(inside[..., 0], up[..., 0], init).astype(np.float32)
+    for k in UPSAMPLED:                 # (H, W, 3) each, roughness replicated, as to_images gives them
+        up = upsample(fill_background(np.asarray(coarse_maps[k], np.float32), coarse_mask), shape)
+        out[k] = np.where(inside, _unit(up) if k == "detail_normal" else up,
+                          np.asarray(fine_init[k], np.float32)).astype(np.float32)
     delta = np.asarray(coarse_maps["base_normal"], np.float32) - np.asarray(coarse_init["base_normal"], np.float32)
     delta = upsample(fill_background(delta, coarse_mask), shape)
     nb = np.asarray(fine_init["base_normal"], np.float32)

@@ -345,7 +345,7 @@ def preflight(scan: Scan, config: FitConfig, method: str = "latent"):
         _check_mask_matches_mesh(scan, inputs, v, f)
     if method == "latent" and config.latent.coarse_iterations > 0:
         from .coarse import coarse_resolution
-        coarse_resolution(inputs.camera.width, scan.camera.width, config.latent.coarse_factor)
+        coarse_resolution(inputs.camera.width, inputs.camera.height, config.latent.coarse_factor)
     name = resolve_init(scan, config)
     _warn_distance(scan, config.distance)
     if check_init(name).needs_geometry and scan.mesh is None and scan.depth is None:
@@ -717,7 +717,7 @@ def _coarse_fit(scan: Scan, cfg: FitConfig, inputs: FitInputs, progress: bool, s
     """The coarse fit of ``cfg.latent.coarse_iterations`` (:mod:`mi_svbrdf.fit.coarse`), at
     1/``coarse_factor`` of ``inputs``' width; its stages are kept in ``state_dir/coarse``."""
     from .coarse import coarse_config, coarse_resolution
-    width = coarse_resolution(inputs.camera.width, scan.camera.width, cfg.latent.coarse_factor)
+    width = coarse_resolution(inputs.camera.width, inputs.camera.height, cfg.latent.coarse_factor)
     sub = None if state_dir is None else Path(state_dir) / "coarse"
     if sub is not None:
         sub.mkdir(parents=True, exist_ok=True)
