@@ -276,6 +276,27 @@ def test12_a_fit_gives_the_same_bytes_at_every_thread_count(scan48):
         assert not differ, f"{threads} threads: {differ} differ from the 1-thread fit"
 
 
+@pytest.mark.slow
+def test12b_a_banded_decoder_gives_the_same_bytes_at_every_thread_count(scan48, monkeypatch):
+    # The latent stage decodes z in bands (LatentConfig.decode_bands), as many at once as Dr.Jit
+    # has threads. Forced here on the 48² scan's 6-row latent (at 256² it happens by itself).
+    from mi_svbrdf.prior import banded
+    seen = []
+    real = banded.BandedDecoder.__init__
+
+    def spy(self, *a, **kw):
+        real(self, *a, **kw)
+        seen.append((self.bands, self.workers))
+    monkeypatch.setattr(banded, "MIN_INNER_PER_MARGIN", 0.2)
+    monkeypatch.setattr(banded.BandedDecoder, "__init__", spy)
+    scan = load_scan(scan48)
+    ref = _fit_bytes(scan, 1)
+    got = _fit_bytes(scan, 2)
+    assert seen == [(2, 1), (2, 2)], seen
+    differ = sorted(k for k in ref if got[k] != ref[k])
+    assert not differ, f"2 threads: {differ} differ from the 1-thread fit"
+
+
 def test13_estimated_geometry_casts_no_shadows_unless_asked(scan48, monkeypatch):
     # FitConfig.shadows="auto": shadow rays only against the scan's own geometry; a surface the
     # image initializer inflated casts none (its unseen back would invent occluders).

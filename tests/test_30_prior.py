@@ -381,3 +381,48 @@ def test19_train_prior_cli_passes_loss_and_decoder_flags(tmp_path, capsys, monke
     assert seen["cfg"].ae.widths == (16, 48, 96) and seen["cfg"].ae.sub_pixels == 2
     assert main(base + ["--arch", "v1"]) == 0
     assert seen["cfg"].ae.out_kernel == 3 and seen["cfg"].w_specular == 1.5      # v1's own 3x3; the default weight
+
+
+@pytest.mark.parametrize("shape", [(24, 13), (11, 30)], ids=["tall", "wide"])
+def test20_banded_decoder_matches_the_whole_and_ignores_the_worker_count(shape):
+    """BandedDecoder (the latent stage's decoder): the shipped prior on bands of z gives the
+    whole decode's pixels and gradients up to rounding, splits the longer side, and gives the
+    same bytes with 1, 2 and 3 workers (each band on one torch thread, summed in band order)."""
+    from mi_svbrdf.prior.banded import BandedDecoder, band_rows, plan_bands
+    model = load_prior()
+    torch.manual_seed(6)
+    h, w = shape
+    z0 = 0.5 * torch.randn(1, 32, h, w)
+    idx = torch.randperm(64 * h * w)[:3000]
+    wt = torch.randn(3000, 10)
+
+    def run(dec):
+        z = z0.clone().requires_grad_(True)
+        rows = dec(z)
+        g, = torch.autograd.grad((rows * wt).sum(), z)
+        return rows.detach(), g
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        whole = run(lambda z: model.decode_rows(z, model.pixel_rows(idx, 8 * w)))
+        got = {}
+        for threads, workers in ((1, 1), (4, 1), (4, 2), (1, 3)):     # torch's threads never matter
+            torch.set_num_threads(threads)
+            with BandedDecoder(model, (h, w), idx, max_bands=2, workers=workers) as bd:
+                assert bd.bands == 2 and bd.dim == (2 if h >= w else 3)
+                got[threads, workers] = run(bd.decode_rows)
+            assert torch.get_num_threads() == threads                 # the caller's setting is kept
+    finally:
+        torch.set_num_threads(before)
+    rows, g = got[1, 1]
+    assert (rows - whole[0]).abs().max() < 1e-5
+    assert (g - whole[1]).abs().max() < 1e-5 * whole[1].abs().max()
+    for key in ((4, 1), (4, 2), (1, 3)):
+        assert torch.equal(got[key][0], rows) and torch.equal(got[key][1], g), key
+    # too short for two bands next to the reach (5 cells): z whole, the model's own path, bit for bit
+    with BandedDecoder(model, (16, 16), torch.arange(100), workers=2) as bd:
+        assert bd.bands == 1
+    assert plan_bands(19, 5) == 1 and plan_bands(20, 5) == 2 and plan_bands(64, 5, max_bands=1) == 1
+    assert band_rows(20, 5, 2) == [(0, 15, 0, 10), (5, 20, 10, 20)]
+    with pytest.raises(ValueError, match="frozen"):
+        BandedDecoder(SVBRDFAutoencoder(TINY), (24, 24), idx)

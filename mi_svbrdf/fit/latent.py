@@ -43,6 +43,15 @@ class LatentConfig(StageConfig):
     (:meth:`SVBRDFAutoencoder.decoder_reach`) of the object's bounding box. Object pixels decode
     exactly as from the whole z (the other cells cannot influence them), and the decoder, most of
     an iteration's cost, runs on less area."""
+    decode_bands: int = 2
+    """The most bands z is decoded in, side by side (:class:`mi_svbrdf.prior.banded.BandedDecoder`):
+    each band runs on one torch thread, so the maps are the same bytes whatever the thread count,
+    while two cores share the decoder, the largest cost of a latent iteration. A z is split only
+    where its bands stay tall next to the decoder's reach (:func:`~mi_svbrdf.prior.banded.plan_bands`:
+    at 256², not at 128²). 1: z whole (the decoder on one thread)."""
+    decode_workers: int = 0
+    """How many bands run at once (0: as many as Dr.Jit's threads). It changes the time, never
+    the result."""
     coarse_iterations: int = 0
     """Latent iterations of a coarse fit at 1/``coarse_factor`` of the fitting resolution, run
     before this stage (with the light search and the specular start search, at that resolution);
@@ -106,6 +115,7 @@ def latent_stage(problem: FitProblem, model, maps_img: dict, lights: np.ndarray,
 
 def _latent_stage(problem, model, maps_img, lights, cfg: LatentConfig, progress, checkpoint):
     import torch
+    from ..prior.banded import BandedDecoder
     from ..prior.bridge import VisibilityHolder, make_render_loss
     gb = problem.gbuffer
     H, W = gb.mask.shape
@@ -113,8 +123,7 @@ def _latent_stage(problem, model, maps_img, lights, cfg: LatentConfig, progress,
     r0, r1, c0, c1 = latent_crop(model, gb.mask, z0.shape[2:], cfg.decode_crop)
     # object-pixel indices into the decoder output of the crop (8 pixels per cell)
     rows, cols = np.divmod(gb.index, W)
-    gather = model.pixel_rows(((rows - 8 * r0) * 8 * (c1 - c0) + (cols - 8 * c0)).astype(np.int64),
-                              8 * (c1 - c0))
+    index = ((rows - 8 * r0) * 8 * (c1 - c0) + (cols - 8 * c0)).astype(np.int64)
     z = z0[:, :, r0:r1, c0:c1].clone().requires_grad_(True)
     nb0 = np.asarray(maps_img["base_normal"], np.float32).reshape(-1, 3)[gb.index]
     nb = torch.tensor(np.ascontiguousarray(nb0.T), requires_grad=True)
@@ -151,10 +160,13 @@ def _latent_stage(problem, model, maps_img, lights, cfg: LatentConfig, progress,
     vis_at = [L.detach().numpy().copy() if vis_lights is None else np.array(vis_lights, np.float32)]
     vis = VisibilityHolder(problem.visibility(vis_at[0]))
     render_loss = make_render_loss(problem.renderer, problem.target, vis)
+    import drjit as dr
+    workers = cfg.decode_workers if cfg.decode_workers > 0 else max(int(dr.thread_count()), 1)
+    decoder = BandedDecoder(model, z.shape[2:], index, cfg.decode_bands, workers)
 
     def decode():
         # the object pixels only, as (P, 10) rows (the v2 decoder never forms the full maps)
-        m = model.decode_rows(z, gather)
+        m = decoder.decode_rows(z)
         # (not F.normalize: its reduction over dim 0 costs 6 ms here, this 0.2 ms)
         return m, nb * torch.rsqrt((nb * nb).sum(0, keepdim=True).clamp_min(1e-12))
 
@@ -187,12 +199,13 @@ def _latent_stage(problem, model, maps_img, lights, cfg: LatentConfig, progress,
                 "intensity": I.detach().numpy(), "opt": np.frombuffer(buf.getvalue(), np.uint8),
                 "vis_lights": vis_at[0]}
 
-    run_loop(rec, cfg, start, step, lambda: L.detach().numpy().copy(),
-             refresh_shadows if cfg.optimize_lights else None, checkpoint, state, progress,
-             stop=lambda losses: loss_stalled(losses, cfg.patience, cfg.min_improvement))
+    with decoder:
+        run_loop(rec, cfg, start, step, lambda: L.detach().numpy().copy(),
+                 refresh_shadows if cfg.optimize_lights else None, checkpoint, state, progress,
+                 stop=lambda losses: loss_stalled(losses, cfg.patience, cfg.min_improvement))
+        with torch.no_grad():
+            m, n = decode()
     import mitsuba as mi
-    with torch.no_grad():
-        m, n = decode()
     m, n = np.ascontiguousarray(m.numpy().T), n.numpy()
     maps = SVBRDFMaps(diffuse=mi.Color3f(m[3:6]), specular=mi.Color3f(m[7:10]), roughness=mi.Float(m[6]),
                       detail_normal=mi.Vector3f(m[0:3]), base_normal=mi.Vector3f(n))

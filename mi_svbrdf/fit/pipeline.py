@@ -107,6 +107,9 @@ class FitConfig:
         if lat.coarse_iterations < 0 or int(lat.coarse_factor) != lat.coarse_factor or lat.coarse_factor < 2:
             raise ValueError(f"FitConfig.latent: coarse_iterations must be >= 0 and coarse_factor an integer >= 2; "
                              f"got {lat.coarse_iterations}, {lat.coarse_factor}")
+        if lat.decode_bands < 1 or lat.decode_workers < 0:
+            raise ValueError(f"FitConfig.latent: decode_bands must be >= 1 and decode_workers >= 0; "
+                             f"got {lat.decode_bands}, {lat.decode_workers}")
 
     @property
     def saturation_rule(self) -> SaturationRule:

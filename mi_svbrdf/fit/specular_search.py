@@ -100,6 +100,13 @@ class SpecularSearchConfig:
     than this many standard errors of the per-frame differences (a paired test over the
     held-back frames), so that a tie, where the held-back lights' own error decides, keeps the
     search."""
+    decision_light_polish: int = 0
+    """Light-only refinement steps (:func:`mi_svbrdf.fit.held_back.polish_lights`) of the held-back
+    frames' searched lights before each candidate is scored on them, in every held-back decision
+    of the search (the pick against the plain start, the metal and scale trials); 0: the searched
+    lights as they are. The paper's grid search leaves those lights several times further from the
+    truth than the fitted frames' (docs/accuracy.md, section 16), and that error then weighs in the
+    score as much as the maps do."""
     polish: int = 1000
     """Further refinement iterations of the best probe alone, from where it ended (its maps,
     normals and lights), before its start is returned (the fit caps it at its longest stage).
@@ -203,9 +210,10 @@ def search_specular(problem, maps, lights, intensity: float,
     cfg = config or SpecularSearchConfig()
     if not cfg.specular or not cfg.roughness:
         raise ValueError("SpecularSearchConfig: specular and roughness need at least one candidate each")
-    if cfg.polish < 0 or cfg.all_frames_polish < 0 or cfg.decision_polish < 0:
-        raise ValueError(f"SpecularSearchConfig.polish / all_frames_polish / decision_polish: expected iterations "
-                         f">= 0, got {cfg.polish} / {cfg.all_frames_polish} / {cfg.decision_polish}")
+    if min(cfg.polish, cfg.all_frames_polish, cfg.decision_polish, cfg.decision_light_polish) < 0:
+        raise ValueError(f"SpecularSearchConfig.polish / all_frames_polish / decision_polish / decision_light_polish: "
+                         f"expected iterations >= 0, got {cfg.polish} / {cfg.all_frames_polish} / "
+                         f"{cfg.decision_polish} / {cfg.decision_light_polish}")
     if cfg.metal_regions < 0 or (cfg.metal_regions > 0 and cfg.metal_iterations < 1):
         raise ValueError(f"SpecularSearchConfig.metal_regions / metal_iterations: expected regions >= 0 and, "
                          f"with regions, iterations >= 1; got {cfg.metal_regions} / {cfg.metal_iterations}")
@@ -259,8 +267,8 @@ def search_specular(problem, maps, lights, intensity: float,
         if polish.iterations > 0:
             r = refine(train, maps, lights, polish, progress=False, intensity=intensity)
             plain, plain_lights, plain_I = r.maps, r.lights, r.intensity
-        f_search = held_back_loss(problem, held, m, best_I, known_lights, lights)
-        f_plain = held_back_loss(problem, held, plain, plain_I, known_lights, lights)
+        f_search = held_back_loss(problem, held, m, best_I, known_lights, lights, cfg.decision_light_polish)
+        f_plain = held_back_loss(problem, held, plain, plain_I, known_lights, lights, cfg.decision_light_polish)
         gain, noise = paired_gain(f_search, f_plain)
         keep_plain = gain > cfg.held_back_z * noise
         decision = {"frames": [int(i) for i in held], "search": round(float(np.mean(f_search)), 6),
@@ -405,7 +413,7 @@ def _scale_trials(problem, train, held, m, lights, rc, cfg: SpecularSearchConfig
 
     def run(start):
         r = refine(train, start, lights, trial_cfg, progress=False, intensity=intensity)
-        return held_back_loss(problem, held, r.maps, r.intensity, known_lights, lights)
+        return held_back_loss(problem, held, r.maps, r.intensity, known_lights, lights, cfg.decision_light_polish)
     reference = run(m)
     records, best = [], None
     for fs, fa in cfg.scale_trials:
@@ -448,7 +456,7 @@ def _metal_trials(problem, train, held, m, lights, rc, cfg: SpecularSearchConfig
         r = refine(train, start, lights, trial_cfg, progress=False, intensity=intensity)
         score = _score(r.record.losses, cfg.score_last)
         return score, None if held is None else held_back_loss(problem, held, r.maps, r.intensity, known_lights,
-                                                               lights)
+                                                               lights, cfg.decision_light_polish)
 
     def better(trial, ref) -> tuple:
         """(kept, gain, noise): ``trial`` beats ``ref`` (held-back paired test, or training loss)."""
