@@ -8,6 +8,10 @@ lights. Also reports the decoder's share. ``--json`` prints one object (key ``la
 
 ``--res 128`` times the resolution the quick protocol fits at; ``--torch-threads`` sets torch's
 threads apart from Dr.Jit's (``--threads``), as ``LatentConfig.threads`` does in a fit.
+``--compare-bands`` times the fit's decoder (:class:`mi_svbrdf.prior.banded.BandedDecoder`: bands
+of z side by side, one torch thread each, ``--threads`` at once) against the whole z on one torch
+thread, iteration by iteration in turn, and adds their medians and the median of the paired ratios
+(keys ``banded_*``).
 """
 from __future__ import annotations
 
@@ -51,6 +55,33 @@ def latent_setup(prior=None, res=256):
         rows=model.pixel_rows(gb.index, gb.mask.shape[1]))
 
 
+def _compare_bands(ls, f, a) -> dict:
+    """Latent iterations with the banded decoder and with the whole z, in turn (torch on one
+    thread for both; the bands ``a.threads`` at once): their medians and the median paired ratio."""
+    import drjit as dr
+    import torch
+    from mi_svbrdf.prior.banded import BandedDecoder
+    from mi_svbrdf.threads import torch_threads
+    z, nb, L, I = ls.z, ls.nb, ls.L, ls.I
+    opt = torch.optim.Adam([z, nb, L], lr=1e-3, betas=(0.5, 0.999))
+    times = {"banded": [], "whole": []}
+    with torch_threads(1), BandedDecoder(ls.model, z.shape[2:], ls.gb.index, 2, a.threads) as bd:
+        decode = {"banded": bd.decode_rows, "whole": lambda x: ls.model.decode_rows(x, ls.rows)}
+        for i in range(2 * a.iters):
+            kind = ("banded", "whole")[i % 2]
+            t0 = time.perf_counter()
+            opt.zero_grad(set_to_none=True)
+            loss = f(decode[kind](z), nb * torch.rsqrt((nb * nb).sum(0, keepdim=True)), L, I)
+            loss.backward()
+            opt.step()
+            dr.sync_thread()
+            times[kind].append(time.perf_counter() - t0)
+        bands = bd.bands
+    b, w = np.array(times["banded"][3:]), np.array(times["whole"][3:])
+    return {"banded_bands": bands, "banded_iter_ms": float(np.median(b)) * 1000,
+            "banded_whole_iter_ms": float(np.median(w)) * 1000, "banded_over_whole": float(np.median(b / w))}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
@@ -60,10 +91,12 @@ def main(argv=None):
     ap.add_argument("--prior", default=None)
     ap.add_argument("--res", type=int, default=256, help="image side (a multiple of 8; default 256)")
     ap.add_argument("--torch-threads", type=int, default=0, help="torch threads (0: as --threads)")
+    ap.add_argument("--compare-bands", action="store_true",
+                    help="also time the banded decoder against the whole z, both on one torch thread each")
     a = ap.parse_args(argv)
     if a.res < 8 or a.res % 8:
         ap.error(f"--res must be a positive multiple of 8, got {a.res}")
-    if a.write and (a.res != 256 or a.torch_threads):
+    if a.write and (a.res != 256 or a.torch_threads or a.compare_bands):
         ap.error("--write records the default run only (256², torch threads as --threads)")
     common.setup(a.threads)
     if a.torch_threads:
@@ -97,6 +130,7 @@ def main(argv=None):
         t0 = time.perf_counter()
         model.decode(z).sum().backward()
         dfull.append(time.perf_counter() - t0)
+    banded = _compare_bands(ls, f, a) if a.compare_bands else {}
     res = {"latent_iter_ms": float(np.median(total[3:])) * 1000,
            "decoder_fwd_bwd_ms": float(np.median(db[1:])) * 1000,
            "decoder_full_maps_fwd_bwd_ms": float(np.median(dfull[1:])) * 1000,
@@ -104,7 +138,7 @@ def main(argv=None):
            "first_iter_s": total[0], "peak_rss_mb": common.peak_rss_mb(),
            "machine": common.machine(), "load_average": common.load_average(), "date": common.today(),
            "threads": a.threads, "torch_threads": a.torch_threads or a.threads, "res": a.res,
-           "pixels": gb.count}
+           "pixels": gb.count, **banded}
     if a.json:
         print(json.dumps(res))
     else:

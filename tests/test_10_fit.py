@@ -246,14 +246,14 @@ def test11_collocated_frame_is_fitted_but_not_reported(scan48):
         assert res.lights.shape == (25, 3) and all(np.shape(x) == (25, 3) for x in res.records[0].lights)
 
 
-def _fit_bytes(scan, threads: int) -> dict:
+def _fit_bytes(scan, threads: int, **latent) -> dict:
     """The maps, lights and intensity of a short fit with every stage on (unknown lights), run
     with ``threads`` Dr.Jit threads (torch follows FitConfig.torch_threads), as raw bytes."""
     import drjit as dr
     before = dr.thread_count()
     dr.set_thread_count(threads)
     try:
-        cfg = FitConfig(latent=LatentConfig(iterations=30), refine=RefineConfig(iterations=30),
+        cfg = FitConfig(latent=LatentConfig(iterations=30, **latent), refine=RefineConfig(iterations=30),
                         specular_search=SpecularSearchConfig(iterations=8, polish=8))
         res = fit_scan(scan, cfg, progress=False)
     finally:
@@ -278,8 +278,8 @@ def test12_a_fit_gives_the_same_bytes_at_every_thread_count(scan48):
 
 @pytest.mark.slow
 def test12b_a_banded_decoder_gives_the_same_bytes_at_every_thread_count(scan48, monkeypatch):
-    # The latent stage decodes z in bands (LatentConfig.decode_bands), as many at once as Dr.Jit
-    # has threads. Forced here on the 48² scan's 6-row latent (at 256² it happens by itself).
+    # With LatentConfig.decode_bands the latent stage decodes z in bands, as many at once as
+    # Dr.Jit has threads. Forced here on the 48² scan's 6-row latent (at 256² 2 bands need no force).
     from mi_svbrdf.prior import banded
     seen = []
     real = banded.BandedDecoder.__init__
@@ -290,8 +290,8 @@ def test12b_a_banded_decoder_gives_the_same_bytes_at_every_thread_count(scan48, 
     monkeypatch.setattr(banded, "MIN_INNER_PER_MARGIN", 0.2)
     monkeypatch.setattr(banded.BandedDecoder, "__init__", spy)
     scan = load_scan(scan48)
-    ref = _fit_bytes(scan, 1)
-    got = _fit_bytes(scan, 2)
+    ref = _fit_bytes(scan, 1, decode_bands=2)
+    got = _fit_bytes(scan, 2, decode_bands=2)
     assert seen == [(2, 1), (2, 2)], seen
     differ = sorted(k for k in ref if got[k] != ref[k])
     assert not differ, f"2 threads: {differ} differ from the 1-thread fit"

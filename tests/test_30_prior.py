@@ -1,6 +1,7 @@
 """The SVBRDF auto-encoder: valid decoder ranges, float64 gradcheck, shipped weights, shapes,
 augmentation consistent with the normals, the PCA baseline, prior-eval and a training smoke run."""
 import json
+import math
 import socket
 
 import numpy as np
@@ -383,13 +384,17 @@ def test19_train_prior_cli_passes_loss_and_decoder_flags(tmp_path, capsys, monke
     assert seen["cfg"].ae.out_kernel == 3 and seen["cfg"].w_specular == 1.5      # v1's own 3x3; the default weight
 
 
-@pytest.mark.parametrize("shape", [(24, 13), (11, 30)], ids=["tall", "wide"])
-def test20_banded_decoder_matches_the_whole_and_ignores_the_worker_count(shape):
-    """BandedDecoder (the latent stage's decoder): the shipped prior on bands of z gives the
-    whole decode's pixels and gradients up to rounding, splits the longer side, and gives the
-    same bytes with 1, 2 and 3 workers (each band on one torch thread, summed in band order)."""
+@pytest.mark.parametrize("shape,weights", [((24, 13), "v1"), ((11, 30), "v1"), ((22, 22), "v2")],
+                         ids=["tall", "wide", "v2"])
+def test20_banded_decoder_matches_the_whole_and_ignores_the_worker_count(shape, weights):
+    """BandedDecoder (the latent stage's decoder): the shipped priors on bands of z (v1 in two
+    stages, v2 in one) give the whole decode's pixels and gradients up to rounding, split the
+    longer side, and give the same bytes whatever torch's thread count and with 1, 2 and 3
+    workers (each band on one torch thread, summed in band order)."""
+    from mi_svbrdf.prior.autoencoder import V2_WEIGHTS
     from mi_svbrdf.prior.banded import BandedDecoder, band_rows, plan_bands
-    model = load_prior()
+    model = load_prior(V2_WEIGHTS if weights == "v2" else None)
+    assert len(model.decoder_stages()) == (2 if weights == "v1" else 1)
     torch.manual_seed(6)
     h, w = shape
     z0 = 0.5 * torch.randn(1, 32, h, w)
@@ -409,7 +414,7 @@ def test20_banded_decoder_matches_the_whole_and_ignores_the_worker_count(shape):
         for threads, workers in ((1, 1), (4, 1), (4, 2), (1, 3)):     # torch's threads never matter
             torch.set_num_threads(threads)
             with BandedDecoder(model, (h, w), idx, max_bands=2, workers=workers) as bd:
-                assert bd.bands == 2 and bd.dim == (2 if h >= w else 3)
+                assert bd.bands == 2 and bd.dim == (2 if h >= w else 3) and bd.workers == min(workers, 2)
                 got[threads, workers] = run(bd.decode_rows)
             assert torch.get_num_threads() == threads                 # the caller's setting is kept
     finally:
@@ -419,9 +424,12 @@ def test20_banded_decoder_matches_the_whole_and_ignores_the_worker_count(shape):
     assert (g - whole[1]).abs().max() < 1e-5 * whole[1].abs().max()
     for key in ((4, 1), (4, 2), (1, 3)):
         assert torch.equal(got[key][0], rows) and torch.equal(got[key][1], g), key
-    # too short for two bands next to the reach (5 cells): z whole, the model's own path, bit for bit
-    with BandedDecoder(model, (16, 16), torch.arange(100), workers=2) as bd:
+    # too short for two bands next to the reach (v1: 5 cells, v2: 4): z whole, the model's own path
+    short = 4 * math.ceil(model.decoder_reach()) - 1
+    with BandedDecoder(model, (short, short), torch.arange(100), workers=2) as bd:
         assert bd.bands == 1
+        z = z0[:, :, :short, :short]
+        assert torch.equal(bd.decode_rows(z), model.decode_rows(z, model.pixel_rows(torch.arange(100), 8 * short)))
     assert plan_bands(19, 5) == 1 and plan_bands(20, 5) == 2 and plan_bands(64, 5, max_bands=1) == 1
     assert band_rows(20, 5, 2) == [(0, 15, 0, 10), (5, 20, 10, 20)]
     with pytest.raises(ValueError, match="frozen"):

@@ -100,13 +100,20 @@ class SpecularSearchConfig:
     than this many standard errors of the per-frame differences (a paired test over the
     held-back frames), so that a tie, where the held-back lights' own error decides, keeps the
     search."""
-    decision_light_polish: int = 0
+    decision_light_polish: int = 150
     """Light-only refinement steps (:func:`mi_svbrdf.fit.held_back.polish_lights`) of the held-back
     frames' searched lights before each candidate is scored on them, in every held-back decision
     of the search (the pick against the plain start, the metal and scale trials); 0: the searched
     lights as they are. The paper's grid search leaves those lights several times further from the
     truth than the fitted frames' (docs/accuracy.md, section 16), and that error then weighs in the
-    score as much as the maps do."""
+    score as much as the maps do: on the wild set's glossy sphere the search found the narrow lobe
+    and the decision, scored under those lights, threw it away. Quick protocol, three fits per
+    object (``benchmarks/perturbation_floor.py``, docs/accuracy.md section 18): on the benchmark's six
+    objects no decision changes (every fit the same to the bit); on the wild set, which was not
+    tuned on, 7 of 18 decisions change, the mean α error falls 27% (0.204 → 0.149) and the α
+    correlation rises from 0.42 to 0.57, the lights 14% better; the glossy sphere's α error goes
+    0.35 → 0.03, at the cost of normals (0.57° → 1.04°) and renders (relight_wide +19% in the mean,
+    almost all of it the sphere's sharper highlights)."""
     polish: int = 1000
     """Further refinement iterations of the best probe alone, from where it ended (its maps,
     normals and lights), before its start is returned (the fit caps it at its longest stage).

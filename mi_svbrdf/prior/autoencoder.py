@@ -179,6 +179,19 @@ def inverse_activate(maps: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
                       torch.logit(ks.clamp(eps, 1 - eps))], 1)
 
 
+def reach_of(modules: nn.Module, cells_per_px: float = 1.0) -> float:
+    """Receptive radius, in cells of its input, of a stack of stride-1 convolutions and pixel
+    shuffles (``modules``, walked in order), whose input has ``cells_per_px`` of those cells per
+    pixel."""
+    reach = 0.0
+    for m in modules.modules():
+        if isinstance(m, nn.Conv2d):
+            reach += (m.kernel_size[0] // 2) * cells_per_px
+        elif isinstance(m, nn.PixelShuffle):
+            cells_per_px /= m.upscale_factor
+    return reach
+
+
 class SVBRDFAutoencoder(nn.Module):
     """Fully convolutional SVBRDF auto-encoder with a spatial latent at 1/8 resolution.
 
@@ -320,13 +333,15 @@ class SVBRDFAutoencoder(nn.Module):
         """Receptive radius of the decoder in latent cells: an output pixel depends only on the
         cells of z within this distance of its own cell (so a crop of z with this margin decodes
         the pixels inside it exactly)."""
-        reach, cells_per_px = 0.0, 1.0
-        for m in self.dec.modules():
-            if isinstance(m, nn.Conv2d):
-                reach += (m.kernel_size[0] // 2) * cells_per_px
-            elif isinstance(m, nn.PixelShuffle):
-                cells_per_px /= m.upscale_factor
-        return reach
+        return reach_of(self.dec)
+
+    def decoder_stages(self) -> tuple:
+        """v1: ``(the 1/8 level, the rest)`` of the convolutional decoder, two Sequentials whose
+        composition is ``dec`` (the first keeps the latent's resolution, so its output is split
+        into bands as z is: :mod:`mi_svbrdf.prior.banded`); other layouts: ``(dec,)``."""
+        if self.config.arch != "v1":
+            return (self.dec,)
+        return self.dec[:2], self.dec[2:]
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         """z (B, C, h, w) -> valid maps (B, 10, 8h, 8w)."""

@@ -6,11 +6,15 @@ decoder's gradients (and, for some shapes, its outputs) would differ between 1 a
 and the split into bands depends only on the height of z, never on how many bands run at once:
 the same z gives the same bytes with one worker or several.
 
-Each band carries the decoder's reach (:meth:`SVBRDFAutoencoder.decoder_reach`, rounded up) of
-extra latent rows above and below, so that its inner rows decode as from the whole z; a band's
+Each band carries the decoder's reach (:func:`~mi_svbrdf.prior.autoencoder.reach_of`, rounded up)
+of extra latent rows on each side, so that its inner rows decode as from the whole z; a band's
 output is its inner rows only, and the gradients of the rows that two bands share are added band
-by band, in order. The margins cost extra work, so a z too short for two bands of useful height
-is decoded whole, as :meth:`SVBRDFAutoencoder.decode_raw` does, bit for bit.
+by band, in order. The margins cost extra work, so the v1 decoder runs in two stages
+(:meth:`SVBRDFAutoencoder.decoder_stages`): its 1/8 level on bands of z with that level's own
+reach (3 cells), then the rest on the same bands of the level's output with the rest's (2 cells),
+instead of 5 cells of margin for the whole; the linear patch code needs none. A z too short for
+two bands of useful height is decoded whole, as :meth:`SVBRDFAutoencoder.decode_rows` does, bit
+for bit.
 """
 from __future__ import annotations
 
@@ -20,7 +24,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import torch
 
-from .autoencoder import N_MAP_CHANNELS, activate_rows
+from .autoencoder import N_MAP_CHANNELS, activate_rows, reach_of
 
 #: A band's inner rows must be at least this many times its margin (in latent rows) for a z to be
 #: split; below it the margins' extra work outweighs the second core.
@@ -51,8 +55,8 @@ class BandedDecoder:
     latents of ``shape`` ``(h, w)``, differentiable in z: :meth:`decode_rows` equals
     ``model.decode_rows(z, model.pixel_rows(index, 8 w))`` up to rounding (exactly, when z is
     not split). z is split across its longer side into at most ``max_bands`` bands
-    (:func:`plan_bands`), of which ``workers`` run at once; the result does not depend on
-    ``workers``."""
+    (:func:`plan_bands`, on the whole decoder's reach), of which ``workers`` run at once; the
+    result does not depend on ``workers``."""
 
     def __init__(self, model, shape, index, max_bands: int = 2, workers: int = 1):
         if any(p.requires_grad for p in model.parameters()):
@@ -65,8 +69,15 @@ class BandedDecoder:
         self.dim = 2 if h >= w else 3                    # split the longer side
         n = h if self.dim == 2 else w
         self.bands = plan_bands(n, self.margin, max_bands)
-        self.rows = band_rows(n, self.margin, self.bands)
         self.workers = min(int(workers), self.bands)
+        stages = model.decoder_stages()
+        if len(stages) == 2:           # v1: the 1/8 level, the rest on its output; the linear code from z
+            self.stages = [(f, math.ceil(reach_of(f))) for f in stages]
+            self.linear = model.dec_lin
+        else:
+            self.stages, self.linear = [(model.decode_raw, self.margin)], None
+        self.rows = band_rows(n, self.margin, self.bands)
+        self.plans = [band_rows(n, m, self.bands) for _, m in self.stages]
         if self.bands == 1:
             self.index = model.pixel_rows(index, 8 * w)
         else:
@@ -81,8 +92,8 @@ class BandedDecoder:
         return activate_rows(raw.permute(0, 2, 3, 1).reshape(-1, N_MAP_CHANNELS).index_select(0, self.index))
 
     def _map(self, fn, items):
-        """``fn`` of every band, in band order, each on one torch thread; the caller's torch
-        thread count is back afterwards."""
+        """``fn`` of every item, in order, each on one torch thread; the caller's torch thread
+        count is back afterwards."""
         before = torch.get_num_threads()
         try:
             if self.workers == 1:
@@ -94,6 +105,39 @@ class BandedDecoder:
         finally:
             if torch.get_num_threads() != before:
                 torch.set_num_threads(before)
+
+    def _forward(self, f, x, plan) -> tuple:
+        """``f`` on the bands ``plan`` of ``x`` (detached): the inner outputs side by side, and per
+        band its input leaf and inner output (their graph, for :meth:`_backward`)."""
+        dim = self.dim
+
+        def run(band):
+            r0, r1, o0, o1 = band
+            with torch.enable_grad():
+                xb = x.narrow(dim, r0, r1 - r0).clone().requires_grad_(True)
+                y = f(xb)
+                s = y.shape[dim] // (r1 - r0)                  # output pixels per input cell
+                return xb, y.narrow(dim, s * (o0 - r0), s * (o1 - o0))
+        parts = self._map(run, plan)
+        return torch.cat([out.detach() for _, out in parts], dim), parts
+
+    def _backward(self, parts, plan, grad, shape):
+        """The gradient of :meth:`_forward`'s input (of ``shape``) from that of its output."""
+        dim = self.dim
+        edges = [0]
+        for _, out in parts:
+            edges.append(edges[-1] + out.shape[dim])
+
+        def run(i):
+            xb, out = parts[i]
+            g = grad.narrow(dim, edges[i], edges[i + 1] - edges[i]).contiguous(memory_format=torch.channels_last)
+            torch.autograd.backward(out, g)
+            return xb.grad
+        grads = self._map(run, range(len(parts)))
+        gx = torch.zeros(shape, dtype=grads[0].dtype)
+        for (r0, r1, _, _), g in zip(plan, grads):             # in band order: a fixed sum
+            gx.narrow(dim, r0, r1 - r0).add_(g)
+        return gx
 
     def close(self):
         """Stop the worker threads (a later call starts them again)."""
@@ -107,6 +151,7 @@ class BandedDecoder:
     def __exit__(self, *exc):
         self.close()
 
+
 def _one_thread():
     """One torch intra-op thread for this thread's convolutions. OpenMP keeps the count per
     thread, so a new worker does not inherit the caller's; torch's own count is process-wide, and
@@ -116,34 +161,30 @@ def _one_thread():
 
 
 class _Banded(torch.autograd.Function):
-    """z -> the raw maps of :class:`BandedDecoder`; each band's graph is kept for the backward."""
+    """z -> the raw maps of :class:`BandedDecoder`: its stages one after the other, each on bands,
+    plus the linear patch code; each band's graph is kept for the backward."""
 
     @staticmethod
     def forward(ctx, z, dec: BandedDecoder):
-        zd = z.detach()
-
-        def run(band):
-            r0, r1, o0, o1 = band
-            with torch.enable_grad():
-                zb = zd.narrow(dec.dim, r0, r1 - r0).clone().requires_grad_(True)
-                out = dec.model.decode_raw(zb).narrow(dec.dim, 8 * (o0 - r0), 8 * (o1 - o0))
-            return zb, out
-        parts = dec._map(run, dec.rows)
-        ctx.parts, ctx.dec, ctx.shape = parts, dec, z.shape
-        return torch.cat([out.detach() for _, out in parts], dec.dim)
+        x, saved = z.detach(), []
+        for (f, _), plan in zip(dec.stages, dec.plans):
+            y, parts = dec._forward(f, x, plan)
+            saved.append((parts, plan, x.shape))
+            x = y
+        lin = None
+        if dec.linear is not None:
+            plan0 = [(o0, o1, o0, o1) for _, _, o0, o1 in dec.rows]       # no margin
+            lin, parts = dec._forward(dec.linear, z.detach(), plan0)
+            ctx.linear = (parts, plan0, z.shape)
+        ctx.saved, ctx.dec = saved, dec
+        return x if lin is None else x + lin
 
     @staticmethod
     def backward(ctx, grad):
-        dec = ctx.dec
-
-        def run(args):
-            (zb, out), (_, _, o0, o1) = args
-            g = grad.narrow(dec.dim, 8 * o0, 8 * (o1 - o0)).contiguous(memory_format=torch.channels_last)
-            torch.autograd.backward(out, g)
-            return zb.grad
-        grads = dec._map(run, list(zip(ctx.parts, dec.rows)))
-        gz = torch.zeros(ctx.shape, dtype=grads[0].dtype)
-        for (r0, r1, _, _), g in zip(dec.rows, grads):         # in band order: a fixed sum
-            gz.narrow(dec.dim, r0, r1 - r0).add_(g)
-        ctx.parts = None
-        return gz, None
+        dec, g = ctx.dec, grad
+        for parts, plan, shape in reversed(ctx.saved):
+            g = dec._backward(parts, plan, g, shape)
+        if dec.linear is not None:
+            g = g + dec._backward(*ctx.linear[:2], grad, ctx.linear[2])
+        ctx.saved = ctx.linear = None
+        return g, None
