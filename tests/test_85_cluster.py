@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from mi_svbrdf.cluster.batch import fit_batch, fit_unit, result_state
-from mi_svbrdf.cluster.executor import InProcessExecutor, RayExecutor, Task
+from mi_svbrdf.cluster.executor import InProcessExecutor, ProcessExecutor, RayExecutor, Task
 from mi_svbrdf.evaluation.table1 import EvalConfig, run_evaluation
 from mi_svbrdf.fit.latent import LatentConfig
 from mi_svbrdf.fit.pipeline import FitConfig
@@ -336,3 +336,43 @@ def test08_a_timeout_wrapped_by_native_code_is_still_reported_as_the_timeout():
                                               progress=False)
     assert not outs[0].ok and "timeout of 0.3 s" in outs[0].error and "record()" not in outs[0].error
     assert outs[1].ok
+
+
+def test09_process_executor_runs_units_side_by_side_and_reports_failures_and_timeouts():
+    # --jobs N: local worker processes, N at a time; outcomes in task order, each handed to
+    # on_done in the driver as it arrives; a failure or a timeout stops only its own unit.
+    tasks = [Task("a", sleep_for, (0.01,)), Task("b", boom), Task("c", sleep_for, (30.0,)),
+             Task("d", sleep_for, (0.02,))]
+    seen = []
+    t = time.perf_counter()
+    with ProcessExecutor(2, timeout=2.0) as ex:
+        outs = ex.run(tasks, on_done=lambda t, o: seen.append(t.key), progress=False)
+    assert time.perf_counter() - t < 25.0                       # c was stopped, not waited for
+    assert [o.key for o in outs] == ["a", "b", "c", "d"] and sorted(seen) == ["a", "b", "c", "d"]
+    assert [o.ok for o in outs] == [True, False, False, True]
+    assert outs[1].error == "ValueError: boom" and "Traceback" in outs[1].detail
+    assert "timeout of 2 s" in outs[2].error
+    assert outs[3].value == 0.02
+    with pytest.raises(ValueError, match="jobs"):
+        ProcessExecutor(0)
+
+
+def test10_evaluate_with_jobs_equals_in_process_bit_for_bit(objects, tmp_path, capsys):
+    from mi_svbrdf.cli import main
+    kw = dict(set="mini", objects=(0, 1), data=str(objects), res=None, iters=(4, 4), classic_iters=4,
+              k=5, init="geometry", fig8=False, progress=False, keep_maps=True)
+    ref = run_evaluation(EvalConfig(out=str(tmp_path / "inproc"), **kw), InProcessExecutor(),
+                         variant="llvm_ad_rgb", threads=1)
+    with ProcessExecutor(2) as ex:
+        got = run_evaluation(EvalConfig(out=str(tmp_path / "jobs"), **kw), ex, variant="llvm_ad_rgb", threads=1)
+    assert ref["failed"] == {} and got["failed"] == {}
+    assert got["rows"] == ref["rows"] and got["per_object"] == ref["per_object"]
+    a = sorted((tmp_path / "inproc" / "runs").rglob("*.npz"))
+    b = sorted((tmp_path / "jobs" / "runs").rglob("*.npz"))
+    assert len(a) == len(b) == 8
+    for fa, fb in zip(a, b):
+        ma, mb = np.load(fa), np.load(fb)
+        assert all(np.array_equal(ma[k], mb[k]) for k in ma.files), fa.name
+    # the command line: --jobs with --ray is refused before anything is written
+    assert main(["evaluate", "--jobs", "2", "--ray", "--out", str(tmp_path / "both")]) == 2
+    assert "--jobs" in capsys.readouterr().err and not (tmp_path / "both").exists()

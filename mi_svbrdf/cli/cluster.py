@@ -21,6 +21,10 @@ def add_cluster_args(p):
                help="with --ray: retries of a unit whose worker died (default 2)")
     number_arg(g, "--timeout", kind=float, lo=0, lo_open=True, default=None, metavar="S",
                help="a unit running longer than S seconds is stopped and reported as failed")
+    number_arg(g, "--jobs", lo=1, hi=256, default=1, metavar="N",
+               help="without --ray: run N units at once in local worker processes, each on "
+                    "--threads threads (default 1 per unit with N > 1); the results are those of "
+                    "one process, since a fit is the same at any thread count")
     g.add_argument("--shared-fs", action="store_true",
                    help="with --ray: every node sees the driver's files at the same paths, so "
                         "inputs are passed as paths and each unit writes its result itself, "
@@ -28,16 +32,19 @@ def add_cluster_args(p):
 
 
 def unit_threads(a) -> int:
-    """Threads of one unit: ``--threads``, else 1 per Ray task, all cores in-process."""
+    """Threads of one unit: ``--threads``, else 1 per Ray task or local worker (``--jobs`` > 1),
+    all cores in-process."""
     if getattr(a, "threads", 0):
         return int(a.threads)
-    return 1 if a.ray is not None else (os.cpu_count() or 1)
+    return 1 if a.ray is not None or getattr(a, "jobs", 1) > 1 else (os.cpu_count() or 1)
 
 
 def check_cluster_args(a):
     """Refuse a bad ``--ray`` address, and ``--ray`` without Ray installed (exit status 2 with
     the install command), before anything is written."""
     from ..cluster.executor import RayMissing, import_ray
+    if a.ray is not None and getattr(a, "jobs", 1) > 1:
+        raise ValueError("--jobs runs units in local processes, --ray as Ray tasks: give one of them")
     if a.ray is None:
         return
     if not _ADDRESS.match(a.ray):
@@ -53,9 +60,9 @@ def check_cluster_args(a):
 def executor_from_args(a):
     """The executor the command line asks for (see :func:`check_cluster_args`)."""
     from ..cluster.executor import RayMissing, make_executor
-    if a.ray is None:
-        return make_executor(False, timeout=a.timeout)
     check_cluster_args(a)
+    if a.ray is None:
+        return make_executor(False, jobs=getattr(a, "jobs", 1), timeout=a.timeout)
     try:
         return make_executor(a.ray, max_retries=a.max_retries, timeout=a.timeout,
                              ships_files=not a.shared_fs, env={"OMP_WAIT_POLICY": "PASSIVE"})

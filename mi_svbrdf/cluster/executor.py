@@ -6,6 +6,7 @@ process*, as it arrives, so the driver writes every result itself (workers need 
 system). A failed task is reported in its outcome and never stops the others.
 
 * :class:`InProcessExecutor` (the default) runs the tasks one after another in this process;
+* :class:`ProcessExecutor` runs them in N local worker processes, N at a time (``--jobs N``);
 * :class:`RayExecutor` runs each as a Ray task asking for ``num_cpus``/``num_gpus``, retried up
   to ``max_retries`` times when its worker process dies, cancelled after ``timeout`` seconds.
 
@@ -256,6 +257,81 @@ class InProcessExecutor(Executor):
         return outs
 
 
+def _call_in_process(timeout, fn, args, kwargs):
+    """Body of every :class:`ProcessExecutor` task, in its worker process: ``fn(*args, **kwargs)``
+    with the in-process executor's timeout (the worker's main thread runs it)."""
+    return InProcessExecutor(timeout=timeout)._call(Task("", fn, args, kwargs))
+
+
+class ProcessExecutor(Executor):
+    """Run the tasks in ``jobs`` worker processes of this machine (no Ray), ``jobs`` at a time.
+
+    The workers are started fresh (``spawn``), see the driver's files (``ships_files`` False) and
+    run each task with the in-process executor's ``timeout``; the driver hands each outcome to
+    ``on_done`` as it arrives. A task whose worker process dies fails with that reason (no retry).
+    """
+
+    def __init__(self, jobs: int, timeout: float | None = None):
+        if int(jobs) < 1:
+            raise ValueError(f"ProcessExecutor: jobs must be >= 1, got {jobs}")
+        self.jobs, self.timeout = int(jobs), timeout
+        self._pool = None
+
+    def _start(self):
+        if self._pool is None:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+            os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")     # inherited by the workers
+            self._pool = ProcessPoolExecutor(self.jobs, mp_context=multiprocessing.get_context("spawn"))
+        return self._pool
+
+    def run(self, tasks, on_done=None, progress=True, desc="units", keep_values=True):
+        from concurrent.futures import FIRST_COMPLETED, wait
+        bar = _Bar(len(tasks), desc, progress)
+        counts = _shared_counts(tasks)
+        outs: dict = {}
+        pool = self._start()
+        try:
+            running, t0 = {}, {}
+            for i, task in enumerate(tasks):
+                args = tuple(a.resolve(lambda v: v) if isinstance(a, Shared) else a for a in task.args)
+                fut = pool.submit(_call_in_process, self.timeout, task.fn, args, task.kwargs)
+                running[fut], t0[fut] = i, time.perf_counter()
+            while running:
+                bar.running = min(len(running), self.jobs)
+                bar.update()
+                done, _ = wait(list(running), timeout=1.0, return_when=FIRST_COMPLETED)
+                if _interrupted():
+                    raise KeyboardInterrupt
+                for fut in done:
+                    i = running.pop(fut)
+                    task = tasks[i]
+                    try:
+                        out = Outcome(task.key, True, fut.result())
+                    except Exception as e:      # the task's own error, or its worker died
+                        out = Outcome(task.key, False, None, _one_line(e), "".join(
+                            traceback.format_exception(type(e), e, e.__traceback__)))
+                    out.seconds = time.perf_counter() - t0[fut]
+                    _report(bar, task, out, on_done)
+                    _release_unused(counts, task)
+                    if not keep_values:
+                        out.value = None
+                    outs[i] = out
+                    bar.update(1)
+        except BaseException:
+            self.close(cancel=True)
+            raise
+        finally:
+            bar.close()
+        return [outs[i] for i in range(len(tasks))]
+
+    def close(self, cancel: bool = False):
+        """Stop the worker processes (``cancel``: drop the tasks not yet started)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=cancel)
+            self._pool = None
+
+
 def import_ray():
     """``import ray``, or :class:`RayMissing` with the install command."""
     try:
@@ -443,10 +519,13 @@ def connect_error(address, e: BaseException) -> str:
     return f"--ray {where}: cannot join the Ray cluster ({type(e).__name__}: {first}); {hint}"
 
 
-def make_executor(ray_address: str | None | bool = False, **kw) -> Executor:
-    """The executor of a command line: ``ray_address`` False → in-process; None or ``"local"``
-    → a local Ray instance; ``"auto"``/``"ray://…"`` → join that cluster."""
+def make_executor(ray_address: str | None | bool = False, jobs: int = 1, **kw) -> Executor:
+    """The executor of a command line: ``ray_address`` False → in-process, or ``jobs`` > 1 local
+    worker processes; None or ``"local"`` → a local Ray instance; ``"auto"``/``"ray://…"`` → join
+    that cluster."""
     if ray_address is False:
+        if jobs > 1:
+            return ProcessExecutor(jobs, timeout=kw.get("timeout"))
         return InProcessExecutor(timeout=kw.get("timeout"))
     addr = None if ray_address in (None, "", "local") else ray_address
     return RayExecutor(addr, **kw)
