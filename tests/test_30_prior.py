@@ -433,4 +433,5 @@ def test20_banded_decoder_matches_the_whole_and_ignores_the_worker_count(shape, 
     assert plan_bands(19, 5) == 1 and plan_bands(20, 5) == 2 and plan_bands(64, 5, max_bands=1) == 1
     assert band_rows(20, 5, 2) == [(0, 15, 0, 10), (5, 20, 10, 20)]
     with pytest.raises(ValueError, match="frozen"):
-        BandedDecoder(SVBRDFAutoencoder(TINY), (24, 24), idx)
+        BandedDecoder(SVBRDFAutoencoder(TINY), (40, 40), idx)
+    BandedDecoder(SVBRDFAutoencoder(TINY), (40, 40), idx, max_bands=1)      # whole z: any model

@@ -51,16 +51,14 @@ def plan_bands(h: int, margin: int, max_bands: int = 2) -> int:
 
 
 class BandedDecoder:
-    """The decoded maps of some pixels of a frozen ``model`` (no weight needs a gradient), for
-    latents of ``shape`` ``(h, w)``, differentiable in z: :meth:`decode_rows` equals
+    """The decoded maps of some pixels of ``model`` (frozen, no weight needing a gradient, when
+    z is split), for latents of ``shape`` ``(h, w)``, differentiable in z: :meth:`decode_rows` equals
     ``model.decode_rows(z, model.pixel_rows(index, 8 w))`` up to rounding (exactly, when z is
     not split). z is split across its longer side into at most ``max_bands`` bands
     (:func:`plan_bands`, on the whole decoder's reach), of which ``workers`` run at once; the
     result does not depend on ``workers``."""
 
     def __init__(self, model, shape, index, max_bands: int = 2, workers: int = 1):
-        if any(p.requires_grad for p in model.parameters()):
-            raise ValueError("BandedDecoder: the model's weights must be frozen (requires_grad False)")
         if workers < 1:
             raise ValueError(f"BandedDecoder: workers must be >= 1, got {workers}")
         h, w = int(shape[0]), int(shape[1])
@@ -69,6 +67,8 @@ class BandedDecoder:
         self.dim = 2 if h >= w else 3                    # split the longer side
         n = h if self.dim == 2 else w
         self.bands = plan_bands(n, self.margin, max_bands)
+        if self.bands > 1 and any(p.requires_grad for p in model.parameters()):
+            raise ValueError("BandedDecoder: with bands the model's weights must be frozen (requires_grad False)")
         self.workers = min(int(workers), self.bands)
         stages = model.decoder_stages()
         if len(stages) == 2:           # v1: the 1/8 level, the rest on its output; the linear code from z
