@@ -357,7 +357,7 @@ def test09_process_executor_runs_units_side_by_side_and_reports_failures_and_tim
         ProcessExecutor(0)
 
 
-def test10_evaluate_with_jobs_equals_in_process_bit_for_bit(objects, tmp_path, capsys):
+def test10_evaluate_with_jobs_equals_in_process_bit_for_bit(objects, tmp_path, capsys, monkeypatch):
     from mi_svbrdf.cli import main
     kw = dict(set="mini", objects=(0, 1), data=str(objects), res=None, iters=(4, 4), classic_iters=4,
               k=5, init="geometry", fig8=False, progress=False, keep_maps=True)
@@ -373,6 +373,21 @@ def test10_evaluate_with_jobs_equals_in_process_bit_for_bit(objects, tmp_path, c
     for fa, fb in zip(a, b):
         ma, mb = np.load(fa), np.load(fb)
         assert all(np.array_equal(ma[k], mb[k]) for k in ma.files), fa.name
+    # generate --jobs 2 goes through the worker processes too, and writes what one process writes
+    used = []
+    real = ProcessExecutor.run
+
+    def spy(self, tasks, *a, **k):
+        used.append(len(tasks))
+        return real(self, tasks, *a, **k)
+    import mi_svbrdf.cluster.executor as executor_mod
+    monkeypatch.setattr(executor_mod.ProcessExecutor, "run", spy)
+    gen = ["generate", "--set", "mini", "--only", "1", "--res", "16"]
+    assert main(gen + ["--out", str(tmp_path / "g1")]) == 0
+    assert main(gen + ["--jobs", "2", "--out", str(tmp_path / "g2")]) == 0
+    assert used == [1]
+    f1 = sorted(p.relative_to(tmp_path / "g1") for p in (tmp_path / "g1").rglob("*.exr"))
+    assert f1 and all((tmp_path / "g1" / f).read_bytes() == (tmp_path / "g2" / f).read_bytes() for f in f1)
     # the command line: --jobs with --ray is refused before anything is written
     assert main(["evaluate", "--jobs", "2", "--ray", "--out", str(tmp_path / "both")]) == 2
     assert "--jobs" in capsys.readouterr().err and not (tmp_path / "both").exists()

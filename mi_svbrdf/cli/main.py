@@ -335,7 +335,7 @@ def _cmd_generate(sub):
         cfg = GenerateConfig(protocol=ProtocolConfig(res=a.res), material_family=a.family,
                              frame_format="png" if a.png else "exr", video=a.video)
         set_variant(a.variant)
-        if a.ray is None and a.timeout is None and not a.threads:   # the plain in-process loop
+        if a.ray is None and a.timeout is None and not a.threads and a.jobs == 1:   # the plain in-process loop
             done = generate_set(a.set_name, a.seed, a.out, cfg, only=a.only)
         else:
             with executor_from_args(a) as ex:
