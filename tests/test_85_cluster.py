@@ -141,6 +141,10 @@ def boom():
     raise ValueError("boom")
 
 
+def env_var(name):
+    return os.environ.get(name)
+
+
 # ---------------------------------------------------------------- tests
 def test01_in_process_executor_reports_failures_and_timeouts_without_stopping():
     tasks = [Task("a", sleep_for, (0.01,)), Task("b", boom), Task("c", sleep_for, (5.0,)),
@@ -342,17 +346,18 @@ def test09_process_executor_runs_units_side_by_side_and_reports_failures_and_tim
     # --jobs N: local worker processes, N at a time; outcomes in task order, each handed to
     # on_done in the driver as it arrives; a failure or a timeout stops only its own unit.
     tasks = [Task("a", sleep_for, (0.01,)), Task("b", boom), Task("c", sleep_for, (30.0,)),
-             Task("d", sleep_for, (0.02,))]
+             Task("d", sleep_for, (0.02,)), Task("e", env_var, ("MI_SVBRDF_TEST_ENV",))]
     seen = []
     t = time.perf_counter()
-    with ProcessExecutor(2, timeout=2.0) as ex:
+    with ProcessExecutor(2, timeout=2.0, env={"MI_SVBRDF_TEST_ENV": "set"}) as ex:
         outs = ex.run(tasks, on_done=lambda t, o: seen.append(t.key), progress=False)
     assert time.perf_counter() - t < 25.0                       # c was stopped, not waited for
-    assert [o.key for o in outs] == ["a", "b", "c", "d"] and sorted(seen) == ["a", "b", "c", "d"]
-    assert [o.ok for o in outs] == [True, False, False, True]
+    assert [o.key for o in outs] == ["a", "b", "c", "d", "e"] and sorted(seen) == ["a", "b", "c", "d", "e"]
+    assert [o.ok for o in outs] == [True, False, False, True, True]
     assert outs[1].error == "ValueError: boom" and "Traceback" in outs[1].detail
     assert "timeout of 2 s" in outs[2].error
     assert outs[3].value == 0.02
+    assert outs[4].value == "set" and "MI_SVBRDF_TEST_ENV" not in os.environ    # the workers' alone
     with pytest.raises(ValueError, match="jobs"):
         ProcessExecutor(0)
 

@@ -62,7 +62,7 @@ def executor_from_args(a):
     from ..cluster.executor import RayMissing, make_executor
     check_cluster_args(a)
     if a.ray is None:
-        return make_executor(False, jobs=getattr(a, "jobs", 1), timeout=a.timeout)
+        return make_executor(False, jobs=getattr(a, "jobs", 1), timeout=a.timeout, env={"OMP_WAIT_POLICY": "PASSIVE"})
     try:
         return make_executor(a.ray, max_retries=a.max_retries, timeout=a.timeout,
                              ships_files=not a.shared_fs, env={"OMP_WAIT_POLICY": "PASSIVE"})

@@ -257,6 +257,12 @@ class InProcessExecutor(Executor):
         return outs
 
 
+def _worker_env(env: dict):
+    """Initializer of a :class:`ProcessExecutor` worker: its environment variables, set before any
+    task imports torch or Dr.Jit."""
+    os.environ.update(env)
+
+
 def _call_in_process(timeout, fn, args, kwargs):
     """Body of every :class:`ProcessExecutor` task, in its worker process: ``fn(*args, **kwargs)``
     with the in-process executor's timeout (the worker's main thread runs it)."""
@@ -266,23 +272,25 @@ def _call_in_process(timeout, fn, args, kwargs):
 class ProcessExecutor(Executor):
     """Run the tasks in ``jobs`` worker processes of this machine (no Ray), ``jobs`` at a time.
 
-    The workers are started fresh (``spawn``), see the driver's files (``ships_files`` False) and
-    run each task with the in-process executor's ``timeout``; the driver hands each outcome to
-    ``on_done`` as it arrives. A task whose worker process dies fails with that reason (no retry).
+    The workers are started fresh (``spawn``) with ``env`` added to their environment (as
+    :class:`RayExecutor`'s), see the driver's files (``ships_files`` False) and run each task with
+    the in-process executor's ``timeout``; the driver hands each outcome to ``on_done`` as it
+    arrives. A worker process that dies fails its task and those still queued, with that reason
+    (no retry).
     """
 
-    def __init__(self, jobs: int, timeout: float | None = None):
+    def __init__(self, jobs: int, timeout: float | None = None, env: dict | None = None):
         if int(jobs) < 1:
             raise ValueError(f"ProcessExecutor: jobs must be >= 1, got {jobs}")
-        self.jobs, self.timeout = int(jobs), timeout
+        self.jobs, self.timeout, self.env = int(jobs), timeout, dict(env or {})
         self._pool = None
 
     def _start(self):
         if self._pool is None:
             import multiprocessing
             from concurrent.futures import ProcessPoolExecutor
-            os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")     # inherited by the workers
-            self._pool = ProcessPoolExecutor(self.jobs, mp_context=multiprocessing.get_context("spawn"))
+            self._pool = ProcessPoolExecutor(self.jobs, mp_context=multiprocessing.get_context("spawn"),
+                                             initializer=_worker_env, initargs=(self.env,))
         return self._pool
 
     def run(self, tasks, on_done=None, progress=True, desc="units", keep_values=True):
@@ -525,7 +533,7 @@ def make_executor(ray_address: str | None | bool = False, jobs: int = 1, **kw) -
     that cluster."""
     if ray_address is False:
         if jobs > 1:
-            return ProcessExecutor(jobs, timeout=kw.get("timeout"))
+            return ProcessExecutor(jobs, timeout=kw.get("timeout"), env=kw.get("env"))
         return InProcessExecutor(timeout=kw.get("timeout"))
     addr = None if ray_address in (None, "", "local") else ray_address
     return RayExecutor(addr, **kw)

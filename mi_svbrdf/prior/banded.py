@@ -76,8 +76,8 @@ class BandedDecoder:
             self.linear = model.dec_lin
         else:
             self.stages, self.linear = [(model.decode_raw, self.margin)], None
-        self.rows = band_rows(n, self.margin, self.bands)
         self.plans = [band_rows(n, m, self.bands) for _, m in self.stages]
+        self.linear_plan = band_rows(n, 0, self.bands)         # the inner rows alone: no reach
         if self.bands == 1:
             self.index = model.pixel_rows(index, 8 * w)
         else:
@@ -173,9 +173,8 @@ class _Banded(torch.autograd.Function):
             x = y
         lin = None
         if dec.linear is not None:
-            plan0 = [(o0, o1, o0, o1) for _, _, o0, o1 in dec.rows]       # no margin
-            lin, parts = dec._forward(dec.linear, z.detach(), plan0)
-            ctx.linear = (parts, plan0, z.shape)
+            lin, parts = dec._forward(dec.linear, z.detach(), dec.linear_plan)
+            ctx.linear = (parts, dec.linear_plan, z.shape)
         ctx.saved, ctx.dec = saved, dec
         return x if lin is None else x + lin
 
