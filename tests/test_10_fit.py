@@ -295,6 +295,9 @@ def test12b_a_banded_decoder_gives_the_same_bytes_at_every_thread_count(scan48, 
     assert seen == [(2, 1), (2, 2)], seen
     differ = sorted(k for k in ref if got[k] != ref[k])
     assert not differ, f"2 threads: {differ} differ from the 1-thread fit"
+    for bad in (dict(decode_bands=0), dict(decode_workers=-1)):
+        with pytest.raises(ValueError, match="decode_bands must be >= 1 and decode_workers >= 0"):
+            FitConfig(latent=LatentConfig(**bad))
 
 
 def test13_estimated_geometry_casts_no_shadows_unless_asked(scan48, monkeypatch):

@@ -582,6 +582,17 @@ def test17_refit_decides_on_the_split_then_fits_the_winner_on_every_frame():
     assert maps(other) == maps(refit)
     with pytest.raises(ValueError, match="decision_polish"):
         run(refit=True, decision_polish=-1)
+    # the held-back frames' searched lights are polished before the decision (decision_light_polish,
+    # 150 by default): known lights are used as they are, unknown ones scored after the polish differ
+    assert run(refit=True, decision_polish=10, decision_light_polish=0).held_back == refit.held_back
+    unknown = {}
+    for steps in (0, 150):
+        unknown[steps] = search_specular(build_problem(scene, cam, imgs, 5.0, True), start, lights, 5.0,
+                                         replace(cfg, refit=True, decision_polish=10, iterations=5, polish=5,
+                                                 decision_light_polish=steps)).held_back
+    assert unknown[0]["search"] != unknown[150]["search"] and unknown[0]["frames"] == unknown[150]["frames"]
+    with pytest.raises(ValueError, match="decision_light_polish"):
+        run(refit=True, decision_light_polish=-1)
 
 
 def test18_held_back_frames_decide_whether_the_refinement_moves_the_lights():

@@ -396,3 +396,5 @@ def test10_evaluate_with_jobs_equals_in_process_bit_for_bit(objects, tmp_path, c
     # the command line: --jobs with --ray is refused before anything is written
     assert main(["evaluate", "--jobs", "2", "--ray", "--out", str(tmp_path / "both")]) == 2
     assert "--jobs" in capsys.readouterr().err and not (tmp_path / "both").exists()
+    assert main(["evaluate", "--jobs", "0", "--out", str(tmp_path / "none")]) == 2
+    assert "--jobs" in capsys.readouterr().err and not (tmp_path / "none").exists()
