@@ -232,6 +232,17 @@ def test10_wild_materials_and_objects(tmp_path, variant):
     assert cell.stat().st_mtime_ns == stamp and again["rows"] == first["rows"]
     row = first["rows"]["Opt_2_plain"][W.WILD[0].name]
     assert row["nrm"] is not None and row["light"] is not None
+    # the same evaluation in two local worker processes (evaluate --jobs 2): the object is
+    # generated and the cell fitted there, to the same bytes and the same row
+    from dataclasses import replace
+    from mi_svbrdf.cluster.executor import ProcessExecutor
+    with ProcessExecutor(2, env={"OMP_WAIT_POLICY": "PASSIVE"}) as ex:
+        other = run_wild(replace(cfg, data=str(tmp_path / "data2"), out=str(tmp_path / "eval2")), ex,
+                         variant=variant, threads=1)
+    assert other["rows"] == first["rows"]
+    files = sorted(f.relative_to(folder) for f in folder.rglob("*") if f.is_file())
+    assert files and all((tmp_path / "data2" / W.WILD[0].name / f).read_bytes() == (folder / f).read_bytes()
+                         for f in files)
     json.loads((tmp_path / "eval" / "wild.json").read_text())
     with pytest.raises(ValueError, match="cells"):
         WildEvalConfig(cells=("Opt_9",))

@@ -398,3 +398,34 @@ def test10_evaluate_with_jobs_equals_in_process_bit_for_bit(objects, tmp_path, c
     assert "--jobs" in capsys.readouterr().err and not (tmp_path / "both").exists()
     assert main(["evaluate", "--jobs", "0", "--out", str(tmp_path / "none")]) == 2
     assert "--jobs" in capsys.readouterr().err and not (tmp_path / "none").exists()
+
+
+def test11_evaluate_runs_one_local_worker_per_core_unless_told_otherwise(monkeypatch):
+    """``evaluate`` without ``--jobs`` runs one single-thread worker per core (capped by memory);
+    ``--threads`` or ``--ray`` keep one unit at a time, and the other commands keep 1."""
+    from mi_svbrdf.cli import cluster as C
+    from mi_svbrdf.cli.main import build_parser
+    p = build_parser()
+    monkeypatch.setattr(C, "usable_cores", lambda: 4)
+    monkeypatch.setattr(C, "available_memory", lambda: 100 * C.WORKER_BYTES)
+
+    def jobs_threads(*argv):
+        a = p.parse_args(list(argv))
+        return C.jobs_of(a), C.unit_threads(a)
+    assert jobs_threads("evaluate") == (4, 1)
+    assert jobs_threads("evaluate", "--set", "wild") == (4, 1)
+    assert jobs_threads("evaluate", "--threads", "2") == (1, 2)
+    assert jobs_threads("evaluate", "--ray") == (1, 1)
+    assert jobs_threads("evaluate", "--jobs", "3") == (3, 1)
+    assert jobs_threads("evaluate", "--jobs", "1") == (1, os.cpu_count())
+    assert jobs_threads("generate")[0] == 1 and jobs_threads("fit-batch", "s", "--out", "o")[0] == 1
+    monkeypatch.setattr(C, "available_memory", lambda: 3 * C.WORKER_BYTES + 1)
+    assert jobs_threads("evaluate") == (3, 1)          # one worker per WORKER_BYTES available
+    monkeypatch.setattr(C, "available_memory", lambda: C.WORKER_BYTES // 2)
+    assert jobs_threads("evaluate") == (1, os.cpu_count())     # at least one: in-process
+    monkeypatch.setattr(C, "available_memory", lambda: None)
+    assert jobs_threads("evaluate") == (4, 1)          # memory unknown: the cores decide
+    monkeypatch.undo()
+    assert 1 <= C.auto_jobs() <= C.usable_cores() <= (os.cpu_count() or 1)
+    meminfo = C.available_memory()
+    assert meminfo is None or meminfo > 0

@@ -41,10 +41,12 @@ def cmd_evaluate(sub):
                    help="auto-encoder weights of the latent stage (default: the shipped prior; e.g. "
                         "mi_svbrdf/prior/weights/prior_v2.pt; with --ray on other machines the file "
                         "must exist there at the same path)")
-    threads_arg(p, help="Dr.Jit/torch threads of each fit (0: all cores in-process, 1 per Ray task)")
+    threads_arg(p, help="Dr.Jit/torch threads of each fit (0: 1 per unit when several run at once, as by "
+                        "default one per core in local workers, or with --ray; all cores in-process with "
+                        "--jobs 1). Given, the cells run one after another in-process unless --jobs says otherwise")
     from .cluster import add_cluster_args
     from .fit import add_accuracy_args
-    add_cluster_args(p)
+    add_cluster_args(p, auto_jobs=True)
     add_accuracy_args(p)
 
     def run(a):
@@ -126,8 +128,9 @@ def _run_wild(a):
         except ValueError:
             raise ValueError(f"--objects {a.objects!r}: expected comma-separated integers") from None
     if a.ray is not None or a.quick or a.init_rows or a.prior is not None:
-        raise ValueError("--set wild: runs in-process at the quick protocol (128², 1000 + 1000) with the "
-                         "shipped prior; --ray, --quick, --init-rows and --prior do not apply")
+        raise ValueError("--set wild: runs on this machine (in-process or --jobs N local workers) at the quick "
+                         "protocol (128², 1000 + 1000) with the shipped prior; --ray, --quick, --init-rows and "
+                         "--prior do not apply")
     cfg = WildEvalConfig(data=a.data or "data/wild", out=a.out if a.out != "eval" else "eval_wild",
                          init=a.init, objects=objects, progress=not a.json)
     guard.check_output(cfg.data, command="evaluate", into=True, flag="--data", commands=("generate", "evaluate"))
@@ -136,7 +139,12 @@ def _run_wild(a):
     if not (Path(cfg.out) / guard.MARKER).is_file():
         guard.write_marker(cfg.out, "evaluate")
     setup(a)
-    res = run_wild(cfg)
+    from .cluster import executor_from_args, jobs_of, unit_threads
+    if jobs_of(a) > 1:
+        with executor_from_args(a) as ex:
+            res = run_wild(cfg, ex, variant=a.variant, threads=unit_threads(a))
+    else:
+        res = run_wild(cfg)
     from ..evaluation.wild import wild_markdown
     print(wild_markdown(res))
     print(f"wrote {cfg.out}/wild.md, wild.json")

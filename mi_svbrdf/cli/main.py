@@ -318,7 +318,7 @@ def _cmd_generate(sub):
         from mi_svbrdf.synth.generate import GenerateConfig, generate_set, is_set_folder
         from mi_svbrdf.synth.materials import check_family
         from mi_svbrdf.synth.protocol import ProtocolConfig
-        from .cluster import executor_from_args, unit_threads
+        from .cluster import executor_from_args, jobs_of, unit_threads
         check_family(a.family, "--family")
         if a.set_name == "wild":
             from mi_svbrdf.synth.wild import generate_wild
@@ -327,7 +327,12 @@ def _cmd_generate(sub):
             out = a.out if a.out != "data/synth" else "data/wild"
             guard.check_output(out, command="generate", into=True, nest=False)
             set_variant(a.variant)
-            done = generate_wild(out, res=a.res or 128)
+            if jobs_of(a) > 1:
+                with executor_from_args(a) as ex:
+                    done = generate_wild(out, res=a.res or 128, executor=ex, variant=a.variant,
+                                         threads=unit_threads(a))
+            else:
+                done = generate_wild(out, res=a.res or 128)
             print(f"{len(done)} objects in {out}")
             return
         a.res = a.res or 256
@@ -335,7 +340,7 @@ def _cmd_generate(sub):
         cfg = GenerateConfig(protocol=ProtocolConfig(res=a.res), material_family=a.family,
                              frame_format="png" if a.png else "exr", video=a.video)
         set_variant(a.variant)
-        if a.ray is None and a.timeout is None and not a.threads and a.jobs == 1:   # the plain in-process loop
+        if a.ray is None and a.timeout is None and not a.threads and jobs_of(a) == 1:   # the plain in-process loop
             done = generate_set(a.set_name, a.seed, a.out, cfg, only=a.only)
         else:
             with executor_from_args(a) as ex:

@@ -70,63 +70,104 @@ def fit_config(cfg: WildEvalConfig, cell: str):
                      refine=RefineConfig(iterations=int(cfg.iters[1])), **extra)
 
 
-def ensure_wild(cfg: WildEvalConfig) -> list:
-    """The chosen objects' folders, generating the missing ones (each atomically)."""
-    from ..io import guard
-    from ..synth.wild import WILD, generate_wild_object
-    from ..synth.generate import UNIFORM, check_set_folder
-    out = Path(cfg.data)
-    check_set_folder(out, {"set": "wild", "res": int(cfg.res)}, [out / spec.name for spec in WILD],
-                     scans=(UNIFORM,))
-    out.mkdir(parents=True, exist_ok=True)
-    if not (out / guard.MARKER).is_file():
-        guard.write_marker(out, "generate", {"set": "wild", "res": int(cfg.res)})
-    chosen = WILD if cfg.objects is None else [WILD[int(i)] for i in cfg.objects]
-    folders = []
-    for spec in chosen:
-        folder = out / spec.name
-        if not folder.exists():
-            print(f"generating {folder}", flush=True)
-            generate_wild_object(spec, folder, cfg.res)
-        folders.append((spec, folder))
-    return folders
+def ensure_wild(cfg: WildEvalConfig, executor=None, variant: str | None = None, threads: int = 0) -> list:
+    """The chosen objects' ``(spec, folder)``, generating the missing ones (each atomically; as
+    units of ``executor`` when one is given, see
+    :func:`mi_svbrdf.synth.wild.generate_wild_objects`)."""
+    from ..synth.wild import WILD, generate_wild_objects
+    chosen = list(range(len(WILD))) if cfg.objects is None else [int(i) for i in cfg.objects]
+    folders = generate_wild_objects(cfg.data, cfg.res, chosen, executor, variant, threads, cfg.progress)
+    return [(WILD[i], f) for i, f in zip(chosen, folders)]
 
 
-def run_wild(cfg: WildEvalConfig) -> dict:
+def cell_key(spec, cfg: WildEvalConfig, fc, digest: str) -> str:
+    """The content key of a cell: the object's definition, the resolution, the fit settings and
+    the code digest (never a path)."""
+    return hashlib.sha1(json.dumps({"object": asdict(spec), "res": cfg.res, "fit": fc.to_dict(),
+                                    "code": digest}, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def compute_cell(folder: str, fc, key: str, digest: str, progress: bool = False) -> dict:
+    """Fit one wild cell (the scan ``folder/uniform25`` with ``fc``) and score it; returns the
+    record stored as ``runs/<object>/<cell>.json`` (a unit of work of :func:`run_wild`)."""
+    from ..fit.pipeline import fit_scan
+    from ..io.atomic import json_safe
+    from ..io.scan import load_scan
+    from ..synth.generate import UNIFORM
+    from .errors import result_errors
+    scan = load_scan(Path(folder) / UNIFORM)
+    t = time.time()
+    res = fit_scan(scan, fc, progress=progress)
+    return json_safe({"key": key, "code": digest, "row": result_errors(res, scan),
+                      "seconds": round(time.time() - t, 1), "specular_search": res.specular_search})
+
+
+def run_wild(cfg: WildEvalConfig, executor=None, variant: str | None = None, threads: int = 0) -> dict:
     """Fit every chosen object in every cell (reusing stored cells of the same key); returns
     ``{"rows": {cell: {object: metrics}}, "means": {cell: metrics}, ...}`` and writes
-    ``wild.md`` and ``wild.json`` into ``cfg.out``."""
-    from ..fit.pipeline import fit_scan
-    from ..io.atomic import json_safe, write_json, write_text
-    from ..io.scan import load_scan
-    from .errors import result_errors
-    from ..synth.generate import UNIFORM
+    ``wild.md`` and ``wild.json`` into ``cfg.out``.
+
+    Without an ``executor`` the cells run one after another in this process, each with its
+    progress bar; with one (a local :class:`~mi_svbrdf.cluster.executor.ProcessExecutor`, say)
+    every missing object and every cell to fit is one of its units, run with ``variant`` and
+    ``threads``, and each cell is written as it arrives. A fit is the same at any thread count, so
+    both give the same cells. Cells that failed are raised after the others are written."""
+    from ..io.atomic import write_json, write_text
+    from ..provenance import code_digest
     out = Path(cfg.out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
-    from ..provenance import code_digest
     digest = code_digest()
     rows = {c: {} for c in cfg.cells}
     extra = {c: {} for c in cfg.cells}
-    for spec, folder in ensure_wild(cfg):
+    todo, stored = [], {}
+    for spec, folder in ensure_wild(cfg, executor, variant, threads):
         for cell in cfg.cells:
             fc = fit_config(cfg, cell)
-            key = hashlib.sha1(json.dumps({"object": asdict(spec), "res": cfg.res, "fit": fc.to_dict(),
-                                           "code": digest}, sort_keys=True, default=str).encode()).hexdigest()[:16]
+            key = cell_key(spec, cfg, fc, digest)
             path = out / "runs" / spec.name / f"{cell}.json"
-            stored = json.loads(path.read_text()) if path.is_file() else None
-            if stored is None or stored.get("key") != key:
+            old = json.loads(path.read_text()) if path.is_file() else None
+            if old is not None and old.get("key") == key:
+                stored[spec.name, cell] = old
+            else:
+                todo.append((spec, folder, cell, fc, key, path))
+
+    def keep(spec, cell, path, record):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_json(path, record)
+        stored[spec.name, cell] = record
+    if executor is None:
+        for spec, folder, cell, fc, key, path in todo:
+            if cfg.progress:
+                print(f"fitting {spec.name} [{cell}]", flush=True)
+            keep(spec, cell, path, compute_cell(str(folder), fc, key, digest, cfg.progress))
+    else:
+        from ..cluster.executor import Task, UnitsFailed
+        from ..cluster.worker import run_unit
+        if executor.ships_files:
+            raise ValueError("run_wild: the executor must see this machine's files (no Ray)")
+        by_key = {f"{spec.name}/{cell}": (spec, cell, path) for spec, folder, cell, fc, key, path in todo}
+        tasks = [Task(f"{spec.name}/{cell}", run_unit, (compute_cell, variant, threads, str(folder), fc, key,
+                                                        digest), num_cpus=max(threads, 1))
+                 for spec, folder, cell, fc, key, path in todo]
+
+        def store(task, outcome):
+            if outcome.ok:
+                keep(*by_key[task.key], outcome.value)
                 if cfg.progress:
-                    print(f"fitting {spec.name} [{cell}]", flush=True)
-                scan = load_scan(folder / UNIFORM)
-                t = time.time()
-                res = fit_scan(scan, fc, progress=cfg.progress)
-                stored = json_safe({"key": key, "code": digest, "row": result_errors(res, scan),
-                                    "seconds": round(time.time() - t, 1), "specular_search": res.specular_search})
-                path.parent.mkdir(parents=True, exist_ok=True)
-                write_json(path, stored)
-            rows[cell][spec.name] = stored["row"]
-            extra[cell][spec.name] = {"seconds": stored["seconds"],
-                                      "held_back": (stored.get("specular_search") or {}).get("held_back")}
+                    from tqdm import tqdm
+                    r, took = outcome.value["row"], outcome.value["seconds"]
+                    tqdm.write(f"{task.key:40s} " + " ".join(f"{k} {_fmt(r.get(k), 2 if k == 'nrm' else 4)}"
+                                                             for k in COLUMNS) + f"  ({took:.0f} s)")
+        outs = executor.run(tasks, on_done=store, progress=cfg.progress, desc="evaluate wild", keep_values=False)
+        failed = {o.key: o.error for o in outs if not o.ok}
+        if failed:
+            raise UnitsFailed("wild cells", failed, len(tasks))
+    from ..synth.wild import WILD
+    order = {s.name: i for i, s in enumerate(WILD)}
+    for (name, cell), record in sorted(stored.items(), key=lambda kv: (order[kv[0][0]], cfg.cells.index(kv[0][1]))):
+        rows[cell][name] = record["row"]
+        extra[cell][name] = {"seconds": record["seconds"],
+                             "held_back": (record.get("specular_search") or {}).get("held_back")}
     means = {c: {k: _mean([r[k] for r in rows[c].values()]) for k in COLUMNS} for c in cfg.cells}
     result = {"rows": rows, "means": means, "cells": extra, "code": digest, "res": cfg.res,
               "iters": list(cfg.iters), "init": cfg.init}

@@ -204,9 +204,19 @@ def generate_wild_object(spec: WildSpec, out_dir, res: int = 128) -> Path:
     return Path(out_dir)
 
 
-def generate_wild(out, res: int = 128, progress: bool = True) -> list:
-    """Write every object of :data:`WILD` missing from ``out`` (resumable; each folder atomic);
-    returns the folders."""
+def _generate_wild_unit(index: int, out_dir: str, res: int) -> str:
+    """One unit of :func:`generate_wild_objects` (top level, so that a worker process can run it)."""
+    return str(generate_wild_object(WILD[int(index)], out_dir, res))
+
+
+def generate_wild_objects(out, res: int = 128, objects=None, executor=None, variant: str | None = None,
+                          threads: int = 0, progress: bool = True) -> list:
+    """Write the objects of :data:`WILD` (``objects``: indices, None: all) missing from ``out``
+    (resumable; each folder atomic); returns the chosen folders.
+
+    With a local ``executor`` (:mod:`mi_svbrdf.cluster.executor`: in-process or worker
+    processes; not one that ships files) each missing object is one of its units, run with
+    ``variant``/``threads``; failures are raised after the others are written."""
     from tqdm import tqdm
     from mi_svbrdf.io import guard
     from mi_svbrdf.synth import generate as G
@@ -216,10 +226,28 @@ def generate_wild(out, res: int = 128, progress: bool = True) -> list:
     out.mkdir(parents=True, exist_ok=True)
     if not (out / guard.MARKER).is_file():
         guard.write_marker(out, "generate", {"set": "wild", "res": int(res)})
-    done = []
-    for spec in tqdm(WILD, desc="generate wild", unit="object", disable=not progress):
-        folder = out / spec.name
-        if not folder.exists():
-            generate_wild_object(spec, folder, res)
-        done.append(folder)
-    return done
+    chosen = list(range(len(WILD))) if objects is None else [int(i) for i in objects]
+    folders = [out / WILD[i].name for i in chosen]
+    missing = [(i, f) for i, f in zip(chosen, folders) if not f.exists()]
+    if executor is None:
+        for i, folder in tqdm(missing, desc="generate wild", unit="object", disable=not progress or not missing):
+            generate_wild_object(WILD[i], folder, res)
+        return folders
+    if executor.ships_files:
+        raise ValueError("generate_wild_objects: the executor must see this machine's files (no Ray)")
+    from mi_svbrdf.cluster.executor import Task, UnitsFailed
+    from mi_svbrdf.cluster.worker import run_unit
+    tasks = [Task(f.name, run_unit, (_generate_wild_unit, variant, threads, i, str(f), int(res)),
+                  num_cpus=max(threads, 1)) for i, f in missing]
+    outs = executor.run(tasks, progress=progress, desc="generate wild", keep_values=False)
+    failed = {o.key: o.error for o in outs if not o.ok}
+    if failed:
+        raise UnitsFailed("wild objects", failed, len(tasks))
+    return folders
+
+
+def generate_wild(out, res: int = 128, progress: bool = True, executor=None, variant: str | None = None,
+                  threads: int = 0) -> list:
+    """Write every object of :data:`WILD` missing from ``out`` (:func:`generate_wild_objects`);
+    returns the folders."""
+    return generate_wild_objects(out, res, None, executor, variant, threads, progress)
