@@ -8,10 +8,10 @@ lights. Also reports the decoder's share. ``--json`` prints one object (key ``la
 
 ``--res 128`` times the resolution the quick protocol fits at; ``--torch-threads`` sets torch's
 threads apart from Dr.Jit's (``--threads``), as ``LatentConfig.threads`` does in a fit.
-``--compare-bands`` times the fit's decoder (:class:`mi_svbrdf.prior.banded.BandedDecoder`: bands
-of z side by side, one torch thread each, ``--threads`` at once) against the whole z on one torch
-thread, iteration by iteration in turn, and adds their medians and the median of the paired ratios
-(keys ``banded_*``).
+``--compare-bands`` times the fit's decoder (:class:`mi_svbrdf.prior.banded.BandedDecoder`: the
+object's box only, in two bands side by side, one torch thread each, ``--threads`` at once, and in
+one band) against the whole z on one torch thread, iteration by iteration in turn, and adds their
+medians and the medians of the paired ratios (keys ``banded_*``).
 """
 from __future__ import annotations
 
@@ -56,19 +56,24 @@ def latent_setup(prior=None, res=256):
 
 
 def _compare_bands(ls, f, a) -> dict:
-    """Latent iterations with the banded decoder and with the whole z, in turn (torch on one
-    thread for both; the bands ``a.threads`` at once): their medians and the median paired ratio."""
+    """Latent iterations with the fit's decoder (:class:`~mi_svbrdf.prior.banded.BandedDecoder`) in
+    two bands (``a.threads`` at once) and in one band, both on the object's box only, and with the
+    whole z (``model.decode_rows``), in turn, torch on one thread for all three: their medians and
+    the median paired ratios to the whole z."""
     import drjit as dr
     import torch
     from mi_svbrdf.prior.banded import BandedDecoder
     from mi_svbrdf.threads import torch_threads
     z, nb, L, I = ls.z, ls.nb, ls.L, ls.I
     opt = torch.optim.Adam([z, nb, L], lr=1e-3, betas=(0.5, 0.999))
-    times = {"banded": [], "whole": []}
-    with torch_threads(1), BandedDecoder(ls.model, z.shape[2:], ls.gb.index, 2, a.threads) as bd:
-        decode = {"banded": bd.decode_rows, "whole": lambda x: ls.model.decode_rows(x, ls.rows)}
-        for i in range(2 * a.iters):
-            kind = ("banded", "whole")[i % 2]
+    kinds = ("banded", "box", "whole")
+    times = {k: [] for k in kinds}
+    with torch_threads(1), BandedDecoder(ls.model, z.shape[2:], ls.gb.index, 2, a.threads) as bd, \
+            BandedDecoder(ls.model, z.shape[2:], ls.gb.index, 1, 1) as box:
+        decode = {"banded": bd.decode_rows, "box": box.decode_rows,
+                  "whole": lambda x: ls.model.decode_rows(x, ls.rows)}
+        for i in range(len(kinds) * a.iters):
+            kind = kinds[i % len(kinds)]
             t0 = time.perf_counter()
             opt.zero_grad(set_to_none=True)
             loss = f(decode[kind](z), nb * torch.rsqrt((nb * nb).sum(0, keepdim=True)), L, I)
@@ -76,10 +81,14 @@ def _compare_bands(ls, f, a) -> dict:
             opt.step()
             dr.sync_thread()
             times[kind].append(time.perf_counter() - t0)
-        bands = bd.bands
-    b, w = np.array(times["banded"][3:]), np.array(times["whole"][3:])
-    return {"banded_bands": bands, "banded_iter_ms": float(np.median(b)) * 1000,
-            "banded_whole_iter_ms": float(np.median(w)) * 1000, "banded_over_whole": float(np.median(b / w))}
+        bands, cells = bd.bands, (box.box[1] - box.box[0]) * (box.box[3] - box.box[2])
+    t = {k: np.array(v[3:]) for k, v in times.items()}
+    return {"banded_bands": bands, "banded_box_cells": cells, "banded_latent_cells": int(z.shape[2] * z.shape[3]),
+            "banded_iter_ms": float(np.median(t["banded"])) * 1000,
+            "banded_one_band_iter_ms": float(np.median(t["box"])) * 1000,
+            "banded_whole_iter_ms": float(np.median(t["whole"])) * 1000,
+            "banded_over_whole": float(np.median(t["banded"] / t["whole"])),
+            "banded_one_band_over_whole": float(np.median(t["box"] / t["whole"]))}
 
 
 def main(argv=None):
@@ -92,7 +101,7 @@ def main(argv=None):
     ap.add_argument("--res", type=int, default=256, help="image side (a multiple of 8; default 256)")
     ap.add_argument("--torch-threads", type=int, default=0, help="torch threads (0: as --threads)")
     ap.add_argument("--compare-bands", action="store_true",
-                    help="also time the banded decoder against the whole z, both on one torch thread each")
+                    help="also time the fit's decoder (2 bands, 1 band) against the whole z, one torch thread each")
     a = ap.parse_args(argv)
     if a.res < 8 or a.res % 8:
         ap.error(f"--res must be a positive multiple of 8, got {a.res}")

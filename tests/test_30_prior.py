@@ -384,21 +384,27 @@ def test19_train_prior_cli_passes_loss_and_decoder_flags(tmp_path, capsys, monke
     assert seen["cfg"].ae.out_kernel == 3 and seen["cfg"].w_specular == 1.5      # v1's own 3x3; the default weight
 
 
-@pytest.mark.parametrize("shape,weights", [((24, 13), "v1"), ((11, 30), "v1"), ((22, 22), "v2")],
-                         ids=["tall", "wide", "v2"])
-def test20_banded_decoder_matches_the_whole_and_ignores_the_worker_count(shape, weights):
-    """BandedDecoder (the latent stage's decoder): the shipped priors on bands of z (v1 in two
-    stages, v2 in one) give the whole decode's pixels and gradients up to rounding, split the
+@pytest.mark.parametrize("shape,box,weights", [((24, 13), (0, 24, 0, 13), "v1"), ((11, 30), (2, 10, 3, 27), "v1"),
+                                               ((32, 32), (3, 28, 5, 30), "v1"), ((22, 22), (1, 21, 0, 19), "v2")],
+                         ids=["tall", "wide-box", "fit-like-box", "v2"])
+def test20_banded_decoder_matches_the_whole_and_ignores_the_worker_count(shape, box, weights):
+    """BandedDecoder (the latent stage's decoder): the shipped priors decoded on the pixels'
+    bounding box only (v1 in four stages, each on the region the next reads; v2 in one), in one
+    band or two, give the whole decode's pixels and gradients up to rounding, split the box's
     longer side, and give the same bytes whatever torch's thread count and with 1, 2 and 3
     workers (each band on one torch thread, summed in band order)."""
     from mi_svbrdf.prior.autoencoder import V2_WEIGHTS
     from mi_svbrdf.prior.banded import BandedDecoder, band_rows, plan_bands
     model = load_prior(V2_WEIGHTS if weights == "v2" else None)
-    assert len(model.decoder_stages()) == (2 if weights == "v1" else 1)
+    assert [(s, m) for _, s, m in model.decoder_stages()] == ([(1, 3), (2, 1), (2, 1), (2, 1)] if weights == "v1"
+                                                              else [(8, 4)])
     torch.manual_seed(6)
     h, w = shape
     z0 = 0.5 * torch.randn(1, 32, h, w)
-    idx = torch.randperm(64 * h * w)[:3000]
+    ys = torch.randint(8 * box[0], 8 * box[1], (3000,))
+    xs = torch.randint(8 * box[2], 8 * box[3], (3000,))
+    ys[0], ys[1], xs[0], xs[1] = 8 * box[0], 8 * box[1] - 1, 8 * box[2], 8 * box[3] - 1   # the box's corners
+    idx = ys * 8 * w + xs
     wt = torch.randn(3000, 10)
 
     def run(dec):
@@ -410,28 +416,59 @@ def test20_banded_decoder_matches_the_whole_and_ignores_the_worker_count(shape, 
     try:
         torch.set_num_threads(1)
         whole = run(lambda z: model.decode_rows(z, model.pixel_rows(idx, 8 * w)))
+        with BandedDecoder(model, (h, w), idx, max_bands=1) as bd:
+            assert bd.bands == 1 and bd.box == box and not bd.whole
+            one = run(bd.decode_rows)
         got = {}
         for threads, workers in ((1, 1), (4, 1), (4, 2), (1, 3)):     # torch's threads never matter
             torch.set_num_threads(threads)
             with BandedDecoder(model, (h, w), idx, max_bands=2, workers=workers) as bd:
-                assert bd.bands == 2 and bd.dim == (2 if h >= w else 3) and bd.workers == min(workers, 2)
+                long_rows = box[1] - box[0] >= box[3] - box[2]
+                assert bd.bands == 2 and bd.dim == (2 if long_rows else 3) and bd.workers == min(workers, 2)
                 got[threads, workers] = run(bd.decode_rows)
             assert torch.get_num_threads() == threads                 # the caller's setting is kept
     finally:
         torch.set_num_threads(before)
-    rows, g = got[1, 1]
-    assert (rows - whole[0]).abs().max() < 1e-5
-    assert (g - whole[1]).abs().max() < 1e-5 * whole[1].abs().max()
+    for rows, g in (one, got[1, 1]):
+        assert (rows - whole[0]).abs().max() < 1e-5
+        assert (g - whole[1]).abs().max() < 1e-5 * whole[1].abs().max()
     for key in ((4, 1), (4, 2), (1, 3)):
-        assert torch.equal(got[key][0], rows) and torch.equal(got[key][1], g), key
-    # too short for two bands next to the reach (v1: 5 cells, v2: 4): z whole, the model's own path
+        assert torch.equal(got[key][0], got[1, 1][0]) and torch.equal(got[key][1], got[1, 1][1]), key
+    # too short for two bands next to the reach (v1: 5 cells, v2: 4): one band of the box
     short = 4 * math.ceil(model.decoder_reach()) - 1
-    with BandedDecoder(model, (short, short), torch.arange(100), workers=2) as bd:
-        assert bd.bands == 1
-        z = z0[:, :, :short, :short]
-        assert torch.equal(bd.decode_rows(z), model.decode_rows(z, model.pixel_rows(torch.arange(100), 8 * short)))
+    every = torch.arange(64 * short * short)
+    with BandedDecoder(model, (short, short), every, workers=2) as bd:
+        assert bd.bands == 1 and bd.box == (0, short, 0, short)
+        z = 0.5 * torch.randn(1, 32, short, short)
+        ref = model.decode_rows(z, model.pixel_rows(every, 8 * short))
+        assert (bd.decode_rows(z) - ref).abs().max() < 1e-5
     assert plan_bands(19, 5) == 1 and plan_bands(20, 5) == 2 and plan_bands(64, 5, max_bands=1) == 1
     assert band_rows(20, 5, 2) == [(0, 15, 0, 10), (5, 20, 10, 20)]
-    with pytest.raises(ValueError, match="frozen"):
-        BandedDecoder(SVBRDFAutoencoder(TINY), (40, 40), idx)
-    BandedDecoder(SVBRDFAutoencoder(TINY), (40, 40), idx, max_bands=1)      # whole z: any model
+    # a model whose weights train is decoded whole, by its own path
+    tiny = SVBRDFAutoencoder(TINY)
+    zt = torch.randn(1, 3, 40, 40)
+    with BandedDecoder(tiny, (40, 40), idx) as bd:
+        assert bd.whole and bd.bands == 1
+        assert torch.equal(bd.decode_rows(zt), tiny.decode_rows(zt, tiny.pixel_rows(idx, 320)))
+    with pytest.raises(ValueError, match="index"):
+        BandedDecoder(model, (4, 4), torch.tensor([16 * 64]))
+
+
+def test20b_the_region_plan_of_each_stage():
+    """axis_plan: each stage reads its output's tile plus its margin (clipped to the grid), its
+    bands tile that output, and the last narrowing lands on the box's pixels."""
+    from mi_svbrdf.prior.banded import axis_plan
+    stages = [(1, 3), (2, 1), (2, 1), (2, 1)]                     # the shipped v1 decoder
+    plans, cut = axis_plan(32, 3, 20, stages, 1)
+    # backwards from pixels [24, 160): 1/2 tile [12, 80) reads [11, 81); 1/4 tile [5, 41) reads
+    # [4, 42); 1/8 tile [2, 21) reads [1, 22); the 1/8 level's tile [1, 22) reads z [0, 25)
+    assert plans == [[(0, 25, 1, 22)], [(0, 21, 2, 40)], [(0, 38, 2, 74)], [(1, 71, 2, 138)]]
+    assert cut == (0, 136)
+    two, cut2 = axis_plan(32, 3, 20, stages, 2)                   # two bands: each its own margin
+    assert two[0] == [(0, 14, 1, 11), (8, 25, 3, 14)] and cut2 == cut
+    for one_band, bands in zip(plans, two):                       # the bands' kept outputs tile the stage's
+        assert sum(k1 - k0 for *_, k0, k1 in bands) == one_band[0][3] - one_band[0][2]
+    assert axis_plan(32, 0, 32, stages, 1)[0][0] == [(0, 32, 0, 32)]        # the whole z: no margin to add
+    assert axis_plan(16, 2, 14, [(8, 0)], 1) == ([[(2, 14, 0, 96)]], (0, 96))   # the linear code: none
+    with pytest.raises(ValueError, match="axis_plan"):
+        axis_plan(8, 5, 5, stages, 1)

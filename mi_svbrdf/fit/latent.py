@@ -44,13 +44,16 @@ class LatentConfig(StageConfig):
     exactly as from the whole z (the other cells cannot influence them), and the decoder, most of
     an iteration's cost, runs on less area."""
     decode_bands: int = 1
-    """The most bands z is decoded in, side by side (:class:`mi_svbrdf.prior.banded.BandedDecoder`):
-    each band runs on one torch thread, so the maps are the same bytes whatever the thread count
-    while two cores share the decoder, the largest cost of a latent iteration. A z is split only
-    where its bands stay tall next to the decoder's reach (:func:`~mi_svbrdf.prior.banded.plan_bands`:
-    at 256², not at 128²). The bands' margins are extra work: at 256², 2 bands make a latent
-    iteration 11% faster with 2 threads and 22% slower with 1 (``benchmarks/bench_latent.py
-    --compare-bands``, docs/performance.md), so 1, the default, decodes z whole (on one thread)."""
+    """The most bands the decoder's region is cut into, side by side
+    (:class:`mi_svbrdf.prior.banded.BandedDecoder`, which decodes, stage by stage, only the region
+    of the object's bounding box the next stage reads, in one band or more): each band runs on one
+    torch thread, so the maps are the same bytes whatever the thread count while two cores share
+    the decoder, the largest cost of a latent iteration. A box is split only where its bands stay
+    tall next to the decoder's reach (:func:`~mi_svbrdf.prior.banded.plan_bands`: at 256², not at
+    128²). The bands' margins are extra work: at 256², against the whole z on one thread, one band
+    of the box makes a latent iteration 7% faster at 1 and 2 threads, and 2 bands 10% faster at 2
+    threads but 3% slower at 1 (``benchmarks/bench_latent.py --compare-bands``,
+    docs/performance.md), so 1, the default, decodes the box in one band on one thread."""
     decode_workers: int = 0
     """How many bands run at once (0: as many as Dr.Jit's threads). It changes the time, never
     the result."""

@@ -18,6 +18,8 @@ channel-major copy).
 """
 from __future__ import annotations
 
+import math
+
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -336,12 +338,28 @@ class SVBRDFAutoencoder(nn.Module):
         return reach_of(self.dec)
 
     def decoder_stages(self) -> tuple:
-        """v1: ``(the 1/8 level, the rest)`` of the convolutional decoder, two Sequentials whose
-        composition is ``dec`` (the first keeps the latent's resolution, so its output is split
-        into bands as z is: :mod:`mi_svbrdf.prior.banded`); other layouts: ``(dec,)``."""
+        """The decoder as stages ``(fn, scale, margin)``, run one after another from z: ``fn`` maps
+        its input ``(B, C, h, w)`` to ``(B, C', scale·h, scale·w)`` and decodes a region of its
+        input exactly given ``margin`` more cells of it on every side (its reach, rounded up), so
+        that :mod:`mi_svbrdf.prior.banded` can run each stage on the region the next one reads.
+        v1: the 1/8 level, then the steps up to 1/4, 1/2 and full resolution, to whose raw maps
+        :meth:`decoder_linear` is added; v2: :meth:`decode_raw` whole (the linear code included)."""
         if self.config.arch != "v1":
-            return (self.dec,)
-        return self.dec[:2], self.dec[2:]
+            return ((self.decode_raw, 8, math.ceil(self.decoder_reach())),)
+        d = self.dec
+        out = []
+        for part in (d[:2], d[2:6], d[6:10], d[10:]):
+            scale = 1
+            for m in part.modules():
+                if isinstance(m, nn.PixelShuffle):
+                    scale *= m.upscale_factor
+            out.append((part, scale, math.ceil(reach_of(part))))
+        return tuple(out)
+
+    def decoder_linear(self):
+        """v1: the linear patch code ``(fn, 8)`` added to the last stage of :meth:`decoder_stages`
+        (z to raw maps at 8x, each output pixel from its own cell only); v2: None."""
+        return (self.dec_lin, 8) if self.config.arch == "v1" else None
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         """z (B, C, h, w) -> valid maps (B, 10, 8h, 8w)."""

@@ -1,20 +1,22 @@
-"""Banded decoding: the decoder run on horizontal bands of z, side by side, with a fixed split.
+"""Banded decoding: the decoder run on the object's region of z only, in bands side by side.
+
+The latent stage needs the decoded maps of the object's pixels alone. Here the decoder runs
+stage by stage (:meth:`SVBRDFAutoencoder.decoder_stages`: v1 its 1/8 level, then each step up
+to 1/4, 1/2 and full resolution; v2 in one stage), and each stage computes only the region
+that the next one reads: the object's bounding box in cells, grown at every stage by the reach
+of the stages after it (:func:`~mi_svbrdf.prior.autoencoder.reach_of`, rounded up in that
+stage's own pixels). The linear patch code needs no margin. A pixel of the box decodes exactly
+as from the whole z (the cells a crop leaves out cannot reach it), with far less area than the
+whole maps at the fine levels, where most of the work is.
 
 With more than one torch thread, oneDNN picks its summation order by the thread count, so the
 decoder's gradients (and, for some shapes, its outputs) would differ between 1 and 2 threads
-(docs/performance.md). Here every band is decoded and back-propagated by a single torch thread,
-and the split into bands depends only on the height of z, never on how many bands run at once:
-the same z gives the same bytes with one worker or several.
-
-Each band carries the decoder's reach (:func:`~mi_svbrdf.prior.autoencoder.reach_of`, rounded up)
-of extra latent rows on each side, so that its inner rows decode as from the whole z; a band's
-output is its inner rows only, and the gradients of the rows that two bands share are added band
-by band, in order. The margins cost extra work, so the v1 decoder runs in two stages
-(:meth:`SVBRDFAutoencoder.decoder_stages`): its 1/8 level on bands of z with that level's own
-reach (3 cells), then the rest on the same bands of the level's output with the rest's (2 cells),
-instead of 5 cells of margin for the whole; the linear patch code needs none. A z too short for
-two bands of useful height is decoded whole, as :meth:`SVBRDFAutoencoder.decode_rows` does, bit
-for bit.
+(docs/performance.md). So every stage's region is cut into bands across the box's longer side,
+each band decoded and back-propagated by a single torch thread, and the cut depends only on the
+box, never on how many bands run at once: the same z gives the same bytes with one worker or
+several. A band carries its stage's reach of extra rows on each side, so that its inner rows
+decode as from the whole region; the gradients of the rows that two bands share are added band
+by band, in order.
 """
 from __future__ import annotations
 
@@ -24,16 +26,16 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import torch
 
-from .autoencoder import N_MAP_CHANNELS, activate_rows, reach_of
+from .autoencoder import N_MAP_CHANNELS, activate_rows
 
-#: A band's inner rows must be at least this many times its margin (in latent rows) for a z to be
-#: split; below it the margins' extra work outweighs the second core.
+#: A band's inner rows must be at least this many times the decoder's reach (in latent rows) for
+#: the box to be split; below it the margins' extra work outweighs the second core.
 MIN_INNER_PER_MARGIN = 2
 
 
 def band_rows(h: int, margin: int, bands: int) -> list:
-    """``(r0, r1, o0, o1)`` per band of a z with ``h`` rows: the band decodes z rows ``[r0, r1)``
-    (its inner rows ``[o0, o1)`` plus up to ``margin`` on each side, clipped to z) and keeps the
+    """``(r0, r1, o0, o1)`` per band of ``h`` rows: the band reads rows ``[r0, r1)`` (its inner
+    rows ``[o0, o1)`` plus up to ``margin`` on each side, clipped to ``[0, h)``) and keeps the
     output of its inner rows. The inner rows tile ``[0, h)`` in order, as evenly as they can."""
     if bands < 1 or h < bands:
         raise ValueError(f"band_rows: need 1 <= bands <= h, got bands={bands}, h={h}")
@@ -42,52 +44,103 @@ def band_rows(h: int, margin: int, bands: int) -> list:
 
 
 def plan_bands(h: int, margin: int, max_bands: int = 2) -> int:
-    """The number of bands for a z of ``h`` rows: as many as ``max_bands`` whose inner rows are
-    each at least :data:`MIN_INNER_PER_MARGIN` · ``margin``, and at least 1."""
+    """The number of bands for a box of ``h`` latent rows: as many as ``max_bands`` whose inner
+    rows are each at least :data:`MIN_INNER_PER_MARGIN` · ``margin``, and at least 1."""
     if max_bands < 1:
         raise ValueError(f"plan_bands: max_bands must be >= 1, got {max_bands}")
     need = max(MIN_INNER_PER_MARGIN * margin, 1)
     return max(1, min(max_bands, h // need))
 
 
+def axis_plan(n: int, lo: int, hi: int, stages, bands: int) -> tuple:
+    """Along one axis of a z with ``n`` cells, for the output cells ``[lo, hi)``: per stage
+    ``(scale, margin)`` of ``stages``, the reads of its bands, ``(w0, w1, k0, k1)`` each: input
+    ``[w0, w1)`` relative to the origin of the stage's input tensor, and output ``[k0, k1)``
+    kept, relative to the band's own output. Also the final narrowing ``(start, length)`` of the
+    last stage's output to the pixels of ``[lo, hi)``. Every stage's bands tile the region it
+    outputs, so the next stage reads from their concatenation."""
+    if not 0 <= lo < hi <= n:
+        raise ValueError(f"axis_plan: need 0 <= lo < hi <= n, got {lo}, {hi}, {n}")
+    ext = [n]
+    for s, _ in stages:
+        ext.append(ext[-1] * s)
+    tiles, need = [], (ext[-1] * lo // ext[0], ext[-1] * hi // ext[0])
+    for k in range(len(stages) - 1, -1, -1):          # backwards: what each stage must output
+        s, m = stages[k]
+        t0, t1 = need[0] // s, -(-need[1] // s)
+        tiles.append((t0, t1))
+        need = (max(t0 - m, 0), min(t1 + m, ext[k]))
+    tiles.reverse()
+    plans, origin = [], 0                              # origin: of the stage's input tensor
+    for (s, m), (t0, t1), e in zip(stages, tiles, ext):
+        edges = [t0 + round(i * (t1 - t0) / bands) for i in range(bands + 1)]
+        plan = []
+        for o0, o1 in zip(edges, edges[1:]):
+            w0, w1 = max(o0 - m, 0), min(o1 + m, e)
+            plan.append((w0 - origin, w1 - origin, s * (o0 - w0), s * (o1 - w0)))
+        plans.append(plan)
+        origin = s * t0
+    first = ext[-1] * lo // ext[0]
+    return plans, (first - origin, ext[-1] * (hi - lo) // ext[0])
+
+
 class BandedDecoder:
-    """The decoded maps of some pixels of ``model`` (frozen, no weight needing a gradient, when
-    z is split), for latents of ``shape`` ``(h, w)``, differentiable in z: :meth:`decode_rows` equals
-    ``model.decode_rows(z, model.pixel_rows(index, 8 w))`` up to rounding (exactly, when z is
-    not split). z is split across its longer side into at most ``max_bands`` bands
-    (:func:`plan_bands`, on the whole decoder's reach), of which ``workers`` run at once; the
-    result does not depend on ``workers``."""
+    """The decoded maps of some pixels of ``model`` (frozen: no weight needing a gradient), for
+    latents of ``shape`` ``(h, w)``, differentiable in z: :meth:`decode_rows` equals
+    ``model.decode_rows(z, model.pixel_rows(index, 8 w))`` up to rounding. Only the region of
+    the pixels' bounding box is decoded, stage by stage (module docstring), and split across the
+    box's longer side into at most ``max_bands`` bands (:func:`plan_bands`, on the whole
+    decoder's reach), of which ``workers`` run at once; the result does not depend on
+    ``workers``. A model whose weights need gradients (training) is decoded whole, by its own
+    :meth:`~mi_svbrdf.prior.autoencoder.SVBRDFAutoencoder.decode_rows`."""
 
     def __init__(self, model, shape, index, max_bands: int = 2, workers: int = 1):
         if workers < 1:
             raise ValueError(f"BandedDecoder: workers must be >= 1, got {workers}")
+        if max_bands < 1:
+            raise ValueError(f"BandedDecoder: max_bands must be >= 1, got {max_bands}")
         h, w = int(shape[0]), int(shape[1])
+        idx = torch.as_tensor(np.asarray(index), dtype=torch.int64)
+        if idx.numel() == 0 or int(idx.min()) < 0 or int(idx.max()) >= 64 * h * w:
+            raise ValueError(f"BandedDecoder: index must be non-empty flat pixel indices into the "
+                             f"{8 * h} x {8 * w} maps")
         self.model = model
         self.margin = math.ceil(model.decoder_reach())
-        self.dim = 2 if h >= w else 3                    # split the longer side
-        n = h if self.dim == 2 else w
-        self.bands = plan_bands(n, self.margin, max_bands)
-        if self.bands > 1 and any(p.requires_grad for p in model.parameters()):
-            raise ValueError("BandedDecoder: with bands the model's weights must be frozen (requires_grad False)")
+        self.whole = any(p.requires_grad for p in model.parameters())
+        if self.whole:                                  # trainable weights: the model's own path
+            self.bands, self.workers, self.dim = 1, 1, 2
+            self.index = model.pixel_rows(idx, 8 * w)
+            self._pool = None
+            return
+        ys, xs = idx // (8 * w), idx % (8 * w)
+        box = (int(ys.min()) // 8, int(ys.max()) // 8 + 1, int(xs.min()) // 8, int(xs.max()) // 8 + 1)
+        self.box = box
+        self.dim = 2 if box[1] - box[0] >= box[3] - box[2] else 3       # split the box's longer side
+        long_side = box[1] - box[0] if self.dim == 2 else box[3] - box[2]
+        self.bands = plan_bands(long_side, self.margin, max_bands)
         self.workers = min(int(workers), self.bands)
         stages = model.decoder_stages()
-        if len(stages) == 2:           # v1: the 1/8 level, the rest on its output; the linear code from z
-            self.stages = [(f, math.ceil(reach_of(f))) for f in stages]
-            self.linear = model.dec_lin
-        else:
-            self.stages, self.linear = [(model.decode_raw, self.margin)], None
-        self.plans = [band_rows(n, m, self.bands) for _, m in self.stages]
-        self.linear_plan = band_rows(n, 0, self.bands)         # the inner rows alone: no reach
-        if self.bands == 1:
-            self.index = model.pixel_rows(index, 8 * w)
-        else:
-            self.index = torch.as_tensor(np.asarray(index), dtype=torch.int64)
+        self.fns = [f for f, _, _ in stages]
+        sm = [(s, m) for _, s, m in stages]
+        rows, self.row_cut = axis_plan(h, box[0], box[1], sm, self.bands if self.dim == 2 else 1)
+        cols, self.col_cut = axis_plan(w, box[2], box[3], sm, self.bands if self.dim == 3 else 1)
+        self.plans = [_cross(r, c, self.dim) for r, c in zip(rows, cols)]
+        lin = model.decoder_linear()
+        self.linear = None
+        if lin is not None:
+            lr, _ = axis_plan(h, box[0], box[1], [(lin[1], 0)], self.bands if self.dim == 2 else 1)
+            lc, _ = axis_plan(w, box[2], box[3], [(lin[1], 0)], self.bands if self.dim == 3 else 1)
+            self.linear = (lin[0], _cross(lr[0], lc[0], self.dim))
+        width = 8 * (box[3] - box[2])
+        self.index = (ys - 8 * box[0]) * width + (xs - 8 * box[2])
         self._pool = None
 
     def decode_rows(self, z):
         """Valid maps ``(P, 10)`` of the pixels ``index`` (:func:`activate_rows`)."""
-        if self.bands == 1:
+        if self.whole:
             return self.model.decode_rows(z, self.index)
+        if z.shape[0] != 1:
+            raise ValueError(f"BandedDecoder.decode_rows: one latent at a time, got a batch of {z.shape[0]}")
         raw = _Banded.apply(z, self)
         return activate_rows(raw.permute(0, 2, 3, 1).reshape(-1, N_MAP_CHANNELS).index_select(0, self.index))
 
@@ -107,36 +160,40 @@ class BandedDecoder:
                 torch.set_num_threads(before)
 
     def _forward(self, f, x, plan) -> tuple:
-        """``f`` on the bands ``plan`` of ``x`` (detached): the inner outputs side by side, and per
-        band its input leaf and inner output (their graph, for :meth:`_backward`)."""
-        dim = self.dim
-
+        """``f`` on the bands ``plan`` of ``x`` (detached): their kept outputs joined along the
+        split side, and per band its input leaf, its whole output and the kept part's slices
+        (the graph, for :meth:`_backward`)."""
         def run(band):
-            r0, r1, o0, o1 = band
+            (r0, r1, a0, a1), (c0, c1, b0, b1) = band
             with torch.enable_grad():
-                xb = x.narrow(dim, r0, r1 - r0).clone().requires_grad_(True)
-                y = f(xb)
-                s = y.shape[dim] // (r1 - r0)                  # output pixels per input cell
-                return xb, y.narrow(dim, s * (o0 - r0), s * (o1 - o0))
+                xb = x[:, :, r0:r1, c0:c1].clone(memory_format=torch.channels_last).requires_grad_(True)
+                return xb, f(xb), (slice(None), slice(None), slice(a0, a1), slice(b0, b1))
         parts = self._map(run, plan)
-        return torch.cat([out.detach() for _, out in parts], dim), parts
+        outs = [y.detach()[keep] for _, y, keep in parts]
+        return (outs[0] if len(outs) == 1 else torch.cat(outs, self.dim)), parts
 
     def _backward(self, parts, plan, grad, shape):
         """The gradient of :meth:`_forward`'s input (of ``shape``) from that of its output."""
         dim = self.dim
         edges = [0]
-        for _, out in parts:
-            edges.append(edges[-1] + out.shape[dim])
+        for *_, keep in parts:
+            k = keep[dim]
+            edges.append(edges[-1] + k.stop - k.start)
 
         def run(i):
-            xb, out = parts[i]
-            g = grad.narrow(dim, edges[i], edges[i + 1] - edges[i]).contiguous(memory_format=torch.channels_last)
-            torch.autograd.backward(out, g)
+            xb, y, keep = parts[i]
+            # the whole output's gradient, channels-last as the convolutions run (a gradient
+            # through a slice of y would arrive in the default layout and cost a reorder)
+            gy = torch.zeros_like(y, memory_format=torch.channels_last)
+            gy[keep] = grad.narrow(dim, edges[i], edges[i + 1] - edges[i])
+            torch.autograd.backward(y, gy)
             return xb.grad
         grads = self._map(run, range(len(parts)))
-        gx = torch.zeros(shape, dtype=grads[0].dtype)
-        for (r0, r1, _, _), g in zip(plan, grads):             # in band order: a fixed sum
-            gx.narrow(dim, r0, r1 - r0).add_(g)
+        if len(grads) == 1 and tuple(grads[0].shape) == tuple(shape):
+            return grads[0]                                   # one band that read all of its input
+        gx = torch.zeros(shape, dtype=grads[0].dtype).contiguous(memory_format=torch.channels_last)
+        for ((r0, r1, _, _), (c0, c1, _, _)), g in zip(plan, grads):     # in band order: a fixed sum
+            gx[:, :, r0:r1, c0:c1].add_(g)
         return gx
 
     def close(self):
@@ -152,6 +209,12 @@ class BandedDecoder:
         self.close()
 
 
+def _cross(rows: list, cols: list, dim: int) -> list:
+    """Per band its ``(row read, col read)``: the split side's bands, each with the one read of
+    the other side."""
+    return [(r, cols[0]) for r in rows] if dim == 2 else [(rows[0], c) for c in cols]
+
+
 def _one_thread():
     """One torch intra-op thread for this thread's convolutions. OpenMP keeps the count per
     thread, so a new worker does not inherit the caller's; torch's own count is process-wide, and
@@ -161,28 +224,40 @@ def _one_thread():
 
 
 class _Banded(torch.autograd.Function):
-    """z -> the raw maps of :class:`BandedDecoder`: its stages one after the other, each on bands,
-    plus the linear patch code; each band's graph is kept for the backward."""
+    """z -> the raw maps of the box of :class:`BandedDecoder`: its stages one after the other,
+    each on bands of the region the next reads, plus the linear patch code; each band's graph is
+    kept for the backward."""
 
     @staticmethod
     def forward(ctx, z, dec: BandedDecoder):
-        x, saved = z.detach(), []
-        for (f, _), plan in zip(dec.stages, dec.plans):
+        x, saved = z.detach().contiguous(memory_format=torch.channels_last), []
+        for f, plan in zip(dec.fns, dec.plans):
             y, parts = dec._forward(f, x, plan)
             saved.append((parts, plan, x.shape))
             x = y
-        lin = None
+        (rs, rn), (cs, cn) = dec.row_cut, dec.col_cut
+        x = x[:, :, rs:rs + rn, cs:cs + cn]
         if dec.linear is not None:
-            lin, parts = dec._forward(dec.linear, z.detach(), dec.linear_plan)
-            ctx.linear = (parts, dec.linear_plan, z.shape)
+            f, plan = dec.linear
+            lin, parts = dec._forward(f, z.detach().contiguous(memory_format=torch.channels_last), plan)
+            ctx.linear = (parts, plan, z.shape)
+            x = x + lin
         ctx.saved, ctx.dec = saved, dec
-        return x if lin is None else x + lin
+        ctx.out_shape = (rs, rn, cs, cn)
+        return x
 
     @staticmethod
     def backward(ctx, grad):
-        dec, g = ctx.dec, grad
-        for parts, plan, shape in reversed(ctx.saved):
-            g = dec._backward(parts, plan, g, shape)
+        dec = ctx.dec
+        rs, rn, cs, cn = ctx.out_shape
+        dim = dec.dim
+        last = [y[keep].shape for _, y, keep in ctx.saved[-1][0]]   # the last stage's kept outputs
+        shape = list(last[0])
+        shape[dim] = sum(s[dim] for s in last)
+        g = torch.zeros(shape, dtype=grad.dtype).contiguous(memory_format=torch.channels_last)
+        g[:, :, rs:rs + rn, cs:cs + cn] = grad
+        for parts, plan, in_shape in reversed(ctx.saved):
+            g = dec._backward(parts, plan, g, in_shape)
         if dec.linear is not None:
             g = g + dec._backward(*ctx.linear[:2], grad, ctx.linear[2])
         ctx.saved = ctx.linear = None
