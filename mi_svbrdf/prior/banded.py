@@ -21,6 +21,7 @@ by band, in order.
 from __future__ import annotations
 
 import math
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -215,12 +216,17 @@ def _cross(rows: list, cols: list, dim: int) -> list:
     return [(r, cols[0]) for r in rows] if dim == 2 else [(rows[0], c) for c in cols]
 
 
+_THREAD = threading.local()
+
+
 def _one_thread():
-    """One torch intra-op thread for this thread's convolutions. OpenMP keeps the count per
-    thread, so a new worker does not inherit the caller's; torch's own count is process-wide, and
-    :meth:`BandedDecoder._map` restores it."""
-    if torch.get_num_threads() != 1:
+    """One torch intra-op thread for this thread's convolutions. torch's count is process-wide,
+    but OpenMP keeps its own per thread, and a new thread starts from OpenMP's default (all
+    cores), so every thread sets it once itself, whatever torch reports; the caller's count is
+    restored by :meth:`BandedDecoder._map`."""
+    if not getattr(_THREAD, "one", False) or torch.get_num_threads() != 1:
         torch.set_num_threads(1)
+        _THREAD.one = True
 
 
 class _Banded(torch.autograd.Function):
