@@ -417,7 +417,7 @@ def test20_banded_decoder_matches_the_whole_and_ignores_the_worker_count(shape, 
         torch.set_num_threads(1)
         whole = run(lambda z: model.decode_rows(z, model.pixel_rows(idx, 8 * w)))
         with BandedDecoder(model, (h, w), idx, max_bands=1) as bd:
-            assert bd.bands == 1 and bd.box == box and not bd.whole
+            assert bd.bands == 1 and bd.box == box and bd.whole == (weights == "v2")   # v2: its own decode_rows
             one = run(bd.decode_rows)
         got = {}
         for threads, workers in ((1, 1), (4, 1), (4, 2), (1, 3)):     # torch's threads never matter
@@ -429,6 +429,8 @@ def test20_banded_decoder_matches_the_whole_and_ignores_the_worker_count(shape, 
             assert torch.get_num_threads() == threads                 # the caller's setting is kept
     finally:
         torch.set_num_threads(before)
+    if weights == "v2":
+        assert torch.equal(one[0], whole[0]) and torch.equal(one[1], whole[1])
     for rows, g in (one, got[1, 1]):
         assert (rows - whole[0]).abs().max() < 1e-5
         assert (g - whole[1]).abs().max() < 1e-5 * whole[1].abs().max()

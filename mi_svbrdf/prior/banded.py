@@ -92,7 +92,8 @@ class BandedDecoder:
     the pixels' bounding box is decoded, stage by stage (module docstring), and split across the
     box's longer side into at most ``max_bands`` bands (:func:`plan_bands`, on the whole
     decoder's reach), of which ``workers`` run at once; the result does not depend on
-    ``workers``. A model whose weights need gradients (training) is decoded whole, by its own
+    ``workers``. A model whose weights need gradients (training), and a one-stage decoder (v2)
+    in one band, are decoded by the model's own
     :meth:`~mi_svbrdf.prior.autoencoder.SVBRDFAutoencoder.decode_rows`."""
 
     def __init__(self, model, shape, index, max_bands: int = 2, workers: int = 1):
@@ -107,20 +108,23 @@ class BandedDecoder:
                              f"{8 * h} x {8 * w} maps")
         self.model = model
         self.margin = math.ceil(model.decoder_reach())
-        self.whole = any(p.requires_grad for p in model.parameters())
-        if self.whole:                                  # trainable weights: the model's own path
-            self.bands, self.workers, self.dim = 1, 1, 2
-            self.index = model.pixel_rows(idx, 8 * w)
-            self._pool = None
-            return
         ys, xs = idx // (8 * w), idx % (8 * w)
         box = (int(ys.min()) // 8, int(ys.max()) // 8 + 1, int(xs.min()) // 8, int(xs.max()) // 8 + 1)
         self.box = box
         self.dim = 2 if box[1] - box[0] >= box[3] - box[2] else 3       # split the box's longer side
         long_side = box[1] - box[0] if self.dim == 2 else box[3] - box[2]
         self.bands = plan_bands(long_side, self.margin, max_bands)
-        self.workers = min(int(workers), self.bands)
         stages = model.decoder_stages()
+        # the model's own path: for trainable weights (the bands' backward gives z's gradient
+        # only), and for a one-stage decoder in one band (v2's decode_rows never forms the full
+        # maps, which is faster than its box: 46.2 against 50.5 ms per latent iteration at 256²)
+        self.whole = any(p.requires_grad for p in model.parameters()) or (self.bands == 1 and len(stages) == 1)
+        if self.whole:
+            self.bands, self.workers = 1, 1
+            self.index = model.pixel_rows(idx, 8 * w)
+            self._pool = None
+            return
+        self.workers = min(int(workers), self.bands)
         self.fns = [f for f, _, _ in stages]
         sm = [(s, m) for _, s, m in stages]
         rows, self.row_cut = axis_plan(h, box[0], box[1], sm, self.bands if self.dim == 2 else 1)
