@@ -394,7 +394,7 @@ def test20_banded_decoder_matches_the_whole_and_ignores_the_worker_count(shape, 
     longer side, and give the same bytes whatever torch's thread count and with 1, 2 and 3
     workers (each band on one torch thread, summed in band order)."""
     from mi_svbrdf.prior.autoencoder import V2_WEIGHTS
-    from mi_svbrdf.prior.banded import BandedDecoder, band_rows, plan_bands
+    from mi_svbrdf.prior.banded import BandedDecoder, plan_bands
     model = load_prior(V2_WEIGHTS if weights == "v2" else None)
     assert [(s, m) for _, s, m in model.decoder_stages()] == ([(1, 3), (2, 1), (2, 1), (2, 1)] if weights == "v1"
                                                               else [(8, 4)])
@@ -445,7 +445,6 @@ def test20_banded_decoder_matches_the_whole_and_ignores_the_worker_count(shape, 
         ref = model.decode_rows(z, model.pixel_rows(every, 8 * short))
         assert (bd.decode_rows(z) - ref).abs().max() < 1e-5
     assert plan_bands(19, 5) == 1 and plan_bands(20, 5) == 2 and plan_bands(64, 5, max_bands=1) == 1
-    assert band_rows(20, 5, 2) == [(0, 15, 0, 10), (5, 20, 10, 20)]
     # a model whose weights train is decoded whole, by its own path
     tiny = SVBRDFAutoencoder(TINY)
     zt = torch.randn(1, 3, 40, 40)

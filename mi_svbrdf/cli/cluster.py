@@ -10,7 +10,8 @@ _ADDRESS = re.compile(r"^(auto|local|ray://[^\s]+|[A-Za-z0-9_.\-]+:\d+)$")
 
 
 #: Memory a local worker of ``--jobs`` is given when the count is chosen for the user: a 256²
-#: fit peaks near 1.5 GB resident (a 128² one near 0.8 GB), so this leaves room for the driver.
+#: fit peaked at 0.8 GB resident (``benchmarks/bench_fit.py``, 2026-12-22), so this leaves room
+#: for a larger scan and for the driver.
 WORKER_BYTES = 2 << 30
 
 

@@ -34,16 +34,6 @@ from .autoencoder import N_MAP_CHANNELS, activate_rows
 MIN_INNER_PER_MARGIN = 2
 
 
-def band_rows(h: int, margin: int, bands: int) -> list:
-    """``(r0, r1, o0, o1)`` per band of ``h`` rows: the band reads rows ``[r0, r1)`` (its inner
-    rows ``[o0, o1)`` plus up to ``margin`` on each side, clipped to ``[0, h)``) and keeps the
-    output of its inner rows. The inner rows tile ``[0, h)`` in order, as evenly as they can."""
-    if bands < 1 or h < bands:
-        raise ValueError(f"band_rows: need 1 <= bands <= h, got bands={bands}, h={h}")
-    edges = [round(i * h / bands) for i in range(bands + 1)]
-    return [(max(o0 - margin, 0), min(o1 + margin, h), o0, o1) for o0, o1 in zip(edges, edges[1:])]
-
-
 def plan_bands(h: int, margin: int, max_bands: int = 2) -> int:
     """The number of bands for a box of ``h`` latent rows: as many as ``max_bands`` whose inner
     rows are each at least :data:`MIN_INNER_PER_MARGIN` · ``margin``, and at least 1."""
