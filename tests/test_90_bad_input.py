@@ -1189,7 +1189,8 @@ def test43_every_json_printer_prints_valid_json_for_a_metric_that_cannot_be_comp
     monkeypatch.setattr(ce, "run_evaluation", lambda *a, **k: {"rows": [{"render": nan}], "failed": [],
                                                                 "fig8": False})
     monkeypatch.setattr(ce, "table_markdown", lambda rows: "| table |")
-    monkeypatch.setattr(ew, "run_wild", lambda cfg: {"rows": [{"render": float("inf")}], "means": {"render": nan}})
+    monkeypatch.setattr(ew, "run_wild", lambda cfg, *a, **k: {"rows": [{"render": float("inf")}],
+                                                                "means": {"render": nan}})
     monkeypatch.setattr(ew, "wild_markdown", lambda res: "| table |")
     monkeypatch.setattr(ie, "evaluate", lambda *a, **k: {"mean": {"image": {"diff": nan, "rou": nan, "spe": nan,
                                                                              "nrm": nan, "seconds": 0.0}}})
