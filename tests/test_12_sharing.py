@@ -261,6 +261,20 @@ def test07_result_has_confidence_and_the_new_metrics(tmp_path):
     assert np.array_equal(c[..., 2] > 0, m & ((c[..., 0] >= 1) | (c[..., 1] >= 0.1)))
     errors = json.loads((out / "summary.json").read_text())["errors"]
     assert -1 <= errors["rou_corr"] <= 1 and errors["relight_wide"] > 0
+    # R counts a pixel's covering frames only where its lobe stands out of the diffuse light
+    from mi_svbrdf.fit.confidence import HIGHLIGHT_CONTRAST, confidence_map, lobe_contrast
+    from mi_svbrdf.render import DeferredRenderer, SVBRDFMaps, load_geometry, trace_gbuffer
+    scene = load_geometry(vertices=res.geometry[0], faces=res.geometry[1])
+    gb = trace_gbuffer(scene, res.camera)
+    mp = res.maps
+    sv = SVBRDFMaps.from_images(gb, mp["diffuse"], mp["specular"], mp["roughness"][..., 0], mp["detail_normal"],
+                                np.where(gb.mask[..., None], mp["base_normal"], [0, 0, 1.0]))
+    r = DeferredRenderer(scene, gb)
+    every = confidence_map(r, sv, res.lights, min_contrast=0.0)[..., 0][gb.mask]
+    honest = confidence_map(r, sv, res.lights)[..., 0][gb.mask]
+    contrast = lobe_contrast(mp["diffuse"][gb.mask], mp["specular"][gb.mask], mp["roughness"][..., 0][gb.mask])
+    assert np.array_equal(honest, np.where(contrast >= HIGHLIGHT_CONTRAST, every, 0)) and every.max() >= 1
+    assert not confidence_map(r, sv, res.lights, min_contrast=1e9)[..., 0].any()
     # the truth against itself
     scan = load_scan(scan_dir)
     g = gt_at_fit_resolution(res, scan)
@@ -646,3 +660,17 @@ def test19_the_held_back_frames_searched_lights_are_polished_towards_the_truth()
     searched = held_back_loss(problem, held, gt, 5.0, False, lights).mean()
     polished = held_back_loss(problem, held, gt, 5.0, False, lights, light_polish=150).mean()
     assert polished * POLISH_LOSS_FACTOR < searched, (searched, polished)
+
+
+def test18_confidence_counts_only_lobes_that_stand_out_of_the_diffuse_light():
+    """A covered lobe is a measurement in confidence.exr only where its peak adds at least
+    HIGHLIGHT_CONTRAST of the diffuse light: a glossy dielectric's faint broad lobe (k_s 0.05 over
+    α 0.7 on k_d 0.5) does not count, the same k_s on α 0.1 does, and so does a metal's broad lobe."""
+    from mi_svbrdf.fit.confidence import HIGHLIGHT_CONTRAST, lobe_contrast
+    kd = np.array([[0.5] * 3, [0.5] * 3, [0.02] * 3, [0.0] * 3])
+    ks = np.array([[0.05] * 3, [0.05] * 3, [0.8, 0.5, 0.4], [0.04] * 3])
+    alpha = np.array([0.7, 0.1, 0.4, 0.5])
+    c = lobe_contrast(kd, ks, alpha)
+    np.testing.assert_allclose(c, [0.05 / (4 * 0.49 * 0.5), 0.05 / (4 * 0.01 * 0.5),
+                                   (1.7 / 3) / (4 * 0.16 * 0.02), 0.04 / (4 * 0.25 * 1e-3)], rtol=1e-5)
+    assert (c >= HIGHLIGHT_CONTRAST).tolist() == [False, True, True, True]

@@ -7,6 +7,14 @@ normal, ``D(θ)/D_max = (α² / (α² cos²θ + sin²θ))²``. A pixel no frame 
 its lobe, where k_s and α trade off against each other (the tail scales with k_s·α², the peak
 with k_s/α²), so its own k_s and α are not measured: they are inferred from other pixels.
 
+A covered lobe is only a measurement if it stands out of the diffuse light: a broad, faint lobe
+(a glossy dielectric's k_s of 0.05 spread over α 0.7) is covered by many frames yet adds a few
+percent to the pixel, the same images as a narrow lobe the frames missed (docs/accuracy.md,
+section 19). :func:`lobe_contrast` is the peak of the lobe against the diffuse term,
+``k_s · D_max / 4`` against ``k_d / π``, i.e. ``k_s / (4 α² k_d)`` (channel means; the cosines and
+the Fresnel and shadowing terms left out), and ``confidence.exr`` counts a pixel's covering frames
+only where it is at least :data:`HIGHLIGHT_CONTRAST`.
+
 :func:`lobe_coverage` counts covering frames per pixel; the fit writes it for its own solution
 as ``confidence.exr`` (see the README, "Reading confidence.exr"), and docs/accuracy.md uses it on
 the ground truth to explain where roughness can be recovered.
@@ -14,6 +22,20 @@ the ground truth to explain where roughness can be recovered.
 from __future__ import annotations
 
 import numpy as np
+
+#: The least :func:`lobe_contrast` of a lobe whose covering frames ``confidence.exr`` counts as a
+#: measurement: the highlight adds at least 10% of the diffuse light at its peak.
+HIGHLIGHT_CONTRAST = 0.1
+
+
+def lobe_contrast(diffuse, specular, alpha) -> np.ndarray:
+    """``(P,)`` peak of each pixel's GGX lobe against its diffuse term, ``k_s / (4 α² k_d)``
+    (``diffuse``/``specular`` ``(P, 3)``, channel means; ``alpha`` ``(P,)``; k_d floored at 1e-3,
+    so a metal's lobe always stands out)."""
+    kd = np.maximum(np.asarray(diffuse, np.float64).reshape(-1, 3).mean(1), 1e-3)
+    ks = np.asarray(specular, np.float64).reshape(-1, 3).mean(1)
+    a2 = np.square(np.asarray(alpha, np.float64).reshape(-1))
+    return (ks / (4.0 * np.maximum(a2, 1e-8) * kd)).astype(np.float32)
 
 
 def _dot(a, b):
@@ -91,10 +113,12 @@ def material_coverage(own: np.ndarray, weights: np.ndarray | None) -> np.ndarray
     return np.einsum("kp,k->p", w, c).astype(np.float32)
 
 
-def own_lobe_coverage(renderer, maps, lights, visibility=None, level: float = 0.5) -> np.ndarray:
+def own_lobe_coverage(renderer, maps, lights, visibility=None, level: float = 0.5,
+                      min_contrast: float = 0.0) -> np.ndarray:
     """:func:`lobe_coverage` of a fit's current solution: ``maps`` (``SVBRDFMaps`` on the
     renderer's pixels) under ``lights`` ``(N, 3)``, with the renderer's per-light ``visibility``
-    (computed when None), at the lobe ``level``."""
+    (computed when None), at the lobe ``level``; 0 where the lobe's :func:`lobe_contrast` is below
+    ``min_contrast`` (0: every lobe counts, as the refinement's gate uses it)."""
     import mitsuba as mi
     from ..model import compose_normal
     from ..render import as_points
@@ -104,14 +128,22 @@ def own_lobe_coverage(renderer, maps, lights, visibility=None, level: float = 0.
     if visibility is None:
         visibility = renderer.visibility(as_points(lights), per_light=True)
     vis = np.stack([np.asarray(v) for v in visibility])
-    return lobe_coverage(gb.positions_np(), n, np.asarray(maps.roughness), lights,
-                         np.asarray(gb.camera.origin, np.float64), vis, level)
+    count = lobe_coverage(gb.positions_np(), n, np.asarray(maps.roughness), lights,
+                          np.asarray(gb.camera.origin, np.float64), vis, level)
+    if min_contrast > 0:
+        contrast = lobe_contrast(np.asarray(maps.diffuse, np.float64).T, np.asarray(maps.specular, np.float64).T,
+                                 np.asarray(maps.roughness))
+        count = np.where(contrast >= min_contrast, count, 0.0).astype(np.float32)
+    return count
 
 
-def confidence_map(renderer, maps, lights, weights=None, shadows: bool = True) -> np.ndarray:
+def confidence_map(renderer, maps, lights, weights=None, shadows: bool = True,
+                   min_contrast: float = HIGHLIGHT_CONTRAST) -> np.ndarray:
     """``(H, W, 3)`` float32 confidence of a fit, zero off the object:
 
-    - R: frames covering the pixel's own fitted lobe (:func:`lobe_coverage`, with shadows);
+    - R: frames covering the pixel's own fitted lobe (:func:`lobe_coverage`, with shadows), 0
+      where that lobe does not stand out of the diffuse light (:func:`lobe_contrast` below
+      ``min_contrast``, default :data:`HIGHLIGHT_CONTRAST`);
     - G: the covered share of its material (:func:`material_coverage`): where R is 0 but G is
       high, k_s and α were inferred from other pixels of the same material;
     - B: 1 where the pixel is measured (R ≥ 1) or inferred from a material of which at least 10%
@@ -125,7 +157,7 @@ def confidence_map(renderer, maps, lights, weights=None, shadows: bool = True) -
         import mitsuba as mi
         ones = mi.Float(np.ones(renderer.P, np.float32))
         vis = [ones] * int(np.asarray(lights).reshape(-1, 3).shape[0])
-    own = own_lobe_coverage(renderer, maps, lights, vis)
+    own = own_lobe_coverage(renderer, maps, lights, vis, min_contrast=min_contrast)
     mat = material_coverage(own, weights)
     flag = ((own >= 1) | (mat >= 0.1)).astype(np.float32)
     return renderer.gb.scatter(np.stack([own, mat, flag], 1))
