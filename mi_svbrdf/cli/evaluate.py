@@ -139,12 +139,9 @@ def _run_wild(a):
     if not (Path(cfg.out) / guard.MARKER).is_file():
         guard.write_marker(cfg.out, "evaluate")
     setup(a)
-    from .cluster import executor_from_args, jobs_of, unit_threads
-    if jobs_of(a) > 1:
-        with executor_from_args(a) as ex:
-            res = run_wild(cfg, ex, variant=a.variant, threads=unit_threads(a))
-    else:
-        res = run_wild(cfg)
+    from .cluster import executor_from_args, unit_threads
+    with executor_from_args(a) as ex:
+        res = run_wild(cfg, ex, variant=a.variant, threads=unit_threads(a))
     from ..evaluation.wild import wild_markdown
     print(wild_markdown(res))
     print(f"wrote {cfg.out}/wild.md, wild.json")

@@ -327,12 +327,9 @@ def _cmd_generate(sub):
             out = a.out if a.out != "data/synth" else "data/wild"
             guard.check_output(out, command="generate", into=True, nest=False)
             set_variant(a.variant)
-            if jobs_of(a) > 1:
-                with executor_from_args(a) as ex:
-                    done = generate_wild(out, res=a.res or 128, executor=ex, variant=a.variant,
-                                         threads=unit_threads(a))
-            else:
-                done = generate_wild(out, res=a.res or 128)
+            with executor_from_args(a) as ex:
+                done = generate_wild(out, res=a.res or 128, executor=ex, variant=a.variant,
+                                     threads=unit_threads(a) if a.threads or jobs_of(a) > 1 else 0)
             print(f"{len(done)} objects in {out}")
             return
         a.res = a.res or 256

@@ -107,19 +107,24 @@ def run_wild(cfg: WildEvalConfig, executor=None, variant: str | None = None, thr
     ``{"rows": {cell: {object: metrics}}, "means": {cell: metrics}, ...}`` and writes
     ``wild.md`` and ``wild.json`` into ``cfg.out``.
 
-    Without an ``executor`` the cells run one after another in this process, each with its
-    progress bar; with one (a local :class:`~mi_svbrdf.cluster.executor.ProcessExecutor`, say)
-    every missing object and every cell to fit is one of its units, run with ``variant`` and
-    ``threads``, and each cell is written as it arrives. A fit is the same at any thread count, so
-    both give the same cells. Cells that failed are raised after the others are written."""
+    Every missing object and every cell to fit is a unit of ``executor`` (default: in-process,
+    one after another; a local :class:`~mi_svbrdf.cluster.executor.ProcessExecutor` runs them
+    side by side), run with ``variant`` and ``threads``, and each cell is written as it arrives.
+    A fit is the same at any thread count, so every executor gives the same cells. Cells that
+    failed are raised after the others are written."""
+    from ..cluster.executor import InProcessExecutor, Task, UnitsFailed
+    from ..cluster.worker import run_unit
     from ..io.atomic import write_json, write_text
     from ..provenance import code_digest
+    executor = executor or InProcessExecutor()
+    if executor.ships_files:
+        raise ValueError("run_wild: the executor must see this machine's files (no Ray)")
     out = Path(cfg.out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
     digest = code_digest()
     rows = {c: {} for c in cfg.cells}
     extra = {c: {} for c in cfg.cells}
-    todo, stored = [], {}
+    tasks, where, stored = [], {}, {}
     for spec, folder in ensure_wild(cfg, executor, variant, threads):
         for cell in cfg.cells:
             fc = fit_config(cfg, cell)
@@ -128,40 +133,28 @@ def run_wild(cfg: WildEvalConfig, executor=None, variant: str | None = None, thr
             old = json.loads(path.read_text()) if path.is_file() else None
             if old is not None and old.get("key") == key:
                 stored[spec.name, cell] = old
-            else:
-                todo.append((spec, folder, cell, fc, key, path))
+                continue
+            name = f"{spec.name}/{cell}"
+            where[name] = (spec.name, cell, path)
+            tasks.append(Task(name, run_unit, (compute_cell, variant, threads, str(folder), fc, key, digest),
+                              num_cpus=max(threads, 1)))
 
-    def keep(spec, cell, path, record):
+    def store(task, outcome):
+        if not outcome.ok:
+            return
+        name, cell, path = where[task.key]
         path.parent.mkdir(parents=True, exist_ok=True)
-        write_json(path, record)
-        stored[spec.name, cell] = record
-    if executor is None:
-        for spec, folder, cell, fc, key, path in todo:
-            if cfg.progress:
-                print(f"fitting {spec.name} [{cell}]", flush=True)
-            keep(spec, cell, path, compute_cell(str(folder), fc, key, digest, cfg.progress))
-    else:
-        from ..cluster.executor import Task, UnitsFailed
-        from ..cluster.worker import run_unit
-        if executor.ships_files:
-            raise ValueError("run_wild: the executor must see this machine's files (no Ray)")
-        by_key = {f"{spec.name}/{cell}": (spec, cell, path) for spec, folder, cell, fc, key, path in todo}
-        tasks = [Task(f"{spec.name}/{cell}", run_unit, (compute_cell, variant, threads, str(folder), fc, key,
-                                                        digest), num_cpus=max(threads, 1))
-                 for spec, folder, cell, fc, key, path in todo]
-
-        def store(task, outcome):
-            if outcome.ok:
-                keep(*by_key[task.key], outcome.value)
-                if cfg.progress:
-                    from tqdm import tqdm
-                    r, took = outcome.value["row"], outcome.value["seconds"]
-                    tqdm.write(f"{task.key:40s} " + " ".join(f"{k} {_fmt(r.get(k), 2 if k == 'nrm' else 4)}"
-                                                             for k in COLUMNS) + f"  ({took:.0f} s)")
-        outs = executor.run(tasks, on_done=store, progress=cfg.progress, desc="evaluate wild", keep_values=False)
-        failed = {o.key: o.error for o in outs if not o.ok}
-        if failed:
-            raise UnitsFailed("wild cells", failed, len(tasks))
+        write_json(path, outcome.value)
+        stored[name, cell] = outcome.value
+        if cfg.progress:
+            from tqdm import tqdm
+            r, took = outcome.value["row"], outcome.value["seconds"]
+            tqdm.write(f"{task.key:40s} " + " ".join(f"{k} {_fmt(r.get(k), 2 if k == 'nrm' else 4)}"
+                                                     for k in COLUMNS) + f"  ({took:.0f} s)")
+    outs = executor.run(tasks, on_done=store, progress=cfg.progress, desc="evaluate wild", keep_values=False)
+    failed = {o.key: o.error for o in outs if not o.ok}
+    if failed:
+        raise UnitsFailed("wild cells", failed, len(tasks))
     from ..synth.wild import WILD
     order = {s.name: i for i, s in enumerate(WILD)}
     for (name, cell), record in sorted(stored.items(), key=lambda kv: (order[kv[0][0]], cfg.cells.index(kv[0][1]))):

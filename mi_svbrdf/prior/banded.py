@@ -236,6 +236,7 @@ class _Banded(torch.autograd.Function):
             saved.append((parts, plan, x.shape))
             x = y
         (rs, rn), (cs, cn) = dec.row_cut, dec.col_cut
+        ctx.last_shape = x.shape                          # the last stage's joined output
         x = x[:, :, rs:rs + rn, cs:cs + cn]
         if dec.linear is not None:
             f, plan = dec.linear
@@ -250,11 +251,7 @@ class _Banded(torch.autograd.Function):
     def backward(ctx, grad):
         dec = ctx.dec
         rs, rn, cs, cn = ctx.out_shape
-        dim = dec.dim
-        last = [y[keep].shape for _, y, keep in ctx.saved[-1][0]]   # the last stage's kept outputs
-        shape = list(last[0])
-        shape[dim] = sum(s[dim] for s in last)
-        g = torch.zeros(shape, dtype=grad.dtype).contiguous(memory_format=torch.channels_last)
+        g = torch.zeros(ctx.last_shape, dtype=grad.dtype).contiguous(memory_format=torch.channels_last)
         g[:, :, rs:rs + rn, cs:cs + cn] = grad
         for parts, plan, in_shape in reversed(ctx.saved):
             g = dec._backward(parts, plan, g, in_shape)

@@ -214,10 +214,9 @@ def generate_wild_objects(out, res: int = 128, objects=None, executor=None, vari
     """Write the objects of :data:`WILD` (``objects``: indices, None: all) missing from ``out``
     (resumable; each folder atomic); returns the chosen folders.
 
-    With a local ``executor`` (:mod:`mi_svbrdf.cluster.executor`: in-process or worker
-    processes; not one that ships files) each missing object is one of its units, run with
-    ``variant``/``threads``; failures are raised after the others are written."""
-    from tqdm import tqdm
+    Each missing object is a unit of ``executor`` (:mod:`mi_svbrdf.cluster.executor`; default
+    in-process; a local one, not one that ships files), run with ``variant``/``threads``;
+    failures are raised after the others are written."""
     from mi_svbrdf.io import guard
     from mi_svbrdf.synth import generate as G
     out = Path(out)
@@ -229,17 +228,14 @@ def generate_wild_objects(out, res: int = 128, objects=None, executor=None, vari
     chosen = list(range(len(WILD))) if objects is None else [int(i) for i in objects]
     folders = [out / WILD[i].name for i in chosen]
     missing = [(i, f) for i, f in zip(chosen, folders) if not f.exists()]
-    if executor is None:
-        for i, folder in tqdm(missing, desc="generate wild", unit="object", disable=not progress or not missing):
-            generate_wild_object(WILD[i], folder, res)
-        return folders
+    from mi_svbrdf.cluster.executor import InProcessExecutor, Task, UnitsFailed
+    from mi_svbrdf.cluster.worker import run_unit
+    executor = executor or InProcessExecutor()
     if executor.ships_files:
         raise ValueError("generate_wild_objects: the executor must see this machine's files (no Ray)")
-    from mi_svbrdf.cluster.executor import Task, UnitsFailed
-    from mi_svbrdf.cluster.worker import run_unit
     tasks = [Task(f.name, run_unit, (_generate_wild_unit, variant, threads, i, str(f), int(res)),
                   num_cpus=max(threads, 1)) for i, f in missing]
-    outs = executor.run(tasks, progress=progress, desc="generate wild", keep_values=False)
+    outs = executor.run(tasks, progress=progress and bool(tasks), desc="generate wild", keep_values=False)
     failed = {o.key: o.error for o in outs if not o.ok}
     if failed:
         raise UnitsFailed("wild objects", failed, len(tasks))
