@@ -138,7 +138,8 @@ def test05_interrupted_fit_resumes_from_its_checkpoint(scan48, tmp_path, monkeyp
         return real_step(self, keys, grads, **kw)
     monkeypatch.setattr(optim.Adam, "step", counted_step)
     res, _ = run_fit(scan48, out, no_latent(), resume=True, progress=False, quiet=True)
-    assert calls["n"] == 20, "resume must run only the remaining 20 iterations"
+    # the remaining 20 refinement iterations, then the α check's own 60 (a refinement from narrow lobes)
+    assert calls["n"] == 20 + 60, "resume must run only the remaining 20 iterations (and the α check)"
     assert res.records[0].iterations == 60 and out.is_dir() and not state.exists()
 
 

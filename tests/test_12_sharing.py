@@ -258,7 +258,11 @@ def test07_result_has_confidence_and_the_new_metrics(tmp_path):
     assert (c[..., 0] >= 0).all() and (c[..., 0] <= n_lights).all() and c[..., 0].max() >= 1
     assert (c[..., 1] >= 0).all() and (c[..., 1] <= 1 + 1e-6).all()
     assert set(np.unique(c[..., 2])) <= {0.0, 1.0}
-    assert np.array_equal(c[..., 2] > 0, m & ((c[..., 0] >= 1) | (c[..., 1] >= 0.1)))
+    und = res.alpha_unsupported                        # the α check ran (a latent fit with a refinement)
+    assert und is not None and und.shape == m.shape and not und[~m].any()
+    assert np.array_equal(c[..., 2] > 0, m & ((c[..., 0] >= 1) | (c[..., 1] >= 0.1)) & ~und)
+    check = json.loads((out / "summary.json").read_text())["alpha_check"]
+    assert check["alpha"] == cfg.alpha_check.alpha and abs(check["unsupported"] - und[m].mean()) < 1e-4
     errors = json.loads((out / "summary.json").read_text())["errors"]
     assert -1 <= errors["rou_corr"] <= 1 and errors["relight_wide"] > 0
     # R counts a pixel's covering frames only where its lobe stands out of the diffuse light

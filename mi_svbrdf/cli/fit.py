@@ -30,8 +30,10 @@ def build_fit_config(args):
     from ..fit.latent import LatentConfig
     from ..fit.refine import RefineConfig
     from ..fit.sharing import SharingConfig
+    from ..fit.alpha_check import AlphaCheckConfig
     latent, refine = parse_iters(args.iters)
-    return FitConfig(init=args.init, frames=args.frames, known_lights=args.known_lights,
+    return FitConfig(alpha_check=AlphaCheckConfig(enabled=not getattr(args, "no_alpha_check", False)),
+                     init=args.init, frames=args.frames, known_lights=args.known_lights,
                      resolution=args.res, distance=args.distance, prior=args.prior,
                      saturated=args.saturated, shadows=getattr(args, "shadows", FitConfig.shadows),
                      latent=LatentConfig(iterations=latent, coarse_iterations=getattr(args, "coarse", 0),
@@ -79,6 +81,10 @@ def add_fit_args(p):
     p.add_argument("--shadows", default=FitConfig.shadows, choices=SHADOW_POLICIES,
                    help="cast shadows: auto (only from the scan's own mesh or depth, never from a surface "
                         "the initializer estimated; default) | on | off")
+    p.add_argument("--no-alpha-check", action="store_true",
+                   help="skip the roughness check after the refinement (one more refinement, from narrow "
+                        "lobes, that tells where the frames support the fitted roughness: confidence.exr's B); "
+                        "the maps are the same either way")
     p.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant (default llvm_ad_rgb)")
     threads_arg(p)
 

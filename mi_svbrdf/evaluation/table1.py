@@ -147,11 +147,15 @@ def ensure_objects(cfg: EvalConfig, executor=None, variant: str | None = None, t
 
 
 def _fit_config(cfg: EvalConfig, known: bool, frames, iters):
+    """A cell's fit settings. Without the α check: it changes no map, so no row (it only
+    writes ``confidence.exr``'s B, which the table does not read)."""
+    from ..fit.alpha_check import AlphaCheckConfig
     from ..fit.latent import LatentConfig
     from ..fit.pipeline import FitConfig
     from ..fit.refine import ClassicConfig, RefineConfig
     from ..fit.sharing import SharingConfig
-    return FitConfig(init=cfg.init, frames=frames, known_lights=known, resolution=cfg.res,
+    return FitConfig(alpha_check=AlphaCheckConfig(enabled=False),
+                     init=cfg.init, frames=frames, known_lights=known, resolution=cfg.res,
                      saturated=cfg.saturated, prior=cfg.prior, latent=LatentConfig(iterations=iters[0]),
                      refine=RefineConfig(iterations=iters[1], sharing=SharingConfig(materials=cfg.share)),
                      classic=ClassicConfig(iterations=cfg.classic_iters))

@@ -60,14 +60,17 @@ class WildEvalConfig:
 
 
 def fit_config(cfg: WildEvalConfig, cell: str):
-    """The :class:`~mi_svbrdf.fit.pipeline.FitConfig` of a cell."""
+    """The :class:`~mi_svbrdf.fit.pipeline.FitConfig` of a cell (without the α check, which
+    changes no map and so no row)."""
+    from ..fit.alpha_check import AlphaCheckConfig
     from ..fit.latent import LatentConfig
     from ..fit.pipeline import FitConfig
     from ..fit.refine import RefineConfig
     from ..fit.specular_search import SpecularSearchConfig
     extra = {"specular_search": SpecularSearchConfig(iterations=0)} if cell == "Opt_2_plain" else {}
     return FitConfig(init=cfg.init, latent=LatentConfig(iterations=int(cfg.iters[0])),
-                     refine=RefineConfig(iterations=int(cfg.iters[1])), **extra)
+                     refine=RefineConfig(iterations=int(cfg.iters[1])),
+                     alpha_check=AlphaCheckConfig(enabled=False), **extra)
 
 
 def ensure_wild(cfg: WildEvalConfig, executor=None, variant: str | None = None, threads: int = 0) -> list:

@@ -138,7 +138,7 @@ def own_lobe_coverage(renderer, maps, lights, visibility=None, level: float = 0.
 
 
 def confidence_map(renderer, maps, lights, weights=None, shadows: bool = True,
-                   min_contrast: float = HIGHLIGHT_CONTRAST) -> np.ndarray:
+                   min_contrast: float = HIGHLIGHT_CONTRAST, unsupported=None) -> np.ndarray:
     """``(H, W, 3)`` float32 confidence of a fit, zero off the object:
 
     - R: frames covering the pixel's own fitted lobe (:func:`lobe_coverage`, with shadows), 0
@@ -150,7 +150,9 @@ def confidence_map(renderer, maps, lights, weights=None, shadows: bool = True,
       was measured (G ≥ 0.1), else 0: there k_s and α come from the prior alone.
 
     ``shadows``: whether the geometry casts shadows (:attr:`FitProblem.cast_shadows`); without,
-    every light counts as visible, as in the fit.
+    every light counts as visible, as in the fit. ``unsupported``: optional ``(P,)`` bool, the
+    pixels whose fitted α the frames do not support (:func:`mi_svbrdf.fit.alpha_check.check_alpha`);
+    B is 0 there whatever the coverage says.
     """
     vis = None
     if not shadows:
@@ -159,5 +161,11 @@ def confidence_map(renderer, maps, lights, weights=None, shadows: bool = True,
         vis = [ones] * int(np.asarray(lights).reshape(-1, 3).shape[0])
     own = own_lobe_coverage(renderer, maps, lights, vis, min_contrast=min_contrast)
     mat = material_coverage(own, weights)
-    flag = ((own >= 1) | (mat >= 0.1)).astype(np.float32)
+    flag = (own >= 1) | (mat >= 0.1)
+    if unsupported is not None:
+        unsupported = np.asarray(unsupported, bool).reshape(-1)
+        if unsupported.shape != flag.shape:
+            raise ValueError(f"unsupported: expected ({flag.shape[0]},) bools, got shape {unsupported.shape}")
+        flag = flag & ~unsupported
+    flag = flag.astype(np.float32)
     return renderer.gb.scatter(np.stack([own, mat, flag], 1))

@@ -20,6 +20,7 @@ from ..io.scan import Scan, ScanError
 from ..keyframes import KeyframeConfig
 from ..render import Camera, SVBRDFMaps, load_geometry, trace_gbuffer
 from ..render.geometry import inside_bounding_box, mesh_arrays, silhouette
+from .alpha_check import AlphaCheckConfig
 from .common import Checkpoint, CheckpointError, StageRecord, StageResult
 from .latent import LatentConfig
 from .lights import LightSearchConfig
@@ -85,6 +86,10 @@ class FitConfig:
     from the image (the silhouette inflation of ``image``, the depth of ``learned``) casts
     none, because its unseen back and its depth errors would invent occluders. ``on``: always;
     ``off``: never."""
+    alpha_check: AlphaCheckConfig = field(default_factory=AlphaCheckConfig)
+    """The check of which pixels' α the frames decided, after a latent fit's refinement
+    (:mod:`mi_svbrdf.fit.alpha_check`; one more refinement, from narrow lobes). It changes no
+    map: ``confidence.exr``'s B is 0 where the check found the fitted α unsupported by the frames."""
     torch_threads: int = 1
     """torch intra-op threads of the fit's torch work (the initializer network, the encoder and
     the decoder), restored afterwards. With 1 the maps do not depend on the thread count: oneDNN
@@ -185,6 +190,13 @@ class FitResult:
     ``reused`` from a stored search with the same inputs (or None without a search)."""
     confidence: np.ndarray | None = None
     """``(H, W, 3)`` how well k_s and α were observed (:func:`mi_svbrdf.fit.confidence.confidence_map`)."""
+    alpha_unsupported: np.ndarray | None = None
+    """``(H, W)`` bool: the object pixels whose α the check found unsupported (B is 0 there in
+    :attr:`confidence`), or None when it did not run."""
+    alpha_check: dict | None = None
+    """The check of which pixels' α the frames decided (:func:`mi_svbrdf.fit.alpha_check.check_alpha`:
+    its narrow start α, the share of unsupported pixels, both fits' summed losses), or None when
+    it did not run."""
 
 
 # ------------------------------------------------------------------------------ inputs
@@ -594,6 +606,7 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
                                  np.asarray(inputs.camera.origin, np.float64)[None]], 0)
     # ---- the starting k_s and α (a try-and-compare search, like the lights')
     start_maps, search, after_latent = init_maps, None, None
+    unsupported, alpha_check = None, None
     # a probe never runs longer than the stages it prepares
     stages = (cfg.latent.iterations, cfg.refine.iterations) if method == "latent" else (cfg.classic.iterations,)
     probe = 0 if coarse is not None else min(cfg.specular_search.iterations, max(stages))
@@ -685,13 +698,22 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
                 st = refine(problem, maps, lights, c, progress, checkpoint, intensity=intensity)
                 st.record.light_decision = decision
                 return st
+            start = (maps, lights, intensity)
             stage("refine", run_refine, rc)
+            if cfg.alpha_check.enabled:
+                t = time.time()
+                fitted = StageResult(maps, lights, intensity, records[-1])
+                rc_used = replace(rc, optimize_lights=opt_lights and rc.optimize_lights, optimize_intensity=opt_I)
+                unsupported, alpha_check = _alpha_check(problem, start, fitted, rc_used, cfg.alpha_check, progress,
+                                                        state_dir, gb)
+                seconds["alpha_check"] = time.time() - t
+                interrupts.check()
     else:
         stage("classic", lambda c, checkpoint: classic(problem, maps, lights, c, progress, checkpoint),
               cfg.classic)
     from .confidence import confidence_map
     blend = next((r.blend for r in reversed(records) if r.blend is not None), None)
-    confidence = confidence_map(problem.renderer, maps, lights, blend, shadows=shadows)
+    confidence = confidence_map(problem.renderer, maps, lights, blend, shadows=shadows, unsupported=unsupported)
     lights = np.asarray(lights, np.float64)[:n_frames]          # without the collocated flash
     for rec in records:
         rec.lights = [np.asarray(x)[:n_frames] for x in rec.lights]
@@ -701,7 +723,27 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
                      frame_files=inputs.frame_files, frame_indices=inputs.frame_indices,
                      records=records, seconds=seconds, geometry=geometry, frames=inputs.frames,
                      config=cfg.to_dict(), confidence=confidence,
-                     specular_search=_search_summary(search, reused, after_latent, coarse))
+                     specular_search=_search_summary(search, reused, after_latent, coarse), alpha_check=alpha_check,
+                     alpha_unsupported=None if unsupported is None else gb.scatter(unsupported, fill=False))
+
+
+def _alpha_check(problem, start: tuple, fit: StageResult, rc, config: AlphaCheckConfig, progress: bool, state_dir, gb):
+    """:func:`mi_svbrdf.fit.alpha_check.check_alpha` after the refinement ``fit``: the refinement
+    ``rc`` (with the light motion the fit's refinement had) run again from ``start`` (maps,
+    lights, intensity) with narrow lobes; its result is a stage of ``state_dir``, so a resumed fit
+    reuses it."""
+    from .alpha_check import check_alpha, narrow_start
+    from .refine import refine
+    dec = fit.record.light_decision if fit.record is not None else None
+    rc = replace(rc, optimize_lights=rc.optimize_lights and (dec is None or dec.get("lights") != "held"))
+    narrow = _load_stage(state_dir, "alpha_check")
+    if narrow is None:
+        maps, lights, intensity = start
+        ck = Checkpoint(Path(state_dir) / "ckpt_alpha_check.npz") if state_dir is not None else None
+        narrow = refine(problem, narrow_start(maps, config.alpha), lights, rc, progress, ck, intensity=intensity,
+                        name="alpha_check")
+        _save_stage(state_dir, "alpha_check", gb, narrow.maps, narrow.lights, narrow.intensity, None)
+    return check_alpha(problem, fit, narrow, config)
 
 
 def _search_summary(search, reused: bool, after_latent, coarse) -> dict | None:

@@ -189,9 +189,11 @@ def _run(problem: FitProblem, params: dict, project: dict, lr_scale: dict, make_
 
 
 def refine(problem: FitProblem, maps: SVBRDFMaps, lights: np.ndarray, config: RefineConfig | None = None,
-           progress: bool = True, checkpoint: Checkpoint | None = None, intensity: float | None = None):
+           progress: bool = True, checkpoint: Checkpoint | None = None, intensity: float | None = None,
+           name: str = "refine"):
     """Per-pixel refinement. Returns a :class:`~mi_svbrdf.fit.common.StageResult`; its record's
-    ``sharing`` holds the basis materials when k_s and α are shared."""
+    ``sharing`` holds the basis materials when k_s and α are shared. ``name``: the stage's name in
+    its record and progress bar."""
     import mitsuba as mi
     cfg = config or RefineConfig()
     I0 = problem.intensity if intensity is None else float(intensity)     # the problem is not changed
@@ -217,7 +219,7 @@ def refine(problem: FitProblem, maps: SVBRDFMaps, lights: np.ndarray, config: Re
         else:
             ks, al = shared.maps_dr()
         return SVBRDFMaps(o["diffuse"], ks, al, o["detail_normal"], o["base_normal"])
-    opt, rec = _run(problem, params, project, lr_scale, make, cfg, "refine", L, progress, checkpoint,
+    opt, rec = _run(problem, params, project, lr_scale, make, cfg, name, L, progress, checkpoint,
                     intensity=I0, shared=shared)
     out_lights = np.asarray(opt["lights"]).T.copy() if cfg.optimize_lights else np.asarray(lights)
     I = float(opt["intensity"][0]) if cfg.optimize_intensity else I0

@@ -268,6 +268,7 @@ def write_result(result, out, overwrite: bool = False, renders=None, relit=None,
             "camera": result.camera.to_dict(),
             "relit_lights": np.asarray(relit_lights).tolist(),
             "specular_search": getattr(result, "specular_search", None),
+            "alpha_check": getattr(result, "alpha_check", None),
             "sharing": next((r.sharing for r in reversed(result.records) if getattr(r, "sharing", None)), None),
             "config": result.config,
         }

@@ -232,12 +232,22 @@ class DeferredRenderer:
         """Masked log-L1: mean |log(x + 0.01) − log(y + 0.01)| over the lanes in the loss (a
         width-1 ``mi.Float``); a censored channel counts only where x falls below its threshold."""
         import drjit as dr
+        return dr.sum(self._lane_losses(value, target)) * target.norm
+
+    def pixel_losses(self, value, target: Target) -> np.ndarray:
+        """``(P,)`` float64: each object pixel's :meth:`loss` terms summed over the lights (not
+        normalised; their sum times ``target.norm`` is the loss)."""
+        lanes = np.asarray(self._lane_losses(value, target), np.float64)
+        return lanes.reshape(target.count, self.P).sum(0)
+
+    @staticmethod
+    def _lane_losses(value, target: Target):
+        import drjit as dr
         diff = dr.abs(dr.log(value + LOG_EPS) - target.log_images)
         if target.censored is not None:
             over = (target.censored > 0.5) & (value >= target.images)
             diff = dr.select(over, 0.0, diff)
-        per_lane = (diff[0] + diff[1] + diff[2]) * target.weight
-        return dr.sum(per_lane) * target.norm
+        return (diff[0] + diff[1] + diff[2]) * target.weight
 
     def split_lanes(self, lanes, n: int) -> list:
         """A width-``n·P`` lane array (e.g. :meth:`visibility`) → ``n`` evaluated width-P arrays."""
