@@ -233,7 +233,7 @@ def test06_censored_saturation_beats_dropping_it():
     assert a_c < a_d and s_c < s_d, (a_c, a_d, s_c, s_d)
 
 
-def test07_result_has_confidence_and_the_new_metrics(tmp_path):
+def test07_result_has_confidence_and_the_new_metrics(tmp_path, capsys):
     """A tiny real fit: confidence.exr is in the result with its documented channels, and the
     summary's errors carry rou_corr and relight_wide; the truth scores relight_wide 0 and
     rou_corr 1 against itself."""
@@ -249,7 +249,7 @@ def test07_result_has_confidence_and_the_new_metrics(tmp_path):
     scan_dir = generate_scan(1, tmp_path / "scan", res=32)
     cfg = FitConfig(init="geometry", known_lights=True, latent=LatentConfig(iterations=0),
                     refine=RefineConfig(iterations=20))
-    res, out = run_fit(scan_dir, tmp_path / "result", cfg, progress=False, quiet=True)
+    res, out = run_fit(scan_dir, tmp_path / "result", cfg, progress=False)
     c = read_exr(out / "confidence.exr")
     m = res.mask
     assert c.shape == m.shape + (3,)
@@ -263,6 +263,9 @@ def test07_result_has_confidence_and_the_new_metrics(tmp_path):
     assert np.array_equal(c[..., 2] > 0, m & ((c[..., 0] >= 1) | (c[..., 1] >= 0.1)) & ~und)
     check = json.loads((out / "summary.json").read_text())["alpha_check"]
     assert check["alpha"] == cfg.alpha_check.alpha and abs(check["unsupported"] - und[m].mean()) < 1e-4
+    said = capsys.readouterr().out       # the fit says how much of the object B keeps, and what the check found
+    assert f"measured or inferred on {100 * (c[..., 2][m] > 0).mean():.0f}% of the object" in said
+    assert f"do not support the fitted α on {100 * check['unsupported']:.0f}%" in said
     errors = json.loads((out / "summary.json").read_text())["errors"]
     assert -1 <= errors["rou_corr"] <= 1 and errors["relight_wide"] > 0
     # R counts a pixel's covering frames only where its lobe stands out of the diffuse light

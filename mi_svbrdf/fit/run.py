@@ -178,6 +178,13 @@ def _run_fit(scan_path, out, config, overwrite, resume, progress, quiet, restart
     if not quiet:
         total = sum(res.seconds.values())
         print(f"wrote {out} ({total:.1f} s: " + ", ".join(f"{k} {v:.1f} s" for k, v in res.seconds.items()) + ")")
+        if res.confidence is not None and res.mask.any():
+            b = float((res.confidence[..., 2][res.mask] > 0.5).mean())
+            line = f"k_s and α measured or inferred on {100 * b:.0f}% of the object (confidence.exr, B)"
+            if res.alpha_check is not None:
+                line += (f"; the frames do not support the fitted α on {100 * res.alpha_check['unsupported']:.0f}% "
+                         "(a lobe of quite another width explains them as well)")
+            print(line)
         if extra.get("errors"):
             from ..io.atomic import json_text
             print("errors vs ground truth: " + json_text({k: (round(v, 4) if v is not None else None)
