@@ -173,7 +173,7 @@ def contact_sheet(path, inputs, maps: dict, renders, relit, mask=None, max_cols:
         rows.append(("confidence", [(f"own lobe coverage (0–{max(float(c[..., 0].max()), 1):.0f} frames)",
                                      _heat(c[..., 0], max(float(c[..., 0].max()), 1.0))),
                                     ("material coverage (0–1)", _heat(c[..., 1], 1.0)),
-                                    ("measured or inferred", _heat(c[..., 2], 1.0))]))
+                                    ("measured or inferred, α supported", _heat(c[..., 2], 1.0))]))
     rows.append(("render", [(f"render {j}", linear_to_srgb(x)) for j, x in enumerate(renders[:max_cols])]))
     rows.append(("relit", [(f"relit {j}", linear_to_srgb(x)) for j, x in enumerate(relit[:max_cols])]))
     ncol = max(len(r[1]) for r in rows)
