@@ -125,3 +125,39 @@ def test05_the_check_changes_no_map_and_a_resumed_fit_reuses_it(tmp_path, monkey
     again = fit_scan(scan, cfg, progress=False, state_dir=state)
     assert np.array_equal(again.alpha_unsupported, on.alpha_unsupported)
     assert again.alpha_check == on.alpha_check
+
+
+def test06_confidence_honesty_scores_B_against_the_truth(tmp_path, monkeypatch):
+    """``conf_unobs`` is the share of truly unobserved pixels that B keeps, ``conf_gap`` the α RMSE
+    where B is 0 minus where it is 1: a B that keeps exactly the pixels of small α error scores a
+    positive gap, its complement a negative one; a B of all ones keeps every unobserved pixel and
+    has no gap; without the true lights there is no score."""
+    from dataclasses import replace
+    from mi_svbrdf.evaluation.errors import confidence_honesty, gt_at_fit_resolution
+    from mi_svbrdf.fit.latent import LatentConfig
+    from mi_svbrdf.fit.pipeline import FitConfig, fit_scan
+    from mi_svbrdf.fit.refine import RefineConfig
+    from mi_svbrdf.io.scan import load_scan
+    from mi_svbrdf.synth.generate import generate_scan
+    scan = load_scan(generate_scan(1, tmp_path / "scan", res=32))
+    res = fit_scan(scan, FitConfig(init="geometry", latent=LatentConfig(iterations=0),
+                                   refine=RefineConfig(iterations=20)), progress=False)
+    m = res.mask
+    h = confidence_honesty(res, scan, detail=True)
+    assert h["unobserved"] is not None and 0 < h["unobserved"] <= 1 and 0 <= h["B"] <= 1
+
+    def with_B(b):
+        c = np.array(res.confidence)
+        c[..., 2] = b
+        return replace(res, confidence=c)
+    every = confidence_honesty(with_B(m.astype(np.float32)), scan)
+    assert every["conf_unobs"] == 1.0 and every["conf_gap"] is None
+    g = gt_at_fit_resolution(res, scan)
+    err = np.abs(res.maps["roughness"][..., 0] - g["roughness"][..., 0])
+    small = m & (err <= np.median(err[m]))
+    good = confidence_honesty(with_B(small.astype(np.float32)), scan, detail=True)
+    bad = confidence_honesty(with_B((m & ~small).astype(np.float32)), scan)
+    assert good["conf_gap"] > 0 and bad["conf_gap"] == pytest.approx(-good["conf_gap"])
+    assert good["alpha_rmse_B1"] < good["alpha_rmse_B0"]
+    monkeypatch.setattr(type(scan), "lights", lambda self, which="frames": None)
+    assert confidence_honesty(res, scan) == {"conf_unobs": None, "conf_gap": None}

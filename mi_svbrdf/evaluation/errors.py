@@ -122,6 +122,48 @@ def result_errors(res, scan) -> dict:
     return out
 
 
+def confidence_honesty(res, scan, fit=None, detail: bool = False) -> dict:
+    """How honest the fit's ``confidence.exr`` B is about α, against the ground truth:
+
+    - ``conf_unobs``: the share of the pixels whose true lobe no light covers
+      (:func:`~mi_svbrdf.fit.confidence.own_lobe_coverage` on the true maps under the scan's
+      lights) that B calls measured or inferred; lower is more honest;
+    - ``conf_gap``: the α RMSE where B is 0 minus the α RMSE where B is 1; positive when B keeps
+      the better pixels.
+
+    Each is None where the fit has no confidence, the truth lacks k_d, k_s, α, normals or the
+    lights, or a side it compares is empty. ``fit``: :func:`_fit_scene`'s tuple when the caller
+    has it. ``detail``: also ``B`` (the share of pixels B keeps), ``unobserved`` (the share whose
+    true lobe no light covers) and ``alpha_rmse_B1`` / ``alpha_rmse_B0``."""
+    out = {"conf_unobs": None, "conf_gap": None}
+    if detail:
+        out.update(B=None, unobserved=None, alpha_rmse_B1=None, alpha_rmse_B0=None)
+    g = gt_at_fit_resolution(res, scan)
+    nb = g.get("base_normal", g.get("normal"))
+    lights = scan.lights()
+    if res.confidence is None or lights is None or nb is None or \
+            any(k not in g for k in ("diffuse", "specular", "roughness")):
+        return out
+    from ..fit.confidence import own_lobe_coverage
+    from ..render import SVBRDFMaps
+    _, gb, r, _ = fit if fit is not None else _fit_scene(res)
+    nd = g.get("detail_normal") if "base_normal" in g else None
+    truth = SVBRDFMaps.from_images(gb, g["diffuse"], g["specular"], g["roughness"][..., 0], nd,
+                                   np.where(gb.mask[..., None], nb, [0, 0, 1.0]))
+    unobserved = own_lobe_coverage(r, truth, np.asarray(lights)[res.frame_indices]) < 1
+    kept = np.asarray(res.confidence)[..., 2][gb.mask] > 0.5
+    err2 = (res.maps["roughness"][..., 0][gb.mask] - g["roughness"][..., 0][gb.mask]).astype(np.float64) ** 2
+    if unobserved.any():
+        out["conf_unobs"] = float(kept[unobserved].mean())
+    rmse = lambda sel: float(np.sqrt(err2[sel].mean())) if sel.any() else None  # noqa: E731
+    if kept.any() and (~kept).any():
+        out["conf_gap"] = rmse(~kept) - rmse(kept)
+    if detail:
+        out.update(B=float(kept.mean()), unobserved=float(unobserved.mean()), alpha_rmse_B1=rmse(kept),
+                   alpha_rmse_B0=rmse(~kept))
+    return out
+
+
 def test_render_error(res, scan, mask, factor, fit=None) -> float:
     """Render RMSE of the fitted model under the scan's test lights (images clipped to [0, 1]);
     ``fit``: :func:`_fit_scene`'s tuple when the caller has it."""

@@ -148,7 +148,7 @@ def ensure_objects(cfg: EvalConfig, executor=None, variant: str | None = None, t
 
 def _fit_config(cfg: EvalConfig, known: bool, frames, iters):
     """A cell's fit settings. Without the α check: it changes no map, so no row (it only
-    writes ``confidence.exr``'s B, which the table does not read)."""
+    writes ``confidence.exr``'s B, which Table 1 does not score; the wild set does)."""
     from ..fit.alpha_check import AlphaCheckConfig
     from ..fit.latent import LatentConfig
     from ..fit.pipeline import FitConfig

@@ -21,8 +21,9 @@ import numpy as np
 
 #: The cells of a wild evaluation.
 WILD_CELLS = ("Opt_2", "Opt_2_plain")
-#: The columns of the wild table.
-COLUMNS = ("diff", "spe", "rou", "rou_corr", "nrm", "render", "relight_wide", "light")
+#: The columns of the wild table (the Table 1 columns of :func:`.errors.result_errors`, then
+#: ``conf_unobs`` and ``conf_gap``: how honest ``confidence.exr`` is, :func:`.errors.confidence_honesty`).
+COLUMNS = ("diff", "spe", "rou", "rou_corr", "nrm", "render", "relight_wide", "light", "conf_unobs", "conf_gap")
 
 
 @dataclass
@@ -60,17 +61,15 @@ class WildEvalConfig:
 
 
 def fit_config(cfg: WildEvalConfig, cell: str):
-    """The :class:`~mi_svbrdf.fit.pipeline.FitConfig` of a cell (without the α check, which
-    changes no map and so no row)."""
-    from ..fit.alpha_check import AlphaCheckConfig
+    """The :class:`~mi_svbrdf.fit.pipeline.FitConfig` of a cell (with the α check, as ``fit``
+    runs it: it changes no map, and its B is what ``conf_unobs`` and ``conf_gap`` score)."""
     from ..fit.latent import LatentConfig
     from ..fit.pipeline import FitConfig
     from ..fit.refine import RefineConfig
     from ..fit.specular_search import SpecularSearchConfig
     extra = {"specular_search": SpecularSearchConfig(iterations=0)} if cell == "Opt_2_plain" else {}
     return FitConfig(init=cfg.init, latent=LatentConfig(iterations=int(cfg.iters[0])),
-                     refine=RefineConfig(iterations=int(cfg.iters[1])),
-                     alpha_check=AlphaCheckConfig(enabled=False), **extra)
+                     refine=RefineConfig(iterations=int(cfg.iters[1])), **extra)
 
 
 def ensure_wild(cfg: WildEvalConfig, executor=None, variant: str | None = None, threads: int = 0) -> list:
@@ -97,11 +96,12 @@ def compute_cell(folder: str, fc, key: str, digest: str, progress: bool = False)
     from ..io.atomic import json_safe
     from ..io.scan import load_scan
     from ..synth.generate import UNIFORM
-    from .errors import result_errors
+    from .errors import confidence_honesty, result_errors
     scan = load_scan(Path(folder) / UNIFORM)
     t = time.time()
     res = fit_scan(scan, fc, progress=progress)
-    return json_safe({"key": key, "code": digest, "row": result_errors(res, scan),
+    row = dict(result_errors(res, scan), **confidence_honesty(res, scan))
+    return json_safe({"key": key, "code": digest, "row": row,
                       "seconds": round(time.time() - t, 1), "specular_search": res.specular_search})
 
 
