@@ -2,8 +2,9 @@
 
 Where no frame catches a pixel's highlight, a broad faint lobe and a narrow unseen one give
 nearly the same images, and the prior decides α (docs/accuracy.md, section 20: on the wild set's
-glossy dielectric a fit ending at α 0.6 and one ending at α 0.05 differ by 3% in loss, the same
-margin as on benchmark objects where the broad fit is the right one). Coverage cannot single
+glossy dielectric the fit ends near α 0.6, the same refinement started from α 0.05 ends near the
+true 0.03–0.1, and their losses differ by 3%, the same margin as on benchmark objects where the
+broad fit is the right one). Coverage cannot single
 those pixels out, since a broad lobe is covered by many frames.
 
 This check asks the frames. After the refinement it runs the same refinement again, from the
