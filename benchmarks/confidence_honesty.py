@@ -37,6 +37,7 @@ def main(argv=None):
     common.setup(1)
     from mi_svbrdf.evaluation.errors import confidence_honesty
     from mi_svbrdf.evaluation.wild import WildEvalConfig, fit_config
+    from mi_svbrdf.fit.confidence import measured_or_inferred
     from mi_svbrdf.fit.pipeline import fit_scan
     from mi_svbrdf.io.scan import load_scan
     from mi_svbrdf.synth.wild import WILD
@@ -49,7 +50,7 @@ def main(argv=None):
         res = fit_scan(scan, fit_config(WildEvalConfig(), "Opt_2"), progress=False)
         seconds = time.time() - t
         c = np.array(res.confidence)
-        c[..., 2] = res.mask & ((c[..., 0] >= 1) | (c[..., 1] >= 0.1))     # B from coverage alone
+        c[..., 2] = res.mask & measured_or_inferred(c[..., 0], c[..., 1])     # B from coverage alone
         rows[spec.name] = {"unsupported": res.alpha_check["unsupported"],
                            "coverage_only": confidence_honesty(replace(res, confidence=c), scan, detail=True),
                            "with_check": confidence_honesty(res, scan, detail=True),

@@ -55,6 +55,21 @@ def _fit_scene(res):
     return scene, gb, DeferredRenderer(scene, gb), sv
 
 
+def _has_truth_maps(g: dict) -> bool:
+    """Whether the ground truth ``g`` has every map a render needs: k_d, k_s, α and normals."""
+    return all(k in g for k in ("diffuse", "specular", "roughness")) and \
+        g.get("base_normal", g.get("normal")) is not None
+
+
+def _truth_maps(g: dict, gb):
+    """The ground-truth maps ``g`` (:func:`_has_truth_maps`) as ``SVBRDFMaps`` on the G-buffer ``gb``."""
+    from ..render import SVBRDFMaps
+    nb = g.get("base_normal", g.get("normal"))
+    nd = g.get("detail_normal") if "base_normal" in g else None
+    return SVBRDFMaps.from_images(gb, g["diffuse"], g["specular"], g["roughness"][..., 0], nd,
+                                  np.where(gb.mask[..., None], nb, [0, 0, 1.0]))
+
+
 def relight_wide_error(res, g: dict, mask, intensity_gt: float | None = None, chunk: int = 32,
                        fit=None) -> float | None:
     """``relight_wide``: RMSE (images clipped to [0, 1], mask pixels) between renders of the fit
@@ -62,14 +77,10 @@ def relight_wide_error(res, g: dict, mask, intensity_gt: float | None = None, ch
     :func:`relight_wide_lights`. The truth uses the scan's intensity when known, else the fit's.
     None when the ground truth lacks k_d, k_s, α or the normals. ``fit``: :func:`_fit_scene`'s
     tuple when the caller has it."""
-    from ..render import SVBRDFMaps
-    nb = g.get("base_normal", g.get("normal"))
-    if any(k not in g for k in ("diffuse", "specular", "roughness")) or nb is None:
+    if not _has_truth_maps(g):
         return None
     _, gb, r, sv = fit if fit is not None else _fit_scene(res)
-    nd = g.get("detail_normal") if "base_normal" in g else None
-    true = SVBRDFMaps.from_images(gb, g["diffuse"], g["specular"], g["roughness"][..., 0], nd,
-                                  np.where(gb.mask[..., None], nb, [0, 0, 1.0]))
+    true = _truth_maps(g, gb)
     lights = relight_wide_lights(res.camera)
     I_gt = res.intensity if intensity_gt is None else float(intensity_gt)
     se, count = 0.0, 0
@@ -83,10 +94,11 @@ def relight_wide_error(res, g: dict, mask, intensity_gt: float | None = None, ch
     return float(np.sqrt(se / max(count, 1)))
 
 
-def result_errors(res, scan) -> dict:
+def result_errors(res, scan, honesty: bool = False) -> dict:
     """Table 1 metrics of a fit against the scan's ground truth (at the fit resolution), plus
     ``rou_corr`` (Pearson correlation of α with the truth, :func:`.metrics.pearson`) and
-    ``relight_wide`` (:func:`relight_wide_error`).
+    ``relight_wide`` (:func:`relight_wide_error`); with ``honesty`` also ``conf_unobs`` and
+    ``conf_gap`` (:func:`confidence_honesty`, on the same ground truth and traced geometry).
 
     Works on whatever ground truth the scan has: a metric whose map is absent is None (a scan
     with only ``gt.normal``, as photometric-stereo data sets give, gets ``nrm`` alone)."""
@@ -119,10 +131,12 @@ def result_errors(res, scan) -> dict:
     if scan.test:
         out["render"] = test_render_error(res, scan, mask, f, fit=fit)
     out["relight_wide"] = relight_wide_error(res, g, mask, scan.intensity, fit=fit)
+    if honesty:
+        out.update(confidence_honesty(res, scan, fit=fit, g=g))
     return out
 
 
-def confidence_honesty(res, scan, fit=None, detail: bool = False) -> dict:
+def confidence_honesty(res, scan, fit=None, g: dict | None = None, detail: bool = False) -> dict:
     """How honest the fit's ``confidence.exr`` B is about α, against the ground truth:
 
     - ``conf_unobs``: the share of the pixels whose true lobe no light covers
@@ -132,25 +146,20 @@ def confidence_honesty(res, scan, fit=None, detail: bool = False) -> dict:
       the better pixels.
 
     Each is None where the fit has no confidence, the truth lacks k_d, k_s, α, normals or the
-    lights, or a side it compares is empty. ``fit``: :func:`_fit_scene`'s tuple when the caller
-    has it. ``detail``: also ``B`` (the share of pixels B keeps), ``unobserved`` (the share whose
-    true lobe no light covers) and ``alpha_rmse_B1`` / ``alpha_rmse_B0``."""
+    lights, or a side it compares is empty. ``fit``: :func:`_fit_scene`'s tuple and ``g``:
+    :func:`gt_at_fit_resolution`'s maps, when the caller has them. ``detail``: also ``B`` (the
+    share of pixels B keeps), ``unobserved`` (the share whose true lobe no light covers) and
+    ``alpha_rmse_B1`` / ``alpha_rmse_B0``."""
     out = {"conf_unobs": None, "conf_gap": None}
     if detail:
         out.update(B=None, unobserved=None, alpha_rmse_B1=None, alpha_rmse_B0=None)
-    g = gt_at_fit_resolution(res, scan)
-    nb = g.get("base_normal", g.get("normal"))
+    g = gt_at_fit_resolution(res, scan) if g is None else g
     lights = scan.lights()
-    if res.confidence is None or lights is None or nb is None or \
-            any(k not in g for k in ("diffuse", "specular", "roughness")):
+    if res.confidence is None or lights is None or not _has_truth_maps(g):
         return out
     from ..fit.confidence import own_lobe_coverage
-    from ..render import SVBRDFMaps
     _, gb, r, _ = fit if fit is not None else _fit_scene(res)
-    nd = g.get("detail_normal") if "base_normal" in g else None
-    truth = SVBRDFMaps.from_images(gb, g["diffuse"], g["specular"], g["roughness"][..., 0], nd,
-                                   np.where(gb.mask[..., None], nb, [0, 0, 1.0]))
-    unobserved = own_lobe_coverage(r, truth, np.asarray(lights)[res.frame_indices]) < 1
+    unobserved = own_lobe_coverage(r, _truth_maps(g, gb), np.asarray(lights)[res.frame_indices]) < 1
     kept = np.asarray(res.confidence)[..., 2][gb.mask] > 0.5
     err2 = (res.maps["roughness"][..., 0][gb.mask] - g["roughness"][..., 0][gb.mask]).astype(np.float64) ** 2
     if unobserved.any():

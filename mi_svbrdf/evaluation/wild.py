@@ -96,12 +96,11 @@ def compute_cell(folder: str, fc, key: str, digest: str, progress: bool = False)
     from ..io.atomic import json_safe
     from ..io.scan import load_scan
     from ..synth.generate import UNIFORM
-    from .errors import confidence_honesty, result_errors
+    from .errors import result_errors
     scan = load_scan(Path(folder) / UNIFORM)
     t = time.time()
     res = fit_scan(scan, fc, progress=progress)
-    row = dict(result_errors(res, scan), **confidence_honesty(res, scan))
-    return json_safe({"key": key, "code": digest, "row": row,
+    return json_safe({"key": key, "code": digest, "row": result_errors(res, scan, honesty=True),
                       "seconds": round(time.time() - t, 1), "specular_search": res.specular_search})
 
 

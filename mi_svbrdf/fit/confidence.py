@@ -26,6 +26,15 @@ import numpy as np
 #: The least :func:`lobe_contrast` of a lobe whose covering frames ``confidence.exr`` counts as a
 #: measurement: the highlight adds at least 10% of the diffuse light at its peak.
 HIGHLIGHT_CONTRAST = 0.1
+#: The least covered share of a pixel's material (:func:`material_coverage`) for its k_s and α to
+#: count as inferred from the same material.
+MATERIAL_SHARE = 0.1
+
+
+def measured_or_inferred(own, material) -> np.ndarray:
+    """Bool, elementwise: B of ``confidence.exr`` from coverage alone, own lobe coverage ≥ 1 or
+    material coverage ≥ :data:`MATERIAL_SHARE` (any shape)."""
+    return (np.asarray(own) >= 1) | (np.asarray(material) >= MATERIAL_SHARE)
 
 
 def lobe_contrast(diffuse, specular, alpha) -> np.ndarray:
@@ -147,7 +156,7 @@ def confidence_map(renderer, maps, lights, weights=None, shadows: bool = True,
     - G: the covered share of its material (:func:`material_coverage`): where R is 0 but G is
       high, k_s and α were inferred from other pixels of the same material;
     - B: 1 where the pixel is measured (R ≥ 1) or inferred from a material of which at least 10%
-      was measured (G ≥ 0.1), else 0: there k_s and α come from the prior alone.
+      was measured (G ≥ :data:`MATERIAL_SHARE`), else 0: there k_s and α come from the prior alone.
 
     ``shadows``: whether the geometry casts shadows (:attr:`FitProblem.cast_shadows`); without,
     every light counts as visible, as in the fit. ``unsupported``: optional ``(P,)`` bool, the
@@ -161,7 +170,7 @@ def confidence_map(renderer, maps, lights, weights=None, shadows: bool = True,
         vis = [ones] * int(np.asarray(lights).reshape(-1, 3).shape[0])
     own = own_lobe_coverage(renderer, maps, lights, vis, min_contrast=min_contrast)
     mat = material_coverage(own, weights)
-    flag = (own >= 1) | (mat >= 0.1)
+    flag = measured_or_inferred(own, mat)
     if unsupported is not None:
         unsupported = np.asarray(unsupported, bool).reshape(-1)
         if unsupported.shape != flag.shape:

@@ -651,15 +651,17 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
     opt_lights = not cfg.known_lights
     opt_I = scan.intensity is None
     ck = lambda name: Checkpoint(Path(state_dir) / f"ckpt_{name}.npz") if state_dir is not None else None
+    # a stage's settings as it runs them: lights and intensity free only where they are unknown
+    effective = lambda settings: replace(settings, optimize_lights=opt_lights and settings.optimize_lights,
+                                         optimize_intensity=opt_I)
+
     def stage(name, run, settings):
         """Run one stage, or reuse its result from ``state_dir``; ``settings`` is its config."""
         nonlocal maps, lights, intensity
         t = time.time()
         st = _load_stage(state_dir, name)
         if st is None:
-            c = replace(settings, optimize_lights=opt_lights and settings.optimize_lights,
-                        optimize_intensity=opt_I)
-            st = run(c, ck(name))
+            st = run(effective(settings), ck(name))
             _save_stage(state_dir, name, gb, st.maps, st.lights, st.intensity, st.record)
         maps, lights, intensity = st.maps, st.lights, st.intensity
         records.append(st.record)
@@ -676,9 +678,8 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
         if sc.scale_after_latent and sc.scale_trials and cfg.refine.iterations > 0 and search is not None:
             from .specular_search import scale_after_latent
             t = time.time()
-            rc = replace(cfg.refine, optimize_lights=opt_lights and cfg.refine.optimize_lights,
-                         optimize_intensity=opt_I)
-            maps, after_latent = scale_after_latent(problem, maps, lights, intensity, rc, sc, cfg.known_lights)
+            maps, after_latent = scale_after_latent(problem, maps, lights, intensity, effective(cfg.refine), sc,
+                                                    cfg.known_lights)
             seconds["scale_trials"] = time.time() - t
             interrupts.check()
         if cfg.refine.iterations > 0:
@@ -703,9 +704,8 @@ def _fit_scan(scan: Scan, cfg: FitConfig, progress: bool, state_dir, method: str
             if cfg.alpha_check.enabled:
                 t = time.time()
                 fitted = StageResult(maps, lights, intensity, records[-1])
-                rc_used = replace(rc, optimize_lights=opt_lights and rc.optimize_lights, optimize_intensity=opt_I)
-                unsupported, alpha_check = _alpha_check(problem, start, fitted, rc_used, cfg.alpha_check, progress,
-                                                        state_dir, gb)
+                unsupported, alpha_check = _alpha_check(problem, start, fitted, effective(rc), cfg.alpha_check,
+                                                        progress, state_dir, gb)
                 seconds["alpha_check"] = time.time() - t
                 interrupts.check()
     else:
